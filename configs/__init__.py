@@ -1,0 +1,1 @@
+"""Shipped robot and cell files (data package; see configs/ in the repo)."""

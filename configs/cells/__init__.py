@@ -1,0 +1,1 @@
+"""Shipped cell files."""

@@ -1,0 +1,1 @@
+"""Shipped robot configs and URDFs."""

@@ -1,0 +1,212 @@
+"""The wosplan exception tree.
+
+Every error raised by wosplan derives from :class:`WosplanError`. Each class carries a wire ``code``
+(the ``error.code`` of ``../shared/API.md``), a human message that says what was wrong and what
+would be accepted, and structured ``details`` (joint, value, bounds, waypoint index, ...)::
+
+    WosplanError                      code
+    ├── ValidationError               invalid_request   bad shapes, non-finite numbers, bad durations
+    │   ├── ConfigError               invalid_request   a robot/cell config file is malformed
+    │   └── PayloadTooLargeError      payload_too_large body or frame over the size cap
+    ├── UnknownRobotError             unknown_robot     no robot with that id in the cell
+    ├── KinematicsError               unreachable
+    │   ├── UnreachableError          unreachable       IK did not converge (details.waypoint, residual)
+    │   ├── BranchJumpError           unreachable       consecutive IK solutions jump too far
+    │   └── OutOfWorkspaceError       out_of_workspace  pose outside the configured workspace box
+    ├── PlanningError                 infeasible
+    │   ├── InfeasibleError           infeasible        limits cannot be met (joint, segment, limit, scale)
+    │   └── SolverError               solver_error      the QP solver failed for a numerical reason
+    ├── RobotFaultError               robot_fault       the robot's driver is faulted
+    ├── NoGripperError                no_gripper        the robot has no gripper
+    ├── UnauthorizedError             unauthorized      missing or wrong token
+    └── DriverError                   robot_fault       a driver failed (simulator gone, ...)
+
+Errors of dependencies (OSQP, Pinocchio, pybullet) are re-raised as one of these, with the
+original chained as ``__cause__``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "BranchJumpError",
+    "ConfigError",
+    "DriverError",
+    "InfeasibleError",
+    "KinematicsError",
+    "NoGripperError",
+    "OutOfWorkspaceError",
+    "PayloadTooLargeError",
+    "PlanningError",
+    "RobotFaultError",
+    "SolverError",
+    "UnauthorizedError",
+    "UnknownRobotError",
+    "UnreachableError",
+    "ValidationError",
+    "WosplanError",
+]
+
+
+def _jsonable(value: Any) -> Any:
+    """Turn numpy scalars/arrays and tuples into plain JSON-able Python values."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and value != value:  # NaN is not JSON
+        return None
+    if isinstance(value, float) and value in (float("inf"), float("-inf")):
+        return str(value)
+    return value
+
+
+class WosplanError(Exception):
+    """Root of every wosplan error.
+
+    Attributes:
+        code: the wire error code of the contract.
+        message: what was wrong and what would be accepted.
+        details: structured data about the failure (JSON-able).
+    """
+
+    code: str = "internal"
+    http_status: int = 500
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details: dict[str, Any] = {k: _jsonable(v) for k, v in details.items() if v is not None}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The contract's error object: ``{"code", "message", "details"}``."""
+        return {"code": self.code, "message": self.message, "details": dict(self.details)}
+
+
+class ValidationError(WosplanError):
+    """Input is malformed: wrong shape, non-finite number, non-positive duration, too many points."""
+
+    code = "invalid_request"
+    http_status = 422
+
+
+class ConfigError(ValidationError):
+    """A robot or cell configuration is malformed; ``details.field`` names the field."""
+
+
+class PayloadTooLargeError(ValidationError):
+    """A request body or WebSocket frame is larger than the configured cap."""
+
+    code = "payload_too_large"
+    http_status = 413
+
+
+class UnknownRobotError(WosplanError):
+    """No robot with that id is served by this daemon."""
+
+    code = "unknown_robot"
+    http_status = 404
+
+
+class KinematicsError(WosplanError):
+    """Base of inverse-kinematics failures."""
+
+    code = "unreachable"
+    http_status = 422
+
+
+class UnreachableError(KinematicsError):
+    """IK found no joint configuration within tolerance; details carry ``waypoint`` and ``residual``."""
+
+
+class BranchJumpError(KinematicsError):
+    """Consecutive waypoints' IK solutions differ by more than the configured jump threshold."""
+
+
+class OutOfWorkspaceError(KinematicsError):
+    """A pose lies outside the robot's configured Cartesian workspace box."""
+
+    code = "out_of_workspace"
+
+
+class PlanningError(WosplanError):
+    """Base of trajectory-planning failures."""
+
+    code = "infeasible"
+    http_status = 422
+
+
+class InfeasibleError(PlanningError):
+    """The durations cannot be met within the limits.
+
+    ``details``: ``joint`` (index), ``joint_name``, ``segment`` (index), ``limit`` (one of
+    ``velocity``, ``acceleration``, ``jerk``, ``position``), ``value``, ``bound`` and
+    ``min_scale``, the smallest uniform duration scale found to work (``None`` if none was found).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        joint: int | None = None,
+        segment: int | None = None,
+        limit: str | None = None,
+        value: float | None = None,
+        bound: float | None = None,
+        min_scale: float | None = None,
+        **details: Any,
+    ) -> None:
+        super().__init__(
+            message,
+            joint=joint,
+            segment=segment,
+            limit=limit,
+            value=value,
+            bound=bound,
+            min_scale=min_scale,
+            **details,
+        )
+        self.joint = joint
+        self.segment = segment
+        self.limit = limit
+        self.value = value
+        self.bound = bound
+        self.min_scale = min_scale
+
+
+class SolverError(PlanningError):
+    """The QP solver failed for a numerical reason (not infeasibility)."""
+
+    code = "solver_error"
+    http_status = 500
+
+
+class RobotFaultError(WosplanError):
+    """The robot is faulted and accepts no motion until it is reset."""
+
+    code = "robot_fault"
+    http_status = 409
+
+
+class NoGripperError(WosplanError):
+    """The robot has no gripper configured."""
+
+    code = "no_gripper"
+    http_status = 409
+
+
+class UnauthorizedError(WosplanError):
+    """A token is configured and the request carried none or a wrong one."""
+
+    code = "unauthorized"
+    http_status = 401
+
+
+class DriverError(WosplanError):
+    """A driver failed to read or command its robot (for example the simulator disconnected)."""
+
+    code = "robot_fault"
+    http_status = 409

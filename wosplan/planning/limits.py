@@ -1,0 +1,69 @@
+"""Per-joint kinematic limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from wosplan.errors import ValidationError
+
+__all__ = ["JointLimits"]
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Limits of one arm, one entry per joint.
+
+    q_min, q_max: position range [rad]. v_max: |velocity| bound [rad/s].
+    a_max: |acceleration| bound [rad/s²]. j_max: |jerk| bound [rad/s³], or ``None`` for no jerk limit.
+    names: joint names, used in error messages.
+    """
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+    j_max: np.ndarray | None = None
+    names: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        arrays = {"q_min": self.q_min, "q_max": self.q_max, "v_max": self.v_max, "a_max": self.a_max}
+        if self.j_max is not None:
+            arrays["j_max"] = self.j_max
+        dof = None
+        for name, value in arrays.items():
+            arr = np.asarray(value, dtype=float)
+            if arr.ndim != 1 or arr.size == 0:
+                raise ValidationError(f"limits.{name} must be a non-empty 1-D list", field=name)
+            if dof is None:
+                dof = arr.size
+            elif arr.size != dof:
+                raise ValidationError(
+                    f"limits.{name} has {arr.size} entries, expected {dof} (one per joint)", field=name
+                )
+            if not np.all(np.isfinite(arr)):
+                raise ValidationError(f"limits.{name} must be finite, got {arr.tolist()}", field=name)
+            object.__setattr__(self, name, arr)
+        for name in ("v_max", "a_max", "j_max"):
+            arr = arrays.get(name)
+            if arr is not None and np.any(np.asarray(arr) <= 0):
+                j = int(np.argmin(arr))
+                raise ValidationError(
+                    f"limits.{name}[{j}] = {float(arr[j])} must be > 0", field=name, joint=j
+                )
+        bad = np.nonzero(self.q_min >= self.q_max)[0]
+        if bad.size:
+            j = int(bad[0])
+            raise ValidationError(
+                f"limits: joint {j} has q_min {self.q_min[j]} >= q_max {self.q_max[j]}", field="q_min", joint=j
+            )
+        if self.names is not None and len(self.names) != dof:
+            raise ValidationError(f"limits.names has {len(self.names)} entries, expected {dof}", field="names")
+
+    @property
+    def dof(self) -> int:
+        return int(self.q_min.size)
+
+    def joint_name(self, j: int) -> str:
+        return self.names[j] if self.names else f"joint {j}"
