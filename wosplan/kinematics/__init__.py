@@ -1,0 +1,7 @@
+"""Kinematics: URDF resolution, Pinocchio robot models, pose parsing and inverse kinematics."""
+
+from wosplan.kinematics.model import RobotModel
+from wosplan.kinematics.poses import homogeneous, parse_pose, pose_to_list
+from wosplan.kinematics.urdf import resolve_urdf
+
+__all__ = ["RobotModel", "homogeneous", "parse_pose", "pose_to_list", "resolve_urdf"]
