@@ -1,0 +1,281 @@
+"""Inverse kinematics of the end-effector frame: damped least squares with joint-limit handling.
+
+One :class:`IKSolver` per robot, used from that robot's planning thread (it owns a ``pin.Data``).
+
+The iteration is Levenberg–Marquardt-style DLS on the 6-D pose error in the base frame: the
+damping is ``|e|² + ik.damping·min(1, 100·|e|)`` (large far from the target for robustness,
+vanishing near it so convergence is quadratic, also near singularities). Joints are kept inside
+their position limits: a step that would push a joint through a limit is recomputed with that
+joint held at the limit (its Jacobian column removed), and the result is clamped. On a redundant
+arm (FR3, 7 joints) the null-space motion pulls toward the seed, so consecutive waypoints stay on
+one branch and the elbow does not drift. Revolute joints with more than one turn of range (UR5
+±2π) return the 2π-equivalent nearest the seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import numpy as np
+import pinocchio as pin
+
+from wosplan.errors import BranchJumpError, OutOfWorkspaceError, UnreachableError, ValidationError
+from wosplan.kinematics.model import RobotModel
+
+__all__ = ["IKSolver"]
+
+_TWO_PI = 2.0 * math.pi
+_MAX_STEP = 0.5  # largest joint change per iteration [rad]
+
+
+class IKSolver:
+    """Damped-least-squares IK of ``model``'s EE frame, with a pose cache.
+
+    Settings come from ``model.config.ik`` (:class:`~wosplan.config.schema.IKConfig`):
+    pos_tol: position tolerance [m]; rot_tol: rotation tolerance [rad]; max_iters: iterations per
+    attempt; damping: DLS damping floor; max_branch_jump: largest joint change between consecutive
+    waypoints [rad]; nullspace_gain: pull toward the seed per iteration (7-joint arms);
+    cache_size: poses kept (LRU).
+
+    Attributes:
+        cache_hits / cache_misses: counters of :meth:`solve` calls answered from / not from the cache.
+    """
+
+    def __init__(self, model: RobotModel) -> None:
+        self.robot = model
+        cfg = model.config
+        self.settings = cfg.ik
+        self.dof = model.dof
+        self._model = model.model
+        self._data = model.model.createData()  # own data: never shared with the RobotModel's
+        self._fid = model.ee_frame_id
+        self._q_min = np.asarray(cfg.limits.q_min, dtype=float)
+        self._q_max = np.asarray(cfg.limits.q_max, dtype=float)
+        self._home = np.clip(np.asarray(cfg.home, dtype=float), self._q_min, self._q_max)
+        self._workspace = cfg.workspace
+        self._names = model.joint_names
+        revolute = np.array(
+            [self._model.joints[i].shortname().startswith("JointModelR") for i in range(1, self.dof + 1)]
+        )
+        self._wrap = revolute & ((self._q_max - self._q_min) > _TWO_PI)
+        self._redundant = self.dof > 6
+        self._eye6 = np.eye(6)
+        self._eye3 = np.eye(3)
+        self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self.cache_hits = 0
+        self.cache_misses = 0
+
+    # -- public ---------------------------------------------------------------------------------
+    def solve(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, *, index: int = 0) -> np.ndarray:
+        """Joint positions [rad] (dof,) putting the EE frame at rotation ``R`` (3, 3), position ``p`` [m].
+
+        Args:
+            R, p: target pose in the robot's base frame.
+            seed: start of the iteration (the previous waypoint's solution) [rad].
+            index: the waypoint index, reported in errors.
+
+        Raises:
+            ValidationError: wrong shapes or non-finite numbers.
+            OutOfWorkspaceError: ``p`` is outside the workspace box (details waypoint, position,
+                lower, upper).
+            UnreachableError: no solution within tolerance inside the joint limits (details waypoint,
+                residual_pos [m], residual_rot [rad]).
+        """
+        R, p, seed = self._check_inputs(R, p, seed, index)
+        key = R.tobytes() + p.tobytes()
+        cached = self._cache.get(key)
+        if cached is not None and float(np.max(np.abs(cached - seed))) <= self.settings.max_branch_jump:
+            self._cache.move_to_end(key)
+            self.cache_hits += 1
+            return cached.copy()
+        self.cache_misses += 1
+        self._check_target(R, p, index)
+        q = self._solve_uncached(R, p, seed, index)
+        if self.settings.cache_size > 0:
+            self._cache[key] = q.copy()
+            self._cache.move_to_end(key)
+            while len(self._cache) > self.settings.cache_size:
+                self._cache.popitem(last=False)
+        return q
+
+    def solve_path(self, targets: list[tuple[np.ndarray, np.ndarray]], seed: np.ndarray) -> np.ndarray:
+        """Solve consecutive poses, each seeded with the previous solution (the first with ``seed``).
+
+        Returns:
+            (N, dof) joint waypoints [rad].
+
+        Raises:
+            BranchJumpError: a joint moves more than ``max_branch_jump`` [rad] between consecutive
+                solutions (or from ``seed`` to the first); details waypoint, joint, joint_name,
+                jump, threshold.
+            UnreachableError, OutOfWorkspaceError, ValidationError: as :meth:`solve`.
+        """
+        prev = self._vector(seed, "seed", None)
+        out = np.empty((len(targets), self.dof))
+        limit = self.settings.max_branch_jump
+        for i, (R, p) in enumerate(targets):
+            q = self.solve(R, p, prev, index=i)
+            diff = np.abs(q - prev)
+            j = int(np.argmax(diff))
+            if diff[j] > limit:
+                frm = "the start configuration" if i == 0 else f"waypoint {i - 1}"
+                raise BranchJumpError(
+                    f"waypoint {i}: IK solution jumps {diff[j]:.3f} rad on joint {self._names[j]} "
+                    f"from {frm}, "
+                    f"more than max_branch_jump {limit} rad (the pose needs another IK branch; add "
+                    f"intermediate waypoints or move in joint space)",
+                    waypoint=i,
+                    joint=j,
+                    joint_name=self._names[j],
+                    jump=float(diff[j]),
+                    threshold=limit,
+                )
+            out[i] = q
+            prev = q
+        return out
+
+    def clear_cache(self) -> None:
+        """Forget every cached pose."""
+        self._cache.clear()
+
+    # -- internals ------------------------------------------------------------------------------
+    def _vector(self, x: np.ndarray, name: str, index: int | None) -> np.ndarray:
+        arr = np.asarray(x, dtype=float)
+        if arr.shape != (self.dof,) or not np.all(np.isfinite(arr)):
+            raise ValidationError(
+                f"{name} must be {self.dof} finite joint positions [rad], got {np.asarray(x).tolist()}",
+                field=name,
+                waypoint=index,
+            )
+        return arr
+
+    def _check_inputs(
+        self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, index: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        R = np.ascontiguousarray(R, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        if R.shape != (3, 3) or p.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(p))):
+            raise ValidationError(
+                f"waypoint {index}: the target must be a finite rotation (3, 3) and position (3,), "
+                f"got shapes {R.shape} and {p.shape}",
+                field="pose",
+                waypoint=index,
+            )
+        return R, p, self._vector(seed, "seed", index)
+
+    def _check_target(self, R: np.ndarray, p: np.ndarray, index: int) -> None:
+        """A proper rotation, and a position inside the workspace box (cache misses only)."""
+        if float(np.abs(R.T @ R - self._eye3).max()) > 1e-6 or np.linalg.det(R) < 0:
+            raise ValidationError(
+                f"waypoint {index}: the target rotation is not orthonormal with det +1",
+                field="pose",
+                waypoint=index,
+            )
+        ws = self._workspace
+        if not ws.contains(p):
+            axis = int(np.argmax(np.maximum(ws.lower - p, p - ws.upper)))
+            raise OutOfWorkspaceError(
+                f"waypoint {index}: position {p.tolist()} m is outside the workspace box of "
+                f"{self.robot.config.id}: {'xyz'[axis]} = {p[axis]:.4f} m is not within "
+                f"[{ws.lower[axis]}, {ws.upper[axis]}] (base frame)",
+                waypoint=index,
+                position=p,
+                lower=ws.lower,
+                upper=ws.upper,
+                axis="xyz"[axis],
+            )
+
+    def _solve_uncached(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, index: int) -> np.ndarray:
+        q, err_p, err_r = self._iterate(R, p, seed)
+        if q is None and np.max(np.abs(self._home - seed)) > 1e-9:
+            q_home, hp, hr = self._iterate(R, p, self._home)  # one restart, from home
+            if q_home is not None:
+                q = q_home
+            elif hp + hr < err_p + err_r:
+                err_p, err_r = hp, hr
+        if q is None:
+            raise UnreachableError(
+                f"waypoint {index}: no joint configuration within the limits of {self.robot.config.id} "
+                f"reaches the pose: best residual {err_p:.3g} m, {err_r:.3g} rad (tolerance "
+                f"{self.settings.pos_tol:g} m, {self.settings.rot_tol:g} rad)",
+                waypoint=index,
+                residual=math.hypot(err_p, err_r),
+                residual_pos=err_p,
+                residual_rot=err_r,
+            )
+        return self._nearest_turn(q, seed)
+
+    def _iterate(
+        self, R_t: np.ndarray, p_t: np.ndarray, seed: np.ndarray
+    ) -> tuple[np.ndarray | None, float, float]:
+        """DLS from ``seed``: (solution or None, position residual [m], rotation residual [rad])."""
+        model, data, fid = self._model, self._data, self._fid
+        s = self.settings
+        q_min, q_max = self._q_min, self._q_max
+        q = np.clip(seed, q_min, q_max)
+        q_ref = q.copy()
+        e = np.empty(6)
+        eye6 = self._eye6
+        k_null = s.nullspace_gain if self._redundant else 0.0
+        best_p = best_r = math.inf
+        for _ in range(s.max_iters):
+            pin.forwardKinematics(model, data, q)
+            oMf = pin.updateFramePlacement(model, data, fid)
+            R = oMf.rotation
+            e[:3] = p_t - oMf.translation
+            e[3:] = pin.log3(R_t @ R.T)
+            ep = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            er = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+            if ep + er < best_p + best_r:
+                best_p, best_r = ep, er
+            if ep <= s.pos_tol and er <= s.rot_tol:
+                return q, ep, er
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            e2 = ep * ep + er * er
+            # Damping: |e|² far from the target; the floor fades below 1 cm/10 mrad of error so that
+            # near-singular (but reachable) poses still converge to 1e-6 m.
+            lam = e2 + s.damping * min(1.0, 100.0 * (ep + er))
+            # Null-space pull only while far: near the target, pure Gauss-Newton steps converge fast.
+            dq0 = k_null * (q_ref - q) if k_null and ep + er > 1e-3 else None
+            dq = self._step(J, e, lam, dq0, eye6)
+            q_new = q + dq
+            blocked = ((q_new < q_min) & (dq < 0)) | ((q_new > q_max) & (dq > 0))
+            if blocked.any():
+                # Hold the joints that would cross a limit there, and redistribute the motion.
+                dq_lim = np.clip(q_new, q_min, q_max) - q
+                Jf = J.copy()
+                Jf[:, blocked] = 0.0
+                e_rest = e - J[:, blocked] @ dq_lim[blocked]
+                dq = self._step(Jf, e_rest, lam, None if dq0 is None else np.where(blocked, 0.0, dq0), eye6)
+                dq[blocked] = dq_lim[blocked]
+                q_new = q + dq
+            q = np.clip(q_new, q_min, q_max)
+        return None, best_p, best_r
+
+    @staticmethod
+    def _step(
+        J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None, eye6: np.ndarray
+    ) -> np.ndarray:
+        """DLS step ``dq0 + J^T (J J^T + λI)^-1 (e − J dq0)``, scaled to at most _MAX_STEP rad."""
+        A = J @ J.T
+        A += lam * eye6
+        if dq0 is None:
+            dq = J.T @ np.linalg.solve(A, e)
+        else:
+            dq = dq0 + J.T @ np.linalg.solve(A, e - J @ dq0)
+        m = float(np.max(np.abs(dq)))
+        if m > _MAX_STEP:
+            dq *= _MAX_STEP / m
+        return dq
+
+    def _nearest_turn(self, q: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """Shift multi-turn revolute joints by whole turns toward ``seed``, staying within limits."""
+        if not self._wrap.any():
+            return q
+        q = q.copy()
+        for j in np.nonzero(self._wrap)[0]:
+            turns = np.arange(-3, 4) * _TWO_PI + q[j]
+            turns = turns[(turns >= self._q_min[j]) & (turns <= self._q_max[j])]
+            q[j] = turns[np.argmin(np.abs(turns - seed[j]))]
+        return q
