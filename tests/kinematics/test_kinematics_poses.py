@@ -1,0 +1,86 @@
+"""Pose parsing and formatting: the two wire forms and their errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wosplan.errors import ValidationError
+from wosplan.kinematics import homogeneous, parse_pose, pose_to_list
+from wosplan.kinematics.poses import matrix_to_quaternion, rotation_angle
+
+
+def rx(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def test_six_list_uses_rz_ry_rx():
+    R, p = parse_pose([0.1, 0.2, 0.3, 0.4, -0.5, 0.6])
+    np.testing.assert_allclose(R, rz(0.6) @ ry(-0.5) @ rx(0.4), atol=1e-15)
+    np.testing.assert_allclose(p, (0.1, 0.2, 0.3))
+
+
+def test_quaternion_form_is_xyzw_and_normalised():
+    # 90° about z: (qx, qy, qz, qw) = (0, 0, sin 45°, cos 45°); scaled by 3 (non-unit is accepted).
+    s = math.sqrt(0.5) * 3
+    R, p = parse_pose({"position": [1, 2, 3], "quaternion": [0, 0, s, s]})
+    np.testing.assert_allclose(R, rz(math.pi / 2), atol=1e-15)
+    np.testing.assert_allclose(p, (1, 2, 3))
+
+
+def test_round_trip_list_and_quaternion():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        pose = [*rng.uniform(-1, 1, 3), *rng.uniform(-3, 3, 3)]
+        R, p = parse_pose(pose)
+        R2, p2 = parse_pose(pose_to_list(R, p))
+        np.testing.assert_allclose(p2, p)
+        assert rotation_angle(R.T @ R2) < 1e-12
+        q = matrix_to_quaternion(R)
+        R3, _ = parse_pose({"position": list(p), "quaternion": list(q)})
+        assert rotation_angle(R.T @ R3) < 1e-12
+        T = homogeneous(R, p)
+        np.testing.assert_allclose(T[:3, :3], R)
+        np.testing.assert_allclose(T[3], (0, 0, 0, 1))
+
+
+@pytest.mark.parametrize(
+    ("pose", "field"),
+    [
+        ([0, 0, 0, 0, 0], "pose"),
+        ([0, 0, 0, 0, 0, 0, 0], "pose"),
+        ([0, 0, float("nan"), 0, 0, 0], "pose[2]"),
+        ([0, 0, 0, float("inf"), 0, 0], "pose[3]"),
+        ([0, 0, "1", 0, 0, 0], "pose[2]"),
+        ([True, 0, 0, 0, 0, 0], "pose[0]"),
+        ("0 0 0 0 0 0", "pose"),
+        (None, "pose"),
+        ({"position": [0, 0, 0], "quaternion": [0, 0, 0, 0]}, "pose.quaternion"),
+        ({"position": [0, 0, 0], "quaternion": [0, 0, 0, float("nan")]}, "pose.quaternion[3]"),
+        ({"position": [0, 0, 0], "quaternion": [0, 0, 1]}, "pose.quaternion"),
+        ({"position": [0, float("nan"), 0], "quaternion": [0, 0, 0, 1]}, "pose.position[1]"),
+        ({"position": [0, 0, 0]}, "pose.quaternion"),
+        ({"position": [0, 0, 0], "quaternion": [0, 0, 0, 1], "frame": "x"}, "pose"),
+    ],
+)
+def test_bad_poses_raise_validation_error_with_field_and_index(pose, field):
+    with pytest.raises(ValidationError) as ei:
+        parse_pose(pose, index=7)
+    err = ei.value
+    assert err.code == "invalid_request"
+    assert err.details["field"] == field
+    assert err.details["waypoint"] == 7
+    assert "waypoint 7" in err.message and "[x, y, z, roll, pitch, yaw]" in err.message
