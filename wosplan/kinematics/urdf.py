@@ -23,7 +23,9 @@ def package_share_dir(package: str = _ERD) -> Path:
     try:
         dist = importlib.metadata.distribution(package)
     except importlib.metadata.PackageNotFoundError as exc:
-        raise ConfigError(f"package {package!r} is not installed; pip install {package}", field="urdf") from exc
+        raise ConfigError(
+            f"package {package!r} is not installed; pip install {package}", field="urdf"
+        ) from exc
     for f in dist.files or ():
         parts = Path(str(f)).parts
         if "robots" in parts and str(f).endswith(".urdf"):
@@ -45,7 +47,8 @@ def resolve_urdf(source: UrdfSource, base_dir: Path | None = None) -> Path:
         path = package_share_dir(_ERD) / source.path
     else:
         raise ConfigError(
-            f"urdf.package {source.package!r} is not supported; use {_ERD!r} or a file path", field="urdf.package"
+            f"urdf.package {source.package!r} is not supported; use {_ERD!r} or a file path",
+            field="urdf.package",
         )
     if not path.is_file():
         raise ConfigError(f"URDF not found: {path}", field="urdf.path")

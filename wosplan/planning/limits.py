@@ -56,10 +56,14 @@ class JointLimits:
         if bad.size:
             j = int(bad[0])
             raise ValidationError(
-                f"limits: joint {j} has q_min {self.q_min[j]} >= q_max {self.q_max[j]}", field="q_min", joint=j
+                f"limits: joint {j} has q_min {self.q_min[j]} >= q_max {self.q_max[j]}",
+                field="q_min",
+                joint=j,
             )
         if self.names is not None and len(self.names) != dof:
-            raise ValidationError(f"limits.names has {len(self.names)} entries, expected {dof}", field="names")
+            raise ValidationError(
+                f"limits.names has {len(self.names)} entries, expected {dof}", field="names"
+            )
 
     @property
     def dof(self) -> int:

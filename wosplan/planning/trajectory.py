@@ -7,6 +7,7 @@ durations and coefficients and evaluated at any time on the robot clock.
 from __future__ import annotations
 
 import bisect
+from functools import lru_cache
 from math import factorial
 
 import numpy as np
@@ -14,6 +15,15 @@ import numpy as np
 __all__ = ["Trajectory"]
 
 _N_DERIV = 4  # position, velocity, acceleration, jerk
+
+
+@lru_cache(maxsize=16)
+def _shift_factors(n_coef: int) -> tuple[np.ndarray, ...]:
+    """For d = 0..3: the factors (p+d)!/p! for p = 0..L-d (d-th derivative, coefficient of s^p)."""
+    return tuple(
+        np.array([factorial(p + d) / factorial(p) for p in range(n_coef - d)])
+        for d in range(min(_N_DERIV, n_coef))
+    )
 
 
 class Trajectory:
@@ -35,13 +45,13 @@ class Trajectory:
     """
 
     __slots__ = (
+        "_G",
         "_breaks",
         "_breaks_list",
         "_durations",
         "_exps",
         "_final",
         "_flat",
-        "_G",
         "_initial",
         "_out",
         "_pows",
@@ -63,7 +73,9 @@ class Trajectory:
         durations = np.asarray(durations, dtype=float).reshape(-1)
         coeffs = np.asarray(coeffs, dtype=float)
         if coeffs.ndim != 3 or coeffs.shape[0] != durations.size:
-            raise ValueError(f"coeffs must have shape (N, L+1, dof) with N={durations.size}, got {coeffs.shape}")
+            raise ValueError(
+                f"coeffs must have shape (N, L+1, dof) with N={durations.size}, got {coeffs.shape}"
+            )
         if durations.size == 0 or np.any(durations <= 0):
             raise ValueError("durations must be positive")
         n_seg, n_coef, dof = coeffs.shape
@@ -79,11 +91,7 @@ class Trajectory:
         # G[k, p, d*dof + j] = (p+d)!/p! * c[k, p+d, j] / D_k^d: the d-th time derivative's coefficient
         # of s^p, so that one dot product with [1, s, ..., s^L] yields q, qd, qdd and jerk together.
         G = np.zeros((n_seg, n_coef, _N_DERIV * dof))
-        for d in range(_N_DERIV):
-            if d > self.degree:
-                break
-            p = np.arange(n_coef - d)
-            fac = np.array([factorial(pp + d) / factorial(pp) for pp in p])
+        for d, fac in enumerate(_shift_factors(n_coef)):
             G[:, : n_coef - d, d * dof : (d + 1) * dof] = (
                 coeffs[:, d:, :] * fac[None, :, None] / (durations[:, None, None] ** d)
             )

@@ -1,0 +1,526 @@
+"""The min-jerk multi-segment planner: validation, fast path, OSQP, and infeasibility policies.
+
+Building a problem (:class:`~wosplan.planning.qp.QPStructure`, cached by durations) is separate
+from solving it (:meth:`Planner.solve`, which returns a :class:`Solution` saying whether it was
+found). :meth:`Planner.plan` is the raising form.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from wosplan.errors import InfeasibleError, SolverError, ValidationError
+from wosplan.planning.limits import JointLimits
+from wosplan.planning.qp import CostKind, QPStructure
+from wosplan.planning.trajectory import Trajectory
+
+__all__ = ["InfeasiblePolicy", "Planner", "Solution"]
+
+InfeasiblePolicy = Literal["reject", "stretch", "tail"]
+_POLICIES = ("reject", "stretch", "tail")
+
+#: Relative slack on the sampled limits, and absolute floor (scaled units).
+_LIMIT_RTOL = 1e-9
+#: Waypoint accuracy required of any path [rad].
+WAYPOINT_TOL = 1e-6
+#: Largest uniform duration scale the stretch search tries.
+MAX_SCALE = 64.0
+#: Largest tail the tail policy tries before it falls back to stretch [s].
+MAX_TAIL = 10.0
+
+
+@dataclass
+class Solution:
+    """The outcome of one planning request.
+
+    found: whether a trajectory within all limits was found.
+    trajectory: the planned trajectory (``None`` when not found).
+    path: ``fast`` (equality-only optimum, exact when no limit binds), ``osqp`` (every joint needed
+        the QP) or ``mixed``; ``joint_paths`` gives it per joint.
+    durations: the segment durations used [s] (after any policy). requested_durations: as asked.
+    policy: the ``on_infeasible`` policy asked; applied: ``none``, ``stretch`` or ``tail``.
+    scale: uniform duration scale applied (1.0 unless stretched).
+    tail_extension: how much the last segment was lengthened [s] (0.0 unless tail).
+    waypoint_error: largest |q(T_i) - d_i| over joints and waypoints [rad].
+    error: the :class:`InfeasibleError` when not found.
+    timing: ``build_ms`` (structures), ``solve_ms`` (QP work), ``total_ms``; ``osqp_iters``.
+    """
+
+    found: bool
+    trajectory: Trajectory | None
+    path: str
+    joint_paths: tuple[str, ...]
+    durations: np.ndarray
+    requested_durations: np.ndarray
+    policy: str = "reject"
+    applied: str = "none"
+    scale: float = 1.0
+    tail_extension: float = 0.0
+    waypoint_error: float = 0.0
+    error: InfeasibleError | None = None
+    timing: dict[str, float] = field(default_factory=dict)
+    osqp_iters: int = 0
+    searches: int = 0
+
+
+@dataclass
+class _Attempt:
+    """Internal: one solve at fixed durations."""
+
+    ok: bool
+    X: np.ndarray | None
+    joint_paths: list[str]
+    error: InfeasibleError | None
+    osqp_iters: int = 0
+
+
+class Planner:
+    """Plans min-jerk piecewise-polynomial trajectories through joint waypoints for one arm.
+
+    limits: the arm's joint limits. degree: polynomial degree L (>= 4). control_hz: rate of the
+    inequality samples, the dispatcher's rate [Hz]. cost: ``exact`` jerk integral or the paper's
+    ``sampled`` sum. max_waypoints: cap on N. cache_size: QP structures kept (by durations).
+
+    Not thread-safe: use one planner per planning thread (the daemon plans each robot's requests
+    one at a time).
+    """
+
+    def __init__(
+        self,
+        limits: JointLimits,
+        *,
+        degree: int = 5,
+        control_hz: float = 100.0,
+        cost: CostKind = "exact",
+        max_waypoints: int = 10_000,
+        cache_size: int = 256,
+    ) -> None:
+        if not isinstance(degree, int | np.integer) or degree < 4:
+            raise ValidationError(
+                f"degree must be an integer >= 4, got {degree!r}", field="degree", value=degree
+            )
+        if not (isinstance(control_hz, int | float) and math.isfinite(control_hz) and control_hz > 0):
+            raise ValidationError(
+                f"control_hz must be a positive number, got {control_hz!r}", field="control_hz"
+            )
+        if cost not in ("exact", "sampled"):
+            raise ValidationError(f"cost must be 'exact' or 'sampled', got {cost!r}", field="cost")
+        if not (isinstance(max_waypoints, int) and max_waypoints >= 1):
+            raise ValidationError("max_waypoints must be an integer >= 1", field="max_waypoints")
+        self.limits = limits
+        self.degree = int(degree)
+        self.control_hz = float(control_hz)
+        self.cost = cost
+        self.max_waypoints = max_waypoints
+        self.cache_size = cache_size
+        self._cache: OrderedDict[tuple, QPStructure] = OrderedDict()
+        self.cache_hits = 0
+        self.cache_misses = 0
+        self._with_jerk = limits.j_max is not None
+
+    @property
+    def dof(self) -> int:
+        return self.limits.dof
+
+    # -- structure cache -------------------------------------------------------------------------
+    def structure(self, durations: np.ndarray) -> QPStructure:
+        """The (cached) QP structure for these durations."""
+        key = durations.tobytes()
+        st = self._cache.get(key)
+        if st is not None:
+            self._cache.move_to_end(key)
+            self.cache_hits += 1
+            return st
+        self.cache_misses += 1
+        st = QPStructure(durations, self.degree, self.control_hz, self.cost, self._with_jerk)
+        self._cache[key] = st
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return st
+
+    # -- validation ------------------------------------------------------------------------------
+    def validate(
+        self, initial: np.ndarray, waypoints: np.ndarray, durations: np.ndarray, policy: str
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Check shapes, finiteness, durations and position limits; return float arrays.
+
+        initial: (3, dof) or (4, dof) rows q, qd, qdd [, jerk]. waypoints: (N, dof) [rad].
+        durations: (N,) [s]. Raises :class:`ValidationError` or :class:`InfeasibleError`.
+        """
+        dof = self.dof
+        try:
+            init = np.asarray(initial, dtype=float)
+            W = np.asarray(waypoints, dtype=float)
+            D = np.asarray(durations, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValidationError(f"initial state, waypoints and durations must be numeric: {exc}") from exc
+        if init.ndim != 2 or init.shape[0] not in (3, 4) or init.shape[1] != dof:
+            raise ValidationError(
+                f"initial state must have shape (3, {dof}) (q, qd, qdd), got {init.shape}", field="initial"
+            )
+        if not np.all(np.isfinite(init[:3])):
+            raise ValidationError("initial state must be finite", field="initial")
+        if D.ndim != 1 or D.size == 0:
+            raise ValidationError("durations must be a non-empty list", field="durations")
+        N = D.size
+        if self.max_waypoints < N:
+            raise ValidationError(
+                f"{N} waypoints is more than the cap of {self.max_waypoints}",
+                field="waypoints",
+                count=N,
+                cap=self.max_waypoints,
+            )
+        if W.ndim != 2 or W.shape != (N, dof):
+            raise ValidationError(
+                f"waypoints must have shape ({N}, {dof}) to match {N} durations and {dof} joints, "
+                f"got {W.shape}",
+                field="waypoints",
+            )
+        bad = np.argwhere(~np.isfinite(W)) if not np.isfinite(W).all() else ()
+        if len(bad):
+            i, j = (int(v) for v in bad[0])
+            raise ValidationError(
+                f"waypoint {i} joint {j} is {W[i, j]}; every value must be finite",
+                field=f"waypoints[{i}][{j}]",
+                waypoint=i,
+                joint=j,
+            )
+        bad_d = (
+            np.nonzero(~np.isfinite(D) | (D <= 0))[0] if not (np.isfinite(D).all() and D.min() > 0) else ()
+        )
+        if len(bad_d):
+            i = int(bad_d[0])
+            raise ValidationError(
+                f"duration of waypoint {i} is {D[i]}; durations must be finite and > 0 [s]",
+                field=f"durations[{i}]",
+                waypoint=i,
+                value=float(D[i]),
+            )
+        if self.degree == 4 and N < 2:
+            raise ValidationError(
+                "degree 4 cannot meet the 6 boundary conditions of a single segment; "
+                "use degree >= 5 or at least 2 waypoints",
+                field="degree",
+            )
+        if policy not in _POLICIES:
+            raise ValidationError(
+                f"on_infeasible must be one of {', '.join(_POLICIES)}; got {policy!r}", field="on_infeasible"
+            )
+        lim = self.limits
+        outside = (lim.q_min > W) | (lim.q_max < W)
+        out = np.argwhere(outside) if outside.any() else ()
+        if len(out):
+            i, j = (int(v) for v in out[0])
+            raise InfeasibleError(
+                f"waypoint {i}: {lim.joint_name(j)} = {W[i, j]:.6g} rad is outside its position limits "
+                f"[{lim.q_min[j]:.6g}, {lim.q_max[j]:.6g}]; no timing can fix that",
+                joint=j,
+                joint_name=lim.joint_name(j),
+                segment=i,
+                limit="position",
+                value=float(W[i, j]),
+                bound=float(lim.q_max[j] if W[i, j] > lim.q_max[j] else lim.q_min[j]),
+                min_scale=None,
+            )
+        return init, W, D
+
+    # -- solving -----------------------------------------------------------------------------------
+    def plan(
+        self,
+        initial: np.ndarray,
+        waypoints: np.ndarray,
+        durations: np.ndarray,
+        *,
+        start_time: float = 0.0,
+        policy: InfeasiblePolicy = "reject",
+    ) -> Solution:
+        """Like :meth:`solve`, but raises the :class:`InfeasibleError` when nothing was found."""
+        sol = self.solve(initial, waypoints, durations, start_time=start_time, policy=policy)
+        if not sol.found:
+            raise sol.error  # type: ignore[misc]
+        return sol
+
+    def solve(
+        self,
+        initial: np.ndarray,
+        waypoints: np.ndarray,
+        durations: np.ndarray,
+        *,
+        start_time: float = 0.0,
+        policy: InfeasiblePolicy = "reject",
+    ) -> Solution:
+        """Plan from ``initial`` through ``waypoints`` with ``durations``.
+
+        initial: (3, dof) q [rad], qd [rad/s], qdd [rad/s²] at ``start_time``.
+        waypoints: (N, dof) joint positions d_i [rad]. durations: (N,) time to reach each from the
+        previous [s]. start_time: robot-clock time of the first sample, a dispatcher tick [s].
+        policy: what to do when the limits cannot be met (``reject``, ``stretch``, ``tail``).
+
+        Raises :class:`ValidationError` for malformed input (and :class:`InfeasibleError` for a
+        waypoint outside the position limits); limit infeasibility is reported in the Solution.
+        """
+        t0 = time.perf_counter()
+        init, W, D = self.validate(initial, waypoints, durations, policy)
+        q0, qd0, qdd0 = init[0], init[1], init[2]
+        timing = {"build_ms": 0.0, "solve_ms": 0.0}
+        searches = 0
+        # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a
+        # limit in its last (stop) segment, and proving that with OSQP first would cost more than the
+        # whole tail search (see _search_tail).
+        att = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
+        used, applied, scale, tail = D, "none", 1.0, 0.0
+        if not att.ok and policy == "tail":
+            for use_osqp in (False, True):
+                if use_osqp:
+                    att = self._attempt(D, q0, qd0, qdd0, W, timing)
+                    if att.ok:
+                        break
+                Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, att, use_osqp=use_osqp)
+                searches += n
+                if att_k is not None:
+                    used, att, applied = Dk, att_k, "tail"
+                    tail = float(used[-1] - D[-1])
+                    break
+        if not att.ok and policy in ("stretch", "tail"):
+            alpha, att2, n = self._search_scale(D, q0, qd0, qdd0, W, timing)
+            searches += n
+            if att2 is not None:
+                used, att, applied, scale, tail = D * alpha, att2, "stretch", alpha, 0.0
+        elif not att.ok:
+            # reject: still tell the client the smallest scale that would work
+            alpha, _, n = self._search_scale(D, q0, qd0, qdd0, W, timing)
+            searches += n
+            err = att.error
+            err.min_scale = alpha
+            err.details["min_scale"] = alpha
+            if alpha is not None:
+                err.message += f"; scaling all durations by {alpha:.4g} would work"
+            else:
+                err.message += f"; no duration scale up to {MAX_SCALE:g} works"
+            err.args = (err.message,)
+        timing["total_ms"] = (time.perf_counter() - t0) * 1e3
+        paths = tuple(att.joint_paths)
+        path = (
+            "fast"
+            if all(p == "fast" for p in paths)
+            else ("osqp" if all(p == "osqp" for p in paths) else "mixed")
+        )
+        if not att.ok:
+            return Solution(
+                False,
+                None,
+                path,
+                paths,
+                used,
+                D,
+                policy,
+                applied,
+                scale,
+                tail,
+                error=att.error,
+                timing=timing,
+                osqp_iters=att.osqp_iters,
+                searches=searches,
+            )
+        coeffs = att.X.reshape(used.size, self.degree + 1, self.dof)
+        traj = Trajectory(start_time, used, coeffs, initial_state=_pad_state(init))
+        wp_err = float(np.abs(coeffs.sum(axis=1) - W).max())
+        return Solution(
+            True,
+            traj,
+            path,
+            paths,
+            used,
+            D,
+            policy,
+            applied,
+            scale,
+            tail,
+            wp_err,
+            None,
+            timing,
+            att.osqp_iters,
+            searches,
+        )
+
+    # -- one attempt at fixed durations ----------------------------------------------------------
+    def _attempt(
+        self, D, q0, qd0, qdd0, W, timing, *, locate: bool = True, use_osqp: bool = True
+    ) -> _Attempt:
+        """Solve at fixed durations: fast path for every joint, OSQP for joints that break a limit.
+
+        locate: describe the failure (joint, segment, limit); without it, the first failing joint
+        ends the attempt (feasibility trials of the policy searches). use_osqp: False makes the
+        attempt fast-path only (a limit broken by the equality optimum fails the attempt).
+        """
+        tb = time.perf_counter()
+        st = self.structure(D)
+        ts = time.perf_counter()
+        timing["build_ms"] += (ts - tb) * 1e3
+        b = st.rhs(q0, qd0, qdd0, W)
+        X = st.equality_optimum(b)
+        lo, hi = st.bounds(self.limits, q0, qd0, qdd0)
+        vals = st.S @ X
+        tol = _LIMIT_RTOL * np.maximum(np.abs(hi), 1e-12)
+        viol = (vals > hi + tol) | (vals < lo - tol)
+        bad_joints = np.nonzero(viol.any(axis=0))[0] if viol.size else np.array([], dtype=int)
+        paths = ["fast"] * self.dof
+        iters = 0
+        error = None
+        for j in bad_joints:
+            if use_osqp:
+                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j])
+                iters += it
+                paths[j] = "osqp"
+            else:
+                ok = False
+            if ok:
+                X[:, j] = xj
+            elif locate:
+                if error is None:
+                    error = self._describe(st, j, vals[:, j], lo[:, j], hi[:, j])
+            else:
+                error = InfeasibleError("infeasible", joint=int(j))
+                break
+        timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
+        return _Attempt(error is None, X, paths, error, iters)
+
+    def _osqp_joint(self, st: QPStructure, b, lo, hi, x0) -> tuple[np.ndarray, int, bool]:
+        """Solve one joint's QP with OSQP, then project onto the equalities exactly."""
+        prob = st.osqp_solver()
+        lower = np.concatenate((b, lo))
+        upper = np.concatenate((b, hi))
+        try:
+            prob.update(l=lower, u=upper)
+            prob.warm_start(x=x0)
+            res = prob.solve(raise_error=False)
+        except Exception as exc:  # osqp raises its own ValueError/OSQPException types
+            raise SolverError(f"OSQP failed: {exc}") from exc
+        status = res.info.status
+        iters = int(res.info.iter)
+        if res.x is None or not np.all(np.isfinite(res.x)) or "infeasible" in status:
+            return x0, iters, False
+        x = res.x.reshape(-1, 1)
+        # exact equality projection: smallest-jerk correction that restores every equality row
+        x = x + st.correction(b.reshape(-1, 1) - st.A_eq @ x)
+        x = x[:, 0]
+        vals = st.S @ x
+        tol = 1e-6 * np.maximum(np.abs(hi), 1e-9)
+        ok = bool(np.all(vals <= hi + tol) and np.all(vals >= lo - tol))
+        return x, iters, ok
+
+    def _describe(self, st: QPStructure, j: int, vals, lo, hi) -> InfeasibleError:
+        """An InfeasibleError naming the joint, segment and limit that binds worst."""
+        span = np.maximum(np.abs(hi), 1e-12)
+        excess = np.maximum(vals - hi, lo - vals) / span
+        row = int(np.argmax(excess))
+        limit, sample, factor = st.unscale_row(row)
+        seg = int(st.samples.segment[sample]) if st.n_samples else st.n_seg - 1
+        value = float(vals[row] * factor)
+        bound = float((hi[row] if vals[row] > hi[row] else lo[row]) * factor)
+        name = self.limits.joint_name(j)
+        t = float(st.samples.times[sample]) if st.n_samples else 0.0
+        return InfeasibleError(
+            f"{name} cannot meet its {limit} limit in segment {seg}: the plan needs {value:.6g} at "
+            f"t = {t:.3f} s but the limit is {bound:.6g}",
+            joint=int(j),
+            joint_name=name,
+            segment=seg,
+            limit=limit,
+            value=value,
+            bound=bound,
+            min_scale=None,
+            time=t,
+        )
+
+    # -- policies ------------------------------------------------------------------------------
+    def _search_scale(self, D, q0, qd0, qdd0, W, timing) -> tuple[float | None, _Attempt | None, int]:
+        """Smallest uniform scale alpha >= 1 (to 0.1 %) at which the limits hold, by bisection."""
+        n = 0
+        lo, hi = 1.0, 2.0
+        best = None
+        while hi <= MAX_SCALE:
+            n += 1
+            att = self._attempt(D * hi, q0, qd0, qdd0, W, timing, locate=False)
+            if att.ok:
+                best = att
+                break
+            lo, hi = hi, hi * 2.0
+        if best is None:
+            return None, None, n
+        while hi / lo > 1.001:
+            mid = math.sqrt(lo * hi)
+            n += 1
+            att = self._attempt(D * mid, q0, qd0, qdd0, W, timing, locate=False)
+            if att.ok:
+                hi, best = mid, att
+            else:
+                lo = mid
+        return hi, best, n
+
+    def _search_tail(
+        self, D, q0, qd0, qdd0, W, timing, first: _Attempt, *, use_osqp: bool
+    ) -> tuple[np.ndarray | None, _Attempt | None, int]:
+        """Shortest last segment, on the control-period grid, that makes the plan feasible.
+
+        With ``use_osqp`` False a candidate counts only if the equality optimum itself is within
+        limits (no QP: the streaming hot path); the caller retries with OSQP when that finds none.
+
+        The start guess comes from the streaming-stop bound (peak acceleration ~ 3 v / D for a stop
+        within D from speed v, ``../shared/NOTES.md``) at the junction before the last waypoint;
+        then doubling and an integer bisection. Extensions are whole control periods, so repeated
+        stream requests hit the structure cache.
+        """
+        dt = 1.0 / self.control_hz
+        N = D.size
+        X = first.X
+        C = self.degree + 1
+        # velocity at the start of the last segment of the (infeasible) equality optimum
+        if N > 1:
+            c_last = X[(N - 1) * C : N * C]
+            v = np.abs(c_last[1] / D[-1])
+        else:
+            v = np.abs(qd0)
+        need = float(np.max(3.0 * v / self.limits.a_max))
+        k_guess = max(1, math.ceil(max(need - D[-1], 0.0) / dt))
+        n = 0
+
+        def trial(k: int) -> _Attempt:
+            nonlocal n
+            n += 1
+            Dk = D.copy()
+            Dk[-1] = D[-1] + k * dt
+            return self._attempt(Dk, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+
+        k_max = max(1, int(MAX_TAIL / dt))
+        lo_k, hi_k = 0, k_guess
+        att = trial(hi_k)
+        while not att.ok:
+            lo_k = hi_k
+            hi_k *= 2
+            if hi_k > k_max:
+                return None, None, n
+            att = trial(hi_k)
+        best_k, best = hi_k, att
+        while best_k - lo_k > 1:
+            mid = (lo_k + best_k) // 2
+            a = trial(mid)
+            if a.ok:
+                best_k, best = mid, a
+            else:
+                lo_k = mid
+        Dk = D.copy()
+        Dk[-1] = D[-1] + best_k * dt
+        return Dk, best, n
+
+
+def _pad_state(init: np.ndarray) -> np.ndarray:
+    out = np.zeros((4, init.shape[1]))
+    out[: init.shape[0]] = init
+    return out

@@ -1,0 +1,345 @@
+"""The QP structure shared by all joints of a request: everything that depends on durations only.
+
+Per joint, segment ``k`` is ``q(s) = sum_m c[k, m] s^m`` with local normalised time
+``s = (t - T_k) / D_k`` in ``[0, 1]``. The decision vector of one joint is
+``x = [c[0, 0..L], c[1, 0..L], ...]`` of length ``n = N (L + 1)``.
+
+Equality rows (4N + 2 of them; the paper's "N + 5" undercounts):
+
+* 3 initial rows: q, qd, qdd of segment 0 at s = 0,
+* N waypoint rows: q of segment k at s = 1 equals d_k,
+* 3 (N - 1) junction rows: qd and qdd continuous, and q of segment k + 1 at s = 0 equals d_k,
+* 2 terminal rows: qd and qdd of the last segment at s = 1 are zero.
+
+A time derivative of order r carries ``1 / D^r``. Every row of order r is multiplied by a local
+``D^r`` (the shorter duration at a junction), so all rows are O(1) whatever the durations: the
+equilibration of ``../shared/NOTES.md``. The jerk cost block of segment k is ``H0 / D_k^5`` (exact
+integral) and the whole cost is divided by its largest entry.
+
+Inequalities are sampled at the control-rate ticks ``t_j = j / f_c`` after the plan's start
+(j >= 1; the tick at t = 0 is the switch tick itself, fixed by the initial state). Sample rows of
+order r are scaled by ``D_min^r``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from math import factorial
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg
+
+__all__ = ["CostKind", "QPStructure"]
+
+CostKind = Literal["exact", "sampled"]
+
+#: Problems up to this many segments keep a dense explicit solution map (one matmul per request);
+#: larger ones keep a sparse LU factorisation of the KKT matrix instead.
+DENSE_MAX_SEGMENTS = 48
+#: Sample matrices up to this many entries are dense; larger ones are sparse.
+DENSE_MAX_SAMPLE_ENTRIES = 400_000
+
+
+@lru_cache(maxsize=64)
+def _factor_table(n_coef: int, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """(factors m!/(m-r)!, exponents m-r clipped at 0) of the r-th derivative of s^m."""
+    m = np.arange(n_coef)
+    fac = np.array([factorial(k) / factorial(k - order) if k >= order else 0.0 for k in m])
+    return fac, np.maximum(m - order, 0).astype(float)
+
+
+def _deriv_factors(n_coef: int, order: int, s: np.ndarray) -> np.ndarray:
+    """Rows of d^order/ds^order of [1, s, ..., s^L] at each s: shape (len(s), n_coef)."""
+    fac, exps = _factor_table(n_coef, order)
+    s = np.asarray(s, dtype=float).reshape(-1, 1)
+    return fac * s**exps
+
+
+def _jerk_gram(n_coef: int) -> np.ndarray:
+    """H0[m, n] = integral over [0, 1] of (d³/ds³ s^m)(d³/ds³ s^n) ds (closed form)."""
+    H0 = np.zeros((n_coef, n_coef))
+    for m in range(3, n_coef):
+        for n in range(3, n_coef):
+            H0[m, n] = (m * (m - 1) * (m - 2) * n * (n - 1) * (n - 2)) / (m + n - 5)
+    return H0
+
+
+@dataclass(frozen=True)
+class SampleLayout:
+    """Where the control-rate samples fall: absolute index j, segment and local time s."""
+
+    times: np.ndarray  # [s] since the plan's start, shape (J,)
+    segment: np.ndarray  # int, shape (J,)
+    s: np.ndarray  # local normalised time, shape (J,)
+
+
+class QPStructure:
+    """Matrices of the per-joint QP for one set of durations, built once and reused.
+
+    durations: segment durations D_k [s]. degree: polynomial degree L >= 4.
+    control_hz: rate of the inequality samples [Hz]. cost: ``exact`` jerk integral or the paper's
+    ``sampled`` sum at the control-rate samples. with_jerk: add jerk sample rows.
+    """
+
+    def __init__(
+        self,
+        durations: np.ndarray,
+        degree: int,
+        control_hz: float,
+        cost: CostKind = "exact",
+        with_jerk: bool = False,
+    ) -> None:
+        D = np.asarray(durations, dtype=float).reshape(-1)
+        self.durations = D
+        self.degree = degree
+        self.control_hz = control_hz
+        self.cost = cost
+        self.with_jerk = with_jerk
+        N = D.size
+        C = degree + 1
+        self.n_seg, self.n_coef = N, C
+        self.n = N * C
+        self.m_eq = 4 * N + 2
+        self.total = float(D.sum())
+        self.d_ref = float(D.min())
+        self._build_equalities()
+        self._build_cost()
+        self._build_samples()
+        self.dense = N <= DENSE_MAX_SEGMENTS
+        self._build_solution_map()
+        self._osqp = None
+        self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
+
+    # -- equalities -------------------------------------------------------------------------------
+    def _build_equalities(self) -> None:
+        N, C, D = self.n_seg, self.n_coef, self.durations
+        A = np.zeros((self.m_eq, self.n))
+        at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
+        at1 = [_deriv_factors(C, r, np.array([1.0]))[0] for r in range(3)]
+        row = 0
+        # initial state: rows scaled by D_0^r, RHS q0, qd0*D0, qdd0*D0^2
+        for r in range(3):
+            A[row, 0:C] = at0[r]
+            row += 1
+        # waypoints
+        for k in range(N):
+            A[row, k * C : (k + 1) * C] = at1[0]
+            row += 1
+        # junctions: next segment starts at the waypoint; qd, qdd continuous
+        self._junction_scale = np.empty((max(N - 1, 0), 3))
+        for k in range(N - 1):
+            A[row, (k + 1) * C : (k + 2) * C] = at0[0]
+            row += 1
+            dmin = min(D[k], D[k + 1])
+            for r in (1, 2):
+                A[row, k * C : (k + 1) * C] = at1[r] * (dmin / D[k]) ** r
+                A[row, (k + 1) * C : (k + 2) * C] = -at0[r] * (dmin / D[k + 1]) ** r
+                row += 1
+        # terminal rest
+        for r in (1, 2):
+            A[row, (N - 1) * C : N * C] = at1[r]
+            row += 1
+        assert row == self.m_eq
+        self.A_eq = A
+        # indices of RHS rows: 0..2 initial, then waypoints/junction positions
+        self._wp_rows = np.array([3 + k for k in range(N)], dtype=int)
+        self._jp_rows = np.array([3 + N + 3 * k for k in range(N - 1)], dtype=int)
+
+    def rhs(self, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
+        """Equality right-hand sides for all joints, shape (4N + 2, dof)."""
+        dof = q0.size
+        b = np.zeros((self.m_eq, dof))
+        D0 = self.durations[0]
+        b[0] = q0
+        b[1] = qd0 * D0
+        b[2] = qdd0 * (D0 * D0)
+        b[self._wp_rows] = waypoints
+        if self.n_seg > 1:
+            b[self._jp_rows] = waypoints[:-1]
+        return b
+
+    # -- cost ---------------------------------------------------------------------------------------
+    def _build_cost(self) -> None:
+        N, C, D = self.n_seg, self.n_coef, self.durations
+        H = np.zeros((self.n, self.n))
+        H0 = _jerk_gram(C)
+        if self.cost == "exact":
+            for k in range(N):
+                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = H0 / D[k] ** 5
+        elif self.cost == "sampled":
+            layout = self._sample_layout()
+            for k in range(N):
+                sk = layout.s[layout.segment == k]
+                B3 = _deriv_factors(C, 3, sk) / D[k] ** 3
+                # a tiny share of the exact integral keeps the KKT matrix regular when a segment
+                # has fewer samples than free coefficients (short segments)
+                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = B3.T @ B3 + 1e-9 * H0 / D[k] ** 5
+        else:
+            raise ValueError(f"cost must be 'exact' or 'sampled', got {self.cost!r}")
+        self.H = H / np.abs(H).max()
+
+    # -- samples --------------------------------------------------------------------------------
+    def _sample_layout(self) -> SampleLayout:
+        fc = self.control_hz
+        J = int(np.floor(self.total * fc + 1e-9))
+        t = np.arange(1, J + 1, dtype=float) / fc
+        breaks = np.concatenate(([0.0], np.cumsum(self.durations)))
+        seg = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, self.n_seg - 1)
+        s = np.clip((t - breaks[seg]) / self.durations[seg], 0.0, 1.0)
+        return SampleLayout(t, seg, s)
+
+    def _build_samples(self) -> None:
+        layout = self._sample_layout()
+        self.samples = layout
+        C, D = self.n_coef, self.durations
+        J = layout.times.size
+        orders = [0, 1, 2] + ([3] if self.with_jerk else [])
+        self.orders = orders
+        n_rows = len(orders) * J
+        self.n_samples = J
+        seg = layout.segment
+        # values of every sample row, (rows, C), and the column where each row's block starts
+        ratio = self.d_ref / D[seg]
+        vals = np.concatenate([_deriv_factors(C, r, layout.s) * (ratio**r)[:, None] for r in orders])
+        col0 = np.tile(seg * C, len(orders))
+        self._sample_vals, self._sample_col0 = vals, col0
+        if n_rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
+            S = np.zeros((n_rows, self.n))
+            S[np.arange(n_rows)[:, None], col0[:, None] + np.arange(C)[None, :]] = vals
+            self.S = S
+        else:
+            self.S = self.sample_matrix_sparse()
+
+    def sample_matrix_sparse(self) -> sp.csr_matrix:
+        """The sample rows as a sparse matrix (for OSQP and large problems)."""
+        vals, col0 = self._sample_vals, self._sample_col0
+        C = self.n_coef
+        rows = np.repeat(np.arange(vals.shape[0]), C)
+        cols = (col0[:, None] + np.arange(C)[None, :]).reshape(-1)
+        return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=(vals.shape[0], self.n))
+
+    def bounds(
+        self, limits, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled lower/upper bounds of the sample rows, shape (rows, dof). Do not modify them.
+
+        Bounds are widened to include the initial state, so a robot that starts marginally out of
+        a limit (numerics, a changed config) can still be brought back. The common case, an initial
+        state within limits, is cached per limits object.
+        """
+        inside = bool(
+            np.all(q0 >= limits.q_min)
+            and np.all(q0 <= limits.q_max)
+            and np.all(np.abs(qd0) <= limits.v_max)
+            and np.all(np.abs(qdd0) <= limits.a_max)
+        )
+        if inside:
+            hit = self._bounds_cache.get(id(limits))
+            if hit is not None and hit[0] is limits:
+                return hit[1], hit[2]
+        J = self.n_samples
+        dr = self.d_ref
+        lo_parts = [np.minimum(limits.q_min, q0)]
+        hi_parts = [np.maximum(limits.q_max, q0)]
+        v = np.maximum(limits.v_max, np.abs(qd0)) * dr
+        a = np.maximum(limits.a_max, np.abs(qdd0)) * dr**2
+        lo_parts += [-v, -a]
+        hi_parts += [v, a]
+        if self.with_jerk:
+            jm = limits.j_max * dr**3
+            lo_parts.append(-jm)
+            hi_parts.append(jm)
+        lo = np.repeat(np.stack(lo_parts), J, axis=0)
+        hi = np.repeat(np.stack(hi_parts), J, axis=0)
+        if inside:
+            self._bounds_cache[id(limits)] = (limits, lo, hi)
+        return lo, hi
+
+    def unscale_row(self, row: int) -> tuple[str, int, float]:
+        """(limit name, sample index, factor to physical units) of a sample row."""
+        J = max(self.n_samples, 1)
+        order = self.orders[row // J]
+        name = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}[order]
+        return name, row % J, 1.0 / self.d_ref**order
+
+    # -- equality-only optimum ----------------------------------------------------------------------
+    def _build_solution_map(self) -> None:
+        n, m = self.n, self.m_eq
+        H, A = self.H, self.A_eq
+        if self.dense:
+            K = np.zeros((n + m, n + m))
+            K[:n, :n] = H
+            K[:n, n:] = A.T
+            K[n:, :n] = A
+            # symmetric Ruiz equilibration of the KKT matrix (rows are pre-scaled, so few passes do)
+            d = np.ones(n + m)
+            Ks = K
+            for _ in range(3):
+                norms = np.sqrt(np.abs(Ks).max(axis=1))
+                norms[norms == 0] = 1.0
+                d /= norms
+                Ks = K * d[:, None] * d[None, :]
+            Kinv = np.linalg.inv(Ks)
+            rhs = np.zeros((n + m, m))
+            rhs[n:, :] = np.diag(d[n:])
+            Z = Kinv[:, n:] * d[None, n:]
+            # one step of iterative refinement in the scaled system
+            Z += Kinv @ (rhs - Ks @ Z)
+            self.M = Z[:n, :] * d[:n, None]  # x = M @ b
+            self._kkt_lu = None
+        else:
+            K = sp.bmat([[sp.csc_matrix(H), sp.csc_matrix(A).T], [sp.csc_matrix(A), None]], format="csc")
+            self._kkt_lu = scipy.sparse.linalg.splu(K)
+            self.M = None
+
+    def equality_optimum(self, b: np.ndarray) -> np.ndarray:
+        """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""
+        if self.M is not None:
+            return self.M @ b
+        rhs = np.zeros((self.n + self.m_eq, b.shape[1]))
+        rhs[self.n :] = b
+        X = self._kkt_lu.solve(rhs)[: self.n]
+        # refinement: one correction with the same factorisation
+        r = b - self.A_eq @ X
+        return X + self.correction(r)
+
+    def correction(self, residual: np.ndarray) -> np.ndarray:
+        """The smallest-jerk change y with A_eq y = residual (an H-metric projection step)."""
+        if self.M is not None:
+            return self.M @ residual
+        rhs = np.zeros((self.n + self.m_eq, residual.shape[1]))
+        rhs[self.n :] = residual
+        return self._kkt_lu.solve(rhs)[: self.n]
+
+    # -- OSQP ------------------------------------------------------------------------------------
+    def osqp_solver(self):
+        """The OSQP problem of this structure, set up (and factorised) once, reused for all joints."""
+        if self._osqp is None:
+            import osqp
+
+            P = sp.triu(sp.csc_matrix(self.H), format="csc")
+            A = sp.vstack([sp.csr_matrix(self.A_eq), self.sample_matrix_sparse()], format="csc")
+            m = A.shape[0]
+            prob = osqp.OSQP()
+            prob.setup(
+                P=P,
+                q=np.zeros(self.n),
+                A=A,
+                l=-np.ones(m),
+                u=np.ones(m),
+                verbose=False,
+                eps_abs=1e-9,
+                eps_rel=1e-9,
+                eps_prim_inf=1e-7,
+                eps_dual_inf=1e-7,
+                max_iter=20000,
+                polishing=True,
+                polish_refine_iter=5,
+                warm_starting=True,
+                adaptive_rho=True,
+            )
+            self._osqp = prob
+        return self._osqp
