@@ -1,0 +1,130 @@
+"""A served cell: the simulated runtime plus one :class:`RobotService` per robot."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any, Literal
+
+from wosplan.config.schema import CellConfig
+from wosplan.dispatch.runtime import SimRuntime
+from wosplan.errors import UnknownRobotError
+from wosplan.service.robot import RobotService, ServiceLimits
+
+__all__ = ["CellService"]
+
+log = logging.getLogger("wosplan.service")
+
+MotionSink = Callable[[str, dict[str, Any]], None]
+
+
+class CellService:
+    """All robots one daemon serves.
+
+    Args:
+        cell: the cell config. clock_mode: ``realtime`` or ``lockstep``. gui: pybullet GUI.
+        limits: request caps, shared by all robots. trace_seconds: trace history [s].
+
+    Attributes:
+        runtime: the :class:`~wosplan.dispatch.runtime.SimRuntime`. robots: services by id.
+        on_motion: set by the server: ``fn(robot_id, {"id", "status"})`` on status changes.
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        *,
+        clock_mode: Literal["realtime", "lockstep"] = "realtime",
+        gui: bool = False,
+        limits: ServiceLimits | None = None,
+        trace_seconds: float = 60.0,
+    ) -> None:
+        self.cell = cell
+        self.on_motion: MotionSink | None = None
+        self.runtime = SimRuntime(
+            cell, clock_mode=clock_mode, gui=gui, on_event=self._on_event, trace_seconds=trace_seconds
+        )
+        self.robots: dict[str, RobotService] = {}
+        try:
+            for cfg in cell.robots:
+                self.robots[cfg.id] = RobotService(
+                    cfg,
+                    self.runtime.dispatchers[cfg.id],
+                    self.runtime.boxes[cfg.id],
+                    limits=limits,
+                    on_motion=self._publish,
+                    gripper=self._make_gripper(cfg),
+                )
+        except BaseException:
+            self.runtime.stop()
+            raise
+        self._started = False
+
+    def _make_gripper(self, cfg: Any) -> Any:
+        if cfg.gripper is None:
+            return None
+        try:
+            from wosplan.drivers.gripper import SimGripper
+        except ImportError:  # gripper driver not available
+            return None
+        return SimGripper(self.runtime.world, cfg)
+
+    # -- events ----------------------------------------------------------------------------------
+    def _on_event(
+        self, robot_id: str, kind: str, motion_id: str | None, t: float, info: dict[str, Any]
+    ) -> None:
+        svc = self.robots.get(robot_id)
+        if svc is not None:
+            svc.handle_event(kind, motion_id, t, info)
+        if kind == "fault":
+            log.error("robot %s faulted at t=%.3f: %s", robot_id, t, info.get("reason"))
+
+    def _publish(self, robot_id: str, event: dict[str, Any]) -> None:
+        fn = self.on_motion
+        if fn is not None:
+            fn(robot_id, event)
+
+    # -- access ------------------------------------------------------------------------------------
+    def robot(self, robot_id: str) -> RobotService:
+        """The robot's service; raises UnknownRobotError naming the robots served."""
+        svc = self.robots.get(robot_id)
+        if svc is None:
+            raise UnknownRobotError(
+                f"no robot {robot_id!r}; this daemon serves {', '.join(sorted(self.robots))}",
+                robot_id=robot_id,
+                robots=sorted(self.robots),
+            )
+        return svc
+
+    @property
+    def clock(self):
+        return self.runtime.clock
+
+    @property
+    def is_lockstep(self) -> bool:
+        return self.runtime.is_lockstep
+
+    def now(self) -> float:
+        """Robot-clock time [s]."""
+        return self.runtime.clock.now()
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self, *, paused: bool = False) -> None:
+        """Start dispatching (lockstep: ``paused`` parks the simulated clock at 0 until advanced)."""
+        self.runtime.start(paused=paused)
+        self._started = True
+
+    def stop(self) -> None:
+        """Stop planning workers, dispatchers and the simulator; joins every thread (idempotent)."""
+        for svc in self.robots.values():
+            svc.close()
+        for svc in self.robots.values():
+            if svc.gripper is not None and hasattr(svc.gripper, "close"):
+                svc.gripper.close()
+        self.runtime.stop()
+
+    def __enter__(self) -> CellService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,467 @@
+"""One robot's motion service: validation, IK, planning, preemption and motion bookkeeping.
+
+It sits between the server (which only parses and serialises) and the dispatch layer (which only
+samples and sends). Every public method is synchronous and blocking; the server calls the
+planning ones on :attr:`RobotService.executor`, a single worker thread per robot, so requests for
+one robot are planned one at a time in arrival order and never on the event loop.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from wosplan.config.schema import RobotConfig
+from wosplan.dispatch.box import Reservation, TrajectoryBox
+from wosplan.dispatch.dispatcher import Dispatcher
+from wosplan.dispatch.metrics import LatencyHistogram
+from wosplan.errors import (
+    RobotFaultError,
+    SolverError,
+    ValidationError,
+    WosplanError,
+)
+from wosplan.kinematics.ik import IKSolver
+from wosplan.kinematics.model import RobotModel
+from wosplan.kinematics.poses import parse_pose
+from wosplan.planning.planner import Planner, Solution
+
+__all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
+
+log = logging.getLogger("wosplan.service")
+
+MOTION_STATUSES = ("active", "succeeded", "preempted", "cancelled", "aborted")
+_TERMINAL = frozenset(MOTION_STATUSES[1:])
+
+#: Histogram buckets for IK and planning times [s].
+_TIME_BUCKETS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2, 0.5, 1.0, 5.0)
+
+
+@dataclass(frozen=True)
+class ServiceLimits:
+    """Caps on what one request may ask.
+
+    max_waypoints: waypoints per request. max_duration: largest single duration [s].
+    max_total_duration: largest total motion time [s]. motions_kept: finished motion records kept.
+    """
+
+    max_waypoints: int = 10_000
+    max_duration: float = 3600.0
+    max_total_duration: float = 24 * 3600.0
+    motions_kept: int = 1000
+
+
+@dataclass
+class MotionRecord:
+    """A motion's bookkeeping: id, status and timing on the robot clock [s]."""
+
+    id: str
+    kind: str
+    status: str
+    start_time: float
+    duration: float
+    max_tracking_error: float = 0.0
+    reason: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "id": self.id,
+            "status": self.status,
+            "start_time": self.start_time,
+            "duration": self.duration,
+            "max_tracking_error": self.max_tracking_error,
+        }
+        if self.reason:
+            out["reason"] = self.reason
+        return out
+
+
+@dataclass
+class MoveResult:
+    """What a move (or stop) answers; :meth:`to_dict` is the wire form."""
+
+    motion_id: str
+    start_time: float
+    duration: float
+    joint_waypoints: list[list[float]]
+    ik_ms: float
+    plan_ms: float
+    solution: Solution
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        sol = self.solution
+        out = {
+            "motion_id": self.motion_id,
+            "start_time": self.start_time,
+            "duration": self.duration,
+            "joint_waypoints": self.joint_waypoints,
+            "timing": {"ik_ms": self.ik_ms, "plan_ms": self.plan_ms},
+            # extensions of the v1 contract (documented in docs/api.md)
+            "plan": {
+                "path": sol.path,
+                "on_infeasible": sol.policy,
+                "applied": sol.applied,
+                "scale": sol.scale,
+                "tail_extension": sol.tail_extension,
+                "durations": [float(d) for d in sol.durations],
+            },
+        }
+        out.update(self.extra)
+        return out
+
+
+MotionEventFn = Callable[[str, dict[str, Any]], None]
+"""``fn(robot_id, {"id", "status"})`` on every motion status change (called from any thread)."""
+
+
+class RobotService:
+    """The motion service of one robot.
+
+    Args:
+        config: the robot's config. dispatcher, box: its dispatch pair (from the runtime).
+        limits: request caps. on_motion: status-change callback (the server's ``motion`` topic).
+        gripper: the robot's gripper controller, or None.
+    """
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        dispatcher: Dispatcher,
+        box: TrajectoryBox,
+        *,
+        limits: ServiceLimits | None = None,
+        on_motion: MotionEventFn | None = None,
+        gripper: Any = None,
+    ) -> None:
+        self.config = config
+        self.id = config.id
+        self.dispatcher = dispatcher
+        self.box = box
+        self.limits = limits or ServiceLimits()
+        self.on_motion = on_motion
+        self.gripper = gripper
+        self.model = RobotModel(config)
+        self._state_model = RobotModel(config)  # FK for state queries, never shared with IK
+        self._state_lock = threading.Lock()
+        self.ik = IKSolver(self.model)
+        self.planner = Planner(
+            config.limits,
+            degree=config.degree,
+            control_hz=config.control_hz,
+            max_waypoints=self.limits.max_waypoints,
+        )
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
+        self._ids = itertools.count(1)
+        self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
+        self._motions_lock = threading.Lock()
+        self._cancel_ids: set[str] = set()
+        self._latest: str | None = None
+        self._lead = 0.003  # realtime switch lead [s], adapted to observed plan times
+        # metrics
+        self.requests: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+        self.ik_time = LatencyHistogram(_TIME_BUCKETS)
+        self.plan_time = LatencyHistogram(_TIME_BUCKETS)
+        self.late_offers = 0
+
+    # -- description ---------------------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        """The ``/v1/robots`` entry."""
+        c = self.config
+        return {
+            "id": c.id,
+            "model": c.model,
+            "dof": c.dof,
+            "joint_names": list(c.joint_names),
+            "control_hz": c.control_hz,
+            "driver": c.driver.kind,
+            "ee_frame": c.ee_frame,
+            "gripper": None if c.gripper is None else c.gripper.kind,
+        }
+
+    # -- moves ------------------------------------------------------------------------------------
+    def move_cartesian(
+        self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str = "reject"
+    ) -> MoveResult:
+        """Move the end effector through ``(pose, duration [s])`` waypoints (poses in the base frame).
+
+        Raises ValidationError, UnreachableError / OutOfWorkspaceError / BranchJumpError,
+        InfeasibleError, RobotFaultError. A raised error leaves the active motion untouched.
+        """
+        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible)
+
+    def move_joint(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str = "reject") -> MoveResult:
+        """Move through ``(q [rad] list, duration [s])`` joint waypoints."""
+        return self._counted("rt-move-joint", self._move_joint, waypoints, on_infeasible)
+
+    def stop(self) -> MoveResult:
+        """Bring the robot smoothly to rest within its limits; cancels the active motion."""
+        return self._counted("stop", self._stop)
+
+    def _counted(self, kind: str, fn: Callable[..., MoveResult], *args: Any) -> MoveResult:
+        self.requests[kind] = self.requests.get(kind, 0) + 1
+        try:
+            return fn(*args)
+        except WosplanError as exc:
+            self.errors[exc.code] = self.errors.get(exc.code, 0) + 1
+            raise
+
+    def _check_count(self, waypoints: Sequence[Any]) -> None:
+        n = len(waypoints)
+        if n == 0:
+            raise ValidationError(
+                "waypoints is empty; send at least one waypoint", field="waypoints", count=0
+            )
+        if n > self.limits.max_waypoints:
+            raise ValidationError(
+                f"{n} waypoints is more than the cap of {self.limits.max_waypoints}",
+                field="waypoints",
+                count=n,
+                cap=self.limits.max_waypoints,
+            )
+
+    def _durations(self, waypoints: Sequence[tuple[Any, float]]) -> np.ndarray:
+        D = np.empty(len(waypoints))
+        for i, (_, d) in enumerate(waypoints):
+            if isinstance(d, bool) or not isinstance(d, int | float) or not math.isfinite(d) or d <= 0:
+                raise ValidationError(
+                    f"waypoints[{i}].duration is {d!r}; it must be a finite number > 0 [s]",
+                    field=f"waypoints[{i}].duration",
+                    waypoint=i,
+                )
+            if d > self.limits.max_duration:
+                raise ValidationError(
+                    f"waypoints[{i}].duration {d} s is above the cap of {self.limits.max_duration} s",
+                    field=f"waypoints[{i}].duration",
+                    waypoint=i,
+                )
+            D[i] = d
+        if D.sum() > self.limits.max_total_duration:
+            raise ValidationError(
+                f"total duration {D.sum():.6g} s is above the cap of {self.limits.max_total_duration} s",
+                field="waypoints",
+            )
+        return D
+
+    def _check_fault(self) -> None:
+        fault = self.dispatcher.fault
+        if fault is not None:
+            raise RobotFaultError(
+                f"robot {self.id} is faulted ({fault}); POST /v1/robots/{self.id}/reset to recover",
+                reason=fault,
+            )
+
+    def _move_cartesian(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str) -> MoveResult:
+        self._check_count(waypoints)
+        D = self._durations(waypoints)
+        targets = [parse_pose(pose, i) for i, (pose, _) in enumerate(waypoints)]
+        self._check_fault()
+        t0 = time.perf_counter()
+        seed = self.dispatcher.reference()[0]
+        W = self.ik.solve_path(targets, seed)
+        ik_s = time.perf_counter() - t0
+        self.ik_time.observe(ik_s)
+        return self._plan_and_offer(W, D, on_infeasible, "cartesian", ik_s * 1e3)
+
+    def _move_joint(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str) -> MoveResult:
+        self._check_count(waypoints)
+        D = self._durations(waypoints)
+        dof = self.config.dof
+        W = np.empty((len(waypoints), dof))
+        for i, (q, _) in enumerate(waypoints):
+            ok = isinstance(q, list | tuple | np.ndarray) and len(q) == dof
+            if ok:
+                try:
+                    row = np.array(
+                        [float(v) if not isinstance(v, bool) else float("nan") for v in q], dtype=float
+                    )
+                except (TypeError, ValueError):
+                    ok = False
+            if not ok or not np.all(np.isfinite(row)):
+                raise ValidationError(
+                    f"waypoints[{i}].q must be a list of {dof} finite numbers [rad]",
+                    field=f"waypoints[{i}].q",
+                    waypoint=i,
+                )
+            W[i] = row
+        self._check_fault()
+        return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0)
+
+    def _stop(self) -> MoveResult:
+        self._check_fault()
+        lim = self.config.limits
+        ref = self.dispatcher.reference()
+        q, v, a = ref[0], ref[1], ref[2]
+        # A stop from speed v within T needs about 3 v / T of acceleration (NOTES.md); pick T so that
+        # stays at half the limit, and aim where a smooth deceleration ends up (clipped to limits).
+        T = float(max(0.1, np.max(6.0 * np.abs(v) / lim.a_max), np.max(np.sqrt(6.0 * np.abs(a) / lim.a_max))))
+        T = math.ceil(T * self.config.control_hz) / self.config.control_hz
+        target = np.clip(q + 0.5 * v * T, lim.q_min, lim.q_max)
+        with self._motions_lock:
+            self._cancel_ids.update(m.id for m in self._motions.values() if m.status == "active")
+        return self._plan_and_offer(target[None, :], np.array([T]), "stretch", "stop", 0.0)
+
+    # -- the core: reserve a switch tick, plan from the reference there, offer ------------------
+    def _plan_and_offer(
+        self, W: np.ndarray, D: np.ndarray, policy: str, kind: str, ik_ms: float
+    ) -> MoveResult:
+        t_plan = 0.0
+        lead = self._lead
+        for _attempt in range(6):
+            res: Reservation = self.box.reserve(lead)
+            tp = time.perf_counter()
+            try:
+                sol = self.planner.plan(res.state[:3], W, D, start_time=res.time, policy=policy)  # type: ignore[arg-type]
+            except WosplanError:
+                self.box.release(res)
+                raise
+            except Exception as exc:  # a dependency's numerical failure
+                self.box.release(res)
+                raise SolverError(f"planning failed: {exc}") from exc
+            dt = time.perf_counter() - tp
+            t_plan += dt
+            motion_id = f"{self.id}-{next(self._ids)}"
+            record = MotionRecord(motion_id, kind, "active", res.time, float(sol.durations.sum()))
+            with self._motions_lock:
+                self._motions[motion_id] = record
+                self._trim()
+            if self.box.offer(res, sol.trajectory, motion_id):
+                break
+            # too late for the reserved tick (realtime): forget the record, retry with more lead
+            with self._motions_lock:
+                self._motions.pop(motion_id, None)
+            self.late_offers += 1
+            lead = max(2 * lead, 2 * dt + 0.002)
+        else:
+            raise SolverError("could not install the plan before its switch tick; the daemon is overloaded")
+        self._lead = min(0.05, max(0.002, 0.9 * self._lead + 0.1 * (3 * dt + 0.001)))
+        self.plan_time.observe(t_plan)
+        self._latest = motion_id
+        self._emit(motion_id, "active")
+        return MoveResult(
+            motion_id=motion_id,
+            start_time=res.time,
+            duration=float(sol.durations.sum()),
+            joint_waypoints=W.tolist(),
+            ik_ms=ik_ms,
+            plan_ms=t_plan * 1e3,
+            solution=sol,
+        )
+
+    def _trim(self) -> None:
+        excess = len(self._motions) - self.limits.motions_kept
+        if excess > 0:
+            for mid in [m.id for m in self._motions.values() if m.status in _TERMINAL][:excess]:
+                del self._motions[mid]
+
+    # -- dispatcher events ---------------------------------------------------------------------
+    def handle_event(self, kind: str, motion_id: str | None, t: float, info: dict[str, Any]) -> None:
+        """Dispatcher event callback (dispatcher or planner thread): update and publish statuses."""
+        if motion_id is None:
+            return
+        status = {"preempted": "preempted", "succeeded": "succeeded", "aborted": "aborted"}.get(kind)
+        if status is None:
+            return
+        with self._motions_lock:
+            rec = self._motions.get(motion_id)
+            if rec is None or rec.status in _TERMINAL:
+                return
+            if status == "preempted" and motion_id in self._cancel_ids:
+                status = "cancelled"
+            self._cancel_ids.discard(motion_id)
+            rec.status = status
+            rec.max_tracking_error = float(info.get("max_tracking_error", rec.max_tracking_error) or 0.0)
+            if "reason" in info:
+                rec.reason = str(info["reason"])
+        self._emit(motion_id, status)
+
+    def _emit(self, motion_id: str, status: str) -> None:
+        fn = self.on_motion
+        if fn is not None:
+            try:
+                fn(self.id, {"id": motion_id, "status": status})
+            except Exception:  # never let a subscriber break planning or dispatch
+                log.exception("motion event callback failed")
+
+    # -- queries ---------------------------------------------------------------------------------
+    def motion(self, motion_id: str) -> dict[str, Any] | None:
+        """A motion's record as the wire dict, or None if unknown (or forgotten)."""
+        with self._motions_lock:
+            rec = self._motions.get(motion_id)
+            if rec is None:
+                return None
+            out = rec.to_dict()
+        if out["status"] == "active" and self.dispatcher.active_motion_id == motion_id:
+            out["max_tracking_error"] = max(out["max_tracking_error"], self.dispatcher.active_tracking_error)
+        return out
+
+    def latest_motion(self) -> dict[str, Any] | None:
+        """``{"id", "status"}`` of the newest motion, or None."""
+        mid = self._latest
+        if mid is None:
+            return None
+        with self._motions_lock:
+            rec = self._motions.get(mid)
+            return None if rec is None else {"id": rec.id, "status": rec.status}
+
+    def state(self) -> dict[str, Any]:
+        """The ``/state`` answer: time, measured and reference state, pose, motion, fault."""
+        d = self.dispatcher
+        q, qd, qdd = d.measured()
+        ref = d.reference()
+        with self._state_lock:
+            pose = self._state_model.pose_list(q)
+        t = d.last_tick_time
+        out: dict[str, Any] = {
+            "time": float(t) if math.isfinite(t) else 0.0,
+            "q": q.tolist(),
+            "qd": qd.tolist(),
+            "qdd": qdd.tolist(),
+            "q_ref": ref[0].tolist(),
+            "qd_ref": ref[1].tolist(),
+            "qdd_ref": ref[2].tolist(),
+            "pose": pose,
+            "motion": self.latest_motion(),
+            "fault": d.fault,
+        }
+        if self.gripper is not None:
+            out["gripper"] = self.gripper.state()
+        return out
+
+    def trace(self, last: float = 10.0) -> dict[str, Any]:
+        """The ``/trace`` answer for the last ``last`` seconds."""
+        return self.dispatcher.trace.last(last)
+
+    def reset(self) -> dict[str, Any]:
+        """Clear a fault: re-initialise the driver and hold the measured position at rest."""
+        self.dispatcher.reset()
+        return {"robot_id": self.id, "fault": self.dispatcher.fault}
+
+    def metrics(self) -> dict[str, Any]:
+        """Counters and histograms for ``/metrics``."""
+        return {
+            "requests": dict(self.requests),
+            "errors": dict(self.errors),
+            "ik_time": self.ik_time.snapshot(),
+            "plan_time": self.plan_time.snapshot(),
+            "late_offers": self.late_offers,
+            "ik_cache_hits": self.ik.cache_hits,
+            "ik_cache_misses": self.ik.cache_misses,
+            "plan_cache_hits": self.planner.cache_hits,
+            "plan_cache_misses": self.planner.cache_misses,
+            "dispatcher": self.dispatcher.metrics(),
+        }
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
