@@ -1,0 +1,12 @@
+"""Trajectory planning: per-joint minimum-jerk polynomial QPs in local normalised time.
+
+Pure library: no server, thread or simulator. :class:`Planner` plans; :class:`Solution` says what
+was found; :class:`Trajectory` evaluates the result at any time.
+"""
+
+from wosplan.planning.limits import JointLimits
+from wosplan.planning.planner import InfeasiblePolicy, Planner, Solution
+from wosplan.planning.qp import QPStructure
+from wosplan.planning.trajectory import Trajectory
+
+__all__ = ["InfeasiblePolicy", "JointLimits", "Planner", "QPStructure", "Solution", "Trajectory"]
