@@ -366,10 +366,13 @@ class Planner:
         b = st.rhs(q0, qd0, qdd0, W)
         X = st.equality_optimum(b)
         lo, hi = st.bounds(self.limits, q0, qd0, qdd0)
-        vals = st.S @ X
-        tol = _LIMIT_RTOL * np.maximum(np.abs(hi), 1e-12)
-        viol = (vals > hi + tol) | (vals < lo - tol)
-        bad_joints = np.nonzero(viol.any(axis=0))[0] if viol.size else np.array([], dtype=int)
+        vals = st.sample_values(X)
+        # bounds carry a relative slack of _LIMIT_RTOL (limits are O(1) after the row scaling)
+        slack = _LIMIT_RTOL * (1.0 + np.abs(hi))
+        if vals.size == 0 or ((vals <= hi + slack).all() and (vals >= lo - slack).all()):
+            bad_joints = ()
+        else:
+            bad_joints = np.nonzero(((vals > hi + slack) | (vals < lo - slack)).any(axis=0))[0]
         paths = ["fast"] * self.dof
         iters = 0
         error = None
@@ -410,7 +413,7 @@ class Planner:
         # exact equality projection: smallest-jerk correction that restores every equality row
         x = x + st.correction(b.reshape(-1, 1) - st.A_eq @ x)
         x = x[:, 0]
-        vals = st.S @ x
+        vals = st.sample_values(x)
         tol = 1e-6 * np.maximum(np.abs(hi), 1e-9)
         ok = bool(np.all(vals <= hi + tol) and np.all(vals >= lo - tol))
         return x, iters, ok

@@ -23,6 +23,8 @@ order r are scaled by ``D_min^r``.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
 from math import factorial
@@ -34,13 +36,14 @@ import scipy.sparse.linalg
 
 __all__ = ["CostKind", "QPStructure"]
 
+#: Sample rows are kept as a dense matrix (one matmul per check) up to this many entries.
+DENSE_MAX_SAMPLE_ENTRIES = 400_000
+
 CostKind = Literal["exact", "sampled"]
 
 #: Problems up to this many segments keep a dense explicit solution map (one matmul per request);
 #: larger ones keep a sparse LU factorisation of the KKT matrix instead.
 DENSE_MAX_SEGMENTS = 48
-#: Sample matrices up to this many entries are dense; larger ones are sparse.
-DENSE_MAX_SAMPLE_ENTRIES = 400_000
 
 
 @lru_cache(maxsize=64)
@@ -65,6 +68,37 @@ def _jerk_gram(n_coef: int) -> np.ndarray:
         for n in range(3, n_coef):
             H0[m, n] = (m * (m - 1) * (m - 2) * n * (n - 1) * (n - 2)) / (m + n - 5)
     return H0
+
+
+#: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
+#: A_eq, H and the solution map are invariant under a uniform scaling of all durations, so a
+#: stream whose durations change only in scale (or stay equal) reuses one factorisation.
+_CORE_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
+_CORE_CACHE_SIZE = 512
+_CORE_LOCK = threading.Lock()
+
+
+def _core_for(st: QPStructure) -> tuple:
+    """(A_eq, H, M, kkt_lu) of a structure, shared between structures with the same ratios."""
+    D = st.durations
+    if st.cost == "exact":
+        key = (st.degree, "exact", np.round(D / D.min(), 12).tobytes())
+    else:  # the sampled cost depends on where the samples fall: no sharing across scales
+        key = (st.degree, "sampled", st.control_hz, D.tobytes())
+    with _CORE_LOCK:
+        core = _CORE_CACHE.get(key)
+        if core is not None:
+            _CORE_CACHE.move_to_end(key)
+            return core
+    A = st._build_equalities()
+    H = st._build_cost()
+    M, lu = st._build_solution_map(A, H)
+    core = (A, H, M, lu)
+    with _CORE_LOCK:
+        _CORE_CACHE[key] = core
+        if len(_CORE_CACHE) > _CORE_CACHE_SIZE:
+            _CORE_CACHE.popitem(last=False)
+    return core
 
 
 @dataclass(frozen=True)
@@ -105,16 +139,17 @@ class QPStructure:
         self.m_eq = 4 * N + 2
         self.total = float(D.sum())
         self.d_ref = float(D.min())
-        self._build_equalities()
-        self._build_cost()
-        self._build_samples()
         self.dense = N <= DENSE_MAX_SEGMENTS
-        self._build_solution_map()
+        self._build_samples()
+        core = _core_for(self)
+        self.A_eq, self.H, self.M, self._kkt_lu = core
+        self._wp_rows = np.arange(3, 3 + N)
+        self._jp_rows = 3 + N + 3 * np.arange(N - 1)
         self._osqp = None
         self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
 
     # -- equalities -------------------------------------------------------------------------------
-    def _build_equalities(self) -> None:
+    def _build_equalities(self) -> np.ndarray:
         N, C, D = self.n_seg, self.n_coef, self.durations
         A = np.zeros((self.m_eq, self.n))
         at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
@@ -129,7 +164,6 @@ class QPStructure:
             A[row, k * C : (k + 1) * C] = at1[0]
             row += 1
         # junctions: next segment starts at the waypoint; qd, qdd continuous
-        self._junction_scale = np.empty((max(N - 1, 0), 3))
         for k in range(N - 1):
             A[row, (k + 1) * C : (k + 2) * C] = at0[0]
             row += 1
@@ -142,11 +176,9 @@ class QPStructure:
         for r in (1, 2):
             A[row, (N - 1) * C : N * C] = at1[r]
             row += 1
-        assert row == self.m_eq
-        self.A_eq = A
-        # indices of RHS rows: 0..2 initial, then waypoints/junction positions
-        self._wp_rows = np.array([3 + k for k in range(N)], dtype=int)
-        self._jp_rows = np.array([3 + N + 3 * k for k in range(N - 1)], dtype=int)
+        if row != self.m_eq:  # construction invariant: 4N + 2 rows
+            raise RuntimeError(f"built {row} equality rows, expected {self.m_eq}")
+        return A
 
     def rhs(self, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
         """Equality right-hand sides for all joints, shape (4N + 2, dof)."""
@@ -162,7 +194,7 @@ class QPStructure:
         return b
 
     # -- cost ---------------------------------------------------------------------------------------
-    def _build_cost(self) -> None:
+    def _build_cost(self) -> np.ndarray:
         N, C, D = self.n_seg, self.n_coef, self.durations
         H = np.zeros((self.n, self.n))
         H0 = _jerk_gram(C)
@@ -170,7 +202,7 @@ class QPStructure:
             for k in range(N):
                 H[k * C : (k + 1) * C, k * C : (k + 1) * C] = H0 / D[k] ** 5
         elif self.cost == "sampled":
-            layout = self._sample_layout()
+            layout = self.samples
             for k in range(N):
                 sk = layout.s[layout.segment == k]
                 B3 = _deriv_factors(C, 3, sk) / D[k] ** 3
@@ -179,7 +211,7 @@ class QPStructure:
                 H[k * C : (k + 1) * C, k * C : (k + 1) * C] = B3.T @ B3 + 1e-9 * H0 / D[k] ** 5
         else:
             raise ValueError(f"cost must be 'exact' or 'sampled', got {self.cost!r}")
-        self.H = H / np.abs(H).max()
+        return H / np.abs(H).max()
 
     # -- samples --------------------------------------------------------------------------------
     def _sample_layout(self) -> SampleLayout:
@@ -198,27 +230,43 @@ class QPStructure:
         J = layout.times.size
         orders = [0, 1, 2] + ([3] if self.with_jerk else [])
         self.orders = orders
-        n_rows = len(orders) * J
         self.n_samples = J
         seg = layout.segment
         # values of every sample row, (rows, C), and the column where each row's block starts
         ratio = self.d_ref / D[seg]
         vals = np.concatenate([_deriv_factors(C, r, layout.s) * (ratio**r)[:, None] for r in orders])
-        col0 = np.tile(seg * C, len(orders))
-        self._sample_vals, self._sample_col0 = vals, col0
-        if n_rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
-            S = np.zeros((n_rows, self.n))
-            S[np.arange(n_rows)[:, None], col0[:, None] + np.arange(C)[None, :]] = vals
-            self.S = S
-        else:
-            self.S = self.sample_matrix_sparse()
+        self._sample_vals = vals
+        self._sample_seg = np.tile(seg, len(orders))
+        self._S_dense: np.ndarray | bool | None = None  # built on first use when small
+
+    def sample_values(self, X: np.ndarray) -> np.ndarray:
+        """Scaled sample-row values of coefficients ``X`` (n,) or (n, dof): shape (rows,) or (rows, dof).
+
+        Row-block form of ``S @ X``: each row touches only its segment's L + 1 coefficients, so no
+        (rows x n) matrix is ever built on the fast path.
+        """
+        if self._S_dense is None:
+            rows, C = self._sample_vals.shape
+            if rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
+                S = np.zeros((rows, self.n))
+                cols = self._sample_seg[:, None] * C + np.arange(C)[None, :]
+                S[np.arange(rows)[:, None], cols] = self._sample_vals
+                self._S_dense = S
+            else:
+                self._S_dense = False
+        if self._S_dense is not False:
+            return self._S_dense @ X
+        flat = X.ndim == 1
+        Xr = X.reshape(self.n_seg, self.n_coef, -1)
+        out = np.einsum("rc,rcd->rd", self._sample_vals, Xr[self._sample_seg])
+        return out[:, 0] if flat else out
 
     def sample_matrix_sparse(self) -> sp.csr_matrix:
         """The sample rows as a sparse matrix (for OSQP and large problems)."""
-        vals, col0 = self._sample_vals, self._sample_col0
+        vals = self._sample_vals
         C = self.n_coef
         rows = np.repeat(np.arange(vals.shape[0]), C)
-        cols = (col0[:, None] + np.arange(C)[None, :]).reshape(-1)
+        cols = (self._sample_seg[:, None] * C + np.arange(C)[None, :]).reshape(-1)
         return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=(vals.shape[0], self.n))
 
     def bounds(
@@ -231,10 +279,10 @@ class QPStructure:
         state within limits, is cached per limits object.
         """
         inside = bool(
-            np.all(q0 >= limits.q_min)
-            and np.all(q0 <= limits.q_max)
-            and np.all(np.abs(qd0) <= limits.v_max)
-            and np.all(np.abs(qdd0) <= limits.a_max)
+            (np.abs(qd0) <= limits.v_max).all()
+            and (np.abs(qdd0) <= limits.a_max).all()
+            and (q0 >= limits.q_min).all()
+            and (q0 <= limits.q_max).all()
         )
         if inside:
             hit = self._bounds_cache.get(id(limits))
@@ -266,9 +314,9 @@ class QPStructure:
         return name, row % J, 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
-    def _build_solution_map(self) -> None:
+    def _build_solution_map(self, A: np.ndarray, H: np.ndarray):
+        """(M, None) with x = M b for small problems, or (None, sparse LU of the KKT matrix)."""
         n, m = self.n, self.m_eq
-        H, A = self.H, self.A_eq
         if self.dense:
             K = np.zeros((n + m, n + m))
             K[:n, :n] = H
@@ -288,12 +336,10 @@ class QPStructure:
             Z = Kinv[:, n:] * d[None, n:]
             # one step of iterative refinement in the scaled system
             Z += Kinv @ (rhs - Ks @ Z)
-            self.M = Z[:n, :] * d[:n, None]  # x = M @ b
-            self._kkt_lu = None
+            return Z[:n, :] * d[:n, None], None
         else:
             K = sp.bmat([[sp.csc_matrix(H), sp.csc_matrix(A).T], [sp.csc_matrix(A), None]], format="csc")
-            self._kkt_lu = scipy.sparse.linalg.splu(K)
-            self.M = None
+            return None, scipy.sparse.linalg.splu(K)
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
         """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""

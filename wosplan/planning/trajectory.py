@@ -18,12 +18,14 @@ _N_DERIV = 4  # position, velocity, acceleration, jerk
 
 
 @lru_cache(maxsize=16)
-def _shift_factors(n_coef: int) -> tuple[np.ndarray, ...]:
-    """For d = 0..3: the factors (p+d)!/p! for p = 0..L-d (d-th derivative, coefficient of s^p)."""
-    return tuple(
-        np.array([factorial(p + d) / factorial(p) for p in range(n_coef - d)])
-        for d in range(min(_N_DERIV, n_coef))
-    )
+def _derivative_map(n_coef: int) -> np.ndarray:
+    """(4·C, C) map from coefficients of s^m to those of s^p of the d-th s-derivative, d = 0..3:
+    row d·C + p, column p + d holds (p+d)!/p!."""
+    out = np.zeros((_N_DERIV * n_coef, n_coef))
+    for d in range(_N_DERIV):
+        for p in range(n_coef - d):
+            out[d * n_coef + p, p + d] = factorial(p + d) / factorial(p)
+    return out
 
 
 class Trajectory:
@@ -90,12 +92,10 @@ class Trajectory:
         self.duration = self.end_time - self.start_time
         # G[k, p, d*dof + j] = (p+d)!/p! * c[k, p+d, j] / D_k^d: the d-th time derivative's coefficient
         # of s^p, so that one dot product with [1, s, ..., s^L] yields q, qd, qdd and jerk together.
-        G = np.zeros((n_seg, n_coef, _N_DERIV * dof))
-        for d, fac in enumerate(_shift_factors(n_coef)):
-            G[:, : n_coef - d, d * dof : (d + 1) * dof] = (
-                coeffs[:, d:, :] * fac[None, :, None] / (durations[:, None, None] ** d)
-            )
-        self._G = G
+        # one matmul: (4C x C) derivative map times each segment's (C x dof) coefficients
+        Gd = np.matmul(_derivative_map(n_coef), coeffs).reshape(n_seg, _N_DERIV, n_coef, dof)
+        Gd *= (1.0 / durations[:, None] ** np.arange(_N_DERIV))[:, :, None, None]
+        self._G = np.ascontiguousarray(Gd.transpose(0, 2, 1, 3)).reshape(n_seg, n_coef, _N_DERIV * dof)
         self._exps = np.arange(n_coef, dtype=float)
         self._pows = np.empty(n_coef)
         self._flat = np.empty(_N_DERIV * dof)
