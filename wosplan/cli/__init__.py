@@ -1,0 +1,1 @@
+"""The ``wosplan`` command line (``wosplan.cli.main:main``)."""

@@ -1,2 +1,147 @@
-def main():
-    print("hi")
+"""The ``wosplan`` command: ``serve``, ``robots`` and ``bench``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["build_parser", "main"]
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "serve",
+        help="run the motion daemon (HTTP + WebSocket)",
+        description="Run the wosplan daemon: the wire contract v1 over HTTP and the WebSocket /v1/ws "
+        "(docs/api.md). Flags override WOSPLAN_* environment variables. Without a token the daemon "
+        "listens on loopback only.",
+    )
+    p.add_argument(
+        "--cell", metavar="FILE", help="cell TOML file (default: the embedded fr3 + lite6 + ur5 cell)"
+    )
+    p.add_argument("--host", metavar="H", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", metavar="P", type=int, help="TCP port (default 8080)")
+    p.add_argument(
+        "--token", metavar="T", help="bearer token required on /v1 and /metrics (env WOSPLAN_TOKEN)"
+    )
+    p.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        help="realtime (default) or lockstep: a simulated clock that starts paused and is "
+        "paced with POST /v1/sim/advance",
+    )
+    p.add_argument("--gui", action="store_true", default=None, help="open the pybullet GUI")
+    p.add_argument("--log-level", metavar="L", help="debug, info (default), warning, error or critical")
+    p.add_argument(
+        "--max-body-bytes", metavar="N", type=int, help="HTTP body / WebSocket frame cap (default 1000000)"
+    )
+    p.add_argument("--max-waypoints", metavar="N", type=int, help="waypoints per request (default 10000)")
+    p.set_defaults(func=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError as SettingsError
+
+    from wosplan.server.config import ServerSettings
+    from wosplan.server.run import ServeRefusedError, serve
+
+    overrides = {
+        k: v
+        for k, v in {
+            "host": args.host,
+            "port": args.port,
+            "token": args.token,
+            "clock": args.clock,
+            "gui": args.gui,
+            "log_level": args.log_level,
+            "max_body_bytes": args.max_body_bytes,
+            "max_waypoints": args.max_waypoints,
+        }.items()
+        if v is not None
+    }
+    try:
+        settings = ServerSettings(**overrides)
+    except SettingsError as exc:
+        print(f"wosplan serve: invalid settings: {exc}", file=sys.stderr)
+        return 2
+    try:
+        serve(settings, args.cell)
+    except ServeRefusedError as exc:
+        print(f"wosplan serve: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+    return 0
+
+
+def _add_robots(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("robots", help="list the robots of a cell", description="Print the cell's robots.")
+    p.add_argument("--cell", metavar="FILE", help="cell TOML file (default: the embedded cell)")
+    p.set_defaults(func=_robots)
+
+
+def _robots(args: argparse.Namespace) -> int:
+    from wosplan.config import load_cell
+    from wosplan.errors import WosplanError
+
+    try:
+        cell = load_cell(args.cell)
+    except WosplanError as exc:
+        print(f"wosplan robots: {exc}", file=sys.stderr)
+        return 2
+    print(f"{'id':<10} {'model':<22} {'dof':>3} {'hz':>6}  {'driver':<10} ee_frame")
+    for r in cell.robots:
+        print(f"{r.id:<10} {r.model:<22} {r.dof:>3} {r.control_hz:>6g}  {r.driver.kind:<10} {r.ee_frame}")
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bench", help="benchmarks (qp, e2e)", description="Run a benchmark.")
+    bench_sub = p.add_subparsers(dest="bench", metavar="BENCH")
+    try:
+        module = importlib.import_module("wosplan.bench.cli")
+    except ImportError as exc:
+        if exc.name not in ("wosplan.bench.cli", "wosplan.bench"):
+            raise
+        p.set_defaults(func=_no_bench)
+        return
+    module.add_parsers(bench_sub)
+    p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])
+
+
+def _no_bench(_args: argparse.Namespace) -> int:
+    print(
+        "wosplan bench: the benchmarks are not installed in this build (wosplan.bench.cli is missing)",
+        file=sys.stderr,
+    )
+    return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``wosplan`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="wosplan",
+        description="wosplan: one real-time motion interface for collaborative robot arms.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_serve(sub)
+    _add_robots(sub)
+    _add_bench(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (2 for usage errors and refusals)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    return int(func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""Helpers of the server tests: the real-server context manager, clients and trace checks."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import numpy as np
+import uvicorn
+
+from wosplan.config import load_cell
+from wosplan.kinematics.model import RobotModel
+from wosplan.server.app import create_app
+from wosplan.server.config import ServerSettings
+from wosplan.server.run import uvicorn_config
+from wosplan.service.cell import CellService
+from wosplan.service.robot import ServiceLimits
+
+MAX_WAYPOINTS = 200
+
+
+@dataclass
+class Served:
+    """A running daemon: ``url`` (http://127.0.0.1:PORT), ``ws_url``, the cell and an HTTP client."""
+
+    url: str
+    ws_url: str
+    cell: CellService
+    client: httpx.Client
+    token: str | None
+
+    def get(self, path: str, **kw: Any) -> httpx.Response:
+        return self.client.get(path, **kw)
+
+    def post(self, path: str, body: Any = None, **kw: Any) -> httpx.Response:
+        if body is not None:
+            kw["json"] = body
+        return self.client.post(path, **kw)
+
+    def ok(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
+        r = self.post(path, body) if method == "POST" else self.get(path)
+        assert r.status_code == 200, (path, r.status_code, r.text)
+        return r.json()
+
+    def advance(self, seconds: float) -> float:
+        return self.ok("POST", "/v1/sim/advance", {"seconds": seconds})["time"]
+
+    def state(self, robot: str = "fr3") -> dict[str, Any]:
+        return self.ok("GET", f"/v1/robots/{robot}/state")
+
+    def now(self) -> float:
+        return self.ok("GET", "/v1/sim")["time"]
+
+    def trace(self, robot: str = "fr3", last: float = 60.0) -> dict[str, np.ndarray]:
+        data = self.ok("GET", f"/v1/robots/{robot}/trace?last={last}")
+        return {k: np.asarray(v, dtype=float) for k, v in data.items()}
+
+
+def free_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+@contextlib.contextmanager
+def running_server(
+    *,
+    token: str | None = None,
+    clock: str = "lockstep",
+    paused: bool = True,
+    max_body_bytes: int = 1_000_000,
+    max_waypoints: int = MAX_WAYPOINTS,
+) -> Iterator[Served]:
+    """Start cell + app + uvicorn on a free loopback port; stop and join everything on exit."""
+    before = set(threading.enumerate())
+    cell = CellService(load_cell(), clock_mode=clock, limits=ServiceLimits(max_waypoints=max_waypoints))  # type: ignore[arg-type]
+    app = create_app(cell, token=token, max_body_bytes=max_body_bytes, owns_cell=True, start_paused=paused)
+    sock = free_socket()
+    port = sock.getsockname()[1]
+    settings = ServerSettings(host="127.0.0.1", port=port, max_body_bytes=max_body_bytes, log_level="warning")
+    server = uvicorn.Server(uvicorn_config(app, settings))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="test-uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert thread.is_alive(), "uvicorn died during start-up"
+        assert time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.01)
+    url = f"http://127.0.0.1:{port}"
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    client = httpx.Client(base_url=url, headers=headers, timeout=30)
+    try:
+        yield Served(url, f"ws://127.0.0.1:{port}/v1/ws", cell, client, token)
+    finally:
+        client.close()
+        server.should_exit = True
+        thread.join(20)
+        sock.close()
+        cell.stop()
+        assert not thread.is_alive(), "uvicorn did not stop"
+        time.sleep(0.05)
+        stray = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+        assert not stray, f"threads left behind: {stray}"
+
+
+# -- trace checks ------------------------------------------------------------------------------------
+def limits_of(cell: CellService, robot: str) -> Any:
+    return cell.robot(robot).config.limits
+
+
+def assert_continuous(tr: dict[str, np.ndarray], lim: Any, hz: float, slack: float = 1.05) -> None:
+    """Consecutive ticks: |Δq_ref| <= v_max/f, |Δqd_ref| <= a_max/f, |Δqdd_ref| <= j_max/f (× slack)."""
+    assert len(tr["t"]) > 2
+    dt = np.diff(tr["t"])
+    assert np.allclose(dt, 1.0 / hz, atol=1e-9), "ticks are not evenly spaced"
+    for key, bound in (("q_ref", lim.v_max), ("qd_ref", lim.a_max), ("qdd_ref", lim.j_max)):
+        step = np.abs(np.diff(tr[key], axis=0))
+        worst = float(np.max(step / (np.asarray(bound) / hz)))
+        assert worst <= slack, f"{key} jumps {worst:.3f} × its per-tick bound"
+
+
+def fk_positions(cell: CellService, robot: str, Q: np.ndarray) -> np.ndarray:
+    model = RobotModel(cell.robot(robot).config)
+    return np.array([model.pose_list(q)[:3] for q in Q])
+
+
+def rows_at(tr: dict[str, np.ndarray], times: Any) -> np.ndarray:
+    """Indices of the trace rows at the given robot-clock times (each must be a tick)."""
+    idx = []
+    for t in np.atleast_1d(times):
+        i = int(np.argmin(np.abs(tr["t"] - t)))
+        assert abs(tr["t"][i] - t) < 1e-6, f"no tick at t={t}"
+        idx.append(i)
+    return np.array(idx)
+
+
+def angle_wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))

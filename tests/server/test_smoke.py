@@ -1,0 +1,27 @@
+"""Smoke test of the daemon: a real uvicorn server, the main routes, a move paced by the sim clock."""
+
+from __future__ import annotations
+
+
+def test_healthz_robots_state_move(server):
+    assert server.ok("GET", "/healthz") == {"status": "ok"}
+    robots = server.ok("GET", "/v1/robots")["robots"]
+    assert [r["id"] for r in robots] == ["fr3", "lite6", "ur5"]
+    assert {"id", "model", "dof", "joint_names", "control_hz", "driver", "ee_frame"} <= set(robots[0])
+    st = server.state("fr3")
+    assert {"time", "q", "qd", "qdd", "q_ref", "qd_ref", "qdd_ref", "pose", "motion", "fault"} <= set(st)
+    assert len(st["pose"]) == 6 and len(st["q"]) == 7
+    t0 = server.now()
+    target = [st["pose"][0], st["pose"][1] + 0.02, st["pose"][2], *st["pose"][3:]]
+    ans = server.ok(
+        "POST", "/v1/robots/fr3/rt-move-cartesian", {"waypoints": [{"pose": target, "duration": 0.5}]}
+    )
+    assert ans["start_time"] >= t0 and ans["duration"] == 0.5
+    assert {"motion_id", "start_time", "duration", "joint_waypoints", "timing"} <= set(ans)
+    assert server.ok("GET", f"/v1/robots/fr3/motions/{ans['motion_id']}")["status"] == "active"
+    server.advance(0.8)
+    rec = server.ok("GET", f"/v1/robots/fr3/motions/{ans['motion_id']}")
+    assert rec["status"] == "succeeded"
+    st2 = server.state("fr3")
+    assert abs(st2["pose"][1] - target[1]) < 1e-3
+    assert st2["motion"] == {"id": ans["motion_id"], "status": "succeeded"}

@@ -1,0 +1,537 @@
+"""The FastAPI application: HTTP routes of the wire contract, its extensions, and the lifespan.
+
+Real-time discipline: the event loop only parses, routes and serialises. Every planning call
+(moves, stop, reset) runs on the robot's single planning thread (``svc.executor``), so one robot's
+requests are planned one at a time in arrival order and a slow plan never blocks other clients;
+gripper commands run on a per-robot gripper thread so they never block arm planning; traces and
+the lockstep clock controls run on their own small executors. Dispatcher threads only ever reach
+the loop through ``loop.call_soon_threadsafe`` (motion events), never wait on it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from typing import Any, ClassVar
+
+import orjson
+from fastapi import APIRouter, FastAPI, Query, Request
+from starlette.responses import Response
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from wosplan.errors import NoGripperError, ValidationError, WosplanError
+from wosplan.server.auth import AuthMiddleware
+from wosplan.server.errors import (
+    JSON_TYPE,
+    BodyLimitMiddleware,
+    CatchAllMiddleware,
+    ResponseTracker,
+    install_handlers,
+)
+from wosplan.server.metrics import CONTENT_TYPE, ServerCounters, render
+from wosplan.server.schemas import (
+    AdvanceBody,
+    ErrorBody,
+    GripperBody,
+    MotionInfo,
+    MoveAnswer,
+    MoveCartesianBody,
+    MoveJointBody,
+    RobotsAnswer,
+    RobotState,
+    SimAnswer,
+    TraceAnswer,
+)
+from wosplan.service.cell import CellService
+from wosplan.service.robot import RobotService
+
+__all__ = ["ClockModeError", "Daemon", "UnknownMotionError", "create_app", "ws_max_size_for"]
+
+log = logging.getLogger("wosplan.server")
+access_log = logging.getLogger("wosplan.access")
+
+_ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
+
+
+def dumps(obj: Any) -> bytes:
+    """JSON bytes (numpy values serialised natively; NaN becomes null so the output is valid JSON)."""
+    return orjson.dumps(obj, option=_ORJSON_OPTS)
+
+
+def json_response(obj: Any, status: int = 200) -> Response:
+    """A JSON answer serialised once with orjson (no re-validation on the hot path)."""
+    return Response(dumps(obj), status_code=status, media_type=JSON_TYPE)
+
+
+def ws_max_size_for(max_body_bytes: int) -> int:
+    """uvicorn's ``ws_max_size`` for a frame cap [bytes]: room above the cap so that an oversized
+    frame reaches the app and gets a ``payload_too_large`` reply (frames above this close with 1009)."""
+    return 4 * int(max_body_bytes) + 65536
+
+
+class ClockModeError(ValidationError):
+    """A lockstep-only route was called on a realtime daemon (409, code ``invalid_request``)."""
+
+    http_status = 409
+
+
+class UnknownMotionError(WosplanError):
+    """No motion with that id (never issued, or forgotten): 404 ``unknown_motion`` (extension)."""
+
+    code = "unknown_motion"
+    http_status = 404
+
+
+class Daemon:
+    """The server's state around one :class:`CellService` (shared by HTTP routes and WebSockets).
+
+    Attributes:
+        cell: the cell service. token: bearer token or None. max_body_bytes: body/frame cap [bytes].
+        counters: request and WebSocket counters. loop: the event loop (set in the lifespan).
+    """
+
+    def __init__(
+        self, cell: CellService, *, token: str | None, max_body_bytes: int, max_rate_hz: float
+    ) -> None:
+        self.cell = cell
+        self.token = token
+        self.max_body_bytes = int(max_body_bytes)
+        self.max_rate_hz = float(max_rate_hz)
+        self.counters = ServerCounters()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.query_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wosplan-query")
+        self.sim_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wosplan-sim")
+        self._gripper_executors: dict[str, ThreadPoolExecutor] = {}
+        self.paused = False
+        self.motion_listeners: set[Callable[[str, bytes], None]] = set()
+        self._state_cache: dict[str, tuple[float, bytes]] = {}
+        self.closing = False
+        self.ws_connections: set[Any] = set()  # open WebSockets (closed at shutdown)
+
+    # -- motion events (from dispatcher / planner threads) --------------------------------------
+    def on_motion_threadsafe(self, robot_id: str, event: dict[str, Any]) -> None:
+        """``CellService.on_motion``: hand the event to the loop without waiting (never blocks)."""
+        loop = self.loop
+        if loop is None or self.closing:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
+            loop.call_soon_threadsafe(self._publish_motion, robot_id, dict(event))
+
+    def _publish_motion(self, robot_id: str, event: dict[str, Any]) -> None:
+        if not self.motion_listeners:
+            return
+        frame = dumps({"topic": "motion", "robot_id": robot_id, "data": event})
+        for listener in list(self.motion_listeners):
+            listener(robot_id, frame)
+
+    # -- state ------------------------------------------------------------------------------------
+    def state_json(self, svc: RobotService, max_age: float = 0.001) -> bytes:
+        """The robot's state as JSON, shared by every caller within ``max_age`` [s] of wall time."""
+        now = time.monotonic()
+        hit = self._state_cache.get(svc.id)
+        if hit is not None and now - hit[0] <= max_age:
+            return hit[1]
+        data = dumps(svc.state())
+        self._state_cache[svc.id] = (now, data)
+        return data
+
+    # -- operations shared by HTTP and WebSocket ------------------------------------------------
+    def check_count(self, svc: RobotService, n: int) -> None:
+        """Refuse more waypoints than the cap before any planning."""
+        cap = svc.limits.max_waypoints
+        if n > cap:
+            raise ValidationError(
+                f"{n} waypoints is more than the cap of {cap}; send at most {cap} per request",
+                field="waypoints",
+                count=n,
+                cap=cap,
+            )
+
+    def gripper_executor(self, robot_id: str) -> ThreadPoolExecutor:
+        """The robot's gripper thread (created on first use; never the arm's planning thread)."""
+        ex = self._gripper_executors.get(robot_id)
+        if ex is None:
+            ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-gripper-{robot_id}")
+            self._gripper_executors[robot_id] = ex
+        return ex
+
+    def submit(self, svc: RobotService, kind: str, body: Any) -> asyncio.Future[dict[str, Any]]:
+        """Start a robot operation now (arrival order) on its thread; the future is its wire dict.
+
+        ``kind``: ``rt-move-cartesian``, ``rt-move-joint``, ``stop``, ``gripper`` or ``reset``.
+        Validation that needs no planning (waypoint cap, gripper presence) raises here.
+        """
+        loop = asyncio.get_running_loop()
+        fn: Callable[[], dict[str, Any]]
+        executor: ThreadPoolExecutor = svc.executor
+        if kind == "rt-move-cartesian":
+            self.check_count(svc, len(body.waypoints))
+            args = body.service_args()
+            fn = functools.partial(_as_dict, svc.move_cartesian, args, body.on_infeasible)
+        elif kind == "rt-move-joint":
+            self.check_count(svc, len(body.waypoints))
+            args = body.service_args()
+            fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible)
+        elif kind == "stop":
+            fn = functools.partial(_as_dict, svc.stop)
+        elif kind == "reset":
+            fn = svc.reset
+        elif kind == "gripper":
+            gripper = svc.gripper
+            if gripper is None:
+                raise NoGripperError(
+                    f"robot {svc.id} has no gripper; only robots whose /v1/robots entry names a gripper "
+                    "accept gripper commands",
+                    robot_id=svc.id,
+                )
+            fn = functools.partial(gripper.command, body.action, body.width, body.force)
+            executor = self.gripper_executor(svc.id)
+        else:  # pragma: no cover - routes only pass the kinds above
+            raise ValidationError(f"unknown operation {kind!r}", field="type")
+        return loop.run_in_executor(executor, fn)
+
+    def record(
+        self,
+        robot_id: str | None,
+        kind: str,
+        transport: str,
+        outcome: str,
+        t0: float,
+        result: dict[str, Any] | None = None,
+        status: int | None = None,
+    ) -> None:
+        """Count and log one request (one structured ``key=value`` line on ``wosplan.access``)."""
+        self.counters.count(robot_id, kind, transport, outcome)
+        if not access_log.isEnabledFor(logging.INFO):
+            return
+        parts = [f"robot={robot_id or '-'}", f"type={kind}", f"transport={transport}", f"outcome={outcome}"]
+        if status is not None:
+            parts.append(f"status={status}")
+        parts.append(f"ms={(time.perf_counter() - t0) * 1e3:.3f}")
+        if result is not None:
+            timing = result.get("timing")
+            if timing:
+                parts.append(f"plan_ms={timing['plan_ms']:.3f} ik_ms={timing['ik_ms']:.3f}")
+            if "motion_id" in result:
+                parts.append(f"motion={result['motion_id']}")
+        access_log.info(" ".join(parts))
+
+    # -- lockstep clock ---------------------------------------------------------------------------
+    def runner(self) -> Any:
+        """The lockstep runner; raises ClockModeError (409) on a realtime daemon."""
+        runner = self.cell.runtime.runner if self.cell.is_lockstep else None
+        if runner is None:
+            raise ClockModeError(
+                "this daemon runs on the realtime clock; /v1/sim/advance, /pause and /resume need "
+                "a lockstep daemon (wosplan serve --clock lockstep)",
+                clock="realtime",
+            )
+        return runner
+
+    def sim_info(self) -> dict[str, Any]:
+        """``GET /v1/sim``: clock mode, robot-clock time [s], whether the lockstep clock is paused."""
+        lockstep = self.cell.is_lockstep
+        return {
+            "clock": "lockstep" if lockstep else "realtime",
+            "time": float(self.cell.now()),
+            "paused": bool(lockstep and self.paused),
+        }
+
+    def close(self) -> None:
+        """Shut the server's own executors down (joins their threads)."""
+        for ex in (self.query_executor, self.sim_executor, *self._gripper_executors.values()):
+            ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _as_dict(fn: Callable[..., Any], *args: Any) -> dict[str, Any]:
+    return fn(*args).to_dict()
+
+
+class AccessLogMiddleware:
+    """One structured log line and one counter per HTTP request (robot, type, outcome, timings).
+
+    Routes and error handlers leave the outcome and the result in ``scope["wosplan"]``.
+    """
+
+    _STATUS_CODES: ClassVar[dict[int, str]] = {
+        401: "unauthorized",
+        404: "not_found",
+        405: "method_not_allowed",
+        413: "payload_too_large",
+        400: "invalid_request",
+        422: "invalid_request",
+        500: "internal",
+    }
+
+    def __init__(self, app: ASGIApp, daemon: Daemon) -> None:
+        self.app = app
+        self.daemon = daemon
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        info: dict[str, Any] = {}
+        scope["wosplan"] = info
+        tracker = ResponseTracker(send)
+        try:
+            await self.app(scope, receive, tracker)
+        finally:
+            status = tracker.status or 500
+            path = scope.get("path", "")
+            if path != "/healthz":
+                route = scope.get("route")
+                kind = getattr(route, "name", None) or f"{scope.get('method')} {path}"
+                robot = (scope.get("path_params") or {}).get("robot_id")
+                outcome = info.get("outcome") or (
+                    "ok" if status < 400 else self._STATUS_CODES.get(status, f"http_{status}")
+                )
+                self.daemon.record(robot, kind, "http", outcome, t0, info.get("result"), status)
+
+
+def _mark(request: Request, outcome: str, result: dict[str, Any] | None = None) -> None:
+    info = request.scope.get("wosplan")
+    if info is not None:
+        info["outcome"] = outcome
+        if result is not None:
+            info["result"] = result
+
+
+_ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 413, 422)}
+
+
+def create_app(
+    cell_service: CellService,
+    *,
+    token: str | None = None,
+    max_body_bytes: int = 1_000_000,
+    owns_cell: bool = False,
+    start_paused: bool = False,
+    max_rate_hz: float = 500.0,
+) -> FastAPI:
+    """Build the daemon's ASGI app around ``cell_service``.
+
+    Args:
+        cell_service: the cell to serve. token: bearer token (None: no auth; bind to loopback only).
+        max_body_bytes: cap on HTTP bodies and WebSocket frames [bytes]. owns_cell: the lifespan
+            starts the cell at start-up (``start_paused`` for a lockstep cell) and stops it at
+            shutdown. max_rate_hz: largest ``state`` subscription rate [Hz].
+    """
+    from wosplan.server import ws as ws_module
+
+    daemon = Daemon(cell_service, token=token, max_body_bytes=max_body_bytes, max_rate_hz=max_rate_hz)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        daemon.loop = asyncio.get_running_loop()
+        cell_service.on_motion = daemon.on_motion_threadsafe
+        if owns_cell:
+            daemon.paused = bool(start_paused and cell_service.is_lockstep)
+            cell_service.start(paused=daemon.paused)
+        log.info(
+            "serving robots %s on the %s clock",
+            ", ".join(cell_service.robots),
+            "lockstep" if cell_service.is_lockstep else "realtime",
+        )
+        try:
+            yield
+        finally:
+            daemon.closing = True
+            cell_service.on_motion = None
+            await ws_module.close_all(daemon)
+            if owns_cell:
+                cell_service.stop()  # joins the dispatcher/physics threads, closes pybullet
+            daemon.close()
+            log.info("stopped")
+
+    app = FastAPI(
+        title="wosplan",
+        version="1",
+        summary="One real-time motion interface for collaborative robot arms.",
+        description="The wire contract v1 (shared/API.md) plus the extensions documented in docs/api.md. "
+        "The WebSocket /v1/ws is described in docs/api.md. Units: m, rad, s.",
+        lifespan=lifespan,
+    )
+    app.state.daemon = daemon
+    install_handlers(app)
+    # middleware: last added is outermost → CatchAll → AccessLog → Auth → BodyLimit → app
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
+    if token is not None:
+        app.add_middleware(AuthMiddleware, token=token)
+    app.add_middleware(AccessLogMiddleware, daemon=daemon)
+    app.add_middleware(CatchAllMiddleware)
+
+    @app.get(
+        "/healthz", tags=["daemon"], responses={200: {"content": {JSON_TYPE: {"example": {"status": "ok"}}}}}
+    )
+    async def healthz() -> Response:
+        """Liveness (never needs a token)."""
+        return json_response({"status": "ok"})
+
+    @app.get(
+        "/metrics",
+        tags=["daemon"],
+        response_class=Response,
+        responses={200: {"content": {CONTENT_TYPE: {}}}, 401: {"model": ErrorBody}},
+    )
+    async def metrics() -> Response:
+        """Prometheus text format: IK/plan time, tick lateness, missed ticks, requests and errors."""
+        robots = [(rid, svc.metrics()) for rid, svc in cell_service.robots.items()]
+        return Response(render(robots, daemon.counters), media_type=CONTENT_TYPE)
+
+    v1 = APIRouter(prefix="/v1", responses=_ERRORS)
+
+    @v1.get("/robots", name="robots", tags=["robots"], responses={200: {"model": RobotsAnswer}})
+    async def robots() -> Response:
+        """The robots this daemon serves."""
+        return json_response({"robots": [svc.info() for svc in cell_service.robots.values()]})
+
+    @v1.get(
+        "/robots/{robot_id}/state", name="get-state", tags=["robots"], responses={200: {"model": RobotState}}
+    )
+    async def state(robot_id: str) -> Response:
+        """Measured and reference joint state, end-effector pose (6-list), motion and fault."""
+        svc = cell_service.robot(robot_id)
+        return Response(daemon.state_json(svc, 0.0), media_type=JSON_TYPE)
+
+    async def run_op(request: Request, robot_id: str, kind: str, body: Any = None) -> Response:
+        svc = cell_service.robot(robot_id)
+        result = await daemon.submit(svc, kind, body)
+        _mark(request, "ok", result)
+        return json_response(result)
+
+    @v1.post(
+        "/robots/{robot_id}/rt-move-cartesian",
+        name="rt-move-cartesian",
+        tags=["motion"],
+        responses={200: {"model": MoveAnswer}},
+    )
+    async def move_cartesian(robot_id: str, body: MoveCartesianBody, request: Request) -> Response:
+        """Move the end effector through poses; preempts the active motion C2-continuously."""
+        return await run_op(request, robot_id, "rt-move-cartesian", body)
+
+    @v1.post(
+        "/robots/{robot_id}/rt-move-joint",
+        name="rt-move-joint",
+        tags=["motion"],
+        responses={200: {"model": MoveAnswer}},
+    )
+    async def move_joint(robot_id: str, body: MoveJointBody, request: Request) -> Response:
+        """Move through joint waypoints [rad]; preempts the active motion C2-continuously."""
+        return await run_op(request, robot_id, "rt-move-joint", body)
+
+    @v1.post("/robots/{robot_id}/stop", name="stop", tags=["motion"], responses={200: {"model": MoveAnswer}})
+    async def stop(robot_id: str, request: Request) -> Response:
+        """Bring the robot smoothly to rest within its limits (the active motion becomes cancelled)."""
+        return await run_op(request, robot_id, "stop")
+
+    @v1.post("/robots/{robot_id}/gripper", name="gripper", tags=["motion"])
+    async def gripper(robot_id: str, body: GripperBody, request: Request) -> Response:
+        """Open or close the gripper; answers once the fingers stop (409 ``no_gripper`` without one)."""
+        return await run_op(request, robot_id, "gripper", body)
+
+    @v1.post("/robots/{robot_id}/reset", name="reset", tags=["robots"])
+    async def reset(robot_id: str, request: Request) -> Response:
+        """Extension: clear a fault; the robot holds its measured position at rest."""
+        return await run_op(request, robot_id, "reset")
+
+    @v1.get(
+        "/robots/{robot_id}/motions/{motion_id}",
+        name="motion",
+        tags=["motion"],
+        responses={200: {"model": MotionInfo}},
+    )
+    async def motion(robot_id: str, motion_id: str) -> Response:
+        """A motion's status and timing (404 ``unknown_motion`` for ids never issued or forgotten)."""
+        svc = cell_service.robot(robot_id)
+        rec = svc.motion(motion_id)
+        if rec is None:
+            raise UnknownMotionError(
+                f"robot {robot_id} has no motion {motion_id!r}; ids are the motion_id of a move answer "
+                f"(the last {svc.limits.motions_kept} finished motions are kept)",
+                motion_id=motion_id,
+            )
+        return json_response(rec)
+
+    @v1.get(
+        "/robots/{robot_id}/trace", name="trace", tags=["robots"], responses={200: {"model": TraceAnswer}}
+    )
+    async def trace(
+        robot_id: str,
+        last: float = Query(10.0, gt=0, allow_inf_nan=False, description="seconds of history, > 0"),
+    ) -> Response:
+        """What the dispatcher sent and read, one row per tick, for the last ``last`` seconds."""
+        svc = cell_service.robot(robot_id)
+        loop = asyncio.get_running_loop()
+        data = await loop.run_in_executor(daemon.query_executor, lambda: dumps(svc.trace(last)))
+        return Response(data, media_type=JSON_TYPE)
+
+    # -- lockstep clock (extension) ---------------------------------------------------------------
+    @v1.get("/sim", name="sim", tags=["sim"], responses={200: {"model": SimAnswer}})
+    async def sim() -> Response:
+        """Clock mode, robot-clock time [s], and whether the lockstep clock is paused."""
+        return json_response(daemon.sim_info())
+
+    async def sim_call(fn: Callable[[], Any]) -> None:
+        await asyncio.get_running_loop().run_in_executor(daemon.sim_executor, fn)
+
+    @v1.post("/sim/advance", name="sim-advance", tags=["sim"])
+    async def sim_advance(body: AdvanceBody) -> Response:
+        """Lockstep: run the simulated clock exactly ``seconds`` more, then stay paused; ``{"time"}``."""
+        runner = daemon.runner()
+        daemon.paused = True
+        await sim_call(functools.partial(runner.advance, body.seconds))
+        return json_response({"time": float(cell_service.now())})
+
+    @v1.post("/sim/pause", name="sim-pause", tags=["sim"], responses={200: {"model": SimAnswer}})
+    async def sim_pause() -> Response:
+        """Lockstep: park the simulated clock at the next step."""
+        runner = daemon.runner()
+        daemon.paused = True
+        await sim_call(runner.pause)
+        return json_response(daemon.sim_info())
+
+    @v1.post("/sim/resume", name="sim-resume", tags=["sim"], responses={200: {"model": SimAnswer}})
+    async def sim_resume() -> Response:
+        """Lockstep: free-run the simulated clock (as fast as the CPU allows)."""
+        runner = daemon.runner()
+        await sim_call(runner.resume)
+        daemon.paused = False
+        return json_response(daemon.sim_info())
+
+    app.include_router(v1)
+    ws_module.install(app, daemon)
+    _document_auth(app, token is not None)
+    return app
+
+
+def _document_auth(app: FastAPI, required: bool) -> None:
+    """Add the bearer scheme to the OpenAPI document of the /v1 routes and /metrics."""
+    original = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = original()
+        comps = schema.setdefault("components", {})
+        comps.setdefault("securitySchemes", {})["bearer"] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "Required on /v1 routes and /metrics when the daemon has a token "
+            f"(this one {'has' if required else 'has not'}).",
+        }
+        for path, ops in schema.get("paths", {}).items():
+            if path.startswith("/v1") or path == "/metrics":
+                for op in ops.values():
+                    op["security"] = [{"bearer": []}] if required else [{}, {"bearer": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

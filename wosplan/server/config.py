@@ -1,0 +1,32 @@
+"""Server settings (``wosplan serve`` flags, or ``WOSPLAN_*`` environment variables)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["ServerSettings"]
+
+
+class ServerSettings(BaseSettings):
+    """What ``wosplan serve`` runs with.
+
+    host / port: where to listen (default loopback 127.0.0.1:8080). token: the bearer token
+    (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
+    body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. log_level: Python
+    logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
+    gui: open the pybullet GUI.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    token: str | None = None
+    max_body_bytes: int = Field(1_000_000, gt=0)
+    max_waypoints: int = Field(10_000, gt=0)
+    log_level: str = "info"
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    gui: bool = False

@@ -1,0 +1,176 @@
+"""``/metrics`` in the Prometheus text exposition format (version 0.0.4).
+
+Per robot, from :meth:`RobotService.metrics`: IK and planning time histograms, dispatcher tick
+lateness histogram, ticks, missed ticks, late offers, fault; service requests and errors by type /
+code. From the server (:class:`ServerCounters`): requests by robot, type, transport and outcome
+(including those refused at the edge, which never reach the service), WebSocket connections and
+the state frames coalesced / motion events dropped for slow clients.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+__all__ = ["CONTENT_TYPE", "ServerCounters", "render"]
+
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+
+
+class ServerCounters:
+    """Counters owned by the event loop (only touched from it, so no locks)."""
+
+    def __init__(self) -> None:
+        self.requests: Counter[tuple[str, str, str, str]] = Counter()
+        self.ws_connections = 0
+        self.ws_connections_total = 0
+        self.ws_state_coalesced = 0
+        self.ws_motion_dropped = 0
+
+    def count(self, robot: str | None, kind: str, transport: str, outcome: str) -> None:
+        """One request: robot id (``""`` for none), type, ``http``/``ws``, ``ok`` or an error code."""
+        self.requests[(robot or "", kind, transport, outcome)] += 1
+
+
+def _esc(value: Any) -> str:
+    return str(value).replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+
+
+def _labels(labels: Mapping[str, Any]) -> str:
+    if not labels:
+        return ""
+    return "{" + ",".join(f'{k}="{_esc(v)}"' for k, v in labels.items()) + "}"
+
+
+def _num(v: float) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "NaN"
+        if math.isinf(v):
+            return "+Inf" if v > 0 else "-Inf"
+        return repr(v)
+    return str(v)
+
+
+class _Writer:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self._declared: set[str] = set()
+
+    def declare(self, name: str, kind: str, help_text: str) -> None:
+        if name not in self._declared:
+            self._declared.add(name)
+            self.lines.append(f"# HELP {name} {help_text}")
+            self.lines.append(f"# TYPE {name} {kind}")
+
+    def sample(self, name: str, labels: Mapping[str, Any], value: float) -> None:
+        self.lines.append(f"{name}{_labels(labels)} {_num(value)}")
+
+    def histogram(self, name: str, labels: Mapping[str, Any], snap: Mapping[str, Any]) -> None:
+        for bound, count in zip(snap["buckets"], snap["counts"], strict=True):
+            le = "+Inf" if math.isinf(bound) else repr(float(bound))
+            self.sample(f"{name}_bucket", {**labels, "le": le}, count)
+        self.sample(f"{name}_sum", labels, float(snap["sum"]))
+        self.sample(f"{name}_count", labels, snap["count"])
+
+
+def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCounters) -> str:
+    """The exposition text for ``(robot_id, svc.metrics())`` pairs and the server counters."""
+    w = _Writer()
+    robots = list(robots)
+    hists = (
+        ("ik_time", "wosplan_ik_seconds", "Inverse-kinematics time per Cartesian request [s]."),
+        ("plan_time", "wosplan_plan_seconds", "Trajectory planning time per request [s]."),
+    )
+    for key, name, text in hists:
+        w.declare(name, "histogram", text)
+        for rid, m in robots:
+            w.histogram(name, {"robot": rid}, m[key])
+    w.declare(
+        "wosplan_tick_lateness_seconds", "histogram", "Dispatcher tick lateness behind its deadline [s]."
+    )
+    for rid, m in robots:
+        w.histogram("wosplan_tick_lateness_seconds", {"robot": rid}, m["dispatcher"]["lateness"])
+    scalars = (
+        (
+            "wosplan_dispatcher_ticks_total",
+            "counter",
+            "Dispatcher ticks run.",
+            lambda m: m["dispatcher"]["ticks"],
+        ),
+        (
+            "wosplan_missed_ticks_total",
+            "counter",
+            "Dispatcher ticks missed (deadline passed).",
+            lambda m: m["dispatcher"]["missed_ticks"],
+        ),
+        (
+            "wosplan_late_offers_total",
+            "counter",
+            "Plans that missed their reserved switch tick and were re-planned.",
+            lambda m: m.get("late_offers", 0),
+        ),
+        (
+            "wosplan_robot_faulted",
+            "gauge",
+            "1 while the robot is faulted.",
+            lambda m: 0 if m["dispatcher"].get("fault") is None else 1,
+        ),
+        (
+            "wosplan_control_hz",
+            "gauge",
+            "Dispatcher rate [Hz].",
+            lambda m: float(m["dispatcher"]["control_hz"]),
+        ),
+    )
+    for name, kind, text, get in scalars:
+        w.declare(name, kind, text)
+        for rid, m in robots:
+            w.sample(name, {"robot": rid}, get(m))
+    w.declare(
+        "wosplan_service_requests_total", "counter", "Requests that reached the motion service, by type."
+    )
+    for rid, m in robots:
+        for kind, n in sorted(m["requests"].items()):
+            w.sample("wosplan_service_requests_total", {"robot": rid, "type": kind}, n)
+    w.declare("wosplan_service_errors_total", "counter", "Motion-service errors, by error code.")
+    for rid, m in robots:
+        for code, n in sorted(m["errors"].items()):
+            w.sample("wosplan_service_errors_total", {"robot": rid, "code": code}, n)
+    w.declare(
+        "wosplan_requests_total",
+        "counter",
+        "Requests answered by the server, by robot, type, transport and outcome (ok or error code).",
+    )
+    for (rid, kind, transport, outcome), n in sorted(counters.requests.items()):
+        w.sample(
+            "wosplan_requests_total",
+            {"robot": rid, "type": kind, "transport": transport, "outcome": outcome},
+            n,
+        )
+    w.declare("wosplan_errors_total", "counter", "Error answers, by robot and error code.")
+    errors: Counter[tuple[str, str]] = Counter()
+    for (rid, _kind, _t, outcome), n in counters.requests.items():
+        if outcome != "ok":
+            errors[(rid, outcome)] += n
+    for (rid, code), n in sorted(errors.items()):
+        w.sample("wosplan_errors_total", {"robot": rid, "code": code}, n)
+    w.declare("wosplan_ws_connections", "gauge", "Open WebSocket connections.")
+    w.sample("wosplan_ws_connections", {}, counters.ws_connections)
+    w.declare("wosplan_ws_connections_total", "counter", "WebSocket connections accepted.")
+    w.sample("wosplan_ws_connections_total", {}, counters.ws_connections_total)
+    w.declare(
+        "wosplan_ws_state_frames_coalesced_total",
+        "counter",
+        "State frames replaced by a newer one before a slow client took them.",
+    )
+    w.sample("wosplan_ws_state_frames_coalesced_total", {}, counters.ws_state_coalesced)
+    w.declare(
+        "wosplan_ws_motion_events_dropped_total",
+        "counter",
+        "Motion events dropped (oldest first) for clients whose queue was full.",
+    )
+    w.sample("wosplan_ws_motion_events_dropped_total", {}, counters.ws_motion_dropped)
+    return "\n".join(w.lines) + "\n"

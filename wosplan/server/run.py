@@ -1,0 +1,115 @@
+"""``wosplan serve``: build the cell, the app and a uvicorn server, and run until Ctrl-C.
+
+Start-up and shutdown run in the app's lifespan (the app owns the cell): Ctrl-C makes uvicorn
+close the connections, then the lifespan stops the planning threads, the dispatchers and the
+physics thread, and closes pybullet. :func:`serve` then checks that no thread is left behind.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import socket
+import threading
+from pathlib import Path
+
+import uvicorn
+
+from wosplan.server.config import ServerSettings
+
+__all__ = ["ServeRefusedError", "check_bind", "configure_logging", "is_loopback", "serve", "uvicorn_config"]
+
+log = logging.getLogger("wosplan.server")
+
+
+class ServeRefusedError(RuntimeError):
+    """The daemon refuses to start as configured (for example: off-loopback without a token)."""
+
+
+def is_loopback(host: str) -> bool:
+    """True when ``host`` names only loopback addresses (``127.0.0.0/8``, ``::1``, ``localhost``)."""
+    if host in ("", "0.0.0.0", "::"):
+        return False
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+
+
+def check_bind(settings: ServerSettings) -> None:
+    """Refuse a non-loopback host without a token (raises :class:`ServeRefusedError`)."""
+    if not settings.token and not is_loopback(settings.host):
+        raise ServeRefusedError(
+            f"refusing to listen on {settings.host!r} without a token: anyone who can reach it could "
+            "move the robots. Set --token TOKEN (or WOSPLAN_TOKEN) or listen on loopback "
+            "(--host 127.0.0.1)."
+        )
+
+
+def configure_logging(level: str) -> None:
+    """Log to stderr at ``level`` (name like ``info`` or ``debug``) for wosplan and uvicorn."""
+    numeric = logging.getLevelName(level.upper())
+    if not isinstance(numeric, int):
+        raise ServeRefusedError(f"unknown log level {level!r}; use debug, info, warning, error or critical")
+    logging.basicConfig(level=numeric, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    logging.getLogger("wosplan").setLevel(numeric)
+
+
+def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
+    """The uvicorn configuration the daemon runs with (also used by the tests' server fixture)."""
+    from wosplan.server.app import ws_max_size_for
+
+    return uvicorn.Config(
+        app,  # type: ignore[arg-type]
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level.lower(),
+        access_log=False,  # one structured line per request comes from wosplan.access instead
+        lifespan="on",
+        ws_max_size=ws_max_size_for(settings.max_body_bytes),
+        ws_ping_interval=20.0,
+        timeout_graceful_shutdown=5,
+        log_config=None,
+    )
+
+
+def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None:
+    """Run the daemon until interrupted. Raises :class:`ServeRefusedError` before building anything when
+    the configuration is unsafe or invalid."""
+    check_bind(settings)
+    configure_logging(settings.log_level)
+    from wosplan.config import load_cell
+    from wosplan.server.app import create_app
+    from wosplan.service.cell import CellService
+    from wosplan.service.robot import ServiceLimits
+
+    cell_cfg = load_cell(cell_path)
+    before = set(threading.enumerate())
+    cell = CellService(
+        cell_cfg,
+        clock_mode=settings.clock,
+        gui=settings.gui,
+        limits=ServiceLimits(max_waypoints=settings.max_waypoints),
+    )
+    try:
+        app = create_app(
+            cell,
+            token=settings.token,
+            max_body_bytes=settings.max_body_bytes,
+            owns_cell=True,
+            start_paused=settings.clock == "lockstep",
+        )
+        server = uvicorn.Server(uvicorn_config(app, settings))
+        server.run()
+    finally:
+        cell.stop()  # idempotent: a no-op when the lifespan already stopped it
+    stray = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+    if stray:
+        log.warning("threads left after shutdown: %s", ", ".join(t.name for t in stray))
+    else:
+        log.info("shutdown complete: dispatchers stopped, pybullet closed, no thread left")

@@ -1,0 +1,476 @@
+"""The WebSocket ``/v1/ws``: the contract's request envelope, replies, and pushed topics.
+
+Per connection:
+
+* a **receive loop** that parses each text frame, validates the envelope and the payload, and
+  starts the request at once (moves, stop and gripper go to their robot's thread in arrival order),
+  without waiting for planning; at most :data:`MAX_IN_FLIGHT` requests are outstanding, after which
+  the loop stops reading (TCP back-pressure) instead of queueing without bound;
+* **lanes**: the replies of one robot's requests are sent in the order the requests arrived
+  (gripper commands have their own lane, so a slow gripper never delays arm replies); requests
+  without a robot (subscribe / unsubscribe for all robots) and malformed frames answer at once;
+* an :class:`Outbox` drained by one **writer task**: replies are never dropped, ``motion`` events
+  are kept up to :data:`MOTION_QUEUE` (oldest dropped and counted), ``state`` frames coalesce to the
+  newest per robot, so a slow client costs a bounded amount of memory and never slows the
+  dispatcher or other clients;
+* one **pusher task** per ``state`` subscription, at its rate on the wall clock.
+
+Auth: with a token, a handshake without ``Authorization: Bearer T`` or ``?token=T`` is refused
+before the upgrade with HTTP 401 and the contract's error body (servers without the ASGI
+``websocket.http.response`` extension close with code 4401 instead). Nothing about the robots is
+revealed before that check.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import deque
+from collections.abc import Coroutine
+from typing import TYPE_CHECKING, Any
+
+import orjson
+from fastapi import FastAPI
+from starlette.responses import Response
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
+from wosplan.server.auth import unauthorized, websocket_authorized
+from wosplan.server.errors import error_body
+from wosplan.server.schemas import (
+    WS_TYPES,
+    EmptyBody,
+    GripperBody,
+    MoveCartesianBody,
+    MoveJointBody,
+    SubscribeBody,
+    UnsubscribeBody,
+    parse,
+)
+
+if TYPE_CHECKING:
+    from wosplan.server.app import Daemon
+
+__all__ = ["MAX_IN_FLIGHT", "MOTION_QUEUE", "Connection", "Outbox", "close_all", "install"]
+
+log = logging.getLogger("wosplan.server.ws")
+
+#: Requests one connection may have outstanding before its receive loop pauses.
+MAX_IN_FLIGHT = 64
+#: Motion events queued per connection before the oldest are dropped.
+MOTION_QUEUE = 1024
+
+_ENVELOPE_KEYS = frozenset(("id", "robot_id", "type", "payload"))
+_BODIES = {
+    "rt-move-cartesian": MoveCartesianBody,
+    "rt-move-joint": MoveJointBody,
+    "gripper": GripperBody,
+    "stop": EmptyBody,
+    "get-state": EmptyBody,
+    "subscribe": SubscribeBody,
+    "unsubscribe": UnsubscribeBody,
+}
+
+
+def _dumps(obj: Any) -> bytes:
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def _ok(rid: Any, result: Any) -> bytes:
+    if isinstance(result, bytes):  # an already serialised result (state)
+        return b'{"id":' + _dumps(rid) + b',"ok":true,"result":' + result + b"}"
+    return _dumps({"id": rid, "ok": True, "result": result})
+
+
+def _err(rid: Any, exc: WosplanError) -> bytes:
+    return b'{"id":' + _dumps(rid) + b',"ok":false,' + error_body(exc)[1:]
+
+
+class Outbox:
+    """A connection's bounded outbound queue (event-loop only).
+
+    Replies (bounded by :data:`MAX_IN_FLIGHT`) go first, then motion events (a deque of at most
+    ``motion_cap``; the oldest is dropped and counted), then the newest state frame per robot.
+    """
+
+    def __init__(self, motion_cap: int = MOTION_QUEUE) -> None:
+        self.replies: deque[bytes] = deque()
+        self.motion: deque[bytes] = deque()
+        self.motion_cap = motion_cap
+        self.state: dict[str, bytes] = {}
+        self.coalesced = 0
+        self.dropped = 0
+        self._wake = asyncio.Event()
+
+    def put_reply(self, frame: bytes) -> None:
+        self.replies.append(frame)
+        self._wake.set()
+
+    def put_motion(self, frame: bytes) -> None:
+        if len(self.motion) >= self.motion_cap:
+            self.motion.popleft()
+            self.dropped += 1
+        self.motion.append(frame)
+        self._wake.set()
+
+    def put_state(self, robot_id: str, frame: bytes) -> None:
+        if self.state.pop(robot_id, None) is not None:
+            self.coalesced += 1
+        self.state[robot_id] = frame
+        self._wake.set()
+
+    def __len__(self) -> int:
+        return len(self.replies) + len(self.motion) + len(self.state)
+
+    def take(self) -> bytes | None:
+        """The next frame to send, or None when empty."""
+        if self.replies:
+            return self.replies.popleft()
+        if self.motion:
+            return self.motion.popleft()
+        if self.state:
+            robot_id = next(iter(self.state))
+            return self.state.pop(robot_id)
+        return None
+
+    async def get(self) -> bytes:
+        """Wait for and return the next frame."""
+        while True:
+            frame = self.take()
+            if frame is not None:
+                return frame
+            self._wake.clear()
+            await self._wake.wait()
+
+
+class Connection:
+    """One WebSocket client: receive loop, lanes, outbox, writer and state pushers."""
+
+    def __init__(self, ws: WebSocket, daemon: Daemon) -> None:
+        self.ws = ws
+        self.daemon = daemon
+        self.cell = daemon.cell
+        self.outbox = Outbox()
+        self.in_flight = asyncio.Semaphore(MAX_IN_FLIGHT)
+        self.lanes: dict[str, asyncio.Task[None]] = {}
+        self.tasks: set[asyncio.Task[Any]] = set()
+        self.pushers: dict[str, asyncio.Task[None]] = {}
+        self.motion_robots: set[str] = set()
+        self._coalesced_seen = 0
+        self._dropped_seen = 0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    async def run(self) -> None:
+        writer = asyncio.create_task(self._writer(), name="wosplan-ws-writer")
+        self.daemon.motion_listeners.add(self._on_motion)
+        try:
+            await self._receive_loop()
+        finally:
+            self.daemon.motion_listeners.discard(self._on_motion)
+            for task in [*self.pushers.values(), *self.tasks, writer]:
+                task.cancel()
+            await asyncio.gather(*self.pushers.values(), *self.tasks, writer, return_exceptions=True)
+            self._fold_counters()
+
+    def _fold_counters(self) -> None:
+        c = self.daemon.counters
+        c.ws_state_coalesced += self.outbox.coalesced - self._coalesced_seen
+        c.ws_motion_dropped += self.outbox.dropped - self._dropped_seen
+        self._coalesced_seen = self.outbox.coalesced
+        self._dropped_seen = self.outbox.dropped
+
+    async def _writer(self) -> None:
+        send = self.ws.send
+        try:
+            while True:
+                frame = await self.outbox.get()
+                await send({"type": "websocket.send", "text": frame.decode()})
+                if self.outbox.coalesced != self._coalesced_seen or self.outbox.dropped != self._dropped_seen:
+                    self._fold_counters()
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            return  # the client went away; the receive loop ends too
+
+    # -- receiving --------------------------------------------------------------------------------
+    async def _receive_loop(self) -> None:
+        receive = self.ws.receive
+        cap = self.daemon.max_body_bytes
+        while True:
+            message = await receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            t0 = time.perf_counter()
+            if text is None:
+                data = message.get("bytes") or b""
+                self._reply_now(
+                    None,
+                    None,
+                    "invalid",
+                    t0,
+                    ValidationError(
+                        f"binary frames are not accepted (got {len(data)} bytes); send each request as a "
+                        "JSON text frame (UTF-8)",
+                        field="frame",
+                    ),
+                )
+                continue
+            if len(text) > cap // 4 and len(text.encode()) > cap:
+                self._reply_now(
+                    None,
+                    None,
+                    "invalid",
+                    t0,
+                    PayloadTooLargeError(
+                        f"the frame is {len(text.encode())} bytes, more than the cap of {cap} bytes; send "
+                        "fewer waypoints per request",
+                        cap=cap,
+                        size=len(text.encode()),
+                    ),
+                )
+                continue
+            await self.in_flight.acquire()
+            try:
+                self._handle(text, t0)
+            except BaseException:
+                self.in_flight.release()
+                raise
+
+    def _reply_now(
+        self,
+        rid: Any,
+        robot_id: str | None,
+        kind: str,
+        t0: float,
+        exc: WosplanError | None = None,
+        result: Any = None,
+    ) -> None:
+        if exc is not None:
+            self.outbox.put_reply(_err(rid, exc))
+            self.daemon.record(robot_id, kind, "ws", exc.code, t0)
+        else:
+            self.outbox.put_reply(_ok(rid, result))
+            self.daemon.record(robot_id, kind, "ws", "ok", t0, result if isinstance(result, dict) else None)
+
+    def _handle(self, text: str, t0: float) -> None:
+        """Parse and start one request (releases the in-flight slot when it has its reply)."""
+        rid: Any = None
+        robot_id: str | None = None
+        kind = "invalid"
+        try:
+            try:
+                req = orjson.loads(text)
+            except orjson.JSONDecodeError as exc:
+                raise ValidationError(
+                    f'the frame is not valid JSON ({exc}); send {{"id", "robot_id", "type", "payload"}} '
+                    "as one JSON object (NaN and Infinity are not JSON)",
+                    field="frame",
+                ) from None
+            if not isinstance(req, dict):
+                raise ValidationError(
+                    f'the frame must be a JSON object {{"id", "robot_id", "type", "payload"}}, got '
+                    f"{type(req).__name__}",
+                    field="frame",
+                )
+            rid = req.get("id")
+            extra = set(req) - _ENVELOPE_KEYS
+            if extra:
+                raise ValidationError(
+                    f"unknown envelope keys {sorted(extra)}; a request has only id, robot_id, type, payload",
+                    field=sorted(extra)[0],
+                )
+            typ = req.get("type")
+            if not isinstance(typ, str) or typ not in WS_TYPES:
+                raise ValidationError(
+                    f"type {typ!r} is not one of {', '.join(WS_TYPES)}",
+                    field="type",
+                    accepted=list(WS_TYPES),
+                )
+            kind = typ
+            robot_id = req.get("robot_id")
+            if robot_id is not None and not isinstance(robot_id, str):
+                raise ValidationError(
+                    f"robot_id must be a string, one of {', '.join(self.cell.robots)}",
+                    field="robot_id",
+                )
+            if robot_id is None and typ not in ("subscribe", "unsubscribe"):
+                raise ValidationError(
+                    f"robot_id is required for {typ}; one of {', '.join(self.cell.robots)}",
+                    field="robot_id",
+                )
+            svc = self.cell.robot(robot_id) if robot_id is not None else None
+            body = parse(_BODIES[typ], req.get("payload"), "payload")
+        except WosplanError as exc:
+            self._finish_now(rid, robot_id if isinstance(robot_id, str) else None, kind, t0, exc)
+            return
+        if svc is None:  # subscribe / unsubscribe for all robots
+            try:
+                result = self._topic(kind, body, list(self.cell.robots))
+            except WosplanError as exc:
+                self._finish_now(rid, None, kind, t0, exc)
+            else:
+                self._finish_now(rid, None, kind, t0, None, result)
+            return
+        lane = f"{svc.id}/gripper" if typ == "gripper" else svc.id
+        work: Any
+        try:
+            if typ in ("rt-move-cartesian", "rt-move-joint", "stop", "gripper"):
+                work = self.daemon.submit(svc, typ, body)  # started now: planning in arrival order
+            elif typ == "get-state":
+                work = None
+            else:
+                work = self._topic(kind, body, [svc.id])
+        except WosplanError as exc:
+            work = exc
+        self._enqueue(lane, self._complete(rid, svc, kind, t0, work))
+
+    def _finish_now(
+        self,
+        rid: Any,
+        robot_id: str | None,
+        kind: str,
+        t0: float,
+        exc: WosplanError | None,
+        result: Any = None,
+    ) -> None:
+        lane = self.lanes.get(robot_id) if robot_id is not None else None
+        if lane is not None and not lane.done():
+            # keep this robot's replies in arrival order behind its pending requests
+            async def later() -> None:
+                self._reply_now(rid, robot_id, kind, t0, exc, result)
+
+            self._enqueue(robot_id, later())  # type: ignore[arg-type]
+            return
+        self._reply_now(rid, robot_id, kind, t0, exc, result)
+        self.in_flight.release()
+
+    def _enqueue(self, lane: str, coro: Coroutine[Any, Any, None]) -> None:
+        prev = self.lanes.get(lane)
+
+        async def ordered() -> None:
+            try:
+                if prev is not None and not prev.done():
+                    await asyncio.wait((prev,))
+                await coro
+            finally:
+                self.in_flight.release()
+
+        task = asyncio.create_task(ordered())
+        self.lanes[lane] = task
+        self.tasks.add(task)
+        task.add_done_callback(self.tasks.discard)
+
+    async def _complete(self, rid: Any, svc: Any, kind: str, t0: float, work: Any) -> None:
+        try:
+            if isinstance(work, WosplanError):
+                raise work
+            if work is None:  # get-state, answered in order after this robot's earlier requests
+                result: Any = self.daemon.state_json(svc)
+            elif isinstance(work, asyncio.Future):
+                result = await work
+            else:
+                result = work
+        except WosplanError as exc:
+            self._reply_now(rid, svc.id, kind, t0, exc)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.exception("unexpected error in WebSocket %s for %s", kind, svc.id)
+            self._reply_now(
+                rid,
+                svc.id,
+                kind,
+                t0,
+                WosplanError(f"internal error ({type(exc).__name__}); the daemon logged it"),
+            )
+        else:
+            self._reply_now(rid, svc.id, kind, t0, None, result)
+
+    # -- topics --------------------------------------------------------------------------------
+    def _topic(self, kind: str, body: Any, robot_ids: list[str]) -> dict[str, Any]:
+        if kind == "subscribe":
+            if body.topic == "state":
+                if body.rate_hz is None:
+                    raise ValidationError(
+                        f"rate_hz is required for the state topic; a finite number, 0 < rate_hz <= "
+                        f"{self.daemon.max_rate_hz:g} [Hz]",
+                        field="rate_hz",
+                    )
+                rate = min(float(body.rate_hz), self.daemon.max_rate_hz)
+                for rid in robot_ids:
+                    old = self.pushers.pop(rid, None)
+                    if old is not None:
+                        old.cancel()
+                    self.pushers[rid] = asyncio.create_task(self._push_state(rid, rate))
+                return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate}
+            self.motion_robots.update(robot_ids)
+            return {"topic": "motion", "robot_ids": robot_ids}
+        if body.topic == "state":
+            for rid in robot_ids:
+                old = self.pushers.pop(rid, None)
+                if old is not None:
+                    old.cancel()
+                self.outbox.state.pop(rid, None)
+        else:
+            self.motion_robots.difference_update(robot_ids)
+        return {"topic": body.topic, "robot_ids": robot_ids, "subscribed": False}
+
+    def _on_motion(self, robot_id: str, frame: bytes) -> None:
+        if robot_id in self.motion_robots:
+            self.outbox.put_motion(frame)
+
+    async def _push_state(self, robot_id: str, rate_hz: float) -> None:
+        svc = self.cell.robot(robot_id)
+        period = 1.0 / rate_hz
+        loop = asyncio.get_running_loop()
+        prefix = b'{"topic":"state","robot_id":' + _dumps(robot_id) + b',"data":'
+        deadline = loop.time()
+        while True:
+            self.outbox.put_state(robot_id, prefix + self.daemon.state_json(svc) + b"}")
+            deadline += period
+            delay = deadline - loop.time()
+            if delay < -period:  # fell behind (loop busy): skip, do not burst
+                deadline = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+
+def install(app: FastAPI, daemon: Daemon) -> None:
+    """Mount ``/v1/ws`` on ``app``."""
+    connections = daemon.ws_connections
+
+    @app.websocket("/v1/ws")
+    async def websocket(ws: WebSocket) -> None:
+        if not websocket_authorized(ws.scope, daemon.token):
+            daemon.record(None, "ws-connect", "ws", "unauthorized", time.perf_counter())
+            if "websocket.http.response" in ws.scope.get("extensions", {}):
+                await ws.send_denial_response(
+                    Response(
+                        error_body(unauthorized()),
+                        status_code=401,
+                        media_type="application/json",
+                        headers={"www-authenticate": 'Bearer realm="wosplan"'},
+                    )
+                )
+            else:
+                await ws.close(code=4401, reason="unauthorized")
+            return
+        await ws.accept()
+        connections.add(ws)
+        daemon.counters.ws_connections += 1
+        daemon.counters.ws_connections_total += 1
+        try:
+            await Connection(ws, daemon).run()
+        except WebSocketDisconnect:
+            pass
+        finally:
+            connections.discard(ws)
+            daemon.counters.ws_connections -= 1
+
+
+async def close_all(daemon: Daemon) -> None:
+    """Close every open WebSocket (code 1001, going away) at shutdown."""
+    for ws in list(daemon.ws_connections):
+        with contextlib.suppress(Exception):
+            await ws.close(code=1001, reason="daemon shutting down")
