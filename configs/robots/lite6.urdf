@@ -7,7 +7,10 @@
   Geometry: simple cylinders and boxes. Masses and inertias: plausible values (total about 7 kg,
   FACTS B6 "7.2 kg" is third-party), inertias of uniform solids of the shapes; not identified data.
   Gripper: a simple two-finger parallel gripper on link_eef, TCP frame link_tcp at z 0.0836 m
-  (the Lite gripper's TCP, FACTS B7); finger travel 0 .. 0.02 m each (chosen, plausible).
+  (the Lite gripper's TCP, FACTS B7); finger travel 0 .. 0.02 m each (chosen, plausible). The
+  fingers' inner faces meet at q = 0, so the opening between the pads is the sum of the two finger
+  positions (0 .. 0.04 m), as wosplan's gripper width; the pads span z 0.05 .. 0.09 m of link_eef,
+  around the TCP.
 -->
 <robot name="lite6">
   <material name="white"><color rgba="0.92 0.92 0.92 1"/></material>
@@ -218,7 +221,7 @@
   <joint name="gripper_left_finger_joint" type="prismatic">
     <parent link="gripper_base"/>
     <child link="gripper_left_finger"/>
-    <origin xyz="0 0.005 0.05" rpy="0 0 0"/>
+    <origin xyz="0 0 0.05" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
     <limit lower="0.000000" upper="0.020000" effort="20" velocity="0.05"/>
     <dynamics damping="0.1" friction="0.0"/>
@@ -242,7 +245,7 @@
   <joint name="gripper_right_finger_joint" type="prismatic">
     <parent link="gripper_base"/>
     <child link="gripper_right_finger"/>
-    <origin xyz="0 -0.005 0.05" rpy="0 0 0"/>
+    <origin xyz="0 0 0.05" rpy="0 0 0"/>
     <axis xyz="0 -1 0"/>
     <limit lower="0.000000" upper="0.020000" effort="20" velocity="0.05"/>
     <dynamics damping="0.1" friction="0.0"/>
