@@ -38,8 +38,11 @@ def test_offline_line_and_circle(server):
     p0 = _settle(server)
     # a 0.3 m line of 7 waypoints at 0.5 s each, along y through the resting pose
     line = [[p0[0], p0[1] - 0.15 + 0.05 * i, p0[2]] for i in range(7)]
-    ans = server.ok("POST", "/v1/robots/fr3/rt-move-cartesian",
-                    {"waypoints": [{"pose": [*p, *p0[3:]], "duration": 0.5} for p in line]})
+    ans = server.ok(
+        "POST",
+        "/v1/robots/fr3/rt-move-cartesian",
+        {"waypoints": [{"pose": [*p, *p0[3:]], "duration": 0.5} for p in line]},
+    )
     assert ans["duration"] == 3.5 and len(ans["joint_waypoints"]) == 7
     server.advance(3.6)
     _check_passes(server, ans, line)
@@ -49,8 +52,11 @@ def test_offline_line_and_circle(server):
     r = 0.08
     angles = [2 * math.pi * k / 18 for k in range(1, 19)]
     circle = [[p1[0], p1[1] - r + r * math.cos(a), p1[2] + r * math.sin(a)] for a in angles]
-    ans = server.ok("POST", "/v1/robots/fr3/rt-move-cartesian",
-                    {"waypoints": [{"pose": [*p, *p1[3:]], "duration": 0.5} for p in circle]})
+    ans = server.ok(
+        "POST",
+        "/v1/robots/fr3/rt-move-cartesian",
+        {"waypoints": [{"pose": [*p, *p1[3:]], "duration": 0.5} for p in circle]},
+    )
     assert ans["duration"] == 9.0
     server.advance(9.1)
     _check_passes(server, ans, circle)
@@ -58,12 +64,17 @@ def test_offline_line_and_circle(server):
 
 def test_interruptible_single_waypoints(server):
     p0 = _settle(server)
-    targets = [[p0[0] + 0.03 * math.sin(0.9 * k), p0[1] + 0.04 * math.cos(0.7 * k) - 0.04, p0[2] - 0.01 * k]
-               for k in range(1, 7)]
+    targets = [
+        [p0[0] + 0.03 * math.sin(0.9 * k), p0[1] + 0.04 * math.cos(0.7 * k) - 0.04, p0[2] - 0.01 * k]
+        for k in range(1, 7)
+    ]
     answers = []
     for k, p in enumerate(targets):
-        ans = server.ok("POST", "/v1/robots/fr3/rt-move-cartesian",
-                        {"waypoints": [{"pose": [*p, *p0[3:]], "duration": 1.5}]})
+        ans = server.ok(
+            "POST",
+            "/v1/robots/fr3/rt-move-cartesian",
+            {"waypoints": [{"pose": [*p, *p0[3:]], "duration": 1.5}]},
+        )
         if answers:  # the new plan takes over from the old one at a tick
             assert abs(ans["start_time"] - (answers[-1]["start_time"] + 1.0)) < 1e-9
         answers.append(ans)
@@ -94,8 +105,16 @@ def test_websocket_teleop_25hz(server):
         for k in range(n_req):
             t = k * period
             wps = [{"pose": path(t + period * (i + 1)), "duration": period} for i in range(horizon)]
-            ws.send(json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-cartesian",
-                                "payload": {"waypoints": wps, "on_infeasible": "tail"}}))
+            ws.send(
+                json.dumps(
+                    {
+                        "id": k,
+                        "robot_id": "fr3",
+                        "type": "rt-move-cartesian",
+                        "payload": {"waypoints": wps, "on_infeasible": "tail"},
+                    }
+                )
+            )
             reply = json.loads(ws.recv(timeout=10))
             replies.append(reply)
             server.advance(period)
