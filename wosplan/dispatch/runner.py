@@ -1,0 +1,176 @@
+"""Lockstep execution: the simulation advances tick by tick on a simulated clock.
+
+One thread, ``wosplan-lockstep``, owns the whole timeline: for each physics step ``i`` it runs the
+tick of every dispatcher whose control period ends on that step (``i % steps_per_tick == 0``), then
+the world's step hooks and one physics step, then advances the clock. There are no per-robot
+threads and no physics thread. A tick held by a planner's reservation blocks the runner (see
+:class:`~wosplan.dispatch.box.TrajectoryBox`), so planning time never shows in simulated time.
+
+Pacing: free-running by default (as fast as the CPU allows); :meth:`LockstepRunner.pause`,
+:meth:`~LockstepRunner.resume`, :meth:`~LockstepRunner.advance` and :meth:`~LockstepRunner.run_until`
+let a test or example pace it deterministically.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Iterable
+
+from wosplan.dispatch.clock import LockstepClock
+from wosplan.dispatch.dispatcher import Dispatcher
+from wosplan.drivers.world import SimWorld
+from wosplan.errors import DriverError, ValidationError
+
+__all__ = ["LockstepRunner"]
+
+
+class LockstepRunner:
+    """Steps ``world`` and ticks ``dispatchers`` on ``clock``'s simulated time.
+
+    Attributes:
+        error: an unexpected exception that stopped the runner thread, if any.
+        step_errors: physics steps that failed (simulator gone); time keeps advancing.
+    """
+
+    def __init__(self, world: SimWorld, dispatchers: Iterable[Dispatcher], clock: LockstepClock) -> None:
+        if not clock.is_lockstep:
+            raise ValidationError("LockstepRunner needs a LockstepClock", field="clock")
+        self.world = world
+        self.clock = clock
+        self.dispatchers = list(dispatchers)
+        for d in self.dispatchers:
+            if d.clock is not clock:
+                raise ValidationError(f"dispatcher {d.robot_id!r} runs on another clock", field="clock")
+        self._schedule = [(d, d.box.steps_per_tick) for d in self.dispatchers]
+        self._cond = threading.Condition()
+        self._paused = False
+        self._target: int | None = None
+        self._stopping = False
+        self._parked = False
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.step_errors = 0
+
+    # -- control --------------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self, paused: bool = False) -> None:
+        """Start the runner thread, free-running or (``paused``) parked at the current step."""
+        if self.running:
+            return
+        for d in self.dispatchers:
+            d.box.clear_interrupt()
+        with self._cond:
+            self._stopping = False
+            self._paused = paused
+            self._target = None
+        self._thread = threading.Thread(target=self._run, name="wosplan-lockstep", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> bool:
+        """Stop promptly (a tick blocked on a reservation is abandoned); True if the thread ended."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        for d in self.dispatchers:
+            d.box.interrupt()
+        th = self._thread
+        if th is None:
+            return True
+        th.join(timeout)
+        if th.is_alive():
+            return False
+        self._thread = None
+        return True
+
+    def pause(self, timeout: float | None = 10.0) -> float:
+        """Stop at the next step boundary and return the simulated time there [s].
+
+        Blocks until the runner is parked (not while it waits on a reservation you hold: release or
+        offer it first).
+        """
+        with self._cond:
+            self._paused = True
+            self._cond.notify_all()
+            self._wait_parked(timeout)
+        return self.clock.now()
+
+    def resume(self) -> None:
+        """Free-run again (as fast as the CPU allows)."""
+        with self._cond:
+            self._paused = False
+            self._target = None
+            self._cond.notify_all()
+
+    def advance(self, seconds: float, timeout: float | None = None) -> float:
+        """Run exactly ``seconds`` [s] of simulated time (rounded to whole physics steps) from where
+        the runner is parked (pausing it first if it runs), then stay paused. Returns the time [s]."""
+        self.pause(timeout)
+        steps = round(seconds / self.clock.physics_dt)
+        return self._run_to(self.clock.step_index + max(steps, 0), timeout)
+
+    def run_until(self, t: float, timeout: float | None = None) -> float:
+        """Run until simulated time ``t`` [s] (the first physics step at or after it), then pause."""
+        self.pause(timeout)
+        step = math.ceil(t / self.clock.physics_dt - 1e-9)
+        return self._run_to(max(step, self.clock.step_index), timeout)
+
+    def _run_to(self, step: int, timeout: float | None) -> float:
+        with self._cond:
+            self._target = step
+            self._paused = False
+            self._parked = False
+            self._cond.notify_all()
+            self._wait_parked(timeout)
+            self._paused = True
+            self._target = None
+        return self.clock.now()
+
+    def _wait_parked(self, timeout: float | None) -> None:
+        ok = self._cond.wait_for(lambda: self._parked or self._stopping or not self.running, timeout)
+        if self.error is not None:
+            raise RuntimeError("the lockstep runner failed") from self.error
+        if not ok:
+            raise TimeoutError(f"lockstep runner did not park within {timeout} s (a reservation held?)")
+
+    # -- the loop -------------------------------------------------------------------------------
+    def _must_park(self) -> bool:
+        return self._paused or (self._target is not None and self.clock.step_index >= self._target)
+
+    def _run(self) -> None:
+        clock = self.clock
+        world = self.world
+        schedule = self._schedule
+        cond = self._cond
+        try:
+            while True:
+                with cond:
+                    if self._stopping:
+                        break
+                    if self._must_park():
+                        while not self._stopping and self._must_park():
+                            self._parked = True
+                            cond.notify_all()
+                            cond.wait()
+                        self._parked = False
+                        if self._stopping:
+                            break
+                i = clock.step_index
+                t = clock.now()
+                for d, n in schedule:
+                    if i % n == 0 and not d.tick(t, i // n):
+                        return  # interrupted while held: shutting down
+                try:
+                    world.step()
+                except DriverError:
+                    self.step_errors += 1
+                clock.advance()
+        except BaseException as exc:  # record and end: advance()/pause() re-raise it
+            self.error = exc
+        finally:
+            with cond:
+                self._parked = True
+                cond.notify_all()

@@ -1,0 +1,115 @@
+"""A simulated cell ready to run: world, drivers, boxes, dispatchers and their threads."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import Any, Literal
+
+from wosplan.config.schema import CellConfig
+from wosplan.dispatch.box import TrajectoryBox
+from wosplan.dispatch.clock import LockstepClock, RealtimeClock
+from wosplan.dispatch.dispatcher import Dispatcher
+from wosplan.dispatch.runner import LockstepRunner
+from wosplan.drivers.factory import create_sim_driver
+from wosplan.drivers.sim import PybulletDriver
+from wosplan.drivers.world import SimWorld
+from wosplan.errors import ValidationError
+
+__all__ = ["CellEventFn", "SimRuntime"]
+
+CellEventFn = Callable[[str, str, "str | None", float, dict[str, Any]], None]
+"""``on_event(robot_id, kind, motion_id, t, info)``."""
+
+
+class SimRuntime:
+    """Everything that runs a simulated cell.
+
+    Args:
+        cell: the cell. clock_mode: ``"realtime"`` (a dispatcher thread per robot and a physics
+            thread) or ``"lockstep"`` (one :class:`LockstepRunner` thread on a simulated clock).
+        gui: open the pybullet GUI. on_event: ``fn(robot_id, kind, motion_id, t, info)`` for every
+            dispatcher (each dispatcher's ``on_event`` attribute can also be set afterwards).
+        trace_seconds: trace history per robot [s].
+
+    Attributes:
+        clock, world, drivers, boxes, dispatchers (dicts by robot id), runner (lockstep only).
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        *,
+        clock_mode: Literal["realtime", "lockstep"] = "realtime",
+        gui: bool = False,
+        on_event: CellEventFn | None = None,
+        trace_seconds: float = 60.0,
+    ) -> None:
+        if clock_mode not in ("realtime", "lockstep"):
+            raise ValidationError(
+                f"clock_mode must be 'realtime' or 'lockstep', got {clock_mode!r}", field="clock_mode"
+            )
+        self.cell = cell
+        self.clock_mode = clock_mode
+        self.clock: RealtimeClock | LockstepClock = (
+            LockstepClock(cell.physics_dt) if clock_mode == "lockstep" else RealtimeClock()
+        )
+        self.world = SimWorld(cell, gui=gui, clock=self.clock)
+        self.drivers: dict[str, PybulletDriver] = {}
+        self.boxes: dict[str, TrajectoryBox] = {}
+        self.dispatchers: dict[str, Dispatcher] = {}
+        self.runner: LockstepRunner | None = None
+        self._started = False
+        self._closed = False
+        try:
+            for cfg in cell.robots:
+                driver = create_sim_driver(self.world, cfg)
+                self.drivers[cfg.id] = driver
+                box = TrajectoryBox(cfg.dof, cfg.home)
+                self.boxes[cfg.id] = box
+                self.dispatchers[cfg.id] = Dispatcher(
+                    cfg.id, driver, cfg.control_hz, self.clock, box, trace_seconds=trace_seconds,
+                    on_event=partial(on_event, cfg.id) if on_event is not None else None,
+                )
+            if clock_mode == "lockstep":
+                self.runner = LockstepRunner(self.world, self.dispatchers.values(), self.clock)  # type: ignore[arg-type]
+        except BaseException:
+            self.stop()
+            raise
+
+    @property
+    def is_lockstep(self) -> bool:
+        return self.clock_mode == "lockstep"
+
+    def start(self, *, paused: bool = False) -> None:
+        """Start the threads: lockstep runner (``paused``: parked at t = 0 until advanced), or the
+        physics thread and one dispatcher thread per robot."""
+        if self._closed:
+            raise ValidationError("this runtime was stopped; build a new one", field="runtime")
+        self._started = True
+        if self.runner is not None:
+            self.runner.start(paused=paused)
+            return
+        self.world.start()
+        for d in self.dispatchers.values():
+            d.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Join every thread this runtime started, close the drivers and pybullet (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.runner is not None:
+            self.runner.stop(timeout)
+        for d in self.dispatchers.values():
+            d.stop(timeout)
+        self.world.stop(timeout)
+        for drv in self.drivers.values():
+            drv.close()
+        self.world.close()
+
+    def __enter__(self) -> SimRuntime:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
