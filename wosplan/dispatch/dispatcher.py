@@ -25,6 +25,7 @@ import numpy as np
 from wosplan.dispatch.box import EventFn, TrajectoryBox, _Pending
 from wosplan.dispatch.clock import Clock
 from wosplan.dispatch.metrics import LatencyHistogram
+from wosplan.dispatch.threads import join_thread
 from wosplan.dispatch.trace import TraceBuffer
 from wosplan.drivers.base import Driver
 from wosplan.errors import DriverError, ValidationError
@@ -235,14 +236,10 @@ class Dispatcher:
     def stop(self, timeout: float = 2.0) -> bool:
         """Stop the real-time thread; returns whether it ended within ``timeout`` [s]."""
         self._stop.set()
-        th = self._thread
-        if th is None:
-            return True
-        th.join(timeout)
-        alive = th.is_alive()
-        if not alive:
-            self._thread = None
-        return not alive
+        if not join_thread(self._thread, timeout):
+            return False
+        self._thread = None
+        return True
 
     def _run(self) -> None:
         clock = self.clock

@@ -19,6 +19,7 @@ from collections.abc import Iterable
 
 from wosplan.dispatch.clock import LockstepClock
 from wosplan.dispatch.dispatcher import Dispatcher
+from wosplan.dispatch.threads import join_thread
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import DriverError, ValidationError
 
@@ -77,11 +78,7 @@ class LockstepRunner:
             self._cond.notify_all()
         for d in self.dispatchers:
             d.box.interrupt()
-        th = self._thread
-        if th is None:
-            return True
-        th.join(timeout)
-        if th.is_alive():
+        if not join_thread(self._thread, timeout):
             return False
         self._thread = None
         return True

@@ -31,6 +31,7 @@ import pybullet_data
 
 from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.clock import Clock, RealtimeClock
+from wosplan.dispatch.threads import join_thread
 from wosplan.errors import ConfigError, DriverError
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.urdf import package_share_dir
@@ -245,11 +246,7 @@ class SimWorld:
     def stop(self, timeout: float = 2.0) -> bool:
         """Stop the physics thread; returns whether it ended within ``timeout`` [s]."""
         self._stop.set()
-        th = self._thread
-        if th is None:
-            return True
-        th.join(timeout)
-        if th.is_alive():
+        if not join_thread(self._thread, timeout):
             return False
         self._thread = None
         return True
