@@ -276,22 +276,13 @@ class Planner:
         att = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
         used, applied, scale, tail = D, "none", 1.0, 0.0
         if not att.ok and policy == "tail":
-            for use_osqp in (False, True):
-                if use_osqp:
-                    att = self._attempt(D, q0, qd0, qdd0, W, timing)
-                    if att.ok:
-                        break
-                Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, att, use_osqp=use_osqp)
-                searches += n
-                if att_k is not None:
-                    used, att, applied = Dk, att_k, "tail"
-                    tail = float(used[-1] - D[-1])
-                    break
-        if not att.ok and policy in ("stretch", "tail"):
-            alpha, att2, n = self._search_scale(D, q0, qd0, qdd0, W, timing)
+            used, att, applied, scale, tail, n = self._tail_policy(D, q0, qd0, qdd0, W, timing, att)
+            searches += n
+        elif not att.ok and policy == "stretch":
+            alpha, att2, n = self._search_scale(D, q0, qd0, qdd0, W, timing, refine=True)
             searches += n
             if att2 is not None:
-                used, att, applied, scale, tail = D * alpha, att2, "stretch", alpha, 0.0
+                used, att, applied, scale = D * alpha, att2, "stretch", alpha
         elif not att.ok:
             # reject: still tell the client the smallest scale that would work
             alpha, _, n = self._search_scale(D, q0, qd0, qdd0, W, timing)
@@ -443,29 +434,79 @@ class Planner:
         )
 
     # -- policies ------------------------------------------------------------------------------
-    def _search_scale(self, D, q0, qd0, qdd0, W, timing) -> tuple[float | None, _Attempt | None, int]:
-        """Smallest uniform scale alpha >= 1 (to 0.1 %) at which the limits hold, by bisection."""
+    def _search_scale(
+        self, D, q0, qd0, qdd0, W, timing, *, refine: bool = True, osqp_fallback: bool = True
+    ) -> tuple[float | None, _Attempt | None, int]:
+        """Smallest uniform scale alpha >= 1 at which the limits hold.
+
+        Phase 1 brackets and bisects (to 0.1 %) with fast-path-only trials, which cost one matrix
+        product each. Phase 2 (``refine``) bisects below that with OSQP trials, since a QP with active
+        limits can often do with a little less. Without a fast-path bracket (e.g. a position limit
+        that the unconstrained optimum overshoots at any scale), the whole search uses OSQP.
+        Returns ``(alpha, attempt at alpha, trials)`` or ``(None, None, trials)``.
+        """
         n = 0
-        lo, hi = 1.0, 2.0
-        best = None
-        while hi <= MAX_SCALE:
-            n += 1
-            att = self._attempt(D * hi, q0, qd0, qdd0, W, timing, locate=False)
-            if att.ok:
-                best = att
-                break
-            lo, hi = hi, hi * 2.0
-        if best is None:
-            return None, None, n
-        while hi / lo > 1.001:
-            mid = math.sqrt(lo * hi)
-            n += 1
-            att = self._attempt(D * mid, q0, qd0, qdd0, W, timing, locate=False)
-            if att.ok:
-                hi, best = mid, att
-            else:
-                lo = mid
-        return hi, best, n
+
+        def bracket_and_bisect(lo: float, hi: float, use_osqp: bool, best: _Attempt | None):
+            nonlocal n
+            if best is None:
+                while True:
+                    n += 1
+                    att = self._attempt(D * hi, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+                    if att.ok:
+                        best = att
+                        break
+                    lo, hi = hi, hi * 2.0
+                    if hi > MAX_SCALE:
+                        return None, None
+            while hi / lo > 1.001:
+                mid = math.sqrt(lo * hi)
+                n += 1
+                att = self._attempt(D * mid, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+                if att.ok:
+                    hi, best = mid, att
+                else:
+                    lo = mid
+            return hi, best
+
+        alpha, best = bracket_and_bisect(1.0, 2.0, False, None)
+        if alpha is None and osqp_fallback:
+            alpha, best = bracket_and_bisect(1.0, 2.0, True, None)
+        elif refine and alpha > 1.001:
+            alpha, best = bracket_and_bisect(1.0, alpha, True, best)
+        return alpha, best, n
+
+    def _tail_policy(self, D, q0, qd0, qdd0, W, timing, first: _Attempt):
+        """The ``tail`` policy, cheapest options first (it is on the streaming hot path):
+
+        1. lengthen the last segment, fast-path trials only;
+        2. else stretch all durations, fast-path trials only (no OSQP refinement);
+        3. else (the equality optimum breaks a limit at every length and scale, e.g. a position
+           limit) OSQP at the original durations, then along the tail, then OSQP stretch.
+
+        Returns ``(durations, attempt, applied, scale, tail_extension, trials)``.
+        """
+        n_total = 0
+        Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, first, use_osqp=False)
+        n_total += n
+        if att_k is not None:
+            return Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total
+        alpha, att_s, n = self._search_scale(D, q0, qd0, qdd0, W, timing, refine=False, osqp_fallback=False)
+        n_total += n
+        if att_s is not None:
+            return D * alpha, att_s, "stretch", alpha, 0.0, n_total
+        att = self._attempt(D, q0, qd0, qdd0, W, timing)
+        if att.ok:
+            return D, att, "none", 1.0, 0.0, n_total
+        Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, first, use_osqp=True)
+        n_total += n
+        if att_k is not None:
+            return Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total
+        alpha, att_s, n = self._search_scale(D, q0, qd0, qdd0, W, timing, refine=False)
+        n_total += n
+        if att_s is not None:
+            return D * alpha, att_s, "stretch", alpha, 0.0, n_total
+        return D, att, "none", 1.0, 0.0, n_total
 
     def _search_tail(
         self, D, q0, qd0, qdd0, W, timing, first: _Attempt, *, use_osqp: bool
@@ -501,7 +542,8 @@ class Planner:
             Dk[-1] = D[-1] + k * dt
             return self._attempt(Dk, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
 
-        k_max = max(1, int(MAX_TAIL / dt))
+        # a stop that needs far more than the streaming-stop bound will not be found by lengthening
+        k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))
         lo_k, hi_k = 0, k_guess
         att = trial(hi_k)
         while not att.ok:

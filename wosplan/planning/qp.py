@@ -381,7 +381,7 @@ class QPStructure:
                 eps_rel=1e-9,
                 eps_prim_inf=1e-7,
                 eps_dual_inf=1e-7,
-                max_iter=20000,
+                max_iter=10000,
                 polishing=True,
                 polish_refine_iter=5,
                 warm_starting=True,
