@@ -39,6 +39,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
 from wosplan.server.auth import unauthorized, websocket_authorized
 from wosplan.server.errors import error_body
+from wosplan.server.metrics import ServerCounters
 from wosplan.server.schemas import (
     WS_TYPES,
     EmptyBody,
@@ -95,7 +96,8 @@ class Outbox:
     ``motion_cap``; the oldest is dropped and counted), then the newest state frame per robot.
     """
 
-    def __init__(self, motion_cap: int = MOTION_QUEUE) -> None:
+    def __init__(self, motion_cap: int = MOTION_QUEUE, counters: ServerCounters | None = None) -> None:
+        self.counters = counters if counters is not None else ServerCounters()
         self.replies: deque[bytes] = deque()
         self.motion: deque[bytes] = deque()
         self.motion_cap = motion_cap
@@ -112,12 +114,14 @@ class Outbox:
         if len(self.motion) >= self.motion_cap:
             self.motion.popleft()
             self.dropped += 1
+            self.counters.ws_motion_dropped += 1
         self.motion.append(frame)
         self._wake.set()
 
     def put_state(self, robot_id: str, frame: bytes) -> None:
         if self.state.pop(robot_id, None) is not None:
             self.coalesced += 1
+            self.counters.ws_state_coalesced += 1
         self.state[robot_id] = frame
         self._wake.set()
 
@@ -152,14 +156,12 @@ class Connection:
         self.ws = ws
         self.daemon = daemon
         self.cell = daemon.cell
-        self.outbox = Outbox()
+        self.outbox = Outbox(counters=daemon.counters)
         self.in_flight = asyncio.Semaphore(MAX_IN_FLIGHT)
         self.lanes: dict[str, asyncio.Task[None]] = {}
         self.tasks: set[asyncio.Task[Any]] = set()
         self.pushers: dict[str, asyncio.Task[None]] = {}
         self.motion_robots: set[str] = set()
-        self._coalesced_seen = 0
-        self._dropped_seen = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
     async def run(self) -> None:
@@ -172,14 +174,6 @@ class Connection:
             for task in [*self.pushers.values(), *self.tasks, writer]:
                 task.cancel()
             await asyncio.gather(*self.pushers.values(), *self.tasks, writer, return_exceptions=True)
-            self._fold_counters()
-
-    def _fold_counters(self) -> None:
-        c = self.daemon.counters
-        c.ws_state_coalesced += self.outbox.coalesced - self._coalesced_seen
-        c.ws_motion_dropped += self.outbox.dropped - self._dropped_seen
-        self._coalesced_seen = self.outbox.coalesced
-        self._dropped_seen = self.outbox.dropped
 
     async def _writer(self) -> None:
         send = self.ws.send
@@ -187,8 +181,6 @@ class Connection:
             while True:
                 frame = await self.outbox.get()
                 await send({"type": "websocket.send", "text": frame.decode()})
-                if self.outbox.coalesced != self._coalesced_seen or self.outbox.dropped != self._dropped_seen:
-                    self._fold_counters()
         except (WebSocketDisconnect, RuntimeError, OSError):
             return  # the client went away; the receive loop ends too
 

@@ -1,0 +1,228 @@
+"""WebSocket topics, reply order and the bounded outbound queue."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import socket
+import time
+
+from server_util import running_server
+from websockets.sync.client import connect
+
+from wosplan.server.ws import Outbox
+
+
+def _recv_until(ws, pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    seen = []
+    while time.monotonic() < deadline:
+        msg = json.loads(ws.recv(timeout=deadline - time.monotonic()))
+        seen.append(msg)
+        if pred(msg):
+            return msg, seen
+    raise AssertionError(f"not received; got {seen[-5:]}")
+
+
+def test_state_topic_pushes_at_its_rate_and_unsubscribe_stops_it(server):
+    with connect(server.ws_url) as ws:
+        ws.send(
+            json.dumps(
+                {
+                    "id": 1,
+                    "robot_id": "lite6",
+                    "type": "subscribe",
+                    "payload": {"topic": "state", "rate_hz": 50},
+                }
+            )
+        )
+        reply, _ = _recv_until(ws, lambda m: m.get("id") == 1)
+        assert reply["ok"] and reply["result"]["rate_hz"] == 50
+        t0 = time.monotonic()
+        frames = []
+        while time.monotonic() - t0 < 0.5:
+            msg = json.loads(ws.recv(timeout=2))
+            assert msg["topic"] == "state" and msg["robot_id"] == "lite6"
+            frames.append(msg)
+        assert 10 <= len(frames) <= 40, len(frames)  # 50 Hz for 0.5 s of wall time
+        assert len(frames[-1]["data"]["q"]) == 6 and "pose" in frames[-1]["data"]
+        ws.send(
+            json.dumps({"id": 2, "robot_id": "lite6", "type": "unsubscribe", "payload": {"topic": "state"}})
+        )
+        _recv_until(ws, lambda m: m.get("id") == 2)
+        time.sleep(0.1)
+        try:
+            extra = ws.recv(timeout=0.2)
+        except TimeoutError:
+            extra = None
+        assert extra is None or json.loads(extra).get("topic") != "state"
+
+
+def test_motion_topic_reports_every_status_change(server):
+    with connect(server.ws_url) as ws:
+        ws.send(json.dumps({"id": "s", "type": "subscribe", "payload": {"topic": "motion"}}))
+        assert _recv_until(ws, lambda m: m.get("id") == "s")[0]["result"]["robot_ids"] == [
+            "fr3",
+            "lite6",
+            "ur5",
+        ]
+        q = server.state("lite6")["q_ref"]
+        mk = {
+            "robot_id": "lite6",
+            "type": "rt-move-joint",
+            "payload": {"waypoints": [{"q": [v + 0.05 for v in q], "duration": 0.5}]},
+        }
+        ws.send(json.dumps({"id": "a", **mk}))
+        a, seen_a = _recv_until(ws, lambda m: m.get("id") == "a")
+        ws.send(json.dumps({"id": "b", "robot_id": "lite6", "type": "stop"}))
+        b, seen_b = _recv_until(ws, lambda m: m.get("id") == "b")
+        server.advance(0.6)
+        done = (b["result"]["motion_id"], "succeeded")
+        _, seen_c = _recv_until(
+            ws, lambda m: m.get("topic") == "motion" and (m["data"]["id"], m["data"]["status"]) == done
+        )
+        events = [m for m in seen_a + seen_b + seen_c if m.get("topic") == "motion"]
+        assert all(m["robot_id"] == "lite6" for m in events)
+        got = {(m["data"]["id"], m["data"]["status"]) for m in events}
+        assert (a["result"]["motion_id"], "active") in got
+        assert (a["result"]["motion_id"], "cancelled") in got  # a stop cancels the active motion
+        assert (b["result"]["motion_id"], "succeeded") in got
+
+
+def test_replies_of_one_robot_keep_arrival_order(server):
+    with connect(server.ws_url) as ws:
+        q = server.state("ur5")["q_ref"]
+        for k in range(12):
+            kind = ["rt-move-joint", "get-state", "stop"][k % 3]
+            payload = (
+                {"waypoints": [{"q": [v + 0.001 * k for v in q], "duration": 0.3}]} if k % 3 == 0 else {}
+            )
+            ws.send(json.dumps({"id": k, "robot_id": "ur5", "type": kind, "payload": payload}))
+        replies = [json.loads(ws.recv(timeout=10)) for _ in range(12)]
+        assert [r["id"] for r in replies] == list(range(12))
+        assert all(r["ok"] for r in replies)
+        starts = [r["result"]["start_time"] for r in replies if "motion_id" in r["result"]]
+        assert starts == sorted(starts)
+        server.advance(0.5)
+
+
+def test_outbox_is_bounded_and_coalesces_state():
+    async def go():
+        box = Outbox(motion_cap=8)
+        for i in range(10_000):
+            box.put_state("fr3", b"s%d" % i)
+            box.put_state("ur5", b"u%d" % i)
+        for i in range(100):
+            box.put_motion(b"m%d" % i)
+        box.put_reply(b"r")
+        assert len(box) == 1 + 8 + 2
+        assert box.coalesced == 2 * 9_999 and box.dropped == 92
+        out = [await box.get() for _ in range(len(box))]
+        assert out[0] == b"r" and out[1:9] == [b"m%d" % i for i in range(92, 100)]
+        assert out[9:] == [b"s9999", b"u9999"]
+
+    asyncio.run(go())
+
+
+def _raw_ws(port: int, text: str) -> socket.socket:
+    """A WebSocket client on a bare socket that sends one text frame and then never reads."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a tiny window: back-pressure soon
+    sock.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall(
+        f"GET /v1/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    data = text.encode()
+    mask = os.urandom(4)
+    assert len(data) < 126
+    frame = bytes([0x81, 0x80 | len(data)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data))
+    sock.sendall(frame)
+    return sock
+
+
+def test_a_client_that_never_reads_does_not_slow_others():
+    with running_server(paused=False) as srv:  # lockstep free-running: states change constantly
+        port = int(srv.url.rsplit(":", 1)[1])
+        slow = _raw_ws(
+            port, json.dumps({"id": 1, "type": "subscribe", "payload": {"topic": "state", "rate_hz": 500}})
+        )
+        with connect(srv.ws_url) as fast:
+            lat = []
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end:  # the slow client reads nothing meanwhile
+                t = time.perf_counter()
+                fast.send(json.dumps({"id": 0, "robot_id": "fr3", "type": "get-state"}))
+                assert json.loads(fast.recv(timeout=5))["ok"]
+                lat.append(time.perf_counter() - t)
+            lat.sort()
+            assert lat[len(lat) // 2] < 0.05, lat[len(lat) // 2]
+        assert srv.ok("GET", "/healthz") == {"status": "ok"}
+        slow.close()
+
+
+class _FakeRobot:
+    def __init__(self, rid: str) -> None:
+        self.id = rid
+        self.n = 0
+
+    def state(self) -> dict:
+        self.n += 1
+        return {"time": self.n * 0.01, "q": [0.0] * 6}
+
+
+class _FakeCell:
+    def __init__(self) -> None:
+        self.robots = {r: _FakeRobot(r) for r in ("a", "b", "c")}
+
+    def robot(self, rid: str) -> _FakeRobot:
+        return self.robots[rid]
+
+
+class _StuckSocket:
+    """A WebSocket whose client subscribes and then never reads: every send after the first blocks."""
+
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+        self._frames = [
+            json.dumps({"id": 1, "type": "subscribe", "payload": {"topic": "state", "rate_hz": 500}})
+        ]
+
+    async def receive(self) -> dict:
+        if self._frames:
+            return {"type": "websocket.receive", "text": self._frames.pop()}
+        await asyncio.sleep(3600)
+        return {"type": "websocket.disconnect"}
+
+    async def send(self, message: dict) -> None:
+        self.sent.append(message["text"])
+        if len(self.sent) > 1:
+            await asyncio.sleep(3600)
+
+
+def test_a_stuck_client_costs_bounded_memory():
+    from wosplan.server.app import Daemon
+    from wosplan.server.ws import Connection
+
+    async def go():
+        daemon = Daemon(_FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
+        conn = Connection(_StuckSocket(), daemon)  # type: ignore[arg-type]
+        task = asyncio.create_task(conn.run())
+        await asyncio.sleep(0.5)
+        assert conn.ws.sent and json.loads(conn.ws.sent[0])["ok"]  # the reply went out first
+        assert len(conn.outbox) <= 3  # one (the newest) state frame per robot, whatever the rate
+        assert daemon.counters.ws_state_coalesced > 50
+        newest = json.loads(conn.outbox.state["a"])["data"]["time"]
+        assert abs(newest - daemon.cell.robots["a"].n * 0.01) < 0.03
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        daemon.close()
+
+    asyncio.run(go())
