@@ -192,18 +192,32 @@ class RobotService:
 
     # -- moves ------------------------------------------------------------------------------------
     def move_cartesian(
-        self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str = "reject"
+        self,
+        waypoints: Sequence[tuple[Any, float | None]],
+        on_infeasible: str = "reject",
+        *,
+        times: Sequence[float] | None = None,
     ) -> MoveResult:
         """Move the end effector through ``(pose, duration [s])`` waypoints (poses in the base frame).
+
+        times: the timestamp form (extension): robot-clock times [s] at which to reach each waypoint,
+            instead of durations (which are then ignored). Waypoints whose time is not after the
+            switch tick (a late request) are dropped; the first kept one absorbs the difference.
 
         Raises ValidationError, UnreachableError / OutOfWorkspaceError / BranchJumpError,
         InfeasibleError, RobotFaultError. A raised error leaves the active motion untouched.
         """
-        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible)
+        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible, times)
 
-    def move_joint(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str = "reject") -> MoveResult:
-        """Move through ``(q [rad] list, duration [s])`` joint waypoints."""
-        return self._counted("rt-move-joint", self._move_joint, waypoints, on_infeasible)
+    def move_joint(
+        self,
+        waypoints: Sequence[tuple[Any, float | None]],
+        on_infeasible: str = "reject",
+        *,
+        times: Sequence[float] | None = None,
+    ) -> MoveResult:
+        """Move through ``(q [rad] list, duration [s])`` joint waypoints (``times`` as above)."""
+        return self._counted("rt-move-joint", self._move_joint, waypoints, on_infeasible, times)
 
     def stop(self) -> MoveResult:
         """Bring the robot smoothly to rest within its limits; cancels the active motion."""
@@ -230,6 +244,34 @@ class RobotService:
                 count=n,
                 cap=self.limits.max_waypoints,
             )
+
+    def _times(self, times: Sequence[float], n: int) -> np.ndarray:
+        if len(times) != n:
+            raise ValidationError(f"times has {len(times)} entries for {n} waypoints", field="times")
+        T = np.empty(n)
+        for i, t in enumerate(times):
+            if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
+                raise ValidationError(
+                    f"waypoints[{i}].time is {t!r}; it must be a finite robot-clock time >= 0 [s]",
+                    field=f"waypoints[{i}].time",
+                    waypoint=i,
+                )
+            if i and t <= T[i - 1]:
+                raise ValidationError(
+                    f"waypoints[{i}].time {t} is not after waypoints[{i - 1}].time {T[i - 1]}; "
+                    "times must increase strictly",
+                    field=f"waypoints[{i}].time",
+                    waypoint=i,
+                )
+            T[i] = t
+        box = self.dispatcher.box
+        horizon = box.tick_time(max(box.last_index, 0)) + self.limits.max_total_duration
+        if T[-1] > horizon:
+            raise ValidationError(
+                f"waypoints[{n - 1}].time {T[-1]} s is more than {self.limits.max_total_duration} s ahead",
+                field=f"waypoints[{n - 1}].time",
+            )
+        return T
 
     def _durations(self, waypoints: Sequence[tuple[Any, float]]) -> np.ndarray:
         D = np.empty(len(waypoints))
@@ -262,9 +304,9 @@ class RobotService:
                 reason=fault,
             )
 
-    def _move_cartesian(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str) -> MoveResult:
+    def _move_cartesian(self, waypoints, on_infeasible: str, times) -> MoveResult:
         self._check_count(waypoints)
-        D = self._durations(waypoints)
+        D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         targets = [parse_pose(pose, i) for i, (pose, _) in enumerate(waypoints)]
         self._check_fault()
         t0 = time.perf_counter()
@@ -272,11 +314,11 @@ class RobotService:
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
-        return self._plan_and_offer(W, D, on_infeasible, "cartesian", ik_s * 1e3)
+        return self._plan_and_offer(W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None)
 
-    def _move_joint(self, waypoints: Sequence[tuple[Any, float]], on_infeasible: str) -> MoveResult:
+    def _move_joint(self, waypoints, on_infeasible: str, times) -> MoveResult:
         self._check_count(waypoints)
-        D = self._durations(waypoints)
+        D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         dof = self.config.dof
         W = np.empty((len(waypoints), dof))
         for i, (q, _) in enumerate(waypoints):
@@ -296,7 +338,7 @@ class RobotService:
                 )
             W[i] = row
         self._check_fault()
-        return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0)
+        return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0, timed=times is not None)
 
     def _stop(self) -> MoveResult:
         self._check_fault()
@@ -314,15 +356,30 @@ class RobotService:
 
     # -- the core: reserve a switch tick, plan from the reference there, offer ------------------
     def _plan_and_offer(
-        self, W: np.ndarray, D: np.ndarray, policy: str, kind: str, ik_ms: float
+        self, W: np.ndarray, D: np.ndarray, policy: str, kind: str, ik_ms: float, *, timed: bool = False
     ) -> MoveResult:
+        """Reserve a switch tick, plan from the reference there, offer; retry if the tick passed.
+
+        W: (N, dof) joint waypoints [rad]. D: durations [s], or with ``timed`` the waypoints'
+        robot-clock times [s], turned into durations from the reserved tick.
+        """
         t_plan = 0.0
         lead = self._lead
+        W_all = W
+        dropped = 0
         for _attempt in range(6):
             res: Reservation = self.box.reserve(lead)
+            if timed:
+                W, Dp, dropped = self._timed_durations(W_all, D, res.time)
+            else:
+                Dp = D
             tp = time.perf_counter()
             try:
-                sol = self.planner.plan(res.state[:3], W, D, start_time=res.time, policy=policy)  # type: ignore[arg-type]
+                if timed and policy == "tail":
+                    W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
+                    dropped += extra_drop
+                else:
+                    sol = self.planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)  # type: ignore[arg-type]
             except WosplanError:
                 self.box.release(res)
                 raise
@@ -357,7 +414,43 @@ class RobotService:
             ik_ms=ik_ms,
             plan_ms=t_plan * 1e3,
             solution=sol,
+            extra={"dropped_waypoints": dropped} if timed else {},
         )
+
+    def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
+        """``tail`` for timestamped waypoints: rather than stretching the whole buffer when the arm
+        is behind it, drop the oldest waypoints (history the arm can no longer meet on time), which
+        gives the first kept segment their time, and only then fall back to ``stretch``.
+
+        Returns ``(W, D, solution, dropped)``.
+        """
+        first = None
+        for drop in range(W.shape[0]):
+            Wd = W[drop:]
+            Dd = D[drop:].copy()
+            Dd[0] = D[: drop + 1].sum()
+            sol = self.planner.plan(res.state[:3], Wd, Dd, start_time=res.time, policy="tail")
+            if first is None:
+                first = (W, D, sol, 0)
+            if sol.applied != "stretch":
+                return Wd, Dd, sol, drop
+        return first
+
+    def _timed_durations(
+        self, W: np.ndarray, T: np.ndarray, t_switch: float
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Durations from the switch tick for timestamped waypoints; drops the ones already due.
+
+        A waypoint due less than one control period after the switch tick cannot be reached on time
+        (the request arrived late): it is dropped and the next one absorbs the difference. If none
+        is left, the last waypoint is kept one period out and the policy lengthens as needed.
+        """
+        dt = 1.0 / self.config.control_hz
+        keep = t_switch + dt - 1e-9 < T
+        if not keep.any():
+            return W[-1:], np.array([dt]), int(W.shape[0] - 1)
+        Tk = T[keep]
+        return W[keep], np.diff(np.concatenate(([t_switch], Tk))), int((~keep).sum())
 
     def _trim(self) -> None:
         excess = len(self._motions) - self.limits.motions_kept
