@@ -169,7 +169,7 @@ class BodyLimitMiddleware:
         if scope.get("method") in ("POST", "PUT", "PATCH"):
             headers = [(n, v) for n, v in headers if n != b"content-type"]
             headers.append((b"content-type", b"application/json"))
-            scope = {**scope, "headers": headers}
+            scope["headers"] = headers  # in place: outer middleware reads the route from this scope
         for name, value in headers:
             if name == b"content-length":
                 try:

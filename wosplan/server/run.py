@@ -7,6 +7,7 @@ physics thread, and closes pybullet. :func:`serve` then checks that no thread is
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
 import socket
@@ -105,7 +106,8 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             start_paused=settings.clock == "lockstep",
         )
         server = uvicorn.Server(uvicorn_config(app, settings))
-        server.run()
+        with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
+            server.run()
     finally:
         cell.stop()  # idempotent: a no-op when the lifespan already stopped it
     stray = [t for t in threading.enumerate() if t not in before and t.is_alive()]

@@ -1,0 +1,87 @@
+"""The wosplan command: help, robots, the bench hook, refusals, and a real serve + Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+
+from wosplan.cli.main import build_parser, main
+
+
+def test_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert all(w in out for w in ("serve", "robots", "bench"))
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    out = capsys.readouterr().out
+    for flag in ("--cell", "--host", "--port", "--token", "--clock", "--gui", "--log-level"):
+        assert flag in out
+
+
+def test_robots(capsys):
+    assert main(["robots"]) == 0
+    out = capsys.readouterr().out
+    assert "fr3" in out and "lite6" in out and "ur5" in out
+    assert main(["robots", "--cell", "/nonexistent.toml"]) == 2
+
+
+def test_bench_hook(capsys):
+    try:
+        import wosplan.bench.cli  # noqa: F401
+    except ImportError:
+        assert main(["bench"]) == 2
+        assert "not installed" in capsys.readouterr().err
+    else:
+        assert "bench" in build_parser().format_help()
+
+
+def test_serve_refuses_off_loopback_without_token(capsys, monkeypatch):
+    monkeypatch.delenv("WOSPLAN_TOKEN", raising=False)
+    assert main(["serve", "--host", "0.0.0.0"]) == 2
+    assert "token" in capsys.readouterr().err
+    assert main(["serve", "--log-level", "loud", "--port", "1"]) == 2
+
+
+def test_serve_and_ctrl_c_shut_down_cleanly():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "WOSPLAN_TOKEN": ""}
+    env.pop("WOSPLAN_TOKEN")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", "lockstep"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert httpx.get(f"http://127.0.0.1:{port}/v1/robots").status_code == 200
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out
+    assert "no thread left" in out, out
