@@ -10,7 +10,7 @@ import threading
 import time
 from typing import Protocol
 
-__all__ = ["DEFAULT_SPIN_MARGIN", "Clock", "LockstepClock", "RealtimeClock"]
+__all__ = ["DEFAULT_SPIN_MARGIN", "AdaptiveSpin", "Clock", "LockstepClock", "RealtimeClock"]
 
 DEFAULT_SPIN_MARGIN = 0.002
 """Seconds before a deadline at which :meth:`RealtimeClock.sleep_until` stops sleeping and spins.
@@ -18,6 +18,34 @@ DEFAULT_SPIN_MARGIN = 0.002
 ``time.sleep`` alone overshoots by milliseconds under load (measured p99 period 12 ms at 100 Hz);
 sleeping to 2 ms before the deadline and spinning the rest is accurate to microseconds.
 """
+
+
+class AdaptiveSpin:
+    """A spin margin that follows the sleep overshoot actually observed.
+
+    ``margin = clamp(2 × m + 50 µs, low, high)`` where ``m`` is a slowly decaying maximum of the
+    oversleep of ``time.sleep`` [s]. On a quiet machine the kernel wakes a sleeper ~0.1 ms late, so
+    spinning 2 ms before every deadline would only burn CPU (at 1 kHz, all of it); under load the
+    margin grows back towards ``high``.
+
+    Args:
+        high: largest margin [s] (also the initial one). low: smallest margin [s].
+        decay: per-observation decay factor of the oversleep maximum.
+    """
+
+    def __init__(self, high: float = DEFAULT_SPIN_MARGIN, low: float = 1e-4, decay: float = 0.995) -> None:
+        self.high = float(high)
+        self.low = min(float(low), self.high)
+        self.decay = float(decay)
+        self.margin = self.high
+        self._over = self.high / 2.0
+
+    def observe(self, oversleep: float) -> None:
+        """Record how late [s] a sleep woke up."""
+        o = self._over * self.decay
+        self._over = oversleep if oversleep > o else o
+        m = 2.0 * self._over + 5e-5
+        self.margin = self.high if m > self.high else (self.low if m < self.low else m)
 
 
 class Clock(Protocol):
@@ -57,23 +85,34 @@ class RealtimeClock:
         return t + self._t0
 
     def sleep_until(
-        self, t: float, spin_margin: float | None = None, stop: threading.Event | None = None
+        self,
+        t: float,
+        spin_margin: float | AdaptiveSpin | None = None,
+        stop: threading.Event | None = None,
     ) -> bool:
         """Sleep until ``spin_margin`` [s] before ``t`` [s], then spin (yielding the GIL) until ``t``.
 
-        The spin calls ``time.sleep(0)``, which releases the GIL, so that other Python threads
-        (another robot's dispatcher waking up) are not kept waiting by the spinner. With ``stop``,
-        the sleep part waits on that event instead; returns False at once if it is set.
+        spin_margin: seconds, an :class:`AdaptiveSpin` (its margin, updated with the oversleep seen
+            here) or None (the clock's). The spin calls ``time.sleep(0)``, which releases the GIL,
+            so other Python threads (another robot's dispatcher waking up) are not kept waiting.
+        stop: if given, the sleep waits on this event instead; returns False at once if it is set.
         """
-        margin = self.spin_margin if spin_margin is None else spin_margin
+        tuner = spin_margin if isinstance(spin_margin, AdaptiveSpin) else None
+        if tuner is not None:
+            margin = tuner.margin
+        else:
+            margin = self.spin_margin if spin_margin is None else float(spin_margin)  # type: ignore[arg-type]
         target = t + self._t0
         pc = time.perf_counter
-        remaining = target - pc() - margin
+        wake = target - margin
+        remaining = wake - pc()
         if remaining > 0.0:
             if stop is None:
                 time.sleep(remaining)
             elif stop.wait(remaining):
                 return False
+            if tuner is not None:
+                tuner.observe(pc() - wake)
         sleep = time.sleep
         while pc() < target:
             sleep(0)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from wosplan.dispatch.box import EventFn, TrajectoryBox, _Pending
-from wosplan.dispatch.clock import Clock
+from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, Clock
 from wosplan.dispatch.metrics import LatencyHistogram
 from wosplan.dispatch.threads import join_thread
 from wosplan.dispatch.trace import TraceBuffer
@@ -43,7 +43,8 @@ class Dispatcher:
             this dispatcher's tick grid here).
         trace_seconds: history kept by :attr:`trace` [s]. on_event: event callback (also settable
             as the :attr:`on_event` attribute). spin_margin: seconds spun before each deadline in
-            real time (default: the clock's).
+            real time; default: adaptive (:class:`~wosplan.dispatch.clock.AdaptiveSpin`, at most
+            the clock's margin and half a period).
 
     Attributes:
         fault: ``None``, or why the robot is faulted. trace: the tick ring buffer.
@@ -246,7 +247,10 @@ class Dispatcher:
         f = self.control_hz
         period = self.period
         stop = self._stop
-        margin = self.spin_margin
+        if self.spin_margin is not None:
+            margin: float | AdaptiveSpin = self.spin_margin
+        else:
+            margin = AdaptiveSpin(high=min(getattr(clock, "spin_margin", DEFAULT_SPIN_MARGIN), 0.5 * period))
         hist = self.lateness
         k = math.ceil(clock.now() * f)
         while not stop.is_set():

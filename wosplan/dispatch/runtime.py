@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from functools import partial
 from typing import Any, Literal
@@ -16,7 +17,10 @@ from wosplan.drivers.sim import PybulletDriver
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import ValidationError
 
-__all__ = ["CellEventFn", "SimRuntime"]
+__all__ = ["DEFAULT_SWITCH_INTERVAL", "CellEventFn", "SimRuntime"]
+
+DEFAULT_SWITCH_INTERVAL = 0.0005
+"""[s] GIL switch interval while a real-time runtime runs."""
 
 CellEventFn = Callable[[str, str, "str | None", float, dict[str, Any]], None]
 """``on_event(robot_id, kind, motion_id, t, info)``."""
@@ -31,6 +35,9 @@ class SimRuntime:
         gui: open the pybullet GUI. on_event: ``fn(robot_id, kind, motion_id, t, info)`` for every
             dispatcher (each dispatcher's ``on_event`` attribute can also be set afterwards).
         trace_seconds: trace history per robot [s].
+        switch_interval: in real time, the CPython GIL switch interval [s] set while running
+            (restored by :meth:`stop`); the default 5 ms lets any Python thread delay a waking
+            dispatcher by up to 5 ms. None leaves it alone.
 
     Attributes:
         clock, world, drivers, boxes, dispatchers (dicts by robot id), runner (lockstep only).
@@ -44,6 +51,7 @@ class SimRuntime:
         gui: bool = False,
         on_event: CellEventFn | None = None,
         trace_seconds: float = 60.0,
+        switch_interval: float | None = DEFAULT_SWITCH_INTERVAL,
     ) -> None:
         if clock_mode not in ("realtime", "lockstep"):
             raise ValidationError(
@@ -61,6 +69,8 @@ class SimRuntime:
         self.runner: LockstepRunner | None = None
         self._started = False
         self._closed = False
+        self.switch_interval = switch_interval
+        self._saved_switch_interval: float | None = None
         try:
             for cfg in cell.robots:
                 driver = create_sim_driver(self.world, cfg)
@@ -90,6 +100,9 @@ class SimRuntime:
         if self.runner is not None:
             self.runner.start(paused=paused)
             return
+        if self.switch_interval is not None and self._saved_switch_interval is None:
+            self._saved_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval)
         self.world.start()
         for d in self.dispatchers.values():
             d.start()
@@ -107,6 +120,9 @@ class SimRuntime:
         for drv in self.drivers.values():
             drv.close()
         self.world.close()
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
 
     def __enter__(self) -> SimRuntime:
         return self

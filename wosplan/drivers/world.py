@@ -30,7 +30,7 @@ import pybullet as p
 import pybullet_data
 
 from wosplan.config.schema import CellConfig, RobotConfig
-from wosplan.dispatch.clock import Clock, RealtimeClock
+from wosplan.dispatch.clock import AdaptiveSpin, Clock, RealtimeClock
 from wosplan.dispatch.threads import join_thread
 from wosplan.errors import ConfigError, DriverError
 from wosplan.kinematics.model import RobotModel
@@ -43,7 +43,7 @@ StepHook = Callable[[], None]
 _FILENAME = re.compile(r'filename="([^"]+)"')
 _ERD_PREFIX = "package://example-robot-data/robots/"
 PHYSICS_SPIN_MARGIN = 0.0003
-"""[s] spun before each physics deadline in real time (physics timing is less critical)."""
+"""[s] largest margin spun before each physics deadline in real time (adaptive below it)."""
 
 
 def rewrite_urdf_meshes(urdf: Path, out_dir: Path, name: str) -> Path:
@@ -255,10 +255,11 @@ class SimWorld:
         clock: RealtimeClock = self.clock  # type: ignore[assignment]  # checked in start()
         dt = self.physics_dt
         stop = self._stop
+        spin = AdaptiveSpin(high=min(PHYSICS_SPIN_MARGIN, 0.5 * dt), low=5e-5)
         i = math.ceil(clock.now() / dt)
         while not stop.is_set():
             deadline = i * dt
-            if not clock.sleep_until(deadline, PHYSICS_SPIN_MARGIN, stop):
+            if not clock.sleep_until(deadline, spin, stop):
                 break
             try:
                 self.step()
