@@ -205,8 +205,9 @@ class SimGripper:
 
         Raises:
             ValidationError: bad action, width or force (nothing is commanded).
-            DriverError: the fingers did not stop within ``timeout`` s of wall time, the simulator
-                failed, or the gripper was closed.
+            DriverError: the fingers did not stop within ``timeout`` s of wall time (the goal stays
+                set: the fingers go on once the simulation runs), the simulator failed, or the
+                gripper was closed.
         """
         action, w, f = self.validate(action, width, force)
         goal = min(max(0.5 * w, self._lo), self._hi)
