@@ -4,7 +4,9 @@ A simulated driver does not command pybullet from the dispatcher thread: :meth:`
 the reference, and a step hook of the :class:`~wosplan.drivers.world.SimWorld` sends the command
 before every physics step, with the reference extrapolated from the last tick
 (``q + qd·τ + ½·qdd·τ²``, ``qd + qdd·τ``, with τ the time since the write), so the motors follow a
-smooth reference at the physics rate whatever the control rate.
+smooth reference at the physics rate whatever the control rate. Likewise :meth:`read` does not
+call pybullet: a post-step hook publishes the joint state after every physics step (an atomic
+swap of a tuple), so the dispatcher never waits for the world lock or the physics thread.
 """
 
 from __future__ import annotations
@@ -54,8 +56,9 @@ class PybulletDriver(Driver):
         self._ref = np.zeros((3, self.dof))
         self._ref_lock = threading.Lock()
         self._since = 0  # physics steps since the last write
-        q, _ = self._state()
+        q, qd = self._state()
         self._ref[0] = q
+        self._meas: tuple[np.ndarray, np.ndarray] = (q, qd)  # published after every physics step
         # buffers of the hook (physics thread)
         self._q_ext = np.zeros(self.dof)
         self._qd_ext = np.zeros(self.dof)
@@ -63,6 +66,7 @@ class PybulletDriver(Driver):
         self._closed = False
         self._init_motors()
         world.add_step_hook(self._hook)
+        world.add_post_step_hook(self._sample)
 
     # -- pybullet helpers -----------------------------------------------------------------------
     def _state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -92,8 +96,16 @@ class PybulletDriver(Driver):
 
     # -- Driver interface -----------------------------------------------------------------------
     def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint state after the latest physics step (copies); no pybullet call."""
         self._check()
-        return self._state()
+        q, qd = self._meas
+        return q.copy(), qd.copy()
+
+    def _sample(self) -> None:
+        if self.fault is not None:
+            return
+        with contextlib.suppress(DriverError):  # _state() records the fault; read/write raise it
+            self._meas = self._state()
 
     def write(self, q_ref: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> None:
         self._check()
@@ -134,7 +146,8 @@ class PybulletDriver(Driver):
         if self._closed or not self.world.connected:
             raise DriverError("cannot reset: the simulator is disconnected", robot=self.robot_id)
         self.fault = None
-        q, _ = self._state()
+        q, qd = self._state()
+        self._meas = (q, qd)
         with self._ref_lock:
             self._ref[0] = q
             self._ref[1:] = 0.0
@@ -150,3 +163,4 @@ class PybulletDriver(Driver):
         if not self._closed:
             self._closed = True
             self.world.remove_step_hook(self._hook)
+            self.world.remove_step_hook(self._sample)

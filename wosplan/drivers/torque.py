@@ -62,8 +62,6 @@ class TorqueDriver(PybulletDriver):
         self._pin_model = self._model.model
         self._pin_data = self._model.data
         self._integral = np.zeros(config.dof)
-        self._q = np.zeros(config.dof)
-        self._qd = np.zeros(config.dof)
         self._e = np.zeros(config.dof)
         self._tau = np.zeros(config.dof)
         self.last_torque = np.zeros(config.dof)
@@ -82,19 +80,16 @@ class TorqueDriver(PybulletDriver):
             )
 
     def _command(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
-        states = p.getJointStates(self._body, self._idx, physicsClientId=self._cid)
-        for j, s in enumerate(states):
-            self._q[j] = s[0]
-            self._qd[j] = s[1]
+        q_meas, qd_meas = self._meas  # the state after the previous physics step = now
         tau = self._tau
         tau[:] = pin.rnea(self._pin_model, self._pin_data, q, qd, qdd)
         e = self._e
-        np.subtract(q, self._q, out=e)
+        np.subtract(q, q_meas, out=e)
         tau += self._kp * e
         self._integral += e * self._dt
         np.clip(self._integral, -self._int_max, self._int_max, out=self._integral)
         tau += self._ki * self._integral
-        np.subtract(qd, self._qd, out=e)
+        np.subtract(qd, qd_meas, out=e)
         tau += self._kd * e
         np.clip(tau, -self.max_force, self.max_force, out=tau)
         self.last_torque[:] = tau

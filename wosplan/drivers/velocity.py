@@ -31,9 +31,9 @@ class VelocityDriver(PybulletDriver):
         super().__init__(world, config)
 
     def _command(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
-        states = p.getJointStates(self._body, self._idx, physicsClientId=self._cid)
-        for j, s in enumerate(states):
-            self._cmd[j] = qd[j] + self.correction_gain * (q[j] - s[0])
+        np.subtract(q, self._meas[0], out=self._cmd)
+        self._cmd *= self.correction_gain
+        self._cmd += qd
         p.setJointMotorControlArray(
             self._body, self._idx, p.VELOCITY_CONTROL,
             targetVelocities=self._cmd.tolist(), forces=self._forces, physicsClientId=self._cid,

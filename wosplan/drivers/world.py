@@ -121,6 +121,7 @@ class SimWorld:
         self.hook_errors = 0
         self.missed_steps = 0
         self._hooks: list[StepHook] = []
+        self._post_hooks: list[StepHook] = []
         self._bodies: dict[str, int] = {}
         self._joints: dict[str, dict[str, int]] = {}
         self._arm: dict[str, list[int]] = {}
@@ -199,12 +200,19 @@ class SimWorld:
         with self.lock:
             self._hooks = [*self._hooks, fn]
 
+    def add_post_step_hook(self, fn: StepHook) -> None:
+        """Run ``fn()`` after every physics step, with :attr:`lock` held (e.g. sampling the state)."""
+        with self.lock:
+            self._post_hooks = [*self._post_hooks, fn]
+
     def remove_step_hook(self, fn: StepHook) -> None:
+        """Unregister ``fn`` as a pre- or post-step hook."""
         with self.lock:
             self._hooks = [h for h in self._hooks if h is not fn]
+            self._post_hooks = [h for h in self._post_hooks if h is not fn]
 
     def step(self) -> None:
-        """Run the step hooks, then one physics step of ``physics_dt``.
+        """Run the step hooks, one physics step of ``physics_dt``, then the post-step hooks.
 
         Raises:
             DriverError: pybullet failed (for example the client is disconnected).
@@ -220,6 +228,11 @@ class SimWorld:
             except p.error as exc:
                 raise DriverError(f"pybullet step failed: {exc}") from exc
             self.steps += 1
+            for hook in self._post_hooks:
+                try:
+                    hook()
+                except Exception:
+                    self.hook_errors += 1
 
     @property
     def connected(self) -> bool:
