@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from wosplan.config.loader import load_cell
+from wosplan.dispatch.clock import RealtimeClock
 from wosplan.dispatch.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
 from wosplan.dispatch.testing import quintic_from_state
 from wosplan.errors import RobotFaultError
@@ -55,6 +56,21 @@ def planning_load(rt: SimRuntime, stop: threading.Event, counters: dict[str, int
                         counters["late_offers"] += 1
                 except RobotFaultError:
                     counters["faults"] += 1
+
+
+def bare_loop_baseline(hz: float, seconds: float = 2.0) -> dict:
+    """Lateness of a bare sleep-then-spin loop (one thread, no wosplan, no load): what the machine
+    allows right now. On a busy machine this alone misses the targets."""
+    clock = RealtimeClock()
+    k = int(clock.now() * hz) + 1
+    late = []
+    for _ in range(int(seconds * hz)):
+        clock.sleep_until(k / hz)
+        late.append(clock.now() - k / hz)
+        k += 1
+    ms = np.array(late) * 1e3
+    return {"control_hz": hz, "lateness_p50_ms": float(np.percentile(ms, 50)),
+            "lateness_p99_ms": float(np.percentile(ms, 99)), "lateness_max_ms": float(ms.max())}
 
 
 def run_rate(
@@ -133,13 +149,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON only")
     args = ap.parse_args(argv)
     si = args.switch_interval or None
+    baseline = [bare_loop_baseline(hz) for hz in args.rates]
     results = [run_rate(hz, args.seconds, not args.no_load, si) for hz in args.rates]
-    out = {"cpus": os.cpu_count(), "results": results}
+    out = {"cpus": os.cpu_count(), "loadavg_1min": os.getloadavg()[0], "bare_loop_baseline": baseline,
+           "results": results}
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
     print(f"{os.cpu_count()} CPUs, planning load {'on' if not args.no_load else 'off'}, "
           f"GIL switch interval {'5 ms (CPython default)' if si is None else f'{si * 1e3:g} ms'}")
+    for b in baseline:
+        print(f"bare sleep+spin loop at {b['control_hz']:.0f} Hz (machine baseline): p50 "
+              f"{b['lateness_p50_ms']:.3f} ms, p99 {b['lateness_p99_ms']:.3f} ms, "
+              f"max {b['lateness_max_ms']:.3f} ms")
     for res in results:
         w = res["worst"]
         print(f"\n{res['control_hz']:.0f} Hz, {res['seconds']:.0f} s, 3 robots, "
