@@ -30,7 +30,7 @@ import pybullet as p
 import pybullet_data
 
 from wosplan.config.schema import CellConfig, RobotConfig
-from wosplan.dispatch.clock import AdaptiveSpin, Clock, RealtimeClock
+from wosplan.dispatch.clock import Clock, RealtimeClock
 from wosplan.dispatch.threads import join_thread
 from wosplan.errors import ConfigError, DriverError
 from wosplan.kinematics.model import RobotModel
@@ -42,8 +42,10 @@ StepHook = Callable[[], None]
 
 _FILENAME = re.compile(r'filename="([^"]+)"')
 _ERD_PREFIX = "package://example-robot-data/robots/"
-PHYSICS_SPIN_MARGIN = 0.0003
-"""[s] largest margin spun before each physics deadline in real time (adaptive below it)."""
+PHYSICS_SPIN_MARGIN = 0.0
+"""[s] spun before each physics deadline in real time: none. Physics only has to keep pace on
+average (absolute deadlines make up for a late wake-up at the next step), and every core-second
+it does not spin is left to the dispatchers and the planner."""
 
 
 def rewrite_urdf_meshes(urdf: Path, out_dir: Path, name: str) -> Path:
@@ -268,11 +270,10 @@ class SimWorld:
         clock: RealtimeClock = self.clock  # type: ignore[assignment]  # checked in start()
         dt = self.physics_dt
         stop = self._stop
-        spin = AdaptiveSpin(high=min(PHYSICS_SPIN_MARGIN, 0.5 * dt), low=5e-5)
         i = math.ceil(clock.now() / dt)
         while not stop.is_set():
             deadline = i * dt
-            if not clock.sleep_until(deadline, spin, stop):
+            if not clock.sleep_until(deadline, PHYSICS_SPIN_MARGIN, stop):
                 break
             try:
                 self.step()
