@@ -1,0 +1,115 @@
+"""When a limit binds: OSQP against an independent SLSQP reference; fast path against forced OSQP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import FC, make_limits
+from planning_reference import (
+    build_reference,
+    condition_residuals,
+    jerk_cost,
+    limit_excess,
+    solve_equality_only,
+    solve_slsqp,
+)
+
+from wosplan.planning.planner import Planner
+
+# name: (limit kwargs, degree, waypoints, durations, initial velocity)
+BINDING = {
+    "velocity": (dict(v=1.7, a=10.0), 5, [0.5, 1.0], [0.5, 0.5], 0.0),
+    "velocity_moving_start": (dict(v=1.5, a=20.0), 5, [0.2, 0.6, 1.0, 1.1], [0.3, 0.3, 0.3, 0.4], 0.8),
+    "acceleration": (dict(v=5.0, a=2.9), 6, [0.1, 0.4, 0.7, 0.8], [0.3, 0.3, 0.3, 0.4], 0.0),
+    "position": (dict(q=1.0, v=10.0, a=100.0), 5, [0.6, 0.95, 0.3], [0.4, 0.4, 0.6], 0.0),
+}
+
+
+SUBOPTIMAL = pytest.mark.xfail(
+    strict=True,
+    reason="planner bug: with the loose OSQP set-up (eps 1e-5) the polish does not run ('solved "
+    "inaccurate' at max_iter 2000) or fails (status_polish -1), and _osqp_joint accepts the unpolished "
+    "iterate once it is within limits: the plan is 1.5e-5..2.4e-4 rad off the optimum, jerk cost "
+    "+1.5e-4 (relative)",
+)
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=SUBOPTIMAL) if n.startswith("velocity") else n for n in BINDING]
+)
+def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: str) -> None:
+    kw, L, W, D, v0 = BINDING[name]
+    lim = make_limits(1, **kw)
+    W, D = np.array(W), np.array(D)
+    init = np.array([[0.0], [v0], [0.0]])
+    bounds = dict(v_max=lim.v_max[0], a_max=lim.a_max[0], q_lim=(lim.q_min[0], lim.q_max[0]))
+    free = build_reference(D, 0.0, v0, 0.0, W, L=L)
+    x_free = solve_equality_only(free)
+    ref = build_reference(D, 0.0, v0, 0.0, W, L=L, **bounds)
+    assert (ref.G @ x_free - ref.h).max() > 1e-3, "the limit must bind for this test to mean anything"
+    x_ref = solve_slsqp(ref)
+
+    sol = Planner(lim, degree=L, control_hz=FC).solve(init, W[:, None], D)
+    assert sol.found, sol.error
+    assert sol.joint_paths == ("osqp",)
+    assert sol.osqp_iters > 0
+    t = np.concatenate([ref.ticks, np.linspace(0.0, D.sum(), 301)[:-1]])
+    got = sol.trajectory.sample(t)
+    np.testing.assert_allclose(got[:, 0, 0], ref.evaluate(x_ref, t), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got[:, 1, 0], ref.evaluate(x_ref, t, 1), rtol=0, atol=1e-5)
+    # same objective (jerk integral computed independently on both), above the free optimum
+    c_plan, c_ref, c_free = jerk_cost(sol.trajectory), ref.cost(x_ref), free.cost(x_free)
+    assert c_plan == pytest.approx(c_ref, rel=1e-6)
+    assert c_plan > c_free * (1.0 + 1e-6)
+    assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
+    assert max(condition_residuals(sol.trajectory, init, W[:, None]).values()) <= 1e-6
+
+
+@pytest.mark.parametrize(
+    "W, D",
+    [([0.8, 0.97, 0.5], [0.5, 0.5, 0.5]), ([0.95, 0.99, 0.2], [0.6, 0.3, 0.6])],
+    ids=["peak097", "peak099"],
+)
+def test_feasible_position_bound_problems_are_solved(W: list[float], D: list[float]) -> None:
+    """Regression: at 476dde0 OSQP (eps 1e-9) stopped at max_iter here, its iterate broke q_max by
+    ~3e-5 and the planner answered "no duration scale up to 64 works" after ~35 s of search."""
+    W_arr, D_arr = np.array(W), np.array(D)
+    lim = make_limits(1, q=1.0, v=10.0, a=100.0)
+    # feasible: the independent reference meets every constraint exactly, q touches q_max
+    ref = build_reference(D_arr, 0.0, 0.0, 0.0, W_arr, v_max=10.0, a_max=100.0, q_lim=(-1.0, 1.0))
+    x_ref = solve_slsqp(ref)
+    assert ref.evaluate(x_ref, ref.ticks).max() == pytest.approx(1.0, abs=1e-9)
+    init = np.zeros((3, 1))
+    sol = Planner(lim, degree=5, control_hz=FC).solve(init, W_arr[:, None], D_arr)
+    assert sol.found, sol.error
+    assert sol.applied == "none"
+    assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
+    assert max(condition_residuals(sol.trajectory, init, W_arr[:, None]).values()) <= 1e-6
+    assert jerk_cost(sol.trajectory) == pytest.approx(ref.cost(x_ref), rel=1e-6)
+
+
+def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Generator) -> None:
+    lim = make_limits(6, v=3.0, a=30.0)
+    planner = Planner(lim, degree=5, control_hz=FC)
+    D = np.array([0.4, 0.3, 0.5, 0.4, 0.6])
+    init = np.stack([rng.uniform(-1, 1, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform(-1, 1, 6)])
+    W = init[0] + np.cumsum(rng.uniform(-0.2, 0.2, (5, 6)), axis=0)
+    sol = planner.plan(init, W, D)
+    assert sol.path == "fast"
+    X_fast = sol.trajectory.coeffs.reshape(-1, 6, order="C")  # (N*(L+1), dof) like the QP vector
+    st = planner.structure(D)
+    b = st.rhs(init[0], init[1], init[2], W)
+    lo, hi = st.bounds(lim, init[0], init[1], init[2])
+    n = st.n
+    for j in range(6):
+        # the planner's OSQP step (with exact equality projection), cold-started from zero
+        xj, iters, ok = planner._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], np.zeros(n))
+        assert ok and iters > 0
+        np.testing.assert_allclose(xj, X_fast[:, j], rtol=0, atol=1e-6)
+        # and the structure's raw OSQP problem, before any projection
+        prob = st.osqp_solver()
+        prob.update(l=np.concatenate((b[:, j], lo[:, j])), u=np.concatenate((b[:, j], hi[:, j])))
+        prob.warm_start(x=np.zeros(n))
+        res = prob.solve(raise_error=False)
+        assert res.info.status == "solved", res.info.status
+        np.testing.assert_allclose(res.x, X_fast[:, j], rtol=0, atol=1e-5)

@@ -1,0 +1,138 @@
+"""InfeasibleError details and the reject / stretch / tail policies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import FC, make_limits
+from planning_reference import (
+    build_reference,
+    condition_residuals,
+    limit_excess,
+    solve_equality_only,
+)
+
+from wosplan.errors import InfeasibleError, PlanningError
+from wosplan.planning.planner import Planner
+
+
+def _velocity_breach() -> tuple[Planner, np.ndarray, np.ndarray, np.ndarray]:
+    """3 joints; only joint 1 moves far, in its second segment: a velocity (not acceleration) breach."""
+    lim = make_limits(3, v=1.0, a=100.0)
+    planner = Planner(lim, degree=5, control_hz=FC)
+    init = np.zeros((3, 3))
+    W = np.array([[0.01, 0.02, 0.0], [0.02, 2.0, 0.05]])
+    return planner, init, W, np.array([1.0, 1.0])
+
+
+def test_infeasible_error_names_joint_segment_limit_value_bound_and_min_scale() -> None:
+    planner, init, W, D = _velocity_breach()
+    sol = planner.solve(init, W, D, policy="reject")
+    assert not sol.found and sol.trajectory is None
+    err = sol.error
+    assert isinstance(err, InfeasibleError) and isinstance(err, PlanningError)
+    assert err.joint == 1
+    assert err.details["joint_name"] == "j2"
+    assert err.segment == 1
+    assert err.limit == "velocity"
+    assert err.bound == pytest.approx(1.0) and abs(err.value) > 1.0
+    assert err.to_dict()["code"] == "infeasible"
+    assert err.min_scale is not None and err.min_scale > 1.0
+    assert err.details["min_scale"] == err.min_scale
+    with pytest.raises(InfeasibleError) as info:
+        planner.plan(init, W, D)
+    assert info.value.joint == 1 and info.value.limit == "velocity"
+    # scaling by min_scale works
+    ok = planner.solve(init, W, D * err.min_scale)
+    assert ok.found, ok.error
+    assert max(limit_excess(ok.trajectory, planner.limits, FC).values()) <= 1e-5
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="planner bug: _search_scale's trials use _attempt(locate=False), i.e. only the fast OSQP "
+    "set-up (robust=False); it fails where the robust set-up succeeds, so min_scale (3.097 here) is the "
+    "fast-OSQP threshold, not the smallest working scale (0.95 x min_scale = 2.94 plans fine)",
+)
+def test_min_scale_is_the_smallest_working_scale() -> None:
+    planner, init, W, D = _velocity_breach()
+    min_scale = planner.solve(init, W, D).error.min_scale
+    assert planner.solve(init, W, D * min_scale).found
+    assert not planner.solve(init, W, D * 0.98 * min_scale).found
+
+
+def test_stretch_scales_every_duration_by_scale_and_holds_the_limits() -> None:
+    planner, init, W, D = _velocity_breach()
+    min_scale = planner.solve(init, W, D).error.min_scale
+    sol = planner.solve(init, W, D, policy="stretch")
+    assert sol.found and sol.applied == "stretch"
+    assert sol.scale == pytest.approx(min_scale, rel=2e-3) and sol.scale > 1.0
+    np.testing.assert_allclose(sol.durations, D * sol.scale, rtol=1e-12)
+    np.testing.assert_allclose(sol.trajectory.durations, D * sol.scale, rtol=1e-12)
+    np.testing.assert_array_equal(sol.requested_durations, D)
+    assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-5
+    assert max(condition_residuals(sol.trajectory, init, W).values()) <= 1e-6
+
+
+def _stream_request() -> tuple[Planner, np.ndarray, np.ndarray, np.ndarray]:
+    """A teleop-like buffer: 5 waypoints 0.05 s apart on a ramp at 1 rad/s, arriving at speed.
+
+    The stop inside the last 0.05 s segment needs ~3 v / D = 60 rad/s² > a_max = 15.
+    """
+    lim = make_limits(2, v=3.0, a=15.0)
+    planner = Planner(lim, degree=5, control_hz=FC)
+    v = np.array([1.0, -0.4])
+    init = np.stack([np.array([0.1, 0.2]), v, np.zeros(2)])
+    D = np.full(5, 0.05)
+    W = init[0] + np.cumsum(D)[:, None] * v[None, :]
+    return planner, init, W, D
+
+
+def _fast_path_ok(planner: Planner, init: np.ndarray, W: np.ndarray, D: np.ndarray) -> bool:
+    """Whether the equality-only optimum (independent reference) meets every limit at the ticks."""
+    lim = planner.limits
+    for j in range(W.shape[1]):
+        ref = build_reference(D, *init[:, j], W[:, j], L=planner.degree, fc=planner.control_hz)
+        x = solve_equality_only(ref)
+        if np.abs(ref.evaluate(x, ref.ticks, 1)).max() > lim.v_max[j] * (1 + 1e-9):
+            return False
+        if np.abs(ref.evaluate(x, ref.ticks, 2)).max() > lim.a_max[j] * (1 + 1e-9):
+            return False
+    return True
+
+
+def test_tail_lengthens_only_the_last_segment_by_whole_control_periods() -> None:
+    planner, init, W, D = _stream_request()
+    rejected = planner.solve(init, W, D, policy="reject")
+    assert not rejected.found and rejected.error.limit == "acceleration"
+    sol = planner.solve(init, W, D, policy="tail")
+    assert sol.found and sol.applied == "tail", sol.error
+    assert sol.scale == 1.0
+    np.testing.assert_array_equal(sol.durations[:-1], D[:-1])
+    ext = sol.durations[-1] - D[-1]
+    assert ext == pytest.approx(sol.tail_extension, abs=1e-12) and ext > 0
+    k = round(ext * FC)
+    assert k >= 1 and abs(ext * FC - k) < 1e-9
+    assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-5
+    assert max(condition_residuals(sol.trajectory, init, W).values()) <= 1e-6
+    # minimal on the grid in the fast-path sense: one control period less breaks a limit
+    if sol.path == "fast":
+        assert _fast_path_ok(planner, init, W, sol.durations)
+        shorter = sol.durations.copy()
+        shorter[-1] -= 1.0 / FC
+        assert not _fast_path_ok(planner, init, W, shorter)
+
+
+def test_structure_cache_is_reused_for_equal_durations() -> None:
+    planner = Planner(make_limits(2, v=3.0, a=15.0), degree=5, control_hz=FC)
+    init = np.zeros((3, 2))
+    W = np.array([[0.1, 0.0], [0.2, 0.1], [0.25, 0.1]])
+    D = np.array([0.5, 0.4, 0.6])
+    assert planner.solve(init, W, D).found
+    misses, hits = planner.cache_misses, planner.cache_hits
+    for shift in (0.0, 0.01, -0.02):  # new waypoints, same durations
+        assert planner.solve(init, W + shift, D).found
+    assert planner.cache_misses == misses
+    assert planner.cache_hits == hits + 3
+    assert planner.solve(init, W, D * 1.1).found
+    assert planner.cache_misses == misses + 1
