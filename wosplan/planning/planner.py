@@ -369,7 +369,8 @@ class Planner:
         error = None
         for j in bad_joints:
             if use_osqp:
-                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j])
+                # policy-search trials (locate=False) use the fast OSQP set-up only
+                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j], robust=locate)
                 iters += it
                 paths[j] = "osqp"
             else:
@@ -385,29 +386,52 @@ class Planner:
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
         return _Attempt(error is None, X, paths, error, iters)
 
-    def _osqp_joint(self, st: QPStructure, b, lo, hi, x0) -> tuple[np.ndarray, int, bool]:
-        """Solve one joint's QP with OSQP, then project onto the equalities exactly."""
-        prob = st.osqp_solver()
+    def _osqp_joint(
+        self, st: QPStructure, b, lo, hi, x0, *, robust: bool = True
+    ) -> tuple[np.ndarray, int, bool]:
+        """Solve one joint's QP with OSQP, then make it exact.
+
+        OSQP's iterate is finished by an active-set polish (:func:`_active_set_polish`, seeded with
+        OSQP's duals) when OSQP did not converge or its answer misses a limit, and always by an
+        exact equality projection. Returns ``(x, osqp iterations, within limits)``.
+        """
         lower = np.concatenate((b, lo))
         upper = np.concatenate((b, hi))
-        try:
-            prob.update(l=lower, u=upper)
-            prob.warm_start(x=x0)
-            res = prob.solve(raise_error=False)
-        except Exception as exc:  # osqp raises its own ValueError/OSQPException types
-            raise SolverError(f"OSQP failed: {exc}") from exc
-        status = res.info.status
-        iters = int(res.info.iter)
-        if res.x is None or not np.all(np.isfinite(res.x)) or "infeasible" in status:
-            return x0, iters, False
-        x = res.x.reshape(-1, 1)
-        # exact equality projection: smallest-jerk correction that restores every equality row
-        x = x + st.correction(b.reshape(-1, 1) - st.A_eq @ x)
-        x = x[:, 0]
-        vals = st.sample_values(x)
-        tol = 1e-6 * np.maximum(np.abs(hi), 1e-9)
-        ok = bool(np.all(vals <= hi + tol) and np.all(vals >= lo - tol))
-        return x, iters, ok
+        iters = 0
+        x = x0
+        for use_robust in (False, True) if robust else (False,):
+            prob = st.osqp_solver(use_robust)
+            try:
+                prob.update(l=lower, u=upper)
+                prob.warm_start(x=x0)
+                res = prob.solve(raise_error=False)
+            except Exception as exc:  # osqp raises its own ValueError/OSQPException types
+                raise SolverError(f"OSQP failed: {exc}") from exc
+            iters += int(res.info.iter)
+            status = res.info.status
+            if res.x is None or not np.all(np.isfinite(res.x)):
+                continue
+            if status.startswith(("primal infeasible", "dual infeasible")) and not status.endswith(
+                "inaccurate"
+            ):
+                return x0, iters, False
+            x = self._project(st, b, res.x)
+            if _within(st.sample_values(x), lo, hi):
+                return x, iters, True
+            y = res.y[st.m_eq :] if res.y is not None and np.all(np.isfinite(res.y)) else None
+        if robust:
+            xp = _active_set_polish(st, b, lo, hi, x, y if x is not x0 else None)
+            if xp is None:
+                xp = _slsqp_fallback(st, b, lo, hi, x)
+            if xp is not None:
+                return xp, iters, True
+        return x, iters, False
+
+    @staticmethod
+    def _project(st: QPStructure, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Exact equality projection: the smallest-jerk correction that restores every equality row."""
+        x = x.reshape(-1, 1)
+        return (x + st.correction(b.reshape(-1, 1) - st.A_eq @ x))[:, 0]
 
     def _describe(self, st: QPStructure, j: int, vals, lo, hi) -> InfeasibleError:
         """An InfeasibleError naming the joint, segment and limit that binds worst."""
@@ -563,6 +587,114 @@ class Planner:
         Dk = D.copy()
         Dk[-1] = D[-1] + best_k * dt
         return Dk, best, n
+
+
+def _within(vals: np.ndarray, lo: np.ndarray, hi: np.ndarray, rtol: float = 1e-6) -> bool:
+    """Whether scaled sample values lie within their bounds, with a relative slack."""
+    slack = rtol * (1.0 + np.abs(hi))
+    return bool(np.all(vals <= hi + slack) and np.all(vals >= lo - slack))
+
+
+def _active_set_polish(
+    st: QPStructure,
+    b: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray | None,
+    max_iter: int = 200,
+) -> np.ndarray | None:
+    """Exact solution of one joint's QP by a primal-dual active-set loop seeded from OSQP.
+
+    The working set starts with the rows OSQP reports active (nonzero duals) or that are near or
+    past a bound; each step solves the equality-constrained QP with the working rows held at their
+    bounds (a small dense KKT system, least squares when rows are dependent), then adds the most
+    violated row or drops the row whose multiplier has the wrong sign. Returns None when it does
+    not settle (the caller then reports the joint infeasible) or the problem is too large.
+    """
+    S = st.dense_samples()
+    if S is None:
+        return None
+    n, m = st.n, st.m_eq
+    vals = S @ x
+    span = 1.0 + np.abs(hi)
+    near_hi = vals >= hi - 1e-6 * span
+    near_lo = vals <= lo + 1e-6 * span
+    side = np.zeros(vals.size, dtype=int)  # +1: held at hi, -1: held at lo, 0: free
+    side[near_hi] = 1
+    side[near_lo & ~near_hi] = -1
+    if y is not None:
+        ytol = 1e-9 * max(1.0, float(np.abs(y).max()))
+        side[y > ytol] = 1
+        side[y < -ytol] = -1
+    H2 = 2.0 * st.H
+    for _ in range(max_iter):
+        act = np.nonzero(side)[0]
+        k = act.size
+        K = np.zeros((n + m + k, n + m + k))
+        K[:n, :n] = H2
+        K[:n, n : n + m] = st.A_eq.T
+        K[n : n + m, :n] = st.A_eq
+        if k:
+            K[:n, n + m :] = S[act].T
+            K[n + m :, :n] = S[act]
+        rhs = np.zeros(n + m + k)
+        rhs[n : n + m] = b
+        rhs[n + m :] = np.where(side[act] > 0, hi[act], lo[act])
+        sol, *_ = np.linalg.lstsq(K, rhs, rcond=1e-13)
+        xk = sol[:n]
+        lam = -sol[n + m :]  # multiplier of S x <= hi (>= 0 when the upper bound pushes)
+        v = S @ xk
+        over = np.maximum(v - hi, lo - v) / span
+        over[act] = -np.inf
+        # Bland's rule (lowest index first) for both adding and dropping: the sample rows near a
+        # touched limit are nearly dependent, and most-violated choices cycle there.
+        violated = np.nonzero(over > 1e-9)[0]
+        if violated.size:
+            r = int(violated[0])
+            side[r] = 1 if v[r] > hi[r] else -1
+            continue
+        wrong = lam * side[act]  # upper rows need lam >= 0, lower rows lam <= 0
+        bad = np.nonzero(wrong < -1e-9 * max(1.0, float(np.abs(lam).max())))[0] if k else ()
+        if len(bad):
+            side[act[int(bad[0])]] = 0
+            continue
+        if np.abs(st.A_eq @ xk - b).max() > 1e-9 * (1.0 + np.abs(b).max()):
+            return None
+        return xk
+    return None
+
+
+def _slsqp_fallback(st: QPStructure, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray):
+    """Last resort when OSQP and the active-set polish both fail (ADMM can stall for thousands of
+    iterations on a limit touched right next to a waypoint): SciPy's SLSQP, an SQP method that is
+    exact on a QP, seeded with OSQP's iterate. Small problems only; None when it fails too."""
+    S = st.dense_samples()
+    if S is None or st.n > 600:
+        return None
+    from scipy.optimize import minimize
+
+    H2 = 2.0 * st.H
+    cons = [
+        {"type": "eq", "fun": lambda z: st.A_eq @ z - b, "jac": lambda z: st.A_eq},
+        {"type": "ineq", "fun": lambda z: hi - S @ z, "jac": lambda z: -S},
+        {"type": "ineq", "fun": lambda z: S @ z - lo, "jac": lambda z: S},
+    ]
+    try:
+        res = minimize(
+            lambda z: z @ st.H @ z,
+            x,
+            jac=lambda z: H2 @ z,
+            constraints=cons,
+            method="SLSQP",
+            options={"maxiter": 500, "ftol": 1e-15},
+        )
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    if not np.all(np.isfinite(res.x)):
+        return None
+    xk = Planner._project(st, b, res.x)
+    return xk if _within(S @ xk, lo, hi) else None
 
 
 def _pad_state(init: np.ndarray) -> np.ndarray:

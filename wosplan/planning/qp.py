@@ -146,6 +146,7 @@ class QPStructure:
         self._wp_rows = np.arange(3, 3 + N)
         self._jp_rows = 3 + N + 3 * np.arange(N - 1)
         self._osqp = None
+        self._osqp_robust = None
         self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
 
     # -- equalities -------------------------------------------------------------------------------
@@ -232,12 +233,29 @@ class QPStructure:
         self.orders = orders
         self.n_samples = J
         seg = layout.segment
-        # values of every sample row, (rows, C), and the column where each row's block starts
+        # Position samples that fall on a waypoint are fixed by an equality row (and waypoints are
+        # validated within the position limits): a duplicate bound there makes the QP degenerate
+        # when the waypoint sits on a limit, so those rows are left out.
+        breaks = np.cumsum(D)
+        on_wp = np.isclose(layout.times[:, None], breaks[None, :], rtol=0.0, atol=1e-9).any(axis=1)
         ratio = self.d_ref / D[seg]
-        vals = np.concatenate([_deriv_factors(C, r, layout.s) * (ratio**r)[:, None] for r in orders])
-        self._sample_vals = vals
-        self._sample_seg = np.tile(seg, len(orders))
+        vals, row_order, row_sample = [], [], []
+        idx = np.arange(J)
+        for r in orders:
+            keep = ~on_wp if r == 0 else np.ones(J, dtype=bool)
+            vals.append(_deriv_factors(C, r, layout.s[keep]) * (ratio[keep] ** r)[:, None])
+            row_order.append(np.full(int(keep.sum()), r))
+            row_sample.append(idx[keep])
+        self._sample_vals = np.concatenate(vals) if vals else np.zeros((0, C))
+        self.row_order = np.concatenate(row_order).astype(int)
+        self.row_sample = np.concatenate(row_sample).astype(int)
+        self._sample_seg = seg[self.row_sample]
         self._S_dense: np.ndarray | bool | None = None  # built on first use when small
+
+    def dense_samples(self) -> np.ndarray | None:
+        """The sample rows as a dense (rows, n) matrix, or None when too large for that."""
+        self.sample_values(np.zeros(self.n))
+        return None if self._S_dense is False else self._S_dense
 
     def sample_values(self, X: np.ndarray) -> np.ndarray:
         """Scaled sample-row values of coefficients ``X`` (n,) or (n, dof): shape (rows,) or (rows, dof).
@@ -288,7 +306,6 @@ class QPStructure:
             hit = self._bounds_cache.get(id(limits))
             if hit is not None and hit[0] is limits:
                 return hit[1], hit[2]
-        J = self.n_samples
         dr = self.d_ref
         lo_parts = [np.minimum(limits.q_min, q0)]
         hi_parts = [np.maximum(limits.q_max, q0)]
@@ -300,18 +317,17 @@ class QPStructure:
             jm = limits.j_max * dr**3
             lo_parts.append(-jm)
             hi_parts.append(jm)
-        lo = np.repeat(np.stack(lo_parts), J, axis=0)
-        hi = np.repeat(np.stack(hi_parts), J, axis=0)
+        lo = np.stack(lo_parts)[self.row_order]
+        hi = np.stack(hi_parts)[self.row_order]
         if inside:
             self._bounds_cache[id(limits)] = (limits, lo, hi)
         return lo, hi
 
     def unscale_row(self, row: int) -> tuple[str, int, float]:
         """(limit name, sample index, factor to physical units) of a sample row."""
-        J = max(self.n_samples, 1)
-        order = self.orders[row // J]
+        order = int(self.row_order[row])
         name = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}[order]
-        return name, row % J, 1.0 / self.d_ref**order
+        return name, int(self.row_sample[row]), 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
     def _build_solution_map(self, A: np.ndarray, H: np.ndarray):
@@ -361,15 +377,27 @@ class QPStructure:
         return self._kkt_lu.solve(rhs)[: self.n]
 
     # -- OSQP ------------------------------------------------------------------------------------
-    def osqp_solver(self):
-        """The OSQP problem of this structure, set up (and factorised) once, reused for all joints."""
-        if self._osqp is None:
+    def osqp_solver(self, robust: bool = False):
+        """The OSQP problem of this structure, set up (and factorised) once, reused for all joints.
+
+        robust=False: adaptive rho, short iteration cap (fast on most problems). robust=True: fixed
+        rho = 1 (the problems are normalised), which converges where adaptive rho stalls, e.g. a
+        position limit touched near a waypoint. Both polish, so loose termination is exact enough.
+        """
+        attr = "_osqp_robust" if robust else "_osqp"
+        prob = getattr(self, attr, None)
+        if prob is None:
             import osqp
 
             P = sp.triu(sp.csc_matrix(self.H), format="csc")
             A = sp.vstack([sp.csr_matrix(self.A_eq), self.sample_matrix_sparse()], format="csc")
             m = A.shape[0]
             prob = osqp.OSQP()
+            extra = (
+                dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-4, eps_rel=1e-4)
+                if robust
+                else dict(max_iter=2000, eps_abs=1e-5, eps_rel=1e-5)
+            )
             prob.setup(
                 P=P,
                 q=np.zeros(self.n),
@@ -377,15 +405,12 @@ class QPStructure:
                 l=-np.ones(m),
                 u=np.ones(m),
                 verbose=False,
-                eps_abs=1e-9,
-                eps_rel=1e-9,
-                eps_prim_inf=1e-7,
-                eps_dual_inf=1e-7,
-                max_iter=10000,
+                eps_prim_inf=1e-6,
+                eps_dual_inf=1e-6,
                 polishing=True,
-                polish_refine_iter=5,
+                polish_refine_iter=10,
                 warm_starting=True,
-                adaptive_rho=True,
+                **extra,
             )
-            self._osqp = prob
-        return self._osqp
+            setattr(self, attr, prob)
+        return prob
