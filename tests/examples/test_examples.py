@@ -1,0 +1,60 @@
+"""The examples of ``examples/`` in their reduced CI form (``--quick``, embedded lockstep daemon):
+each runs in-process through its ``main([...])``, prints its numbers as one JSON object on the last
+line, writes its PNGs, and its numbers are checked against the bounds of issue 8."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def load(name: str) -> ModuleType:
+    """Import ``examples/<name>.py`` as a module (the examples folder goes on sys.path for its helpers)."""
+    if str(EXAMPLES) not in sys.path:
+        sys.path.insert(0, str(EXAMPLES))
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run(
+    name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], *extra: str
+) -> tuple[int, dict[str, Any]]:
+    """Run an example's ``main`` in CI form; its exit code and its JSON results (the last line)."""
+    code = load(name).main(["--quick", "--json", "--out", str(tmp_path), *extra])
+    out = capsys.readouterr().out.strip().splitlines()
+    return code, json.loads(out[-1])
+
+
+def pngs(folder: Path) -> list[Path]:
+    files = sorted(folder.glob("*.png"))
+    assert files, f"no PNG written to {folder}"
+    for f in files:
+        assert f.stat().st_size > 5_000, f"{f.name} looks empty"
+    return files
+
+
+def test_draw_shapes(tmp_path, capsys):
+    code, res = run("draw_shapes", tmp_path, capsys)
+    assert code == 0, res["failed_checks"]
+    assert res["ok"] is True
+    assert res["fr3_line_planned_dev_mm"] <= 1.0  # the issue's bound
+    # waypoints lie on the circle; the chords between them fall inside it by the sagitta
+    # r (1 - cos(pi / N)) = 1.22 mm; joint-space interpolation may bend the path about as much again
+    sagitta_mm = 1e3 * 0.08 * (1 - math.cos(math.pi / 18))
+    assert res["sagitta_mm"] == pytest.approx(sagitta_mm, abs=1e-3)
+    assert res["fr3_circle_planned_dev_mm"] <= 1.5 * sagitta_mm
+    assert res["fr3_line_executed_dev_mm"] <= 5.0 and res["fr3_circle_executed_dev_mm"] <= 5.0
+    assert {p.name for p in pngs(tmp_path)} >= {"fr3_paths.png", "fr3_joint.png"}
