@@ -161,8 +161,14 @@ class PaperBaselinePlanner:
             bound = np.concatenate((np.full(J, self.limits.v_max[j]), np.full(J, self.limits.a_max[j])))
             prob = osqp.OSQP()
             try:
-                prob.setup(P=P, q=np.zeros(P.shape[0]), A=A, l=np.concatenate((b, -bound)),
-                           u=np.concatenate((b, bound)), verbose=False)
+                prob.setup(
+                    P=P,
+                    q=np.zeros(P.shape[0]),
+                    A=A,
+                    l=np.concatenate((b, -bound)),
+                    u=np.concatenate((b, bound)),
+                    verbose=False,
+                )
                 res = prob.solve(raise_error=False)
             except Exception as exc:  # osqp raises its own ValueError/OSQPException types
                 raise SolverError(f"baseline OSQP failed on joint {j}: {exc}") from exc

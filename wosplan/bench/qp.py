@@ -1,0 +1,454 @@
+"""``wosplan bench qp``: the paper's Fig. 4 timing experiment on the real code path.
+
+Scenario (chosen to be realistic and feasible, and printed with the results):
+
+* a robot of the default cell (``ur5`` unless ``--robot``), its limits, degree and control rate;
+* a Cartesian target moving on a smooth closed curve in front of the robot's home pose: a circle of
+  radius 5 cm in the base y-z plane with a 1 cm, 2x-frequency wobble in x, one lap every 8 s
+  (about 4 cm/s), at the home orientation;
+* a streaming client at ``--rate`` Hz: request k, sent at t_k = k / rate, carries the next
+  ``--waypoints`` target poses t_k + i / rate (i = 1 .. n), each with duration 1 / rate; every
+  request preempts the previous one (the paper's teleoperation mode);
+* as the daemon does: the IK of the buffer seeded at the reference position (``IKSolver.solve_path``),
+  the initial state the previous plan evaluated at the switch tick t_k, ``Planner.solve`` with
+  ``start_time = t_k`` and ``on_infeasible = tail`` (the stream's last segment must stop).
+
+Timings per request [ms]: ``plan`` = Planner.solve (IK excluded), ``request`` = IK + plan,
+``qp`` = ``Solution.timing['solve_ms']`` (the QP work alone), ``ik`` = IK alone. The baseline
+(:class:`~wosplan.planning.baseline.PaperBaselinePlanner`: absolute-time monomials, one fresh OSQP
+problem per joint per request, default OSQP settings) solves the same waypoints from the same
+initial state with the durations our plan used, in the same run; ``speedup_p50`` is its p50 over
+our ``plan`` p50. With ruckig installed, one rest-to-rest target per sample is timed with ruckig and
+with ``Planner.solve`` (N = 1, the duration found once by ``stretch`` for that target).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from wosplan.bench.stats import format_summary, histogram_text, summarize, summary_header
+from wosplan.errors import UnknownRobotError, ValidationError, WosplanError
+
+__all__ = ["QPBenchConfig", "add_parser", "machine_info", "run", "run_cli"]
+
+#: Requests run before timing starts (structure cache, OSQP set-up, allocator warm-up).
+WARMUP = 20
+#: Circle radius [m], lap period [s], wobble amplitude [m] of the moving target.
+RADIUS, PERIOD, WOBBLE = 0.05, 8.0, 0.01
+
+
+@dataclass(frozen=True)
+class QPBenchConfig:
+    """Settings of one bench run.
+
+    robot: robot id in the cell. samples: timed requests. waypoints: buffer length n.
+    degree: polynomial degree L (None: the robot's). rate: client rate [Hz].
+    ruckig_samples: rest-to-rest targets timed against ruckig (0 to skip). seed: RNG seed.
+    """
+
+    robot: str = "ur5"
+    samples: int = 400
+    waypoints: int = 5
+    degree: int | None = 5
+    rate: float = 20.0
+    ruckig_samples: int = 1000
+    seed: int = 0
+
+    def check(self) -> None:
+        """Raise :class:`ValidationError` for settings no run could use."""
+        if self.samples < 1:
+            raise ValidationError("--samples must be >= 1", field="samples")
+        if self.waypoints < 1:
+            raise ValidationError("--waypoints must be >= 1", field="waypoints")
+        if self.degree is not None and self.degree < 4:
+            raise ValidationError("--degree must be >= 4", field="degree")
+        if not (self.rate > 0 and np.isfinite(self.rate)):
+            raise ValidationError("--rate must be a positive number [Hz]", field="rate")
+        if self.ruckig_samples < 0:
+            raise ValidationError("--ruckig-samples must be >= 0", field="ruckig_samples")
+
+
+def machine_info() -> dict[str, Any]:
+    """Where the figures come from: CPU model, cores, Python and library versions."""
+    import osqp
+    import scipy
+
+    cpu = platform.processor() or platform.machine()
+    fields: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                key, sep, value = line.partition(":")
+                if sep and key.strip().lower() not in fields:
+                    fields[key.strip().lower()] = value.strip()
+    except OSError:
+        pass
+    for key in ("model name", "hardware", "model"):  # x86, then ARM boards (Pi, Jetson)
+        if fields.get(key):
+            cpu = fields[key]
+            break
+    try:
+        from importlib.metadata import version
+
+        osqp_version = version("osqp")
+    except Exception:  # metadata missing in odd installs: fall back to the module
+        osqp_version = getattr(osqp, "__version__", "unknown")
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "osqp": osqp_version,
+    }
+
+
+def _robot_config(robot_id: str):
+    """The default cell's robot ``robot_id``; :class:`UnknownRobotError` naming the known ones."""
+    from wosplan.config import load_cell
+
+    cell = load_cell()
+    for r in cell.robots:
+        if r.id == robot_id:
+            return r
+    known = ", ".join(r.id for r in cell.robots)
+    raise UnknownRobotError(f"no robot {robot_id!r} in the default cell (known: {known})", robot=robot_id)
+
+
+def _target(t: float, p0: np.ndarray) -> np.ndarray:
+    """Target position at time t [s]: circle in y-z around p0 plus an x wobble [m]."""
+    w = 2.0 * np.pi / PERIOD
+    return p0 + np.array(
+        [WOBBLE * np.sin(2.0 * w * t), RADIUS * np.sin(w * t), RADIUS * (np.cos(w * t) - 1.0)]
+    )
+
+
+def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
+    """Run the streaming scenario: our planner and the paper baseline on the same requests."""
+    from wosplan.kinematics import IKSolver, RobotModel
+    from wosplan.planning.baseline import PaperBaselinePlanner
+    from wosplan.planning.planner import Planner
+
+    robot = _robot_config(cfg.robot)
+    degree = cfg.degree if cfg.degree is not None else robot.degree
+    model = RobotModel(robot)
+    ik = IKSolver(model)
+    planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
+    baseline = PaperBaselinePlanner(robot.limits, degree=degree, control_hz=robot.control_hz)
+    R0, p0 = model.fk_rp(robot.home)
+    dt_req = 1.0 / cfg.rate
+    n = cfg.waypoints
+    D = np.full(n, dt_req)
+    dt_ctrl = 1.0 / robot.control_hz
+    init = np.zeros((3, robot.dof))
+    init[0] = robot.home
+    traj = None
+    rows: dict[str, list[float]] = {k: [] for k in ("ik", "plan", "qp", "request", "baseline")}
+    paths: dict[str, int] = {}
+    applied: dict[str, int] = {}
+    base_status: dict[str, int] = {}
+    ours_err: list[float] = []
+    base_err: list[float] = []
+    for k in range(WARMUP + cfg.samples):
+        # the switch tick: the client's send time rounded up to the robot's control grid
+        t_k = np.ceil((k * dt_req) / dt_ctrl - 1e-9) * dt_ctrl
+        state = init if traj is None else traj.state_at(t_k)[:3]
+        targets = [(R0, _target(t_k + (i + 1) * dt_req, p0)) for i in range(n)]
+        t0 = time.perf_counter()
+        W = ik.solve_path(targets, state[0])
+        t1 = time.perf_counter()
+        sol = planner.solve(state, W, D, start_time=t_k, policy="tail")
+        t2 = time.perf_counter()
+        if not sol.found:
+            raise WosplanError(f"bench request {k} was not planned: {sol.error}")
+        bsol_t0 = time.perf_counter()
+        bsol = baseline.plan(state, W, sol.durations)
+        bsol_t1 = time.perf_counter()
+        traj = sol.trajectory
+        if k < WARMUP:
+            continue
+        rows["ik"].append((t1 - t0) * 1e3)
+        rows["plan"].append((t2 - t1) * 1e3)
+        rows["request"].append((t2 - t0) * 1e3)
+        rows["qp"].append(sol.timing["solve_ms"])
+        rows["baseline"].append((bsol_t1 - bsol_t0) * 1e3)
+        paths[sol.path] = paths.get(sol.path, 0) + 1
+        applied[sol.applied] = applied.get(sol.applied, 0) + 1
+        for s in bsol.statuses:
+            base_status[s] = base_status.get(s, 0) + 1
+        ours_err.append(sol.waypoint_error)
+        base_err.append(bsol.waypoint_error(W))
+    return {
+        "robot": robot.id,
+        "dof": robot.dof,
+        "degree": degree,
+        "control_hz": robot.control_hz,
+        "rows": rows,
+        "path_counts": paths,
+        "applied_counts": applied,
+        "baseline_status_counts": base_status,
+        "waypoint_error_max": float(max(ours_err)),
+        "baseline_waypoint_error_max": float(max(base_err)),
+        "baseline_waypoint_error_p50": float(np.median(base_err)),
+    }
+
+
+def _ruckig(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | None:
+    """Rest-to-rest single targets: ruckig against Planner.solve (N = 1). None without ruckig.
+
+    Ruckig finds the time-optimal duration itself; ours is given one. ``ours``: each target with its
+    own smallest feasible duration (found once by ``stretch``, outside the timing), so every solve
+    builds its QP structure, as a fresh single-target request does. ``ours_cached``: every target
+    with one common duration, so every solve is a cache hit (the solve alone).
+    """
+    if cfg.ruckig_samples == 0:
+        return None
+    try:
+        import ruckig
+    except ImportError:
+        return None
+    from wosplan.planning.planner import Planner
+
+    robot = _robot_config(robot_id)
+    lim = robot.limits
+    dof = robot.dof
+    j_max = lim.j_max if lim.j_max is not None else 50.0 * lim.a_max
+    rng = np.random.default_rng(cfg.seed)
+    span = lim.q_max - lim.q_min
+    lo, hi = lim.q_min + 0.25 * span, lim.q_max - 0.25 * span
+    otg = ruckig.Ruckig(dof)
+    inp = ruckig.InputParameter(dof)
+    out = ruckig.Trajectory(dof)
+    inp.max_velocity = lim.v_max.tolist()
+    inp.max_acceleration = lim.a_max.tolist()
+    inp.max_jerk = j_max.tolist()
+    planner = Planner(lim, degree=degree, control_hz=robot.control_hz)
+    m = cfg.ruckig_samples
+    cases = []
+    for _ in range(m):
+        q0, q1 = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        init = np.zeros((3, dof))
+        init[0] = q0
+        # ours needs a duration: the smallest feasible one (stretch, once, outside the timing)
+        found = planner.solve(init, q1[None, :], np.array([1.0]), policy="stretch")
+        cases.append((q0, q1, init, found.durations.copy()))
+    # one common duration for every target, the longest any needs: every solve hits the cache
+    D_common = np.array([max(float(c[3][0]) for c in cases)])
+    t_r, t_o, t_c, r_dur, o_dur = [], [], [], [], []
+    for q0, q1, init, Dq in cases:
+        inp.current_position = q0.tolist()
+        inp.current_velocity = [0.0] * dof
+        inp.current_acceleration = [0.0] * dof
+        inp.target_position = q1.tolist()
+        t0 = time.perf_counter()
+        res = otg.calculate(inp, out)
+        t1 = time.perf_counter()
+        sol = planner.solve(init, q1[None, :], Dq)
+        t2 = time.perf_counter()
+        sol_c = planner.solve(init, q1[None, :], D_common)
+        t3 = time.perf_counter()
+        if res not in (ruckig.Result.Working, ruckig.Result.Finished) or not (sol.found and sol_c.found):
+            continue
+        t_r.append((t1 - t0) * 1e3)
+        t_o.append((t2 - t1) * 1e3)
+        t_c.append((t3 - t2) * 1e3)
+        r_dur.append(out.duration)
+        o_dur.append(float(Dq.sum()))
+    if not t_r:
+        return None
+    rs, os_, cs = summarize(t_r), summarize(t_o), summarize(t_c)
+    return {
+        "dof": dof,
+        "samples": len(t_r),
+        "jerk_limit": "configured" if lim.j_max is not None else "50 x a_max (none configured)",
+        "ruckig_p50_ms": rs["p50_ms"],
+        "ruckig_p99_ms": rs["p99_ms"],
+        "ours_p50_ms": os_["p50_ms"],
+        "ours_p99_ms": os_["p99_ms"],
+        "ratio_p50": os_["p50_ms"] / rs["p50_ms"],
+        "ours_cached_p50_ms": cs["p50_ms"],
+        "ratio_cached_p50": cs["p50_ms"] / rs["p50_ms"],
+        "ruckig_duration_p50_s": float(np.median(r_dur)),
+        "ours_duration_p50_s": float(np.median(o_dur)),
+    }
+
+
+def run(cfg: QPBenchConfig) -> dict[str, Any]:
+    """Run the bench; every figure in one JSON-able dict (timings in ms, errors in rad)."""
+    cfg.check()
+    s = _stream(cfg)
+    rows = s.pop("rows")
+    stats = {k: summarize(v) for k, v in rows.items()}
+    plan, base = stats["plan"], stats["baseline"]
+    result: dict[str, Any] = {
+        "bench": "qp",
+        "machine": machine_info(),
+        "scenario": {
+            "robot": s["robot"],
+            "dof": s["dof"],
+            "degree": s["degree"],
+            "control_hz": s["control_hz"],
+            "rate_hz": cfg.rate,
+            "waypoints": cfg.waypoints,
+            "duration_s": 1.0 / cfg.rate,
+            "target": f"circle r = {RADIUS * 100:g} cm in y-z, {WOBBLE * 100:g} cm x wobble, "
+            f"{PERIOD:g} s per lap (~{2 * np.pi * RADIUS / PERIOD * 100:.1f} cm/s), home orientation",
+            "on_infeasible": "tail",
+            "warmup": WARMUP,
+        },
+        "samples": cfg.samples,
+        "min_ms": plan["min_ms"],
+        "p50_ms": plan["p50_ms"],
+        "p90_ms": plan["p90_ms"],
+        "p99_ms": plan["p99_ms"],
+        "max_ms": plan["max_ms"],
+        "plan": plan,
+        "request": stats["request"],
+        "qp": stats["qp"],
+        "ik": stats["ik"],
+        "path_counts": s["path_counts"],
+        "applied_counts": s["applied_counts"],
+        "waypoint_error_max": s["waypoint_error_max"],
+        "baseline": base,
+        "baseline_p50_ms": base["p50_ms"],
+        "baseline_status_counts": s["baseline_status_counts"],
+        "baseline_waypoint_error_max": s["baseline_waypoint_error_max"],
+        "baseline_waypoint_error_p50": s["baseline_waypoint_error_p50"],
+        "speedup_p50": base["p50_ms"] / plan["p50_ms"],
+        "ruckig": _ruckig(cfg, s["robot"], s["degree"]),
+        "_histogram_ms": rows["plan"],
+        "_baseline_ms": rows["baseline"],
+        "_qp_ms": rows["qp"],
+    }
+    return result
+
+
+def format_text(r: dict[str, Any]) -> str:
+    """The human-readable report of :func:`run`'s result."""
+    m, sc = r["machine"], r["scenario"]
+    lines = [
+        f"wosplan bench qp - {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, "
+        f"scipy {m['scipy']}, osqp {m['osqp']}",
+        f"robot {sc['robot']} ({sc['dof']} joints), L = {sc['degree']}, control {sc['control_hz']:g} Hz; "
+        f"{sc['waypoints']} waypoints x {sc['duration_s'] * 1e3:g} ms sent at {sc['rate_hz']:g} Hz; "
+        f"target: {sc['target']}; on_infeasible {sc['on_infeasible']}",
+        f"{r['samples']} timed requests after {sc['warmup']} warm-up",
+        "",
+        summary_header(),
+        format_summary("plan (Planner.solve)", r["plan"]),
+        format_summary("QP alone (solve_ms)", r["qp"]),
+        format_summary("IK", r["ik"]),
+        format_summary("request (IK + plan)", r["request"]),
+        format_summary("paper baseline", r["baseline"]),
+        "",
+        f"paths {r['path_counts']}, policy applied {r['applied_counts']}",
+        f"speedup at p50 vs the paper baseline: {r['speedup_p50']:.1f}x "
+        f"(baseline OSQP statuses {r['baseline_status_counts']})",
+        f"waypoint error max: ours {r['waypoint_error_max']:.2e} rad, baseline "
+        f"{r['baseline_waypoint_error_max']:.2e} rad (p50 {r['baseline_waypoint_error_p50']:.2e})",
+    ]
+    rk = r["ruckig"]
+    if rk is None:
+        lines.append("ruckig: not installed (pip install wosplan[bench]) - skipped")
+    else:
+        lines.append(
+            f"ruckig, {rk['dof']}-joint rest-to-rest ({rk['samples']} targets, jerk {rk['jerk_limit']}): "
+            f"ruckig p50 {rk['ruckig_p50_ms'] * 1e3:.1f} us, ours p50 {rk['ours_p50_ms'] * 1e3:.1f} us "
+            f"-> ours/ruckig {rk['ratio_p50']:.1f}x; with a cached structure ours p50 "
+            f"{rk['ours_cached_p50_ms'] * 1e3:.1f} us -> {rk['ratio_cached_p50']:.1f}x "
+            f"(durations p50: ruckig {rk['ruckig_duration_p50_s']:.3f} s, "
+            f"ours {rk['ours_duration_p50_s']:.3f} s)"
+        )
+    lines += ["", "plan time histogram:", histogram_text(r["_histogram_ms"])]
+    return "\n".join(lines)
+
+
+def write_plot(r: dict[str, Any], path: str) -> None:
+    """A histogram PNG like the paper's Fig. 4 (needs matplotlib: ``pip install wosplan[plot]``)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise ValidationError(
+            "--plot needs matplotlib (pip install wosplan[plot])", field="plot"
+        ) from exc
+    fig, ax = plt.subplots(figsize=(7, 4))
+    data = [("plan (Planner.solve)", r["_histogram_ms"]), ("QP alone", r["_qp_ms"]),
+            ("paper baseline", r["_baseline_ms"])]
+    lo = max(min(min(v) for _, v in data), 1e-3)
+    hi = max(max(v) for _, v in data)
+    bins = np.geomspace(lo, hi * 1.01, 60)
+    for name, v in data:
+        ax.hist(v, bins=bins, histtype="step", linewidth=1.5, label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("time per request [ms]")
+    ax.set_ylabel("requests")
+    sc = r["scenario"]
+    ax.set_title(f"{sc['robot']}: {sc['waypoints']} waypoints at {sc['rate_hz']:g} Hz, L = {sc['degree']} "
+                 f"({r['machine']['cpu']})", fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def public(r: dict[str, Any]) -> dict[str, Any]:
+    """The result without the raw sample arrays (keys starting with ``_``)."""
+    return {k: v for k, v in r.items() if not k.startswith("_")}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+    """Register ``qp`` on a bench sub-parser set."""
+    p = sub.add_parser("qp", help="time the planner QP like the paper's Fig. 4",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robot", default="ur5", help="robot id of the default cell (default ur5)")
+    p.add_argument("--samples", type=int, default=400, help="timed requests (default 400)")
+    p.add_argument("--waypoints", type=int, default=5, help="waypoints per request (default 5)")
+    p.add_argument("--degree", type=int, default=5, help="polynomial degree L (default 5)")
+    p.add_argument("--rate", type=float, default=20.0, help="client request rate [Hz] (default 20)")
+    p.add_argument("--ruckig-samples", type=int, default=1000,
+                   help="rest-to-rest targets timed against ruckig (0 skips; default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="RNG seed")
+    p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    p.add_argument("--plot", metavar="FILE.png", help="write a histogram PNG like Fig. 4")
+    p.set_defaults(func=run_cli)
+    return p
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Entry point of ``wosplan bench qp``; returns the exit code."""
+    cfg = QPBenchConfig(
+        robot=args.robot,
+        samples=args.samples,
+        waypoints=args.waypoints,
+        degree=args.degree,
+        rate=args.rate,
+        ruckig_samples=args.ruckig_samples,
+        seed=args.seed,
+    )
+    try:
+        r = run(cfg)
+        if args.plot:
+            write_plot(r, args.plot)
+    except WosplanError as exc:
+        print(f"wosplan bench qp: {exc.message}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(public(r), indent=2))
+    else:
+        print(format_text(r))
+        if args.plot:
+            print(f"\nplot written to {args.plot}")
+    return 0
