@@ -58,3 +58,18 @@ def test_draw_shapes(tmp_path, capsys):
     assert res["fr3_circle_planned_dev_mm"] <= 1.5 * sagitta_mm
     assert res["fr3_line_executed_dev_mm"] <= 5.0 and res["fr3_circle_executed_dev_mm"] <= 5.0
     assert {p.name for p in pngs(tmp_path)} >= {"fr3_paths.png", "fr3_joint.png"}
+
+
+def test_dynamic_grasp(tmp_path, capsys):
+    code, res = run("dynamic_grasp", tmp_path, capsys)
+    assert code == 0, res["failed_checks"]
+    assert res["grasped"] is True  # the bound
+    assert res["lifted_m"] >= 0.10  # and the cube really came home in the hand
+    assert 0.0 < res["stop_to_grasp_s"] <= 6.0
+    assert res["plans"] >= 5  # it tracked: several preempting single-waypoint moves before the grasp
+    assert [p.name for p in pngs(tmp_path)] == ["grasp_x.png"]
+
+
+def test_dynamic_grasp_refuses_an_external_daemon(capsys):
+    assert load("dynamic_grasp").main(["--url", "http://127.0.0.1:9"]) == 2
+    assert "--embedded" in capsys.readouterr().err
