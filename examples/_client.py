@@ -184,6 +184,7 @@ class WosplanClient:
 # -- WebSocket -------------------------------------------------------------------------------------
 class WsClient:
     """The ``/v1/ws`` envelope: numbered requests, replies matched by id, pushed frames kept aside.
+    A context manager (closes the connection on exit).
 
     Args:
         ws_url: ``ws://host:port/v1/ws``. token: bearer token, sent as the handshake header.
@@ -191,13 +192,20 @@ class WsClient:
 
     def __init__(self, ws_url: str, token: str | None = None) -> None:
         headers = {"Authorization": f"Bearer {token}"} if token else None
-        self.ws: ClientConnection = ws_connect(ws_url, additional_headers=headers, max_size=None)
+        # entered at once: websockets >= 17.1 wants its connection used as a context manager
+        self.ws: ClientConnection = ws_connect(ws_url, additional_headers=headers, max_size=None).__enter__()
         self._next = 0
         self._replies: dict[Any, dict[str, Any]] = {}
         self.pushed: list[dict[str, Any]] = []
 
     def close(self) -> None:
         self.ws.close()
+
+    def __enter__(self) -> WsClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def send(self, robot: str, type_: str, payload: dict[str, Any] | None = None) -> int:
         """Send one request without waiting; its id."""

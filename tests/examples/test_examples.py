@@ -73,3 +73,14 @@ def test_dynamic_grasp(tmp_path, capsys):
 def test_dynamic_grasp_refuses_an_external_daemon(capsys):
     assert load("dynamic_grasp").main(["--url", "http://127.0.0.1:9"]) == 2
     assert "--embedded" in capsys.readouterr().err
+
+
+def test_teleop(tmp_path, capsys):
+    code, res = run("teleop", tmp_path, capsys)
+    assert code == 0, res["failed_checks"]
+    assert res["errors"] == 0
+    assert 150.0 <= res["delay_ms"] <= 300.0  # the bound (the paper: about 200 ms)
+    assert res["rms_error_after_delay_mm"] <= 5.0
+    assert res["max_accel_step_rad_s2"] <= 1.05 * res["accel_step_bound_rad_s2"]
+    assert res["follower_requests"] >= 0.45 * res["leader_requests"]  # 25 Hz against 50 Hz
+    assert {p.name for p in pngs(tmp_path)} == {"teleop_joint.png", "teleop_paths.png"}
