@@ -190,12 +190,6 @@ def test_long_requests_take_the_sparse_path_and_meet_every_condition() -> None:
     assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="planner bug: QPStructure builds H (n x n) and A_eq ((4N+2) x n) dense even on the sparse "
-    "path: N = 2000 allocates ~1.9 GB and _build_cost alone takes ~8 s (10.6 s build); N at the "
-    "10 000 cap would need ~48 GB",
-)
 def test_two_thousand_waypoints_solve_within_a_few_seconds() -> None:
     lim = make_limits(6, v=2.0, a=10.0)
     planner = Planner(lim, degree=5, control_hz=FC)

@@ -25,17 +25,10 @@ BINDING = {
 }
 
 
-SUBOPTIMAL = pytest.mark.xfail(
-    strict=True,
-    reason="planner bug: with the loose OSQP set-up (eps 1e-5) the polish does not run ('solved "
-    "inaccurate' at max_iter 2000) or fails (status_polish -1), and _osqp_joint accepts the unpolished "
-    "iterate once it is within limits: the plan is 1.5e-5..2.4e-4 rad off the optimum, jerk cost "
-    "+1.5e-4 (relative)",
-)
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=SUBOPTIMAL) if n.startswith("velocity") else n for n in BINDING]
+    "name", list(BINDING)
 )
 def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: str) -> None:
     kw, L, W, D, v0 = BINDING[name]

@@ -48,12 +48,6 @@ def test_infeasible_error_names_joint_segment_limit_value_bound_and_min_scale() 
     assert max(limit_excess(ok.trajectory, planner.limits, FC).values()) <= 1e-5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="planner bug: _search_scale's trials use _attempt(locate=False), i.e. only the fast OSQP "
-    "set-up (robust=False); it fails where the robust set-up succeeds, so min_scale (3.097 here) is the "
-    "fast-OSQP threshold, not the smallest working scale (0.95 x min_scale = 2.94 plans fine)",
-)
 def test_min_scale_is_the_smallest_working_scale() -> None:
     planner, init, W, D = _velocity_breach()
     min_scale = planner.solve(init, W, D).error.min_scale

@@ -31,6 +31,8 @@ _LIMIT_RTOL = 1e-9
 WAYPOINT_TOL = 1e-6
 #: Largest uniform duration scale the stretch search tries.
 MAX_SCALE = 64.0
+#: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
+REFINE_ITER_BUDGET = 30_000
 #: Largest tail the tail policy tries before it falls back to stretch [s].
 MAX_TAIL = 10.0
 
@@ -342,14 +344,28 @@ class Planner:
 
     # -- one attempt at fixed durations ----------------------------------------------------------
     def _attempt(
-        self, D, q0, qd0, qdd0, W, timing, *, locate: bool = True, use_osqp: bool = True
+        self,
+        D,
+        q0,
+        qd0,
+        qdd0,
+        W,
+        timing,
+        *,
+        locate: bool = True,
+        use_osqp: bool = True,
+        robust: int | None = None,
     ) -> _Attempt:
         """Solve at fixed durations: fast path for every joint, OSQP for joints that break a limit.
 
         locate: describe the failure (joint, segment, limit); without it, the first failing joint
         ends the attempt (feasibility trials of the policy searches). use_osqp: False makes the
         attempt fast-path only (a limit broken by the equality optimum fails the attempt).
+        robust: effort per joint: 0 fast OSQP only, 1 also the robust OSQP set-up, 2 also the exact
+        fallbacks (default: 2 with ``locate``, else 0).
         """
+        if robust is None:
+            robust = 2 if locate else 0
         tb = time.perf_counter()
         st = self.structure(D)
         ts = time.perf_counter()
@@ -363,32 +379,33 @@ class Planner:
         if vals.size == 0 or ((vals <= hi + slack).all() and (vals >= lo - slack).all()):
             bad_joints = ()
         else:
-            bad_joints = np.nonzero(((vals > hi + slack) | (vals < lo - slack)).any(axis=0))[0]
+            excess = np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))
+            worst = excess.max(axis=0)
+            # worst joint first: one infeasible joint settles the attempt, so find it early
+            bad_joints = [int(j) for j in np.argsort(-worst) if worst[j] > _LIMIT_RTOL]
         paths = ["fast"] * self.dof
         iters = 0
         error = None
         for j in bad_joints:
             if use_osqp:
-                # policy-search trials (locate=False) use the fast OSQP set-up only
-                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j], robust=locate)
+                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j], robust=robust)
                 iters += it
                 paths[j] = "osqp"
             else:
                 ok = False
             if ok:
                 X[:, j] = xj
-            elif locate:
-                if error is None:
-                    error = self._describe(st, j, vals[:, j], lo[:, j], hi[:, j])
-            else:
-                error = InfeasibleError("infeasible", joint=int(j))
-                break
+                continue
+            error = (
+                self._describe(st, j, vals[:, j], lo[:, j], hi[:, j])
+                if locate
+                else InfeasibleError("infeasible", joint=int(j))
+            )
+            break
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
         return _Attempt(error is None, X, paths, error, iters)
 
-    def _osqp_joint(
-        self, st: QPStructure, b, lo, hi, x0, *, robust: bool = True
-    ) -> tuple[np.ndarray, int, bool]:
+    def _osqp_joint(self, st: QPStructure, b, lo, hi, x0, *, robust: int = 2) -> tuple[np.ndarray, int, bool]:
         """Solve one joint's QP with OSQP, then make it exact.
 
         OSQP's iterate is finished by an active-set polish (:func:`_active_set_polish`, seeded with
@@ -398,10 +415,13 @@ class Planner:
         lower = np.concatenate((b, lo))
         upper = np.concatenate((b, hi))
         iters = 0
-        x = x0
-        for use_robust in (False, True) if robust else (False,):
+        x, y = x0, None
+        feasible: list[np.ndarray] = []  # within limits but not polished (near, not at, the optimum)
+        for use_robust in (False, True) if robust >= 1 else (False,):
             prob = st.osqp_solver(use_robust)
             try:
+                if use_robust:  # searches get a shorter leash than the request's own attempt
+                    prob.update_settings(max_iter=10000 if robust >= 2 else 3000)
                 prob.update(l=lower, u=upper)
                 prob.warm_start(x=x0)
                 res = prob.solve(raise_error=False)
@@ -416,15 +436,24 @@ class Planner:
             ):
                 return x0, iters, False
             x = self._project(st, b, res.x)
-            if _within(st.sample_values(x), lo, hi):
-                return x, iters, True
             y = res.y[st.m_eq :] if res.y is not None and np.all(np.isfinite(res.y)) else None
-        if robust:
-            xp = _active_set_polish(st, b, lo, hi, x, y if x is not x0 else None)
-            if xp is None:
-                xp = _slsqp_fallback(st, b, lo, hi, x)
-            if xp is not None:
-                return xp, iters, True
+            if _within(st.sample_values(x), lo, hi):
+                if status == "solved" and getattr(res.info, "status_polish", 1) == 1:
+                    return x, iters, True  # polished: the exact optimum on OSQP's active set
+                feasible.append(x)
+        if robust >= 2 and x is not x0:
+            # exact fallbacks, only when OSQP ended close to feasible (a stalled ADMM, not a hopeless QP)
+            vals = st.sample_values(x)
+            if np.max(np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))) < 1e-2:
+                xp = _active_set_polish(st, b, lo, hi, x, y)
+                if xp is None:  # nothing exact yet: an SQP solve from the best point we have
+                    seed = min(feasible, key=lambda z: float(z @ (st.H @ z))) if feasible else x
+                    xp = _slsqp_fallback(st, b, lo, hi, seed)
+                if xp is not None:
+                    feasible.append(xp)
+        if feasible:
+            best = min(feasible, key=lambda z: float(z @ (st.H @ z)))
+            return best, iters, True
         return x, iters, False
 
     @staticmethod
@@ -471,22 +500,30 @@ class Planner:
         """
         n = 0
 
-        def bracket_and_bisect(lo: float, hi: float, use_osqp: bool, best: _Attempt | None):
+        def bracket_and_bisect(lo: float, hi: float, use_osqp: bool, best: _Attempt | None, robust: int = 0):
             nonlocal n
             if best is None:
                 while True:
                     n += 1
-                    att = self._attempt(D * hi, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+                    att = self._attempt(
+                        D * hi, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust
+                    )
                     if att.ok:
                         best = att
                         break
                     lo, hi = hi, hi * 2.0
                     if hi > MAX_SCALE:
                         return None, None
-            while hi / lo > 1.001:
+            spent = 0
+            while hi / lo > (1.001 if not robust else 1.005):
+                if robust and spent > REFINE_ITER_BUDGET:
+                    break  # deterministic budget (OSQP iterations): keep the best scale found so far
                 mid = math.sqrt(lo * hi)
                 n += 1
-                att = self._attempt(D * mid, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+                att = self._attempt(
+                    D * mid, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust
+                )
+                spent += att.osqp_iters
                 if att.ok:
                     hi, best = mid, att
                 else:
@@ -497,7 +534,8 @@ class Planner:
         if alpha is None and osqp_fallback:
             alpha, best = bracket_and_bisect(1.0, 2.0, True, None)
         elif refine and alpha > 1.001:
-            alpha, best = bracket_and_bisect(1.0, alpha, True, best)
+            # the refinement decides the reported min_scale: give OSQP every chance (robust set-up)
+            alpha, best = bracket_and_bisect(1.0, alpha, True, best, robust=2)
         return alpha, best, n
 
     def _tail_policy(self, D, q0, qd0, qdd0, W, timing, first: _Attempt):
@@ -602,7 +640,7 @@ def _active_set_polish(
     hi: np.ndarray,
     x: np.ndarray,
     y: np.ndarray | None,
-    max_iter: int = 200,
+    max_iter: int = 60,
 ) -> np.ndarray | None:
     """Exact solution of one joint's QP by a primal-dual active-set loop seeded from OSQP.
 
@@ -687,7 +725,7 @@ def _slsqp_fallback(st: QPStructure, b: np.ndarray, lo: np.ndarray, hi: np.ndarr
             jac=lambda z: H2 @ z,
             constraints=cons,
             method="SLSQP",
-            options={"maxiter": 500, "ftol": 1e-15},
+            options={"maxiter": 100, "ftol": 1e-15},
         )
     except (ValueError, np.linalg.LinAlgError):
         return None

@@ -150,36 +150,81 @@ class QPStructure:
         self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
 
     # -- equalities -------------------------------------------------------------------------------
-    def _build_equalities(self) -> np.ndarray:
+    def _build_equalities(self):
+        """The 4N + 2 equality rows: dense (small problems) or sparse CSR (large ones)."""
         N, C, D = self.n_seg, self.n_coef, self.durations
-        A = np.zeros((self.m_eq, self.n))
         at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
         at1 = [_deriv_factors(C, r, np.array([1.0]))[0] for r in range(3)]
+        rows: list[int] = []
+        segs: list[int] = []
+        vals: list[np.ndarray] = []
+
+        def put(row: int, seg: int, v: np.ndarray) -> None:
+            rows.append(row)
+            segs.append(seg)
+            vals.append(v)
+
         row = 0
         # initial state: rows scaled by D_0^r, RHS q0, qd0*D0, qdd0*D0^2
         for r in range(3):
-            A[row, 0:C] = at0[r]
+            put(row, 0, at0[r])
             row += 1
         # waypoints
         for k in range(N):
-            A[row, k * C : (k + 1) * C] = at1[0]
+            put(row, k, at1[0])
             row += 1
         # junctions: next segment starts at the waypoint; qd, qdd continuous
         for k in range(N - 1):
-            A[row, (k + 1) * C : (k + 2) * C] = at0[0]
+            put(row, k + 1, at0[0])
             row += 1
             dmin = min(D[k], D[k + 1])
             for r in (1, 2):
-                A[row, k * C : (k + 1) * C] = at1[r] * (dmin / D[k]) ** r
-                A[row, (k + 1) * C : (k + 2) * C] = -at0[r] * (dmin / D[k + 1]) ** r
+                put(row, k, at1[r] * (dmin / D[k]) ** r)
+                put(row, k + 1, -at0[r] * (dmin / D[k + 1]) ** r)
                 row += 1
         # terminal rest
         for r in (1, 2):
-            A[row, (N - 1) * C : N * C] = at1[r]
+            put(row, N - 1, at1[r])
             row += 1
         if row != self.m_eq:  # construction invariant: 4N + 2 rows
             raise RuntimeError(f"built {row} equality rows, expected {self.m_eq}")
-        return A
+        r_idx = np.repeat(np.array(rows), C)
+        c_idx = (np.array(segs)[:, None] * C + np.arange(C)[None, :]).reshape(-1)
+        data = np.concatenate(vals)
+        if self.dense:
+            A = np.zeros((self.m_eq, self.n))
+            np.add.at(A, (r_idx, c_idx), data)
+            return A
+        return sp.csr_matrix((data, (r_idx, c_idx)), shape=(self.m_eq, self.n))
+
+    def _build_cost(self):
+        """The block-diagonal jerk cost, normalised to a largest entry of 1 (dense or sparse CSC)."""
+        N, C, D = self.n_seg, self.n_coef, self.durations
+        H0 = _jerk_gram(C)
+        if self.cost == "exact":
+            blocks = H0[None, :, :] / D[:, None, None] ** 5
+        elif self.cost == "sampled":
+            layout = self.samples
+            bounds = np.searchsorted(layout.segment, np.arange(N + 1))
+            blocks = np.empty((N, C, C))
+            for k in range(N):
+                sk = layout.s[bounds[k] : bounds[k + 1]]
+                B3 = _deriv_factors(C, 3, sk) / D[k] ** 3
+                # a tiny share of the exact integral keeps the KKT matrix regular when a segment
+                # has fewer samples than free coefficients (short segments)
+                blocks[k] = B3.T @ B3 + 1e-9 * H0 / D[k] ** 5
+        else:
+            raise ValueError(f"cost must be 'exact' or 'sampled', got {self.cost!r}")
+        blocks /= np.abs(blocks).max()
+        if self.dense:
+            H = np.zeros((self.n, self.n))
+            for k in range(N):
+                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = blocks[k]
+            return H
+        base = np.arange(N)[:, None, None] * C
+        r_idx = np.broadcast_to(base + np.arange(C)[None, :, None], blocks.shape).reshape(-1)
+        c_idx = np.broadcast_to(base + np.arange(C)[None, None, :], blocks.shape).reshape(-1)
+        return sp.csc_matrix((blocks.reshape(-1), (r_idx, c_idx)), shape=(self.n, self.n))
 
     def rhs(self, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
         """Equality right-hand sides for all joints, shape (4N + 2, dof)."""
@@ -195,25 +240,6 @@ class QPStructure:
         return b
 
     # -- cost ---------------------------------------------------------------------------------------
-    def _build_cost(self) -> np.ndarray:
-        N, C, D = self.n_seg, self.n_coef, self.durations
-        H = np.zeros((self.n, self.n))
-        H0 = _jerk_gram(C)
-        if self.cost == "exact":
-            for k in range(N):
-                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = H0 / D[k] ** 5
-        elif self.cost == "sampled":
-            layout = self.samples
-            for k in range(N):
-                sk = layout.s[layout.segment == k]
-                B3 = _deriv_factors(C, 3, sk) / D[k] ** 3
-                # a tiny share of the exact integral keeps the KKT matrix regular when a segment
-                # has fewer samples than free coefficients (short segments)
-                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = B3.T @ B3 + 1e-9 * H0 / D[k] ** 5
-        else:
-            raise ValueError(f"cost must be 'exact' or 'sampled', got {self.cost!r}")
-        return H / np.abs(H).max()
-
     # -- samples --------------------------------------------------------------------------------
     def _sample_layout(self) -> SampleLayout:
         fc = self.control_hz
@@ -237,7 +263,10 @@ class QPStructure:
         # validated within the position limits): a duplicate bound there makes the QP degenerate
         # when the waypoint sits on a limit, so those rows are left out.
         breaks = np.cumsum(D)
-        on_wp = np.isclose(layout.times[:, None], breaks[None, :], rtol=0.0, atol=1e-9).any(axis=1)
+        near = np.clip(np.searchsorted(breaks, layout.times), 0, breaks.size - 1)
+        on_wp = (np.abs(breaks[near] - layout.times) <= 1e-9) | (
+            np.abs(breaks[np.maximum(near - 1, 0)] - layout.times) <= 1e-9
+        )
         ratio = self.d_ref / D[seg]
         vals, row_order, row_sample = [], [], []
         idx = np.arange(J)
@@ -354,7 +383,7 @@ class QPStructure:
             Z += Kinv @ (rhs - Ks @ Z)
             return Z[:n, :] * d[:n, None], None
         else:
-            K = sp.bmat([[sp.csc_matrix(H), sp.csc_matrix(A).T], [sp.csc_matrix(A), None]], format="csc")
+            K = sp.bmat([[sp.csc_matrix(H), sp.csr_matrix(A).T], [sp.csr_matrix(A), None]], format="csc")
             return None, scipy.sparse.linalg.splu(K)
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
@@ -389,14 +418,14 @@ class QPStructure:
         if prob is None:
             import osqp
 
-            P = sp.triu(sp.csc_matrix(self.H), format="csc")
+            P = sp.triu(sp.csc_matrix(self.H), format="csc")  # works for dense and sparse H
             A = sp.vstack([sp.csr_matrix(self.A_eq), self.sample_matrix_sparse()], format="csc")
             m = A.shape[0]
             prob = osqp.OSQP()
             extra = (
-                dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-4, eps_rel=1e-4)
+                dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-5, eps_rel=1e-5)
                 if robust
-                else dict(max_iter=2000, eps_abs=1e-5, eps_rel=1e-5)
+                else dict(max_iter=4000, eps_abs=1e-5, eps_rel=1e-5)
             )
             prob.setup(
                 P=P,
@@ -405,8 +434,8 @@ class QPStructure:
                 l=-np.ones(m),
                 u=np.ones(m),
                 verbose=False,
-                eps_prim_inf=1e-6,
-                eps_dual_inf=1e-6,
+                eps_prim_inf=1e-4,
+                eps_dual_inf=1e-4,
                 polishing=True,
                 polish_refine_iter=10,
                 warm_starting=True,

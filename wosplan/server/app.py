@@ -173,11 +173,11 @@ class Daemon:
         if kind == "rt-move-cartesian":
             self.check_count(svc, len(body.waypoints))
             args = body.service_args()
-            fn = functools.partial(_as_dict, svc.move_cartesian, args, body.on_infeasible)
+            fn = functools.partial(_as_dict, svc.move_cartesian, args, body.on_infeasible, times=body.times())
         elif kind == "rt-move-joint":
             self.check_count(svc, len(body.waypoints))
             args = body.service_args()
-            fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible)
+            fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible, times=body.times())
         elif kind == "stop":
             fn = functools.partial(_as_dict, svc.stop)
         elif kind == "reset":
@@ -249,8 +249,8 @@ class Daemon:
             ex.shutdown(wait=True, cancel_futures=True)
 
 
-def _as_dict(fn: Callable[..., Any], *args: Any) -> dict[str, Any]:
-    return fn(*args).to_dict()
+def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
+    return fn(*args, **kwargs).to_dict()
 
 
 class AccessLogMiddleware:
@@ -472,6 +472,14 @@ def create_app(
         loop = asyncio.get_running_loop()
         data = await loop.run_in_executor(daemon.query_executor, lambda: dumps(svc.trace(last)))
         return Response(data, media_type=JSON_TYPE)
+
+    @v1.get("/clock", name="clock", tags=["daemon"])
+    async def clock() -> Response:
+        """Extension: the robot clock now, ``{"time": t}`` [s since the daemon started]. Clients of the
+        timestamped waypoint form map their own clock to it (offset = t - midpoint of the request)."""
+        return json_response(
+            {"time": cell_service.now(), "clock": "lockstep" if cell_service.is_lockstep else "realtime"}
+        )
 
     # -- lockstep clock (extension) ---------------------------------------------------------------
     @v1.get("/sim", name="sim", tags=["sim"], responses={200: {"model": SimAnswer}})

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
 from pydantic import ValidationError as PydanticValidationError
 
 from wosplan.errors import ValidationError
@@ -71,20 +71,48 @@ Pose = Annotated[
 ]
 
 
-class CartesianWaypoint(BaseModel):
+class _Timed(BaseModel):
+    """Exactly one of ``duration`` (contract) or ``time`` (extension) per waypoint."""
+
+    model_config = _STRICT
+    duration: Duration | None = None
+    time: Annotated[
+        NonNegative | None,
+        Field(
+            description="extension: robot-clock time [s] at which to reach the waypoint, instead of duration"
+        ),
+    ] = None
+
+    @model_validator(mode="after")
+    def _one_timing(self) -> _Timed:
+        if (self.duration is None) == (self.time is None):
+            raise ValueError("give exactly one of duration (> 0 [s]) or time (robot-clock time [s])")
+        return self
+
+
+class CartesianWaypoint(_Timed):
     """A pose and the time [s] to reach it from the previous waypoint (the first: from start_time)."""
 
-    model_config = _STRICT
     pose: Pose
-    duration: Duration
 
 
-class JointWaypoint(BaseModel):
+class JointWaypoint(_Timed):
     """Joint positions [rad] (one per joint of the robot) and the time [s] to reach them."""
 
-    model_config = _STRICT
     q: Annotated[list[FiniteFloat], Field(min_length=1)]
-    duration: Duration
+
+
+def _times_of(waypoints: list[Any]) -> list[float] | None:
+    """The waypoints' robot-clock times (timestamp form), or None (duration form)."""
+    timed = [w.time is not None for w in waypoints]
+    if not any(timed):
+        return None
+    if not all(timed):
+        raise ValidationError(
+            "waypoints mix duration and time; use durations for all waypoints or times for all",
+            field="waypoints",
+        )
+    return [float(w.time) for w in waypoints]
 
 
 class MoveCartesianBody(BaseModel):
@@ -103,6 +131,10 @@ class MoveCartesianBody(BaseModel):
             out.append((pose, w.duration))
         return out
 
+    def times(self) -> list[float] | None:
+        """Robot-clock times of the timestamp form (extension), or None."""
+        return _times_of(self.waypoints)
+
 
 class MoveJointBody(BaseModel):
     """Body of ``rt-move-joint``."""
@@ -114,6 +146,10 @@ class MoveJointBody(BaseModel):
     def service_args(self) -> list[tuple[Any, float]]:
         """``[(q, duration)]`` in the form :meth:`RobotService.move_joint` takes."""
         return [(w.q, w.duration) for w in self.waypoints]
+
+    def times(self) -> list[float] | None:
+        """Robot-clock times of the timestamp form (extension), or None."""
+        return _times_of(self.waypoints)
 
 
 class GripperBody(BaseModel):
