@@ -15,11 +15,16 @@ and without that lag, and the largest step of the follower's reference accelerat
 ticks. Plots one follower joint's q, qd, qdd over a dynamic and a gentle window (like Fig. 9B) and
 the two EE paths.
 
+``--timestamps`` also runs the follower with the daemon's timestamped waypoint extension
+(``{"pose", "time"}``, ``time`` = robot-clock time at which the leader's pose was measured + 0.2 s)
+and reports both: the delay is then fixed by the client, not by when each request arrives.
+
 Sanity bounds (exit code 1 when one fails): every request answered ok; delay in [150, 300] ms;
 RMS error after the delay <= 5 mm; acceleration steps within the FR3's jerk limit (j_max / 100 Hz).
 
     python examples/teleop.py                            # embedded lockstep daemon
     python examples/teleop.py --url http://127.0.0.1:8080
+    python examples/teleop.py --timestamps --clock realtime
 """
 
 from __future__ import annotations
@@ -59,6 +64,7 @@ LEADER_AHEAD = 0.1  # [s] duration of each leader waypoint
 EVERY = 2  # follower update every 2 leader cycles (25 Hz)
 BUFFER = 5  # waypoints per follower request
 BUFFER_DT = 0.04  # [s] per buffered waypoint
+TS_DELAY = 0.2  # [s] --timestamps: each buffered pose is due this long after it was measured
 JOINT = 3  # follower joint plotted (0-based: panda_joint4, as in the paper's Fig. 9B text)
 DELAY_RANGE_MS = (150.0, 300.0)
 RMS_AFTER_DELAY_MAX_MM = 5.0
@@ -112,14 +118,17 @@ class Stream:
     mapping: np.ndarray  # 4×4: leader base-frame pose -> follower base-frame pose
 
 
-def teleoperate(s: Session, script: Script) -> Stream:
-    """Run the 50 Hz leader / 25 Hz buffered follower loop over one WebSocket."""
+def teleoperate(s: Session, script: Script, timestamps: bool = False) -> Stream:
+    """Run the 50 Hz leader / 25 Hz buffered follower loop over one WebSocket.
+
+    With ``timestamps`` the buffered waypoints carry ``time`` (robot clock: when the leader's pose
+    was measured + :data:`TS_DELAY`) instead of ``duration``: the daemon's timestamped extension."""
     client = s.client
     leader_home = client.state(LEADER)["pose"]
     follower_home = client.state(FOLLOWER)["pose"]
     mapping = pose_to_matrix(follower_home) @ np.linalg.inv(pose_to_matrix(leader_home))
     home = np.asarray(leader_home[:3])
-    buffer: deque[list[float]] = deque(maxlen=BUFFER)
+    buffer: deque[tuple[list[float], float]] = deque(maxlen=BUFFER)  # (mapped pose, measured at)
     answers: list[dict[str, Any]] = []
     errors: list[str] = []
     n = round(script_length(script) / LEADER_PERIOD)
@@ -136,11 +145,12 @@ def teleoperate(s: Session, script: Script) -> Stream:
             except ApiError as exc:  # reported at the end; a real stream goes on
                 errors.append(f"leader t={t:.2f}: {exc}")
             if k % EVERY == 0:
-                measured = ws.request(LEADER, "get-state")["pose"]
-                buffer.append(matrix_to_pose(mapping @ pose_to_matrix(measured)))
+                st = ws.request(LEADER, "get-state")
+                buffer.append((matrix_to_pose(mapping @ pose_to_matrix(st["pose"])), float(st["time"])))
                 if len(buffer) == BUFFER:
-                    payload = {"waypoints": [{"pose": p, "duration": BUFFER_DT} for p in buffer],
-                               "on_infeasible": "tail"}
+                    wps = ([{"pose": p, "time": ts + TS_DELAY} for p, ts in buffer] if timestamps
+                           else [{"pose": p, "duration": BUFFER_DT} for p, _ in buffer])
+                    payload = {"waypoints": wps, "on_infeasible": "tail"}
                     try:
                         answers.append(ws.request(FOLLOWER, "rt-move-cartesian", payload))
                     except ApiError as exc:
@@ -171,7 +181,8 @@ def measure(client: WosplanClient, stream: Stream) -> Measured:
     last = client.now() - stream.t_start + 0.5
     lt, ft = client.trace(LEADER, last), client.trace(FOLLOWER, last)
     lk, fk = ClientFK(LEADER), ClientFK(FOLLOWER)  # client-side FK, for measuring only
-    lsel, fsel = lt["t"] >= stream.t_start, ft["t"] >= stream.t_start
+    lsel = (lt["t"] >= stream.t_start) & (lt["t"] <= stream.t_end)
+    fsel = (ft["t"] >= stream.t_start) & (ft["t"] <= stream.t_end)
     l_mapped = np.array([(stream.mapping @ T)[:3, 3] for T in lk.poses(lt["q"][lsel])])
     t = ft["t"][fsel]
     follower = fk.positions(ft["q"][fsel])
@@ -211,7 +222,7 @@ def windows(script: Script, t0: float) -> list[tuple[str, float, float]]:
             for name, (_, start, dur) in (("dynamic", fast), ("gentle", slow))]
 
 
-def plot(m: Measured, stream: Stream, wins: list[tuple[str, float, float]], out: Path) -> None:
+def plot(m: Measured, stream: Stream, wins: list[tuple[str, float, float]], out: Path, prefix: str) -> None:
     """Fig. 9B style (one follower joint over two windows) and the two EE paths."""
     tr = m.trace
     starts = np.array([a["start_time"] for a in stream.follower_answers])
@@ -234,7 +245,7 @@ def plot(m: Measured, stream: Stream, wins: list[tuple[str, float, float]], out:
         axes[2, col].set_xlabel("robot-clock time [s]")
     fig.suptitle("blue lines: a new 5-waypoint request takes over (25 Hz)", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "teleop_joint.png", dpi=80)
+    fig.savefig(out / f"{prefix}joint.png", dpi=80)
     plt.close(fig)
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 5.5), sharex=True)
@@ -250,52 +261,70 @@ def plot(m: Measured, stream: Stream, wins: list[tuple[str, float, float]], out:
                       f"({m.rms_after_delay_mm:.2f} mm after the delay)", fontsize=9)
     axes[2].set_xlabel("robot-clock time [s]")
     fig.tight_layout()
-    fig.savefig(out / "teleop_paths.png", dpi=80)
+    fig.savefig(out / f"{prefix}paths.png", dpi=80)
     plt.close(fig)
+
+
+def report(prefix: str, label: str, stream: Stream, m: Measured) -> tuple[dict[str, Any], list[Check]]:
+    """The numbers and the sanity checks of one teleop run (keys prefixed with ``prefix``)."""
+    results = {
+        f"{prefix}leader_requests": stream.leader_replies,
+        f"{prefix}follower_requests": len(stream.follower_answers),
+        f"{prefix}errors": len(stream.errors),
+        f"{prefix}delay_ms": round(1e3 * m.delay_s, 1),
+        f"{prefix}rms_error_mm": round(m.rms_mm, 3),
+        f"{prefix}rms_error_after_delay_mm": round(m.rms_after_delay_mm, 3),
+        f"{prefix}max_accel_step_rad_s2": round(m.accel_step, 3),
+        f"{prefix}accel_step_bound_rad_s2": round(m.accel_step_bound, 3),
+    }
+    lo, hi = DELAY_RANGE_MS
+    checks = [
+        Check(f"{label}every request answered ok", not stream.errors,
+              "; ".join(stream.errors[:3]) or "no errors"),
+        Check(f"{label}delay", lo <= 1e3 * m.delay_s <= hi,
+              f"{1e3 * m.delay_s:.0f} ms in [{lo:.0f}, {hi:.0f}] ms"),
+        Check(f"{label}RMS error after the delay", m.rms_after_delay_mm <= RMS_AFTER_DELAY_MAX_MM,
+              f"{m.rms_after_delay_mm:.2f} mm <= {RMS_AFTER_DELAY_MAX_MM} mm"),
+        Check(f"{label}acceleration steps within the jerk limit", m.accel_step <= 1.05 * m.accel_step_bound,
+              f"{m.accel_step:.2f} rad/s² per tick <= 1.05 × {m.accel_step_bound:.1f}"),
+    ]
+    for e in stream.errors[:5]:
+        print("error:", e)
+    print(f"{label}follower {FOLLOWER} behind leader {LEADER}: {1e3 * m.delay_s:.0f} ms; "
+          f"RMS error {m.rms_mm:.2f} mm, {m.rms_after_delay_mm:.2f} mm after the delay; "
+          f"largest acceleration step {m.accel_step:.2f} rad/s²")
+    return results, checks
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleop.py", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(parser, NAME)
+    parser.add_argument(
+        "--timestamps", action="store_true",
+        help="also run the follower with timestamped waypoints ({pose, time}: robot-clock time the "
+        f"leader pose was measured + {TS_DELAY} s; a daemon extension) and report both",
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     script = QUICK if args.quick else OPERATOR
+    results: dict[str, Any] = {"example": NAME}
+    checks: list[Check] = []
     with session(args) as s:
         served = {r["id"] for r in s.client.robots()}
         if not {LEADER, FOLLOWER} <= served:
             print(f"teleop needs robots {LEADER} and {FOLLOWER}; the daemon serves {sorted(served)}",
                   file=sys.stderr)
             return 2
-        stream = teleoperate(s, script)
-        m = measure(s.client, stream)
-        plot(m, stream, windows(script, stream.t_start), args.out)
-    results = {
-        "example": NAME,
-        "leader_requests": stream.leader_replies,
-        "follower_requests": len(stream.follower_answers),
-        "errors": len(stream.errors),
-        "delay_ms": round(1e3 * m.delay_s, 1),
-        "rms_error_mm": round(m.rms_mm, 3),
-        "rms_error_after_delay_mm": round(m.rms_after_delay_mm, 3),
-        "max_accel_step_rad_s2": round(m.accel_step, 3),
-        "accel_step_bound_rad_s2": round(m.accel_step_bound, 3),
-        "figures": sorted(p.name for p in args.out.glob("*.png")),
-    }
-    lo, hi = DELAY_RANGE_MS
-    checks = [
-        Check("every request answered ok", not stream.errors, "; ".join(stream.errors[:3]) or "no errors"),
-        Check("delay", lo <= 1e3 * m.delay_s <= hi, f"{1e3 * m.delay_s:.0f} ms in [{lo:.0f}, {hi:.0f}] ms"),
-        Check("RMS error after the delay", m.rms_after_delay_mm <= RMS_AFTER_DELAY_MAX_MM,
-              f"{m.rms_after_delay_mm:.2f} mm <= {RMS_AFTER_DELAY_MAX_MM} mm"),
-        Check("acceleration steps within the jerk limit", m.accel_step <= 1.05 * m.accel_step_bound,
-              f"{m.accel_step:.2f} rad/s² per tick <= 1.05 × {m.accel_step_bound:.1f}"),
-    ]
-    for e in stream.errors[:5]:
-        print("error:", e)
-    print(f"follower {FOLLOWER} behind leader {LEADER}: {1e3 * m.delay_s:.0f} ms; "
-          f"RMS error {m.rms_mm:.2f} mm, {m.rms_after_delay_mm:.2f} mm after the delay; "
-          f"largest acceleration step {m.accel_step:.2f} rad/s²")
+        variants = [("", "", False)] + ([("ts_", "timestamps: ", True)] if args.timestamps else [])
+        for prefix, label, timestamps in variants:
+            stream = teleoperate(s, script, timestamps)
+            m = measure(s.client, stream)
+            plot(m, stream, windows(script, stream.t_start), args.out, f"teleop_{prefix}")
+            res, chk = report(prefix, label, stream, m)
+            results.update(res)
+            checks += chk
+    results["figures"] = sorted(p.name for p in args.out.glob("*.png"))
     return finish(results, checks, args.json)
 
 

@@ -76,11 +76,14 @@ def test_dynamic_grasp_refuses_an_external_daemon(capsys):
 
 
 def test_teleop(tmp_path, capsys):
-    code, res = run("teleop", tmp_path, capsys)
+    code, res = run("teleop", tmp_path, capsys, "--timestamps")
     assert code == 0, res["failed_checks"]
-    assert res["errors"] == 0
-    assert 150.0 <= res["delay_ms"] <= 300.0  # the bound (the paper: about 200 ms)
-    assert res["rms_error_after_delay_mm"] <= 5.0
-    assert res["max_accel_step_rad_s2"] <= 1.05 * res["accel_step_bound_rad_s2"]
-    assert res["follower_requests"] >= 0.45 * res["leader_requests"]  # 25 Hz against 50 Hz
-    assert {p.name for p in pngs(tmp_path)} == {"teleop_joint.png", "teleop_paths.png"}
+    for prefix in ("", "ts_"):  # the duration form (the contract) and the timestamped extension
+        assert res[f"{prefix}errors"] == 0
+        assert 150.0 <= res[f"{prefix}delay_ms"] <= 300.0  # the bound (the paper: about 200 ms)
+        assert res[f"{prefix}rms_error_after_delay_mm"] <= 5.0
+        assert res[f"{prefix}max_accel_step_rad_s2"] <= 1.05 * res[f"{prefix}accel_step_bound_rad_s2"]
+        assert res[f"{prefix}follower_requests"] >= 0.45 * res[f"{prefix}leader_requests"]  # 25 vs 50 Hz
+    assert res["ts_delay_ms"] == pytest.approx(200.0, abs=15.0)  # the client's own 0.2 s offset
+    names = {p.name for p in pngs(tmp_path)}
+    assert names == {"teleop_joint.png", "teleop_paths.png", "teleop_ts_joint.png", "teleop_ts_paths.png"}
