@@ -32,7 +32,9 @@ WAYPOINT_TOL = 1e-6
 #: Largest uniform duration scale the stretch search tries.
 MAX_SCALE = 64.0
 #: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
-REFINE_ITER_BUDGET = 30_000
+REFINE_ITER_BUDGET = 8_000
+#: What one exact fallback (active-set polish or SLSQP) is charged, in OSQP iterations.
+FALLBACK_ITER_COST = 5_000
 #: Largest tail the tail policy tries before it falls back to stretch [s].
 MAX_TAIL = 10.0
 
@@ -446,9 +448,11 @@ class Planner:
             vals = st.sample_values(x)
             if np.max(np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))) < 1e-2:
                 xp = _active_set_polish(st, b, lo, hi, x, y)
+                iters += FALLBACK_ITER_COST  # the fallbacks count against search budgets
                 if xp is None:  # nothing exact yet: an SQP solve from the best point we have
                     seed = min(feasible, key=lambda z: float(z @ (st.H @ z))) if feasible else x
                     xp = _slsqp_fallback(st, b, lo, hi, seed)
+                    iters += FALLBACK_ITER_COST
                 if xp is not None:
                     feasible.append(xp)
         if feasible:
