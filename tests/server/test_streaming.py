@@ -51,7 +51,7 @@ def stream(
     rng = np.random.default_rng(7)
     replies = []
     with connect(served.ws_url, max_size=None) as ws:
-        for k in range(int(round(seconds / PERIOD))):
+        for k in range(round(seconds / PERIOD)):
             now = served.now()
             taus = now - PERIOD * np.arange(4, -1, -1)
             if timestamps:
