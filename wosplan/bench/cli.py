@@ -16,14 +16,15 @@ __all__ = ["add_parsers"]
 
 
 def add_parsers(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Register ``qp`` and, if ``wosplan.bench.e2e`` is importable, ``e2e``."""
+    """Register ``qp`` and, for each of ``wosplan.bench.e2e`` / ``.tail`` that imports, that one."""
     from wosplan.bench import qp
 
     qp.add_parser(subparsers)
-    try:
-        e2e = importlib.import_module("wosplan.bench.e2e")
-    except ImportError as exc:
-        if exc.name != "wosplan.bench.e2e":
-            raise  # e2e exists but one of its own imports is broken: say so
-        return
-    e2e.add_parser(subparsers)
+    for name in ("wosplan.bench.e2e", "wosplan.bench.tail"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError as exc:
+            if exc.name != name:
+                raise  # the module exists but one of its own imports is broken: say so
+            continue
+        mod.add_parser(subparsers)
