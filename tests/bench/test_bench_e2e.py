@@ -1,0 +1,82 @@
+"""Smoke tests of ``wosplan bench e2e`` and ``wosplan bench tail``: a handful of samples, the output
+parses, the figures are present, positive and finite.
+
+No timing assertions: timing never fails CI (the issue-6 goals are reported, never asserted).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import pytest
+
+from wosplan.cli.main import main as wosplan_main
+
+
+def _positive(summary: dict[str, Any] | None, what: str) -> None:
+    assert summary is not None, what
+    assert summary["n"] >= 1, what
+    for key in ("min_ms", "p50_ms", "p99_ms", "max_ms"):
+        assert math.isfinite(summary[key]) and summary[key] > 0, (what, key)
+    assert summary["min_ms"] <= summary["p50_ms"] <= summary["p99_ms"] <= summary["max_ms"], what
+
+
+def _resources(res: dict[str, Any], robots: set[str]) -> None:
+    assert res["wall_s"] > 0 and math.isfinite(res["cpu_fraction"]) and res["cpu_fraction"] > 0
+    assert len(res["loadavg"]) == 3
+    assert set(res["dispatch"]) == robots
+    for d in res["dispatch"].values():
+        assert d["ticks"] > 0 and d["missed_ticks"] >= 0
+        for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms"):
+            assert d[key] is None or d[key] >= 0, key
+
+
+def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str]) -> None:
+    code = wosplan_main(["bench", "e2e", "--quick", "--json", "--seconds", "1"])
+    assert code == 0
+    r = json.loads(capsys.readouterr().out)
+    robots = {"fr3", "lite6", "ur5"}
+    assert r["machine"]["cores"] >= 1 and len(r["loadavg_start"]) == 3
+    for key in ("line", "circle"):
+        _positive(r["offline"][key]["latency"], f"offline {key}")
+        _positive(r["offline"][key]["plan"], f"offline {key} plan")
+    for name in ("interruptible", "teleop_ws", "teleop_http"):
+        _positive(r[name]["latency"], name)
+        _positive(r[name]["plan"], f"{name} plan")
+        _positive(r[name]["ik"], f"{name} ik")
+    assert set(r["three_robots"]["robots"]) == robots
+    for rid, f in r["three_robots"]["robots"].items():
+        _positive(f["latency"], f"three_robots {rid}")
+    for name in ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"):
+        _resources(r[name]["resources"], robots)
+    cases = {k: v for k, v in r["streaming"].items() if k != "resources"}
+    assert set(cases) == {f"{hz}hz_{p}" for hz in (25, 50) for p in ("tail", "reject", "tail_timestamped")}
+    for key, f in cases.items():
+        _positive(f["latency"], key)
+        assert 0 <= f["refused"] <= f["requests"]
+        if f["refused"] < f["requests"]:  # something was planned: the follower lag was measured
+            assert f["lag_ms"] is not None and f["lag_ms"] >= 0, key
+    assert r["targets"]["http_over_ws_p50"] > 0
+    assert set(r["targets"]["three_robots_no_missed_tick"]["measured"]) == robots
+
+
+def test_bench_e2e_text_output(capsys: pytest.CaptureFixture[str]) -> None:
+    code = wosplan_main(["bench", "e2e", "--quick", "--seconds", "0.3", "--scenarios", "teleop_ws"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "[teleop_ws]" in out and "targets" in out and "load average" in out
+
+
+def test_bench_tail_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    code = wosplan_main(["bench", "tail", "--json", "--speeds", "0.1", "1.0", "2.0", "--repeats", "1"])
+    assert code == 0
+    r = json.loads(capsys.readouterr().out)
+    assert [x["v"] for x in r["rows"]] == [0.1, 1.0, 2.0]
+    for x in r["rows"]:
+        assert x["applied"] in ("none", "tail", "stretch")
+        assert x["tail_extension_s"] >= 0 and x["estimate_s"] >= 0 and x["plan_ms"] > 0
+        assert 0 < x["peak_acc"] <= x["a_max"] * (1 + 1e-6)
+    # a faster stream needs a longer stop
+    assert r["rows"][-1]["tail_extension_s"] > r["rows"][0]["tail_extension_s"]

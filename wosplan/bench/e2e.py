@@ -1,0 +1,744 @@
+"""``wosplan bench e2e``: the daemon end to end, over real loopback sockets (issues 7 and 10).
+
+Starts the real daemon in this process: a realtime :class:`~wosplan.service.cell.CellService` of
+the default cell (fr3, lite6, ur5, 100 Hz dispatchers), the FastAPI app and uvicorn on a free
+127.0.0.1 port. The clients run in this process too (threads), so they share the daemon's GIL and
+CPU: the figures are an upper bound of what a client in another process would see. Scenarios, each
+``--seconds`` long (bounded in count and time):
+
+1. ``offline``: a 0.3 m, 7-waypoint line and an 18-waypoint circle (radius 8 cm) on fr3 over HTTP
+   (``rt-move-cartesian``, ``stretch``), alternating every 0.4 s;
+2. ``interruptible``: single-waypoint 1.5 s Cartesian moves on fr3 every 1 s over HTTP (each
+   preempts the last one mid-motion);
+3. ``teleop_ws`` / ``teleop_http``: fr3 at 25 Hz, each request the last 5 samples (0.04 s apart)
+   of a moving Cartesian target (circle of 5 cm in y-z, 8 s a lap), ``tail``; over the WebSocket,
+   then over HTTP keep-alive (one ``httpx.Client``) - the baseline of the same run;
+4. ``three_robots``: the teleop stream on fr3, lite6 and ur5 at once, one WebSocket client thread
+   per robot, 25 Hz each;
+5. ``streaming`` (issue 10): the joint-space operator path of ``tests/server/test_streaming.py`` on
+   fr3 at 25 and 50 Hz (5 waypoints spaced 1/rate) with ``tail`` and ``reject``, and the
+   timestamped form (``{"q", "time": measured-at + 0.2 s}``) with ``tail``: refusals, what the
+   planner applied, follower lag (the delay d that best maps the dispatched q_ref onto the operator
+   path op(t - d), from ``/trace``) and reply latency.
+
+Per scenario: request-to-reply latency (client-side ``perf_counter``, send to reply) [ms]; the
+daemon's ``plan_ms`` / ``ik_ms`` from the replies; dispatcher tick lateness p50 / p99 / max and
+missed ticks of every robot, as the delta of ``Dispatcher.metrics()`` over the scenario (p50 / p99
+are bucket interpolations of the lateness histogram; max is exact when the scenario raised the
+daemon's running max, else the upper bound of the highest bucket hit); process CPU (CPU time /
+wall time; 1.0 = one core) and the busiest threads; the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from wosplan.bench.stats import format_summary, summarize, summary_header
+from wosplan.errors import WosplanError
+
+__all__ = ["TARGETS", "add_parser", "format_text", "public", "run", "run_cli"]
+
+#: Issue 6's goals for the 5-waypoint fr3 teleop request [ms].
+TARGETS = {"teleop_ws_p50_ms": 1.5, "teleop_ws_p99_ms": 5.0, "teleop_http_p50_ms": 3.0}
+#: Teleop buffer: waypoints and spacing [s]; rate [Hz].
+TELEOP_N, TELEOP_D, TELEOP_HZ = 5, 0.04, 25.0
+#: Operator path of the streaming scenario (as tests/server/test_streaming.py) [rad], [rad/s].
+AMP = np.array([0.4, 0.3, 0.4, 0.3, 0.5, 0.4, 0.5])
+W_OP = 2.4
+#: Timestamped form: each sample is due this long after it was measured [s].
+TS_DELAY = 0.2
+
+
+# -- server ----------------------------------------------------------------------------------------
+@dataclass
+class _Served:
+    url: str
+    ws_url: str
+    cell: Any
+    http: Any  # httpx.Client
+
+
+@contextlib.contextmanager
+def _serve(clock: str) -> Iterator[_Served]:
+    """The real daemon on a free loopback port (cell + app + uvicorn thread); stopped on exit."""
+    import httpx
+    import uvicorn
+
+    from wosplan.config import load_cell
+    from wosplan.server.app import create_app
+    from wosplan.server.config import ServerSettings
+    from wosplan.server.run import uvicorn_config
+    from wosplan.service.cell import CellService
+
+    logging.getLogger("wosplan.access").setLevel(logging.WARNING)
+    cell = CellService(load_cell(), clock_mode=clock)  # type: ignore[arg-type]
+    app = create_app(cell, owns_cell=True, start_paused=False)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    settings = ServerSettings(host="127.0.0.1", port=port, log_level="warning")
+    server = uvicorn.Server(uvicorn_config(app, settings))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            sock.close()
+            cell.stop()
+            raise WosplanError("the daemon did not start")
+        time.sleep(0.01)
+    url = f"http://127.0.0.1:{port}"
+    http = httpx.Client(base_url=url, timeout=30)
+    try:
+        yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", cell, http)
+    finally:
+        http.close()
+        server.should_exit = True
+        thread.join(20)
+        sock.close()
+        cell.stop()
+
+
+def _ok(s: _Served, method: str, path: str, body: Any = None) -> dict[str, Any]:
+    r = s.http.request(method, path, json=body) if body is not None else s.http.request(method, path)
+    if r.status_code != 200:
+        raise WosplanError(f"{method} {path}: {r.status_code} {r.text[:300]}")
+    return r.json()
+
+
+# -- measurement helpers ---------------------------------------------------------------------------
+class _Meter:
+    """Dispatcher metrics, process and per-thread CPU over one scenario."""
+
+    def __init__(self, cell: Any) -> None:
+        self.cell = cell
+        self.disp = cell.runtime.dispatchers
+        self.before = {rid: d.metrics() for rid, d in self.disp.items()}
+        self.threads0 = _thread_cpu()
+        self.cpu0 = time.process_time()
+        self.wall0 = time.perf_counter()
+
+    def finish(self) -> dict[str, Any]:
+        wall = time.perf_counter() - self.wall0
+        cpu = time.process_time() - self.cpu0
+        threads1 = _thread_cpu()
+        per_thread: dict[str, float] = {}
+        for key, t1 in threads1.items():
+            name = key[1]
+            per_thread[name] = per_thread.get(name, 0.0) + (t1 - self.threads0.get(key, 0.0)) / wall
+        busiest = dict(sorted(per_thread.items(), key=lambda kv: -kv[1])[:6])
+        dispatch = {
+            rid: _lateness_delta(self.before[rid], d.metrics(), d.lateness) for rid, d in self.disp.items()
+        }
+        return {
+            "wall_s": wall,
+            "cpu_fraction": cpu / wall,
+            "cpu_threads": {k: round(v, 4) for k, v in busiest.items()},
+            "loadavg": list(os.getloadavg()),
+            "dispatch": dispatch,
+        }
+
+
+def _thread_cpu() -> dict[tuple[int, str], float]:
+    """CPU seconds (user + system) of every live thread of this process, keyed (native id, name)."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out: dict[tuple[int, str], float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as fh:
+                stat = fh.read()
+            with open(f"/proc/self/task/{tid}/comm", encoding="ascii") as fh:
+                comm = fh.read().strip()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        secs = (int(fields[11]) + int(fields[12])) / tick
+        name = names.get(int(tid), comm)
+        # one key per kind of thread (strip numeric suffixes such as "ThreadPoolExecutor-0_3")
+        out[(int(tid), name.rstrip("0123456789_-") or name)] = secs
+    return out
+
+
+def _lateness_delta(m0: dict[str, Any], m1: dict[str, Any], hist: Any) -> dict[str, Any]:
+    """Tick lateness p50 / p99 / max [ms] and missed ticks between two ``metrics()`` snapshots."""
+    c0 = np.diff([0, *m0["lateness"]["counts"]])
+    c1 = np.diff([0, *m1["lateness"]["counts"]])
+    delta = [int(x) for x in np.maximum(c1 - c0, 0)]
+    bounds = m1["lateness"]["buckets"]
+    n = sum(delta)
+    if n == 0:
+        p50 = p99 = mx = math.nan
+    else:
+        p50, p99 = hist.quantile(0.5, delta), hist.quantile(0.99, delta)
+        top = max(i for i, c in enumerate(delta) if c)
+        mx = (
+            m1["lateness_max"]
+            if m1["lateness_max"] > m0["lateness_max"]
+            else min(bounds[top], m1["lateness_max"])
+        )
+        p50, p99 = min(p50, mx), min(p99, mx)
+    return {
+        "ticks": int(m1["ticks"] - m0["ticks"]),
+        "missed_ticks": int(m1["missed_ticks"] - m0["missed_ticks"]),
+        "lateness_p50_ms": p50 * 1e3,
+        "lateness_p99_ms": p99 * 1e3,
+        "lateness_max_ms": mx * 1e3,
+    }
+
+
+def _summ(values: list[float]) -> dict[str, float] | None:
+    return summarize(values) if values else None
+
+
+def _reply_figures(
+    lat_ms: list[float], results: list[dict[str, Any]], errors: dict[str, int]
+) -> dict[str, Any]:
+    """Latency summary, plan/ik time from the replies, applied-policy counts and error codes."""
+    plan = [r["timing"]["plan_ms"] for r in results]
+    ik = [r["timing"]["ik_ms"] for r in results if r["timing"].get("ik_ms", 0.0) > 0.0]
+    applied: dict[str, int] = {}
+    for r in results:
+        a = r.get("plan", {}).get("applied", "none")
+        applied[a] = applied.get(a, 0) + 1
+    return {
+        "requests": len(lat_ms),
+        "latency": _summ(lat_ms),
+        "plan": _summ(plan),
+        "ik": _summ(ik),
+        "applied": applied,
+        "errors": errors,
+    }
+
+
+def _paced(rate: float, seconds: float) -> Iterator[tuple[int, float]]:
+    """``(k, t_k)`` for k < seconds * rate, sleeping until each perf_counter deadline t_k.
+
+    Bounded in time too: stops at 2 * seconds + 2 s of wall time even if replies fall behind (a
+    request whose slot has passed is sent at once, never skipped, so every slot is a sample).
+    """
+    t0 = time.perf_counter()
+    stop_at = t0 + 2.0 * seconds + 2.0
+    for k in range(max(1, round(seconds * rate))):
+        t_k = t0 + k / rate
+        now = time.perf_counter()
+        if now > stop_at:
+            return
+        wait = t_k - now
+        if wait > 0:
+            time.sleep(wait)
+        yield k, t_k
+
+
+def _rest(s: _Served, robots: tuple[str, ...] = ("fr3",), settle: float = 0.6) -> None:
+    for rid in robots:
+        _ok(s, "POST", f"/v1/robots/{rid}/stop")
+    time.sleep(settle)
+
+
+# -- Cartesian targets -----------------------------------------------------------------------------
+def _circle_target(home: list[float], t: float, radius: float = 0.05, period: float = 8.0) -> list[float]:
+    """The moving teleop target: ``home`` pose shifted on a y-z circle (and a 1 cm x wobble)."""
+    w = 2 * math.pi * t / period
+    p = list(home)
+    p[0] += 0.01 * math.sin(2 * w)
+    p[1] += radius * math.sin(w)
+    p[2] += radius * (math.cos(w) - 1.0)
+    return p
+
+
+class _Client:
+    """One request/reply channel to the daemon: a WebSocket (sync) or the HTTP keep-alive client."""
+
+    def __init__(self, s: _Served, transport: str) -> None:
+        self.s = s
+        self.transport = transport
+        self.ws: Any = None
+        self._stack = contextlib.ExitStack()
+        if transport == "ws":
+            from websockets.sync.client import connect
+
+            self.ws = self._stack.enter_context(connect(s.ws_url, max_size=None))
+        self.k = 0
+
+    def move(self, robot: str, kind: str, payload: dict[str, Any]) -> tuple[float, bool, dict[str, Any]]:
+        """Send one move; ``(latency_ms, ok, result_or_error)``."""
+        self.k += 1
+        if self.ws is not None:
+            frame = json.dumps({"id": self.k, "robot_id": robot, "type": kind, "payload": payload})
+            t0 = time.perf_counter()
+            self.ws.send(frame)
+            reply = json.loads(self.ws.recv(timeout=30))
+            lat = (time.perf_counter() - t0) * 1e3
+            if reply.get("id") != self.k:
+                raise WosplanError(f"reply id {reply.get('id')} for request {self.k}")
+            return lat, bool(reply["ok"]), reply["result"] if reply["ok"] else reply["error"]
+        body = json.dumps(payload)
+        t0 = time.perf_counter()
+        r = self.s.http.post(
+            f"/v1/robots/{robot}/{kind}", content=body, headers={"Content-Type": "application/json"}
+        )
+        data = r.json()
+        lat = (time.perf_counter() - t0) * 1e3
+        ok = r.status_code == 200
+        return lat, ok, data if ok else data["error"]
+
+    def close(self) -> None:
+        """Close the WebSocket (if any)."""
+        self._stack.close()
+
+
+def _collect(client: _Client, robot: str, kind: str, payloads: Iterator[dict[str, Any]]) -> dict[str, Any]:
+    """Send every payload (the iterator paces them); the reply figures."""
+    lat: list[float] = []
+    results: list[dict[str, Any]] = []
+    errors: dict[str, int] = {}
+    for payload in payloads:
+        ms, ok, res = client.move(robot, kind, payload)
+        lat.append(ms)
+        if ok:
+            results.append(res)
+        else:
+            errors[res["code"]] = errors.get(res["code"], 0) + 1
+    return _reply_figures(lat, results, errors)
+
+
+# -- scenarios -------------------------------------------------------------------------------------
+def _offline(s: _Served, seconds: float) -> dict[str, Any]:
+    home = _ok(s, "GET", "/v1/robots/fr3/state")["pose"]
+    line = [
+        {"pose": [home[0], home[1] - 0.15 + 0.05 * i, *home[2:]], "duration": 0.8 if i == 0 else 0.25}
+        for i in range(7)
+    ]
+    circle = []
+    for i in range(18):
+        a = 2 * math.pi * i / 17
+        p = [home[0], home[1] + 0.08 * math.sin(a), home[2] + 0.08 * (math.cos(a) - 1.0), *home[3:]]
+        circle.append({"pose": p, "duration": 0.8 if i == 0 else 0.15})
+    client = _Client(s, "http")
+
+    def payloads() -> Iterator[dict[str, Any]]:
+        for k, _ in _paced(2.5, seconds):
+            yield {"waypoints": line if k % 2 == 0 else circle, "on_infeasible": "stretch"}
+
+    out = {"line": None, "circle": None}
+    lat = {"line": [], "circle": []}  # type: dict[str, list[Any]]
+    for k, p in enumerate(payloads()):
+        ms, ok, res = client.move("fr3", "rt-move-cartesian", p)
+        lat["line" if k % 2 == 0 else "circle"].append((ms, ok, res))
+    for key, rows in lat.items():
+        errors: dict[str, int] = {}
+        for _, ok, res in rows:
+            if not ok:
+                errors[res["code"]] = errors.get(res["code"], 0) + 1
+        out[key] = _reply_figures([r[0] for r in rows], [r[2] for r in rows if r[1]], errors)
+    return {"waypoints": {"line": 7, "circle": 18}, **out}
+
+
+def _interruptible(s: _Served, seconds: float) -> dict[str, Any]:
+    home = _ok(s, "GET", "/v1/robots/fr3/state")["pose"]
+    offsets = [(0.06, 0.0), (0.0, -0.06), (-0.06, 0.0), (0.0, 0.04)]
+    client = _Client(s, "http")
+
+    def payloads() -> Iterator[dict[str, Any]]:
+        for k, _ in _paced(1.0, max(seconds, 2.0)):
+            dy, dz = offsets[k % len(offsets)]
+            pose = [home[0], home[1] + dy, home[2] + dz, *home[3:]]
+            yield {"waypoints": [{"pose": pose, "duration": 1.5}], "on_infeasible": "stretch"}
+
+    return _collect(client, "fr3", "rt-move-cartesian", payloads())
+
+
+def _teleop_payloads(home: list[float], rate: float, seconds: float) -> Iterator[dict[str, Any]]:
+    t0 = time.perf_counter()
+    for _, t_k in _paced(rate, seconds):
+        t = t_k - t0
+        wps = [
+            {"pose": _circle_target(home, t - TELEOP_D * j), "duration": TELEOP_D}
+            for j in range(TELEOP_N - 1, -1, -1)
+        ]
+        yield {"waypoints": wps, "on_infeasible": "tail"}
+
+
+def _teleop(s: _Served, seconds: float, transport: str, robot: str = "fr3") -> dict[str, Any]:
+    home = _ok(s, "GET", f"/v1/robots/{robot}/state")["pose"]
+    client = _Client(s, transport)
+    try:
+        return _collect(client, robot, "rt-move-cartesian", _teleop_payloads(home, TELEOP_HZ, seconds))
+    finally:
+        client.close()
+
+
+def _three_robots(s: _Served, seconds: float, robots: tuple[str, ...]) -> dict[str, Any]:
+    homes = {r: _ok(s, "GET", f"/v1/robots/{r}/state")["pose"] for r in robots}
+    clients = {r: _Client(s, "ws") for r in robots}
+    out: dict[str, Any] = {}
+    failures: list[BaseException] = []
+
+    def drive(r: str) -> None:
+        try:
+            out[r] = _collect(
+                clients[r], r, "rt-move-cartesian", _teleop_payloads(homes[r], TELEOP_HZ, seconds)
+            )
+        except BaseException as exc:  # reported after the join
+            failures.append(exc)
+
+    threads = [threading.Thread(target=drive, args=(r,), name=f"bench-{r}") for r in robots]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(seconds + 60)
+    for c in clients.values():
+        c.close()
+    if failures:
+        raise WosplanError(f"three-robot client failed: {failures[0]!r}")
+    return {"robots": out}
+
+
+def _operator(home: np.ndarray, t0: float) -> Callable[[float], np.ndarray]:
+    """The joint path of the streaming tests (robot clock): ramp-in, 0.5 s pause at t0 + 2 s."""
+
+    def q(t: float) -> np.ndarray:
+        tau = max(t - t0, 0.0)
+        tt = tau if tau < 2.0 else (2.0 if tau < 2.5 else tau - 0.5)
+        return home + AMP * np.sin(W_OP * tt) * min(1.0, tau / 0.6) ** 2
+
+    return q
+
+
+def _best_lag(
+    tr: dict[str, np.ndarray], op: Callable[[float], np.ndarray], t_from: float, t_to: float
+) -> tuple[float, float]:
+    """The delay d [s] best mapping q_ref(t) onto op(t - d) over [t_from, t_to], and the error there."""
+    m = (tr["t"] >= t_from) & (tr["t"] <= t_to)
+    t, q = tr["t"][m], tr["q_ref"][m]
+    if t.size < 2:
+        return math.nan, math.nan
+    best = (math.inf, math.nan)
+    for d in np.arange(0.0, 0.6, 0.005):
+        err = float(np.abs(q - np.array([op(x - d) for x in t])).max())
+        best = min(best, (err, float(d)))
+    return best[1], best[0]
+
+
+def _streaming_case(s: _Served, seconds: float, rate: float, policy: str, timestamps: bool) -> dict[str, Any]:
+    _rest(s)
+    home = np.array(_ok(s, "GET", "/v1/robots/fr3/state")["q_ref"])
+    # map perf_counter to the robot clock once (realtime: both are monotonic wall clocks)
+    a = time.perf_counter()
+    robot_t = _ok(s, "GET", "/v1/clock")["time"]
+    offset = robot_t - 0.5 * (a + time.perf_counter())
+    t0 = time.perf_counter() + offset
+    op = _operator(home, t0)
+    D = 1.0 / rate
+    client = _Client(s, "ws")
+    dropped = [0]
+
+    def payloads() -> Iterator[dict[str, Any]]:
+        for _, t_k in _paced(rate, seconds):
+            now = t_k + offset
+            taus = now - D * np.arange(TELEOP_N - 1, -1, -1)
+            if timestamps:
+                wps = [{"q": op(t).tolist(), "time": float(t + TS_DELAY)} for t in taus]
+            else:
+                wps = [{"q": op(t).tolist(), "duration": D} for t in taus]
+            yield {"waypoints": wps, "on_infeasible": policy}
+
+    lat: list[float] = []
+    results: list[dict[str, Any]] = []
+    errors: dict[str, int] = {}
+    limits: dict[str, int] = {}
+    try:
+        for p in payloads():
+            ms, ok, res = client.move("fr3", "rt-move-joint", p)
+            lat.append(ms)
+            if ok:
+                results.append(res)
+                dropped[0] += int(res.get("dropped_waypoints", 0))
+            else:
+                errors[res["code"]] = errors.get(res["code"], 0) + 1
+                lim = res.get("details", {}).get("limit")
+                if lim:
+                    limits[lim] = limits.get(lim, 0) + 1
+    finally:
+        client.close()
+    t_end = time.perf_counter() + offset
+    time.sleep(0.05)
+    figs = _reply_figures(lat, results, errors)
+    ext = [r["plan"]["tail_extension"] for r in results if r.get("plan", {}).get("applied") == "tail"]
+    figs["refused"] = sum(errors.values())
+    figs["refused_limits"] = limits
+    figs["tail_extension_mean_s"] = float(np.mean(ext)) if ext else 0.0
+    figs["dropped_waypoints"] = dropped[0]
+    lag = err = math.nan
+    if results:
+        data = _ok(s, "GET", f"/v1/robots/fr3/trace?last={seconds + 2.0:.3f}")
+        tr = {k: np.asarray(v, dtype=float) for k, v in data.items()}
+        t_from = t0 + min(1.0, 0.3 * seconds)
+        lag, err = _best_lag(tr, op, t_from, t_end)
+    figs["lag_ms"] = lag * 1e3
+    figs["lag_error_mrad"] = err * 1e3
+    return figs
+
+
+def _streaming(s: _Served, seconds: float, quick: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for rate in (25.0, 50.0):
+        for policy, ts in (("tail", False), ("reject", False), ("tail", True)):
+            key = f"{rate:g}hz_{policy}{'_timestamped' if ts else ''}"
+            out[key] = _streaming_case(s, seconds, rate, policy, ts)
+    return out
+
+
+# -- run -------------------------------------------------------------------------------------------
+def run(
+    seconds: float = 5.0,
+    clock: str = "realtime",
+    robots: tuple[str, ...] = ("fr3", "lite6", "ur5"),
+    quick: bool = False,
+    scenarios: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
+    """Serve the daemon and run every scenario; one JSON-ready dict (each scenario a key)."""
+    from wosplan.bench.qp import machine_info
+
+    if clock != "realtime":
+        raise WosplanError("only --clock realtime is supported: latency and tick lateness need real time")
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise WosplanError("--seconds must be a positive number")
+    if quick:
+        seconds = min(seconds, 1.0)
+    plan: list[tuple[str, Callable[[_Served], dict[str, Any]]]] = [
+        ("offline", lambda s: _offline(s, seconds)),
+        ("interruptible", lambda s: _interruptible(s, seconds)),
+        ("teleop_ws", lambda s: _teleop(s, seconds, "ws")),
+        ("teleop_http", lambda s: _teleop(s, seconds, "http")),
+        ("three_robots", lambda s: _three_robots(s, seconds, robots)),
+        ("streaming", lambda s: _streaming(s, seconds, quick)),
+    ]
+    result: dict[str, Any] = {
+        "machine": machine_info(),
+        "settings": {
+            "seconds": seconds,
+            "clock": clock,
+            "robots": list(robots),
+            "quick": quick,
+            "teleop": {"waypoints": TELEOP_N, "spacing_s": TELEOP_D, "rate_hz": TELEOP_HZ},
+        },
+        "loadavg_start": list(os.getloadavg()),
+    }
+    with _serve(clock) as s:
+        ids = [r["id"] for r in _ok(s, "GET", "/v1/robots")["robots"]]
+        missing = [r for r in robots if r not in ids]
+        if missing:
+            raise WosplanError(f"unknown robots {missing}; the cell has {ids}")
+        time.sleep(0.5)  # let the dispatchers settle
+        # warm-up: the first requests build caches (IK, planner structures, JSON paths)
+        _teleop(s, 0.4, "ws")
+        _teleop(s, 0.2, "http")
+        for name, fn in plan:
+            if scenarios is not None and name not in scenarios:
+                continue
+            _rest(s, robots)
+            meter = _Meter(s.cell)
+            figs = fn(s)
+            figs["resources"] = meter.finish()
+            result[name] = figs
+    result["loadavg_end"] = list(os.getloadavg())
+    result["targets"] = _targets(result)
+    return result
+
+
+def _targets(r: dict[str, Any]) -> dict[str, Any]:
+    """Issue 6's goals against what was measured (``None`` when the scenario did not run)."""
+    out: dict[str, Any] = {}
+    ws, http = r.get("teleop_ws", {}).get("latency"), r.get("teleop_http", {}).get("latency")
+    if ws:
+        out["teleop_ws_p50_ms"] = {
+            "goal": TARGETS["teleop_ws_p50_ms"],
+            "measured": ws["p50_ms"],
+            "met": ws["p50_ms"] <= TARGETS["teleop_ws_p50_ms"],
+        }
+        out["teleop_ws_p99_ms"] = {
+            "goal": TARGETS["teleop_ws_p99_ms"],
+            "measured": ws["p99_ms"],
+            "met": ws["p99_ms"] <= TARGETS["teleop_ws_p99_ms"],
+        }
+    if http:
+        out["teleop_http_p50_ms"] = {
+            "goal": TARGETS["teleop_http_p50_ms"],
+            "measured": http["p50_ms"],
+            "met": http["p50_ms"] <= TARGETS["teleop_http_p50_ms"],
+        }
+    if ws and http:
+        out["http_over_ws_p50"] = http["p50_ms"] / ws["p50_ms"]
+    three = r.get("three_robots")
+    if three:
+        missed = {rid: d["missed_ticks"] for rid, d in three["resources"]["dispatch"].items()}
+        out["three_robots_no_missed_tick"] = {"goal": 0, "measured": missed, "met": not any(missed.values())}
+    return out
+
+
+# -- output ----------------------------------------------------------------------------------------
+def public(r: dict[str, Any]) -> dict[str, Any]:
+    """The result, with NaN replaced by None so it is strict JSON."""
+
+    def clean(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [clean(v) for v in x]
+        return x
+
+    return clean(r)  # type: ignore[no-any-return]
+
+
+def _lat_line(name: str, figs: dict[str, Any]) -> list[str]:
+    lines = []
+    if figs.get("latency"):
+        lines.append(format_summary(f"{name} reply", figs["latency"], width=30))
+    if figs.get("plan"):
+        lines.append(format_summary(f"{name} plan_ms", figs["plan"], width=30))
+    if figs.get("ik"):
+        lines.append(format_summary(f"{name} ik_ms", figs["ik"], width=30))
+    return lines
+
+
+def _res_line(res: dict[str, Any]) -> str:
+    disp = "; ".join(
+        f"{rid}: late p50 {d['lateness_p50_ms']:.3f} p99 {d['lateness_p99_ms']:.3f}"
+        f" max {d['lateness_max_ms']:.3f} ms,"
+        f" missed {d['missed_ticks']}/{d['ticks']}"
+        for rid, d in res["dispatch"].items()
+    )
+    top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["cpu_threads"].items())[:4])
+    return (
+        f"    cpu {res['cpu_fraction']:.2f} core (threads: {top}); load {res['loadavg'][0]:.2f}\n"
+        f"    dispatch {disp}"
+    )
+
+
+def format_text(r: dict[str, Any]) -> str:
+    """A compact text report of every scenario."""
+    m = r["machine"]
+    st = r["settings"]
+    lines = [
+        f"wosplan bench e2e: real daemon in-process on 127.0.0.1 ({st['clock']}),"
+        f" {st['seconds']:g} s per scenario",
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; load average at start "
+        f"{' '.join(f'{x:.2f}' for x in r['loadavg_start'])}",
+        summary_header(width=30),
+    ]
+    for name in ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"):
+        if name not in r:
+            continue
+        figs = r[name]
+        lines.append(f"[{name}]")
+        if name == "offline":
+            for key in ("line", "circle"):
+                lines += _lat_line(f"  {key}", figs[key])
+        elif name == "three_robots":
+            for rid, f in figs["robots"].items():
+                lines += _lat_line(f"  {rid}", f)
+                if f["errors"]:
+                    lines.append(f"    errors {f['errors']}")
+        elif name == "streaming":
+            for key, f in figs.items():
+                if key == "resources":
+                    continue
+                lines += _lat_line(f"  {key}", f)[:1]
+                lines.append(
+                    f"    refused {f['refused']}/{f['requests']} {f['refused_limits'] or ''}"
+                    f" applied {f['applied']}"
+                    f" tail+ {f['tail_extension_mean_s'] * 1e3:.0f} ms, lag {f['lag_ms']:.0f} ms"
+                    f" (err {f['lag_error_mrad']:.1f} mrad), dropped {f['dropped_waypoints']}"
+                )
+        else:
+            lines += _lat_line("  fr3", figs)
+            if figs["errors"]:
+                lines.append(f"    errors {figs['errors']}")
+        lines.append(_res_line(figs["resources"]))
+    lines.append("[targets, issue 6]")
+    for k, v in r["targets"].items():
+        if isinstance(v, dict):
+            lines.append(
+                f"  {k}: goal {v['goal']}, measured {v['measured']}, {'met' if v['met'] else 'MISSED'}"
+            )
+        else:
+            lines.append(f"  {k}: {v:.2f}")
+    lines.append(
+        f"load average at end {' '.join(f'{x:.2f}' for x in r['loadavg_end'])} "
+        "(clients share the daemon's process and GIL)"
+    )
+    return "\n".join(lines)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+    """Register ``e2e`` on a bench sub-parser set."""
+    p = sub.add_parser(
+        "e2e",
+        help="the daemon end to end over loopback HTTP and WebSocket",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each scenario [s] (default 5)")
+    p.add_argument(
+        "--clock",
+        choices=["realtime"],
+        default="realtime",
+        help="daemon clock (realtime only: latency and lateness need real time)",
+    )
+    p.add_argument(
+        "--robots",
+        nargs="+",
+        default=["fr3", "lite6", "ur5"],
+        help="robots of the simultaneous-streams scenario (default fr3 lite6 ur5)",
+    )
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=None,
+        choices=["offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"],
+        help="run only these scenarios",
+    )
+    p.add_argument("--quick", action="store_true", help="a handful of samples per scenario (smoke test)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    p.set_defaults(func=run_cli)
+    return p
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Entry point of ``wosplan bench e2e``; returns the exit code."""
+    try:
+        r = run(
+            args.seconds,
+            args.clock,
+            tuple(args.robots),
+            args.quick,
+            tuple(args.scenarios) if args.scenarios else None,
+        )
+    except WosplanError as exc:
+        print(f"wosplan bench e2e: {exc.message}", file=sys.stderr)
+        return 2
+    print(json.dumps(public(r), indent=2) if args.json else format_text(r))
+    return 0
