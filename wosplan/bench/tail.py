@@ -123,13 +123,13 @@ def format_text(r: dict[str, Any]) -> str:
         f"{sc['control_hz']:g} Hz), {sc['waypoints']} waypoints x {sc['spacing_s']} s on a ramp at v, "
         "policy tail",
         f"{'v rad/s':>8s} {'applied':>8s} {'tail s':>8s} {'rest +s':>8s} {'3v/a-D':>8s} "
-        f"{'stretch+s':>9s} {'reject':>8s} {'|qdd|max':>9s} {'plan ms':>8s}",
+        f"{'stretch+s':>9s} {'reject':>20s} {'|qdd|max':>9s} {'plan ms':>8s}",
     ]
     for x in r["rows"]:
         rej = f"refused:{x['reject_limit']}" if x["reject_refused"] else "ok"
         lines.append(
             f"{x['v']:8.2f} {x['applied']:>8s} {x['tail_extension_s']:8.3f} {x['rest_delay_s']:8.3f} "
-            f"{x['estimate_s']:8.3f} {x['stretch_delay_s']:9.3f} {rej:>8s} {x['peak_acc']:9.2f} "
+            f"{x['estimate_s']:8.3f} {x['stretch_delay_s']:9.3f} {rej:>20s} {x['peak_acc']:9.2f} "
             f"{x['plan_ms']:8.2f}"
         )
     lines.append(
