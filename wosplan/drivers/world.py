@@ -42,6 +42,8 @@ StepHook = Callable[[], None]
 
 _FILENAME = re.compile(r'filename="([^"]+)"')
 _ERD_PREFIX = "package://example-robot-data/robots/"
+PHYSICS_MAX_CATCHUP = 20  # steps run back to back when the physics thread is late
+PHYSICS_MAX_LAG = 50  # steps behind the robot clock before the thread drops steps
 PHYSICS_SPIN_MARGIN = 0.0
 """[s] spun before each physics deadline in real time: none. Physics only has to keep pace on
 average (absolute deadlines make up for a late wake-up at the next step), and every core-second
@@ -281,9 +283,19 @@ class SimWorld:
                 break  # the simulator is gone: drivers fault on their next read/write
             i += 1
             behind = int((clock.now() - i * dt) / dt)
-            if behind > 5:  # too far behind: drop steps rather than run physics faster than real time
-                self.missed_steps += behind
-                i += behind
+            if behind > 0:
+                # late (load, GIL): catch up with a bounded burst so that simulated time stays on the
+                # robot clock; a simulator that silently falls behind shows up as tracking error
+                for _ in range(min(behind, PHYSICS_MAX_CATCHUP)):
+                    try:
+                        self.step()
+                    except DriverError:
+                        return
+                    i += 1
+                behind = int((clock.now() - i * dt) / dt)
+                if behind > PHYSICS_MAX_LAG:  # hopelessly behind: drop steps, count them
+                    self.missed_steps += behind
+                    i += behind
 
     # -- shutdown -------------------------------------------------------------------------------
     def close(self) -> None:
