@@ -92,7 +92,7 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
     X_fast = sol.trajectory.coeffs.reshape(-1, 6, order="C")  # (N*(L+1), dof) like the QP vector
     st = planner.structure(D)
     b = st.rhs(init[0], init[1], init[2], W)
-    lo, hi = st.bounds(lim, init[0], init[1], init[2])
+    lo, hi, *_ = st.bounds(lim, init[0], init[1], init[2])
     n = st.n
     for j in range(6):
         # the planner's OSQP step (with exact equality projection), cold-started from zero

@@ -440,9 +440,21 @@ def _best_lag(
     return best[1], best[0]
 
 
+def _go_home(s: _Served, robot: str = "fr3", duration: float = 2.0) -> np.ndarray:
+    """Move to the robot's configured home and wait there, so every case starts from the same state
+    (starting from wherever the previous case ended walks the operator path into joint limits)."""
+    from wosplan.config import load_cell
+
+    home = load_cell().robot(robot).home
+    body = {"waypoints": [{"q": home.tolist(), "duration": duration}], "on_infeasible": "stretch"}
+    _ok(s, "POST", f"/v1/robots/{robot}/rt-move-joint", body)
+    time.sleep(duration + 0.3)
+    return home
+
+
 def _streaming_case(s: _Served, seconds: float, rate: float, policy: str, timestamps: bool) -> dict[str, Any]:
     _rest(s)
-    home = np.array(_ok(s, "GET", "/v1/robots/fr3/state")["q_ref"])
+    home = _go_home(s)
     # map perf_counter to the robot clock once (realtime: both are monotonic wall clocks)
     a = time.perf_counter()
     robot_t = _ok(s, "GET", "/v1/clock")["time"]

@@ -82,6 +82,7 @@ class _Attempt:
     joint_paths: list[str]
     error: InfeasibleError | None
     osqp_iters: int = 0
+    tables: np.ndarray | None = None
 
 
 class Planner:
@@ -324,7 +325,7 @@ class Planner:
                 searches=searches,
             )
         coeffs = att.X.reshape(used.size, self.degree + 1, self.dof)
-        traj = Trajectory(start_time, used, coeffs, initial_state=_pad_state(init))
+        traj = Trajectory(start_time, used, coeffs, initial_state=_pad_state(init), tables=att.tables)
         wp_err = float(np.abs(coeffs.sum(axis=1) - W).max())
         return Solution(
             True,
@@ -373,12 +374,17 @@ class Planner:
         ts = time.perf_counter()
         timing["build_ms"] += (ts - tb) * 1e3
         b = st.rhs(q0, qd0, qdd0, W)
+        lo, hi, lo_t, hi_t = st.bounds(self.limits, q0, qd0, qdd0, _LIMIT_RTOL)
+        maps = st.fast_maps()
+        if maps is not None:  # dense: sample values and trajectory tables straight from b
+            vals = maps[0] @ b
+            tables = maps[1] @ b
+        else:
+            tables = None
         X = st.equality_optimum(b)
-        lo, hi = st.bounds(self.limits, q0, qd0, qdd0)
-        vals = st.sample_values(X)
-        # bounds carry a relative slack of _LIMIT_RTOL (limits are O(1) after the row scaling)
-        slack = _LIMIT_RTOL * (1.0 + np.abs(hi))
-        if vals.size == 0 or ((vals <= hi + slack).all() and (vals >= lo - slack).all()):
+        if maps is None:
+            vals = st.sample_values(X)
+        if vals.size == 0 or ((vals <= hi_t).all() and (vals >= lo_t).all()):
             bad_joints = ()
         else:
             excess = np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))
@@ -405,7 +411,9 @@ class Planner:
             )
             break
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
-        return _Attempt(error is None, X, paths, error, iters)
+        if len(bad_joints):
+            tables = None  # OSQP changed some joints: the tables are rebuilt from X
+        return _Attempt(error is None, X, paths, error, iters, tables)
 
     def _osqp_joint(self, st: QPStructure, b, lo, hi, x0, *, robust: int = 2) -> tuple[np.ndarray, int, bool]:
         """Solve one joint's QP with OSQP, then make it exact.

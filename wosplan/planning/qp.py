@@ -147,6 +147,8 @@ class QPStructure:
         self._jp_rows = 3 + N + 3 * np.arange(N - 1)
         self._osqp = None
         self._osqp_robust = None
+        self._fast_maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._uses = 0
         self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
 
     # -- equalities -------------------------------------------------------------------------------
@@ -317,9 +319,10 @@ class QPStructure:
         return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=(vals.shape[0], self.n))
 
     def bounds(
-        self, limits, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Scaled lower/upper bounds of the sample rows, shape (rows, dof). Do not modify them.
+        self, limits, q0: np.ndarray, qd0: np.ndarray, qdd0: np.ndarray, slack_rtol: float = 1e-9
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Scaled bounds of the sample rows, shape (rows, dof) each: ``(lo, hi, lo_t, hi_t)``, the last
+        two widened by a relative ``slack_rtol`` for feasibility checks. Do not modify them.
 
         Bounds are widened to include the initial state, so a robot that starts marginally out of
         a limit (numerics, a changed config) can still be brought back. The common case, an initial
@@ -334,7 +337,7 @@ class QPStructure:
         if inside:
             hit = self._bounds_cache.get(id(limits))
             if hit is not None and hit[0] is limits:
-                return hit[1], hit[2]
+                return hit[1], hit[2], hit[3], hit[4]
         dr = self.d_ref
         lo_parts = [np.minimum(limits.q_min, q0)]
         hi_parts = [np.maximum(limits.q_max, q0)]
@@ -348,9 +351,11 @@ class QPStructure:
             hi_parts.append(jm)
         lo = np.stack(lo_parts)[self.row_order]
         hi = np.stack(hi_parts)[self.row_order]
+        slack = slack_rtol * (1.0 + np.abs(hi))
+        lo_t, hi_t = lo - slack, hi + slack
         if inside:
-            self._bounds_cache[id(limits)] = (limits, lo, hi)
-        return lo, hi
+            self._bounds_cache[id(limits)] = (limits, lo, hi, lo_t, hi_t)
+        return lo, hi, lo_t, hi_t
 
     def unscale_row(self, row: int) -> tuple[str, int, float]:
         """(limit name, sample index, factor to physical units) of a sample row."""
@@ -385,6 +390,20 @@ class QPStructure:
         else:
             K = sp.bmat([[sp.csc_matrix(H), sp.csr_matrix(A).T], [sp.csr_matrix(A), None]], format="csc")
             return None, scipy.sparse.linalg.splu(K)
+
+    def fast_maps(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(S·M, T·M) for the dense case: the sample-row values and the trajectory tables of the
+        equality optimum straight from the right-hand sides, one matmul each; None when large."""
+        if self._fast_maps is None:
+            # built on the second use: a structure seen once (new durations) would pay more to
+            # build the maps than one request saves
+            self._uses += 1
+            if self._uses < 2 or self.M is None or self.dense_samples() is None:
+                return None
+            from wosplan.planning.trajectory import table_map
+
+            self._fast_maps = (self.dense_samples() @ self.M, table_map(self.durations, self.n_coef) @ self.M)
+        return self._fast_maps
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
         """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""

@@ -28,6 +28,21 @@ def _derivative_map(n_coef: int) -> np.ndarray:
     return out
 
 
+def table_map(durations: np.ndarray, n_coef: int) -> np.ndarray:
+    """The linear map from stacked coefficients (N·C rows, one column per joint) to the evaluation
+    tables of :class:`Trajectory` (N·C·4 rows, row (k·C + p)·4 + d: the coefficient of s^p in the
+    d-th time derivative of segment k). Block diagonal, shape (N·C·4, N·C)."""
+    D = np.asarray(durations, dtype=float).reshape(-1)
+    N, C = D.size, n_coef
+    base = _derivative_map(C).reshape(_N_DERIV, C, C).transpose(1, 0, 2).reshape(C * _N_DERIV, C)
+    scale = 1.0 / D[:, None] ** np.arange(_N_DERIV)[None, :]  # (N, 4)
+    out = np.zeros((N * C * _N_DERIV, N * C))
+    for k in range(N):
+        rows = slice(k * C * _N_DERIV, (k + 1) * C * _N_DERIV)
+        out[rows, k * C : (k + 1) * C] = base * np.tile(scale[k], C)[:, None]
+    return out
+
+
 class Trajectory:
     """A piecewise polynomial joint trajectory.
 
@@ -71,6 +86,8 @@ class Trajectory:
         durations: np.ndarray,
         coeffs: np.ndarray,
         initial_state: np.ndarray | None = None,
+        *,
+        tables: np.ndarray | None = None,
     ) -> None:
         durations = np.asarray(durations, dtype=float).reshape(-1)
         coeffs = np.asarray(coeffs, dtype=float)
@@ -93,9 +110,12 @@ class Trajectory:
         # G[k, p, d*dof + j] = (p+d)!/p! * c[k, p+d, j] / D_k^d: the d-th time derivative's coefficient
         # of s^p, so that one dot product with [1, s, ..., s^L] yields q, qd, qdd and jerk together.
         # one matmul: (4C x C) derivative map times each segment's (C x dof) coefficients
-        Gd = np.matmul(_derivative_map(n_coef), coeffs).reshape(n_seg, _N_DERIV, n_coef, dof)
-        Gd *= (1.0 / durations[:, None] ** np.arange(_N_DERIV))[:, :, None, None]
-        self._G = np.ascontiguousarray(Gd.transpose(0, 2, 1, 3)).reshape(n_seg, n_coef, _N_DERIV * dof)
+        if tables is not None:  # precomputed by the planner (table_map(...) @ coefficients)
+            self._G = tables.reshape(n_seg, n_coef, _N_DERIV * dof)
+        else:
+            Gd = np.matmul(_derivative_map(n_coef), coeffs).reshape(n_seg, _N_DERIV, n_coef, dof)
+            Gd *= (1.0 / durations[:, None] ** np.arange(_N_DERIV))[:, :, None, None]
+            self._G = np.ascontiguousarray(Gd.transpose(0, 2, 1, 3)).reshape(n_seg, n_coef, _N_DERIV * dof)
         self._exps = np.arange(n_coef, dtype=float)
         self._pows = np.empty(n_coef)
         self._flat = np.empty(_N_DERIV * dof)
