@@ -1,6 +1,7 @@
 """The e2e benchmark (issue 7 and 10): the same code as ``wosplan bench e2e``.
 
-Run: ``python benchmarks/bench_e2e.py [--seconds 5] [--quick] [--json]``.
+Run: ``python benchmarks/bench_e2e.py [--seconds 5] [--quick] [--json] [--daemon subprocess|inprocess]``
+(default ``subprocess``: the daemon in a child process, so the clients do not share its GIL).
 """
 
 from __future__ import annotations

@@ -6,12 +6,14 @@ No timing assertions: timing never fails CI (the issue-6 goals are reported, nev
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from typing import Any
 
 import pytest
 
+from wosplan.bench import e2e
 from wosplan.cli.main import main as wosplan_main
 
 
@@ -23,8 +25,13 @@ def _positive(summary: dict[str, Any] | None, what: str) -> None:
     assert summary["min_ms"] <= summary["p50_ms"] <= summary["p99_ms"] <= summary["max_ms"], what
 
 
-def _resources(res: dict[str, Any], robots: set[str]) -> None:
+def _resources(res: dict[str, Any], robots: set[str], subprocess: bool) -> None:
     assert res["wall_s"] > 0 and math.isfinite(res["cpu_fraction"]) and res["cpu_fraction"] > 0
+    if subprocess:  # the daemon's CPU (from /proc/<pid>/stat) and the client's, separately
+        assert math.isfinite(res["client_cpu_fraction"]) and res["client_cpu_fraction"] > 0
+        assert res["cpu_scope"] == "daemon process" and "cpu_threads" not in res
+    else:
+        assert "client_cpu_fraction" not in res and res["cpu_threads"]
     assert len(res["loadavg"]) == 3
     assert set(res["dispatch"]) == robots
     for d in res["dispatch"].values():
@@ -34,9 +41,11 @@ def _resources(res: dict[str, Any], robots: set[str]) -> None:
 
 
 def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str]) -> None:
+    # the default: the daemon in a child process, every daemon figure read over the wire
     code = wosplan_main(["bench", "e2e", "--quick", "--json", "--seconds", "1"])
     assert code == 0
     r = json.loads(capsys.readouterr().out)
+    assert r["daemon"] == "subprocess"
     robots = {"fr3", "lite6", "ur5"}
     assert r["machine"]["cores"] >= 1 and len(r["loadavg_start"]) == 3
     for key in ("line", "circle"):
@@ -50,7 +59,7 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
     for rid, f in r["three_robots"]["robots"].items():
         _positive(f["latency"], f"three_robots {rid}")
     for name in ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"):
-        _resources(r[name]["resources"], robots)
+        _resources(r[name]["resources"], robots, subprocess=True)
     cases = {k: v for k, v in r["streaming"].items() if k != "resources"}
     assert set(cases) == {f"{hz}hz_{p}" for hz in (25, 50) for p in ("tail", "reject", "tail_timestamped")}
     for key, f in cases.items():
@@ -62,11 +71,48 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
     assert set(r["targets"]["three_robots_no_missed_tick"]["measured"]) == robots
 
 
-def test_bench_e2e_text_output(capsys: pytest.CaptureFixture[str]) -> None:
-    code = wosplan_main(["bench", "e2e", "--quick", "--seconds", "0.3", "--scenarios", "teleop_ws"])
-    assert code == 0
-    out = capsys.readouterr().out
-    assert "[teleop_ws]" in out and "targets" in out and "load average" in out
+def test_bench_e2e_inprocess_json_and_text() -> None:
+    # --daemon inprocess (machines where spawning is not possible): one run, its JSON and text report
+    r = e2e.run(0.3, quick=True, scenarios=("teleop_ws",), daemon="inprocess")
+    text = e2e.format_text(r)
+    assert "[teleop_ws]" in text and "targets" in text and "load average" in text and "in-process" in text
+    j = json.loads(json.dumps(e2e.public(r)))
+    assert j["daemon"] == "inprocess" and "three_robots" not in j
+    _positive(j["teleop_ws"]["latency"], "teleop_ws")
+    _resources(j["teleop_ws"]["resources"], {"fr3", "lite6", "ur5"}, subprocess=False)
+
+
+def test_bench_e2e_daemon_flag() -> None:
+    parser = argparse.ArgumentParser()
+    e2e.add_parser(parser.add_subparsers())
+    assert parser.parse_args(["e2e"]).daemon == "subprocess"
+    assert parser.parse_args(["e2e", "--daemon", "inprocess"]).daemon == "inprocess"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["e2e", "--daemon", "thread"])
+
+
+def test_metrics_parser_reads_the_dispatcher_figures() -> None:
+    from wosplan.bench.e2e import _lateness_delta, _parse_metrics
+    from wosplan.dispatch.metrics import LatencyHistogram
+    from wosplan.server.metrics import ServerCounters, render
+
+    def snap(values: list[float], ticks: int, missed: int) -> dict[str, Any]:
+        h = LatencyHistogram()
+        for v in values:
+            h.observe(v)
+        disp = {"lateness": h.snapshot(), "ticks": ticks, "missed_ticks": missed, "control_hz": 100.0}
+        empty = LatencyHistogram().snapshot()
+        return {"ik_time": empty, "plan_time": empty, "dispatcher": disp, "requests": {}, "errors": {}}
+
+    m0 = _parse_metrics(render([("fr3", snap([1e-4], 10, 1))], ServerCounters()))
+    m1 = _parse_metrics(render([("fr3", snap([1e-4, 3e-4, 3e-4, 0.5], 20, 3))], ServerCounters()))
+    assert set(m1) == {"fr3"} and m1["fr3"]["ticks"] == 20 and m1["fr3"]["missed_ticks"] == 3
+    assert m1["fr3"]["lateness"]["counts"][-1] == 4 and math.isinf(m1["fr3"]["lateness"]["buckets"][-1])
+    h = LatencyHistogram(tuple(b for b in m1["fr3"]["lateness"]["buckets"] if math.isfinite(b)))
+    h.max = math.inf
+    d = _lateness_delta(m0["fr3"], m1["fr3"], h)
+    assert d["ticks"] == 10 and d["missed_ticks"] == 2 and not d["lateness_max_exact"]
+    assert 0 < d["lateness_p50_ms"] <= d["lateness_p99_ms"] <= d["lateness_max_ms"] == 1000.0
 
 
 def test_bench_tail_json_rows(capsys: pytest.CaptureFixture[str]) -> None:

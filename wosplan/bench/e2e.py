@@ -1,9 +1,14 @@
 """``wosplan bench e2e``: the daemon end to end, over real loopback sockets (issues 7 and 10).
 
-Starts the real daemon in this process: a realtime :class:`~wosplan.service.cell.CellService` of
-the default cell (fr3, lite6, ur5, 100 Hz dispatchers), the FastAPI app and uvicorn on a free
-127.0.0.1 port. The clients run in this process too (threads), so they share the daemon's GIL and
-CPU: the figures are an upper bound of what a client in another process would see. Scenarios, each
+By default (``--daemon subprocess``) the daemon runs as a child process, ``python -m
+wosplan.cli.main serve`` on a free 127.0.0.1 port (the default cell: fr3, lite6, ur5, realtime,
+100 Hz dispatchers), so the clients do not share its GIL or inflate its latency; it is stopped
+with SIGINT at the end. Everything is read over the wire: dispatcher ticks, missed ticks and tick
+lateness from ``/metrics``, traces from ``/v1/robots/{id}/trace``, homes from the cell files
+(:func:`wosplan.config.load_cell`). ``--daemon inprocess`` runs the realtime
+:class:`~wosplan.service.cell.CellService`, the app and uvicorn in this process instead (where
+spawning is not possible): the client threads then share the daemon's GIL and CPU, so the figures
+are an upper bound of what a client in another process would see. Scenarios, each
 ``--seconds`` long (bounded in count and time):
 
 1. ``offline``: a 0.3 m, 7-waypoint line and an 18-waypoint circle (radius 8 cm) on fr3 over HTTP
@@ -25,8 +30,10 @@ Per scenario: request-to-reply latency (client-side ``perf_counter``, send to re
 daemon's ``plan_ms`` / ``ik_ms`` from the replies; dispatcher tick lateness p50 / p99 / max and
 missed ticks of every robot, as the delta of ``Dispatcher.metrics()`` over the scenario (p50 / p99
 are bucket interpolations of the lateness histogram; max is exact when the scenario raised the
-daemon's running max, else the upper bound of the highest bucket hit); process CPU (CPU time /
-wall time; 1.0 = one core) and the busiest threads; the load average.
+daemon's running max, else the upper bound of the highest bucket hit - always so over ``/metrics``,
+which has no max); CPU time / wall time (1.0 = one core) of the daemon process (``/proc/<pid>/stat``)
+and of the client process separately (in-process: of the one process) with its busiest threads;
+the load average.
 """
 
 from __future__ import annotations
@@ -37,8 +44,12 @@ import json
 import logging
 import math
 import os
+import re
+import signal
 import socket
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -68,12 +79,118 @@ TS_DELAY = 0.2
 class _Served:
     url: str
     ws_url: str
-    cell: Any
     http: Any  # httpx.Client
+    mode: str  # "subprocess" or "inprocess"
+    cell: Any = None  # the in-process CellService (inprocess mode only)
+    pid: int | None = None  # the daemon's process id (subprocess mode only)
+
+    def dispatch_metrics(self) -> dict[str, dict[str, Any]]:
+        """Per robot: ``ticks``, ``missed_ticks``, ``lateness`` (cumulative histogram) and
+        ``lateness_max`` [s] (``nan`` when read from ``/metrics``, which has no max)."""
+        if self.cell is not None:
+            return {rid: d.metrics() for rid, d in self.cell.runtime.dispatchers.items()}
+        r = _request(self.http, "GET", "/metrics")
+        if r.status_code != 200:
+            raise WosplanError(f"GET /metrics: {r.status_code} {r.text[:300]}")
+        return _parse_metrics(r.text)
+
+
+_SAMPLE = re.compile(r"^(wosplan_[a-z_]+)\{([^}]*)\}\s+(\S+)$")
+_LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
+
+
+def _parse_metrics(text: str) -> dict[str, dict[str, Any]]:
+    """The dispatcher figures of every robot from the Prometheus text of ``/metrics``, in the shape of
+    ``Dispatcher.metrics()`` (``lateness_max`` is ``nan``: the exposition has no max)."""
+    out: dict[str, dict[str, Any]] = {}
+
+    def robot(rid: str) -> dict[str, Any]:
+        return out.setdefault(
+            rid,
+            {
+                "ticks": 0,
+                "missed_ticks": 0,
+                "lateness": {"buckets": [], "counts": []},
+                "lateness_max": math.nan,
+            },
+        )
+
+    buckets: dict[str, list[tuple[float, int]]] = {}
+    for line in text.splitlines():
+        m = _SAMPLE.match(line)
+        if m is None:
+            continue
+        name, labels, value = m.group(1), dict(_LABEL.findall(m.group(2))), float(m.group(3))
+        rid = labels.get("robot")
+        if not rid:
+            continue
+        if name == "wosplan_tick_lateness_seconds_bucket":
+            buckets.setdefault(rid, []).append((float(labels["le"]), int(value)))
+        elif name == "wosplan_dispatcher_ticks_total":
+            robot(rid)["ticks"] = int(value)
+        elif name == "wosplan_missed_ticks_total":
+            robot(rid)["missed_ticks"] = int(value)
+    for rid, rows in buckets.items():
+        rows.sort()
+        robot(rid)["lateness"] = {"buckets": [b for b, _ in rows], "counts": [c for _, c in rows]}
+    return out
+
+
+#: Environment variables of ``wosplan serve`` the benchmark must not inherit (it sets what it needs).
+_SCRUB_ENV = ("WOSPLAN_TOKEN", "WOSPLAN_CLOCK", "WOSPLAN_GUI", "WOSPLAN_HOST", "WOSPLAN_PORT")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 @contextlib.contextmanager
-def _serve(clock: str) -> Iterator[_Served]:
+def _serve_subprocess(clock: str) -> Iterator[_Served]:
+    """``wosplan serve`` as a child process on a free loopback port; SIGINT (then kill) on exit."""
+    import httpx
+
+    if clock != "realtime":
+        raise WosplanError("only --clock realtime is supported")
+    port = _free_port()
+    cmd = [sys.executable, "-m", "wosplan.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port),
+           "--log-level", "warning"]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k not in _SCRUB_ENV}
+    url = f"http://127.0.0.1:{port}"
+    with tempfile.TemporaryFile(mode="w+b") as errlog:
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog, env=env
+        )
+        http = httpx.Client(base_url=url, timeout=30)
+        try:
+            deadline = time.monotonic() + 30
+            while True:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    errlog.seek(0)
+                    tail = errlog.read().decode(errors="replace")[-1500:]
+                    state = f"exited with {proc.returncode}" if proc.returncode is not None else "timed out"
+                    raise WosplanError(f"the daemon did not start ({state}): {tail}")
+                try:
+                    if http.get("/healthz", timeout=1.0).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.05)
+            yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", http, "subprocess", pid=proc.pid)
+        finally:
+            http.close()
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(10)
+
+
+@contextlib.contextmanager
+def _serve_inprocess(clock: str) -> Iterator[_Served]:
     """The real daemon on a free loopback port (cell + app + uvicorn thread); stopped on exit."""
     import httpx
     import uvicorn
@@ -105,7 +222,7 @@ def _serve(clock: str) -> Iterator[_Served]:
     url = f"http://127.0.0.1:{port}"
     http = httpx.Client(base_url=url, timeout=30)
     try:
-        yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", cell, http)
+        yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", http, "inprocess", cell=cell)
     finally:
         http.close()
         server.should_exit = True
@@ -114,8 +231,30 @@ def _serve(clock: str) -> Iterator[_Served]:
         cell.stop()
 
 
+def _serve(clock: str, mode: str = "subprocess") -> contextlib.AbstractContextManager[_Served]:
+    if mode == "subprocess":
+        return _serve_subprocess(clock)
+    if mode == "inprocess":
+        return _serve_inprocess(clock)
+    raise WosplanError(f"--daemon must be subprocess or inprocess, not {mode!r}")
+
+
+def _request(http: Any, method: str, path: str, body: Any = None) -> Any:
+    """One housekeeping request, sent again once when the daemon had just closed the idle keep-alive
+    connection it went out on (uvicorn closes them after 5 s; the request was never read)."""
+    import httpx
+
+    for attempt in (0, 1):
+        try:
+            return http.request(method, path, json=body) if body is not None else http.request(method, path)
+        except httpx.RemoteProtocolError:
+            if attempt:
+                raise
+    raise AssertionError("unreachable")
+
+
 def _ok(s: _Served, method: str, path: str, body: Any = None) -> dict[str, Any]:
-    r = s.http.request(method, path, json=body) if body is not None else s.http.request(method, path)
+    r = _request(s.http, method, path, body)
     if r.status_code != 200:
         raise WosplanError(f"{method} {path}: {r.status_code} {r.text[:300]}")
     return r.json()
@@ -123,35 +262,70 @@ def _ok(s: _Served, method: str, path: str, body: Any = None) -> dict[str, Any]:
 
 # -- measurement helpers ---------------------------------------------------------------------------
 class _Meter:
-    """Dispatcher metrics, process and per-thread CPU over one scenario."""
+    """Dispatcher metrics, daemon and client CPU over one scenario.
 
-    def __init__(self, cell: Any) -> None:
-        self.cell = cell
-        self.disp = cell.runtime.dispatchers
-        self.before = {rid: d.metrics() for rid, d in self.disp.items()}
+    In-process: the dispatchers' own ``metrics()`` and the CPU of this one process (daemon and
+    clients together). Subprocess: ``/metrics`` and the daemon's ``/proc/<pid>/stat``
+    utime + stime; the clients' CPU (this process) is reported separately.
+    """
+
+    def __init__(self, s: _Served) -> None:
+        self.s = s
+        self.before = s.dispatch_metrics()
         self.threads0 = _thread_cpu()
+        self.daemon0 = _proc_cpu(s.pid) if s.pid is not None else math.nan
         self.cpu0 = time.process_time()
         self.wall0 = time.perf_counter()
 
     def finish(self) -> dict[str, Any]:
         wall = time.perf_counter() - self.wall0
         cpu = time.process_time() - self.cpu0
+        daemon = (_proc_cpu(self.s.pid) - self.daemon0) if self.s.pid is not None else math.nan
         threads1 = _thread_cpu()
+        after = self.s.dispatch_metrics()
         per_thread: dict[str, float] = {}
         for key, t1 in threads1.items():
             name = key[1]
             per_thread[name] = per_thread.get(name, 0.0) + (t1 - self.threads0.get(key, 0.0)) / wall
-        busiest = dict(sorted(per_thread.items(), key=lambda kv: -kv[1])[:6])
+        busiest = {k: round(v, 4) for k, v in sorted(per_thread.items(), key=lambda kv: -kv[1])[:6]}
         dispatch = {
-            rid: _lateness_delta(self.before[rid], d.metrics(), d.lateness) for rid, d in self.disp.items()
+            rid: _lateness_delta(self.before[rid], m1, _hist_of(self.s, rid, m1)) for rid, m1 in after.items()
         }
-        return {
-            "wall_s": wall,
-            "cpu_fraction": cpu / wall,
-            "cpu_threads": {k: round(v, 4) for k, v in busiest.items()},
-            "loadavg": list(os.getloadavg()),
-            "dispatch": dispatch,
-        }
+        out: dict[str, Any] = {"wall_s": wall}
+        if self.s.pid is not None:
+            out["cpu_fraction"] = daemon / wall  # the daemon process
+            out["cpu_scope"] = "daemon process"
+            out["client_cpu_fraction"] = cpu / wall
+            out["client_cpu_threads"] = busiest
+        else:
+            out["cpu_fraction"] = cpu / wall
+            out["cpu_scope"] = "daemon and clients (one process)"
+            out["cpu_threads"] = busiest
+        out["loadavg"] = list(os.getloadavg())
+        out["dispatch"] = dispatch
+        return out
+
+
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (utime + stime) of process ``pid`` from ``/proc/<pid>/stat``; ``nan`` if unreadable."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _hist_of(s: _Served, rid: str, m1: dict[str, Any]) -> Any:
+    """The histogram whose ``quantile`` interpolates ``m1``'s buckets: the dispatcher's own in-process;
+    over the wire one with the same bounds and ``max`` set to +inf (unknown: ``/metrics`` has none)."""
+    if s.cell is not None:
+        return s.cell.runtime.dispatchers[rid].lateness
+    from wosplan.dispatch.metrics import LatencyHistogram
+
+    h = LatencyHistogram(tuple(b for b in m1["lateness"]["buckets"] if math.isfinite(b)))
+    h.max = math.inf
+    return h
 
 
 def _thread_cpu() -> dict[tuple[int, str], float]:
@@ -180,29 +354,39 @@ def _thread_cpu() -> dict[tuple[int, str], float]:
 
 
 def _lateness_delta(m0: dict[str, Any], m1: dict[str, Any], hist: Any) -> dict[str, Any]:
-    """Tick lateness p50 / p99 / max [ms] and missed ticks between two ``metrics()`` snapshots."""
+    """Tick lateness p50 / p99 / max [ms] and missed ticks between two ``metrics()`` snapshots.
+
+    ``lateness_max_exact`` says whether max is the daemon's running max (it rose during the
+    scenario) or the upper bound of the highest bucket hit (always so over ``/metrics``, which has
+    no max; ``inf`` -> ``None`` in JSON when that bucket is ``+Inf``)."""
     c0 = np.diff([0, *m0["lateness"]["counts"]])
     c1 = np.diff([0, *m1["lateness"]["counts"]])
     delta = [int(x) for x in np.maximum(c1 - c0, 0)]
     bounds = m1["lateness"]["buckets"]
     n = sum(delta)
+    exact = False
     if n == 0:
         p50 = p99 = mx = math.nan
     else:
         p50, p99 = hist.quantile(0.5, delta), hist.quantile(0.99, delta)
         top = max(i for i, c in enumerate(delta) if c)
-        mx = (
-            m1["lateness_max"]
-            if m1["lateness_max"] > m0["lateness_max"]
-            else min(bounds[top], m1["lateness_max"])
-        )
-        p50, p99 = min(p50, mx), min(p99, mx)
+        max0, max1 = m0["lateness_max"], m1["lateness_max"]
+        if math.isfinite(max1) and max1 > max0:
+            mx, exact = max1, True
+        elif math.isfinite(max1):
+            mx = min(bounds[top], max1)
+        else:
+            mx = bounds[top]
+        lo = bounds[top - 1] if top > 0 else 0.0
+        # a quantile in the +Inf bucket without a known max: report that bucket's lower bound
+        p50, p99 = (min(x, mx) if math.isfinite(x) else lo for x in (p50, p99))
     return {
         "ticks": int(m1["ticks"] - m0["ticks"]),
         "missed_ticks": int(m1["missed_ticks"] - m0["missed_ticks"]),
         "lateness_p50_ms": p50 * 1e3,
         "lateness_p99_ms": p99 * 1e3,
         "lateness_max_ms": mx * 1e3,
+        "lateness_max_exact": exact,
     }
 
 
@@ -528,14 +712,18 @@ def run(
     robots: tuple[str, ...] = ("fr3", "lite6", "ur5"),
     quick: bool = False,
     scenarios: tuple[str, ...] | None = None,
+    daemon: str = "subprocess",
 ) -> dict[str, Any]:
-    """Serve the daemon and run every scenario; one JSON-ready dict (each scenario a key)."""
+    """Serve the daemon (``daemon``: ``subprocess``, a child ``wosplan serve``, or ``inprocess``, in
+    this process) and run every scenario; one JSON-ready dict (each scenario a key)."""
     from wosplan.bench.qp import machine_info
 
     if clock != "realtime":
         raise WosplanError("only --clock realtime is supported: latency and tick lateness need real time")
     if not (seconds > 0 and math.isfinite(seconds)):
         raise WosplanError("--seconds must be a positive number")
+    if daemon not in ("subprocess", "inprocess"):
+        raise WosplanError(f"--daemon must be subprocess or inprocess, not {daemon!r}")
     if quick:
         seconds = min(seconds, 1.0)
     plan: list[tuple[str, Callable[[_Served], dict[str, Any]]]] = [
@@ -548,6 +736,7 @@ def run(
     ]
     result: dict[str, Any] = {
         "machine": machine_info(),
+        "daemon": daemon,
         "settings": {
             "seconds": seconds,
             "clock": clock,
@@ -557,7 +746,7 @@ def run(
         },
         "loadavg_start": list(os.getloadavg()),
     }
-    with _serve(clock) as s:
+    with _serve(clock, daemon) as s:
         ids = [r["id"] for r in _ok(s, "GET", "/v1/robots")["robots"]]
         missing = [r for r in robots if r not in ids]
         if missing:
@@ -570,7 +759,7 @@ def run(
             if scenarios is not None and name not in scenarios:
                 continue
             _rest(s, robots)
-            meter = _Meter(s.cell)
+            meter = _Meter(s)
             figs = fn(s)
             figs["resources"] = meter.finish()
             result[name] = figs
@@ -643,19 +832,23 @@ def _res_line(res: dict[str, Any]) -> str:
         f" missed {d['missed_ticks']}/{d['ticks']}"
         for rid, d in res["dispatch"].items()
     )
-    top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["cpu_threads"].items())[:4])
-    return (
-        f"    cpu {res['cpu_fraction']:.2f} core (threads: {top}); load {res['loadavg'][0]:.2f}\n"
-        f"    dispatch {disp}"
-    )
+    if "client_cpu_fraction" in res:
+        top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["client_cpu_threads"].items())[:3])
+        cpu = f"daemon cpu {res['cpu_fraction']:.2f} core, client {res['client_cpu_fraction']:.2f} ({top})"
+    else:
+        top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["cpu_threads"].items())[:4])
+        cpu = f"cpu {res['cpu_fraction']:.2f} core (threads: {top})"
+    return f"    {cpu}; load {res['loadavg'][0]:.2f}\n    dispatch {disp}"
 
 
 def format_text(r: dict[str, Any]) -> str:
     """A compact text report of every scenario."""
     m = r["machine"]
     st = r["settings"]
+    sub = r.get("daemon", "inprocess") == "subprocess"
+    where = "child process" if sub else "in-process"
     lines = [
-        f"wosplan bench e2e: real daemon in-process on 127.0.0.1 ({st['clock']}),"
+        f"wosplan bench e2e: real daemon ({where}) on 127.0.0.1 ({st['clock']}),"
         f" {st['seconds']:g} s per scenario",
         f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; load average at start "
         f"{' '.join(f'{x:.2f}' for x in r['loadavg_start'])}",
@@ -700,7 +893,7 @@ def format_text(r: dict[str, Any]) -> str:
             lines.append(f"  {k}: {v:.2f}")
     lines.append(
         f"load average at end {' '.join(f'{x:.2f}' for x in r['loadavg_end'])} "
-        "(clients share the daemon's process and GIL)"
+        + ("(clients in their own process)" if sub else "(clients share the daemon's process and GIL)")
     )
     return "\n".join(lines)
 
@@ -733,6 +926,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
         choices=["offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"],
         help="run only these scenarios",
     )
+    p.add_argument(
+        "--daemon",
+        choices=["subprocess", "inprocess"],
+        default="subprocess",
+        help="subprocess (default): run `wosplan serve` as a child process, so the clients do not share "
+        "its GIL; inprocess: the daemon in this process (where spawning is not possible; the clients "
+        "inflate its latency and tick lateness)",
+    )
     p.add_argument("--quick", action="store_true", help="a handful of samples per scenario (smoke test)")
     p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     p.set_defaults(func=run_cli)
@@ -748,6 +949,7 @@ def run_cli(args: argparse.Namespace) -> int:
             tuple(args.robots),
             args.quick,
             tuple(args.scenarios) if args.scenarios else None,
+            args.daemon,
         )
     except WosplanError as exc:
         print(f"wosplan bench e2e: {exc.message}", file=sys.stderr)
