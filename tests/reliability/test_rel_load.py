@@ -1,0 +1,94 @@
+"""Load on a realtime daemon: 3 robots each streamed teleoperation at 50 Hz from its own WebSocket
+client, a state subscriber at 100 Hz and an HTTP poller, for ``WOSPLAN_LOAD_SECONDS`` (30 s in CI).
+
+The clients are ``python -m wosplan.bench.soak --url ...`` in a child process (their own GIL, as
+real clients); the daemon is this process's uvicorn server. Every request gets a reply, the missed
+ticks stay within the budget, the dispatched streams stay within the limits, figures are printed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from test_rel_faults import RT_A_TOL
+
+from wosplan.bench.soak import LIMIT_TOL, POS_TOL, rss_bytes
+
+SECONDS = float(os.environ.get("WOSPLAN_LOAD_SECONDS", "30"))
+#: Missed dispatcher ticks accepted, as a share of the ticks due. On this shared 2-core machine
+#: an idle daemon already misses ~1 % (load average ~3 from other jobs) and ~5-9 % under this load;
+#: a dedicated machine should use 0.02 (WOSPLAN_MISSED_TICK_BUDGET=0.02).
+MISSED_TICK_BUDGET = float(os.environ.get("WOSPLAN_MISSED_TICK_BUDGET", "0.10"))
+#: Share of the 50 Hz teleop periods a client must manage to send (it skips the periods it missed
+#: waiting for a late reply): 35-75 % measured here, depending on the machine's other load.
+MIN_TELEOP_SHARE = 0.25
+
+
+def test_load_three_teleop_streams_subscriber_and_poller(rt_server, log_guard):
+    s = rt_server
+    before = {r: s.cell.robot(r).dispatcher.metrics() for r in s.cell.robots}
+    rss0 = rss_bytes()
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "wosplan.bench.soak",
+            "--url",
+            s.url,
+            "--seconds",
+            str(SECONDS),
+            "--json",
+            "--no-abuse",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=SECONDS + 120,
+    )
+    assert proc.stdout, proc.stderr[-2000:]
+    fig = json.loads(proc.stdout)["load"]
+    rss1 = rss_bytes()
+    after = {r: s.cell.robot(r).dispatcher.metrics() for r in s.cell.robots}
+    lines = [f"\nload {SECONDS:g} s, daemon RSS {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MB"]
+    for r in fig["robots"]:
+        t, li = fig["teleop"][r], fig["limits"][r]
+        ticks = after[r]["ticks"] - before[r]["ticks"]
+        missed = after[r]["missed_ticks"] - before[r]["missed_ticks"]
+        share = missed / max(ticks + missed, 1)
+        lat = t["latency"]
+        lines.append(
+            f"  {r}: teleop {t['sent']} sent ({t['rate_hz']:.1f} Hz), {t['ok']} ok, errors {t['errors']}, "
+            f"lost {t['lost']}, late sends {t['late_sends']}; reply p50/p99/max {lat['p50_ms']:.1f}/"
+            f"{lat['p99_ms']:.1f}/{lat['max_ms']:.1f} ms; ticks {ticks}, missed {missed} "
+            f"({100 * share:.2f} %), lateness p99 {1e3 * after[r]['lateness_p99']:.2f} ms "
+            f"max {1e3 * after[r]['lateness_max']:.1f} ms; "
+            f"v {li['v']:.3f} a {li['a']:.3f} j {li['j']} jerk_max {li['jerk_max']:.0f} c1 {li['c1']:.3f} "
+            f"gaps {li['gaps']}"
+        )
+        # every request got a reply, none was refused (tail); a client waits for each reply before
+        # the next request, so its rate is bounded by the reply time on this loaded machine (printed)
+        assert t["failure"] is None and t["lost"] == 0, t
+        assert t["ok"] == t["sent"] and not t["errors"], t
+        assert t["sent"] >= MIN_TELEOP_SHARE * 50 * SECONDS, t
+        assert share <= MISSED_TICK_BUDGET, (r, missed, ticks)
+        assert after[r]["fault"] is None
+        # limits (realtime acceleration: the known off-grid bug, see test_rel_limits.py)
+        assert li["v"] <= 1 + LIMIT_TOL and li["pos_excess"] <= POS_TOL, li
+        assert li["a"] <= 1 + RT_A_TOL, li
+        if li["j"] is not None:  # FR3: libfranka's 5000 rad/s³ at the control rate
+            assert li["j"] <= 1 + LIMIT_TOL, li
+        assert fig["at_rest_qd_ref"][r] == 0.0
+    sub, poll = fig["subscriber"], fig["poller"]
+    lines.append(
+        f"  state subscriber {sub['rate_hz']} Hz, interval p99 {sub['interval']['p99_ms']:.1f} ms; "
+        f"poller {poll['requests']} requests, /state p99 {poll['state']['p99_ms']:.1f} ms, "
+        f"/healthz p99 {poll['healthz']['p99_ms']:.1f} ms, non-200 {poll['non_200']}"
+    )
+    print("\n".join(lines))
+    assert sub.get("subscribed") and "failure" not in sub
+    for r in fig["robots"]:
+        assert sub["frames"][r] >= 0.5 * 100 * SECONDS, sub["frames"]
+    assert not poll["non_200"] and poll["requests"] >= 0.5 * 40 * SECONDS
+    assert rss1 - rss0 < 200 * 2**20
