@@ -50,7 +50,9 @@ __all__ = [
     "END",
     "LIMIT_TOL",
     "MISSED_TICK_BUDGET",
+    "add_parser",
     "check_trace",
+    "main",
     "metrics_snapshot",
     "parse_metrics",
     "render_report",
@@ -794,8 +796,7 @@ def spawned_daemon(token: str | None = None) -> Iterator[tuple[str, int]]:
             proc.wait(5)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m wosplan.bench.soak", description=__doc__.split("\n\n")[0])
+def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=600.0, help="load duration [s] (default 600)")
     p.add_argument("--url", help="drive this daemon instead of starting one (http://127.0.0.1:PORT)")
     p.add_argument("--pid", type=int, help="with --url: the daemon's pid, for its memory figures")
@@ -805,14 +806,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--report", metavar="FILE", help="rewrite the figures section of FILE (docs/reliability.md)"
     )
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+    """Register ``soak`` on a bench sub-parser set (``wosplan bench soak``), like ``qp``."""
+    p = sub.add_parser(
+        "soak",
+        help="soak / load the daemon and prove it held",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_arguments(p)
+    p.set_defaults(func=lambda args: run(args, "wosplan bench soak"))
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m wosplan.bench.soak", description=__doc__.split("\n\n")[0])
+    _add_arguments(p)
     args = p.parse_args(argv)
+    return run(args, "python -m wosplan.bench.soak", argv)
+
+
+def run(args: argparse.Namespace, prog: str, argv: Sequence[str] | None = None) -> int:
+    """Run the soak with parsed ``args``; returns the exit code (1 when something did not hold)."""
     with contextlib.ExitStack() as stack:
         if args.url:
             url, pid = args.url.rstrip("/"), args.pid
         else:
             url, pid = stack.enter_context(spawned_daemon(args.token))
         fig: dict[str, Any] = {
-            "command": "python -m wosplan.bench.soak " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "command": f"{prog} " + " ".join(argv if argv is not None else sys.argv[1:]),
             "host": platform.node() or "?",
             "cpus": os.cpu_count(),
             "loadavg": " ".join(f"{x:.2f}" for x in os.getloadavg()),
