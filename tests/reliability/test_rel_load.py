@@ -54,9 +54,11 @@ def test_load_three_teleop_streams_subscriber_and_poller(rt_server, log_guard):
     lines = [f"\nload {SECONDS:g} s, daemon RSS {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MB"]
     for r in fig["robots"]:
         t, li = fig["teleop"][r], fig["limits"][r]
-        ticks = after[r]["ticks"] - before[r]["ticks"]
-        missed = after[r]["missed_ticks"] - before[r]["missed_ticks"]
-        share = missed / max(ticks + missed, 1)
+        # ticks over the load window itself (/metrics deltas taken by the client once it runs, so
+        # that the child process's start-up is not counted)
+        ticks, missed = fig["dispatch"][r]["ticks"], fig["dispatch"][r]["missed"]
+        share = fig["dispatch"][r]["missed_share"]
+        assert after[r]["ticks"] - before[r]["ticks"] >= ticks
         lat = t["latency"]
         lines.append(
             f"  {r}: teleop {t['sent']} sent ({t['rate_hz']:.1f} Hz), {t['ok']} ok, errors {t['errors']}, "
