@@ -43,9 +43,9 @@ ERROR_CODES = {
     "not_found",
     "method_not_allowed",
 }
-#: Codes the daemon sends although no document names them: known bugs, each with a strict xfail test
-#: (``http_error``: a body that is not UTF-8, see test_non_utf8_body_is_invalid_request).
-KNOWN_BUG_CODES = {"http_error"}
+#: Codes the daemon sends although no document names them (none since the non-UTF-8 body fix, see
+#: test_non_utf8_body_is_invalid_request).
+KNOWN_BUG_CODES: set[str] = set()
 FUZZ_SETTINGS = settings(
     max_examples=EXAMPLES_PER_OPERATION,
     deadline=None,
@@ -277,12 +277,6 @@ def test_random_waypoint_lists(lockstep, log_guard):
         assert_within_limits(lockstep, r, t0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (wosplan/server/errors.py, on_http): a body that is not UTF-8 is answered 400 with code "
-    "'http_error' and the message 'There was an error parsing the body' (Starlette's), not the "
-    "contract's invalid_request naming what is accepted",
-)
 def test_non_utf8_body_is_invalid_request(lockstep):
     for body in (b"\x84", b'{"waypoints": [\xff]}'):
         r = lockstep.post("/v1/robots/fr3/rt-move-joint", content=body)

@@ -81,12 +81,6 @@ def _sub_tick_plan():
     return sol, None, time.perf_counter() - t, cfg.limits
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (planner): with on_infeasible=reject, a waypoint less than a tick "
-    "after the start (0.4 rad in 7 ms) is accepted; between the grid samples the plan reaches "
-    "~34 × v_max and ~4600 × a_max",
-)
 def test_a_sub_tick_waypoint_is_rejected_or_planned_within_the_limits():
     sol, _exc, _dt, lim = _sub_tick_plan()
     if sol is None:
@@ -96,13 +90,6 @@ def test_a_sub_tick_waypoint_is_rejected_or_planned_within_the_limits():
     assert np.max(np.abs(d[:, 2]) / lim.a_max) <= 1 + 1e-6
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (planner): this 2-waypoint request takes 1.4-4 s to plan; 3 of "
-    "these waypoints take ~10 s, 24 take ~100 s to reject. The robot's single planning thread is "
-    "blocked meanwhile, so one client's request delays every later request of that robot, stop "
-    "included (a 200-waypoint request did not answer within 20 s)",
-)
 def test_a_pathological_request_is_answered_quickly():
     _sol, _exc, dt, _lim = _sub_tick_plan()
     assert dt < 0.5, f"planning took {dt:.2f} s"
@@ -129,13 +116,6 @@ def test_the_figures_section_is_produced_by_the_soak_command():
         assert re.search(rf"^\| {robot} \| \d+ \| \d+ \|", section, re.MULTILINE), robot
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (planner): fr3, [home+0.1 rad after 1e-9 s, home+0.3 rad after 3 s], "
-    "on_infeasible=tail: the planner tries to allocate 55.9 GiB (a (7499999998,) float64 array); "
-    "the daemon answers 500 solver_error when the allocation fails, and is OOM-killed when it "
-    "succeeds (seen at 24 GB RSS); [3 s, 1e-4 s] with tail plans for ~110 s",
-)
 def test_a_sub_microsecond_duration_is_answered_without_huge_allocations():
     code = textwrap.dedent("""
         import resource, numpy as np

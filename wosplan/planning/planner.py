@@ -207,6 +207,20 @@ class Planner:
                 waypoint=i,
                 value=float(D[i]),
             )
+        dt = 1.0 / self.control_hz
+        if D.min() < dt - 1e-9:
+            i = int(np.argmin(D))
+            # the limits are kept at the control ticks: a segment shorter than one tick has no tick
+            # inside it, so nothing would bound it (and policy searches on it blow up)
+            raise ValidationError(
+                f"duration of waypoint {i} is {D[i]:.6g} s, shorter than one control period of this "
+                f"robot ({dt:.6g} s at {self.control_hz:g} Hz); waypoints must be at least one "
+                "dispatcher tick apart",
+                field=f"durations[{i}]",
+                waypoint=i,
+                value=float(D[i]),
+                bound=dt,
+            )
         if self.degree == 4 and N < 2:
             raise ValidationError(
                 "degree 4 cannot meet the 6 boundary conditions of a single segment; "
@@ -618,6 +632,7 @@ class Planner:
 
         # a stop that needs far more than the streaming-stop bound will not be found by lengthening
         k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))
+        k_guess = min(k_guess, k_max)  # a wild speed estimate must never size a huge problem
         lo_k, hi_k = 0, k_guess
         att = trial(hi_k)
         while not att.ok:

@@ -117,6 +117,14 @@ def install_handlers(app: FastAPI) -> None:
             err = _HTTPError(
                 "method_not_allowed", 405, f"{req.method} is not allowed on {req.url.path}", path=req.url.path
             )
+        elif exc.status_code == 400:
+            # FastAPI turns a body it cannot decode (not UTF-8, not JSON) into a bare 400
+            err = _HTTPError(
+                "invalid_request",
+                400,
+                "the body could not be read as JSON text (UTF-8); send a JSON object as the contract "
+                f"describes ({exc.detail})",
+            )
         else:
             err = _HTTPError("http_error", exc.status_code, str(exc.detail))
         return error_response(err, headers=getattr(exc, "headers", None))
