@@ -54,13 +54,6 @@ def test_websocket_abuse(rt_server, log_guard):
     assert (rss1 - rss0) / 2**20 < RSS_GROWTH_MB, (rss0, rss1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (server: uvicorn's websockets protocol, chosen by "
-    "wosplan/server/run.py uvicorn_config): a text frame with invalid UTF-8 makes uvicorn.error "
-    "log 'Invalid UTF-8 sequence received from client.' at ERROR with a UnicodeDecodeError traceback, "
-    "so any client can fill the daemon's log with tracebacks",
-)
 def test_invalid_utf8_leaves_no_traceback_in_the_log(rt_server):
     guard = LogGuard()
     logging.getLogger().addHandler(guard)

@@ -16,11 +16,11 @@ __all__ = ["add_parsers"]
 
 
 def add_parsers(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Register ``qp`` and, for each of ``wosplan.bench.e2e`` / ``.tail`` that imports, that one."""
+    """Register ``qp`` and each of ``wosplan.bench.e2e``, ``.tail``, ``.soak`` that imports."""
     from wosplan.bench import qp
 
     qp.add_parser(subparsers)
-    for name in ("wosplan.bench.e2e", "wosplan.bench.tail"):
+    for name in ("wosplan.bench.e2e", "wosplan.bench.tail", "wosplan.bench.soak"):
         try:
             mod = importlib.import_module(name)
         except ImportError as exc:

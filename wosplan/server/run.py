@@ -61,10 +61,33 @@ def configure_logging(level: str) -> None:
     logging.getLogger("wosplan").setLevel(numeric)
 
 
+class _ClientFrameErrorFilter(logging.Filter):
+    """uvicorn logs a client's invalid UTF-8 text frame at ERROR with a traceback: any client could
+    fill the daemon's log. Turn it into one WARNING line (the connection is closed with 1007)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, UnicodeDecodeError):
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.msg, record.args = (
+                "a client sent invalid UTF-8 in a WebSocket text frame; closed (1007)",
+                (),
+            )
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
+def _install_log_filters() -> None:
+    logger = logging.getLogger("uvicorn.error")
+    if not any(isinstance(f, _ClientFrameErrorFilter) for f in logger.filters):
+        logger.addFilter(_ClientFrameErrorFilter())
+
+
 def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
     """The uvicorn configuration the daemon runs with (also used by the tests' server fixture)."""
     from wosplan.server.app import ws_max_size_for
 
+    _install_log_filters()
     return uvicorn.Config(
         app,  # type: ignore[arg-type]
         host=settings.host,
