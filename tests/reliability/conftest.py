@@ -51,7 +51,9 @@ class LogGuard(logging.Handler):
         bad = [
             f"{r.name}: {r.getMessage()}" + (" (with traceback)" if r.exc_info else "")
             for r in self.records
-            if not self._allowed(r)
+            # websockets.client is the tests' own client library (e.g. an abrupt drop on purpose),
+            # not the daemon
+            if not self._allowed(r) and not r.name.startswith("websockets.client")
         ]
         return bad + self.thread_errors
 
