@@ -42,7 +42,6 @@ StepHook = Callable[[], None]
 
 _FILENAME = re.compile(r'filename="([^"]+)"')
 _ERD_PREFIX = "package://example-robot-data/robots/"
-PHYSICS_MAX_CATCHUP = 20  # steps run back to back when the physics thread is late
 PHYSICS_MAX_LAG = 50  # steps behind the robot clock before the thread drops steps
 PHYSICS_SPIN_MARGIN = 0.0
 """[s] spun before each physics deadline in real time: none. Physics only has to keep pace on
@@ -282,20 +281,14 @@ class SimWorld:
             except DriverError:
                 break  # the simulator is gone: drivers fault on their next read/write
             i += 1
+            # Late (load, GIL): the next deadlines are already past, so sleep_until returns at once
+            # and the loop catches up step by step, keeping simulated time on the robot clock (a
+            # simulator that silently falls behind shows up as tracking error). Only when hopelessly
+            # behind does it drop steps, and count them.
             behind = int((clock.now() - i * dt) / dt)
-            if behind > 0:
-                # late (load, GIL): catch up with a bounded burst so that simulated time stays on the
-                # robot clock; a simulator that silently falls behind shows up as tracking error
-                for _ in range(min(behind, PHYSICS_MAX_CATCHUP)):
-                    try:
-                        self.step()
-                    except DriverError:
-                        return
-                    i += 1
-                behind = int((clock.now() - i * dt) / dt)
-                if behind > PHYSICS_MAX_LAG:  # hopelessly behind: drop steps, count them
-                    self.missed_steps += behind
-                    i += behind
+            if behind > PHYSICS_MAX_LAG:
+                self.missed_steps += behind
+                i += behind
 
     # -- shutdown -------------------------------------------------------------------------------
     def close(self) -> None:
