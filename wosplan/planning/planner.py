@@ -441,6 +441,10 @@ class Planner:
         iters = 0
         x, y = x0, None
         feasible: list[np.ndarray] = []  # within limits but not polished (near, not at, the optimum)
+
+        def jerk(z: np.ndarray) -> float:
+            return float(z @ (st.H @ z))
+
         for use_robust in (False, True) if robust >= 1 else (False,):
             prob = st.osqp_solver(use_robust)
             try:
@@ -461,25 +465,27 @@ class Planner:
                 return x0, iters, False
             x = self._project(st, b, res.x)
             y = res.y[st.m_eq :] if res.y is not None and np.all(np.isfinite(res.y)) else None
-            if _within(st.sample_values(x), lo, hi):
+            vals = st.sample_values(x)
+            if _within(vals, lo, hi):
                 if status == "solved" and getattr(res.info, "status_polish", 1) == 1:
                     return x, iters, True  # polished: the exact optimum on OSQP's active set
                 feasible.append(x)
-        if robust >= 2 and x is not x0:
-            # exact fallbacks, only when OSQP ended close to feasible (a stalled ADMM, not a hopeless QP)
-            vals = st.sample_values(x)
-            if np.max(np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))) < 1e-2:
-                xp = _active_set_polish(st, b, lo, hi, x, y)
-                iters += FALLBACK_ITER_COST  # the fallbacks count against search budgets
-                if xp is None:  # nothing exact yet: an SQP solve from the best point we have
-                    seed = min(feasible, key=lambda z: float(z @ (st.H @ z))) if feasible else x
-                    xp = _slsqp_fallback(st, b, lo, hi, seed)
-                    iters += FALLBACK_ITER_COST
-                if xp is not None:
-                    feasible.append(xp)
+        # exact fallbacks, only when OSQP ended close to feasible (a stalled ADMM, not a hopeless QP)
+        if (
+            robust >= 2
+            and x is not x0
+            and np.max(np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))) < 1e-2
+        ):
+            xp = _active_set_polish(st, b, lo, hi, x, y)
+            iters += FALLBACK_ITER_COST  # the fallbacks count against search budgets
+            if xp is None:  # nothing exact yet: an SQP solve from the best point we have
+                seed = min(feasible, key=jerk) if feasible else x
+                xp = _slsqp_fallback(st, b, lo, hi, seed)
+                iters += FALLBACK_ITER_COST
+            if xp is not None:
+                feasible.append(xp)
         if feasible:
-            best = min(feasible, key=lambda z: float(z @ (st.H @ z)))
-            return best, iters, True
+            return min(feasible, key=jerk), iters, True
         return x, iters, False
 
     @staticmethod

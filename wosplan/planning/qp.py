@@ -284,16 +284,7 @@ class QPStructure:
         self._S_dense: np.ndarray | bool | None = None  # built on first use when small
 
     def dense_samples(self) -> np.ndarray | None:
-        """The sample rows as a dense (rows, n) matrix, or None when too large for that."""
-        self.sample_values(np.zeros(self.n))
-        return None if self._S_dense is False else self._S_dense
-
-    def sample_values(self, X: np.ndarray) -> np.ndarray:
-        """Scaled sample-row values of coefficients ``X`` (n,) or (n, dof): shape (rows,) or (rows, dof).
-
-        Row-block form of ``S @ X``: each row touches only its segment's L + 1 coefficients, so no
-        (rows x n) matrix is ever built on the fast path.
-        """
+        """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
         if self._S_dense is None:
             rows, C = self._sample_vals.shape
             if rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
@@ -303,8 +294,17 @@ class QPStructure:
                 self._S_dense = S
             else:
                 self._S_dense = False
-        if self._S_dense is not False:
-            return self._S_dense @ X
+        return None if self._S_dense is False else self._S_dense
+
+    def sample_values(self, X: np.ndarray) -> np.ndarray:
+        """Scaled sample-row values of coefficients ``X`` (n,) or (n, dof): shape (rows,) or (rows, dof).
+
+        ``S @ X`` with the dense matrix when it is small; for large problems the row-block form,
+        where each row touches only its segment's L + 1 coefficients.
+        """
+        S = self.dense_samples()
+        if S is not None:
+            return S @ X
         flat = X.ndim == 1
         Xr = X.reshape(self.n_seg, self.n_coef, -1)
         out = np.einsum("rc,rcd->rd", self._sample_vals, Xr[self._sample_seg])
@@ -398,11 +398,12 @@ class QPStructure:
             # built on the second use: a structure seen once (new durations) would pay more to
             # build the maps than one request saves
             self._uses += 1
-            if self._uses < 2 or self.M is None or self.dense_samples() is None:
+            S = self.dense_samples() if self._uses >= 2 and self.M is not None else None
+            if S is None:
                 return None
             from wosplan.planning.trajectory import table_map
 
-            self._fast_maps = (self.dense_samples() @ self.M, table_map(self.durations, self.n_coef) @ self.M)
+            self._fast_maps = (S @ self.M, table_map(self.durations, self.n_coef) @ self.M)
         return self._fast_maps
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
