@@ -6,8 +6,9 @@ import logging
 from collections.abc import Callable
 from typing import Any, Literal
 
-from wosplan.config.schema import CellConfig
+from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.runtime import SimRuntime
+from wosplan.drivers.gripper import SimGripper
 from wosplan.errors import UnknownRobotError
 from wosplan.service.robot import RobotService, ServiceLimits
 
@@ -58,16 +59,10 @@ class CellService:
         except BaseException:
             self.runtime.stop()
             raise
-        self._started = False
 
-    def _make_gripper(self, cfg: Any) -> Any:
-        if cfg.gripper is None:
-            return None
-        try:
-            from wosplan.drivers.gripper import SimGripper
-        except ImportError:  # gripper driver not available
-            return None
-        return SimGripper(self.runtime.world, cfg)
+    def _make_gripper(self, cfg: RobotConfig) -> SimGripper | None:
+        """The robot's simulated gripper, or None for a robot without one."""
+        return None if cfg.gripper is None else SimGripper(self.runtime.world, cfg)
 
     # -- events ----------------------------------------------------------------------------------
     def _on_event(
@@ -112,14 +107,13 @@ class CellService:
     def start(self, *, paused: bool = False) -> None:
         """Start dispatching (lockstep: ``paused`` parks the simulated clock at 0 until advanced)."""
         self.runtime.start(paused=paused)
-        self._started = True
 
     def stop(self) -> None:
         """Stop planning workers, dispatchers and the simulator; joins every thread (idempotent)."""
         for svc in self.robots.values():
             svc.close()
         for svc in self.robots.values():
-            if svc.gripper is not None and hasattr(svc.gripper, "close"):
+            if svc.gripper is not None:
                 svc.gripper.close()
         self.runtime.stop()
 
