@@ -424,17 +424,19 @@ class RobotService:
 
         Returns ``(W, D, solution, dropped)``.
         """
-        first = None
-        for drop in range(W.shape[0]):
+        first = self.planner.plan(res.state[:3], W, D, start_time=res.time, policy="tail")
+        if first.applied != "stretch":
+            return W, D, first, 0
+        for drop in range(1, W.shape[0]):
             Wd = W[drop:]
             Dd = D[drop:].copy()
             Dd[0] = D[: drop + 1].sum()
-            sol = self.planner.plan(res.state[:3], Wd, Dd, start_time=res.time, policy="tail")
-            if first is None:
-                first = (W, D, sol, 0)
-            if sol.applied != "stretch":
+            # solve, not plan: a later trial that finds nothing must not refuse a request the first
+            # trial already planned (stretched)
+            sol = self.planner.solve(res.state[:3], Wd, Dd, start_time=res.time, policy="tail")
+            if sol.found and sol.applied != "stretch":
                 return Wd, Dd, sol, drop
-        return first
+        return W, D, first, 0
 
     def _timed_durations(
         self, W: np.ndarray, T: np.ndarray, t_switch: float
