@@ -27,8 +27,6 @@ _POLICIES = ("reject", "stretch", "tail")
 
 #: Relative slack on the sampled limits, and absolute floor (scaled units).
 _LIMIT_RTOL = 1e-9
-#: Waypoint accuracy required of any path [rad].
-WAYPOINT_TOL = 1e-6
 #: Largest uniform duration scale the stretch search tries.
 MAX_SCALE = 64.0
 #: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
