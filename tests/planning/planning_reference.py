@@ -5,7 +5,9 @@ Basis: per segment k, monomials in the *unnormalised* local time ``tau = t - T_k
 the exact integral computed by Gauss-Legendre quadrature (exact for polynomials of this degree),
 or the paper's sampled sum (eq. 7) at the control-rate ticks. Equalities are the 4N + 2 rows of
 the paper's list (written out here row by row), inequalities are |qd|, |qdd| (and optionally |q|,
-|jerk|) at the ticks ``t_j = j / f_c``, j >= 1.
+|jerk|) at the ticks ``t_j = j / f_c``, j >= 1, and (``between_ticks``, as the planner does by
+default) |qd|, |qdd| between the ticks: the Bernstein coefficients of each piece between ticks and
+segment breaks, from the monomial expansion in the piece's own time (the planner collocates).
 
 Solvers: the equality-only optimum by a direct KKT solve (numpy ``lstsq``), the inequality QP by
 scipy's SLSQP.
@@ -13,6 +15,7 @@ scipy's SLSQP.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from math import factorial
 
@@ -83,6 +86,7 @@ def build_reference(
     q_lim: tuple[float, float] | None = None,
     j_max: float | None = None,
     cost: str = "exact",
+    between_ticks: bool = True,
 ) -> RefProblem:
     """The reference QP of one joint (see the module docstring)."""
     D = np.asarray(D, dtype=float)
@@ -142,8 +146,49 @@ def build_reference(
             r = row(k, 0, tau)
             G += [r, -r]
             h += [q_lim[1], -q_lim[0]]
+    if between_ticks:
+        for r, k, ta, tb, bound in _pieces(breaks, ticks, L, ((1, v_max), (2, a_max))):
+            for b_row in _bernstein_rows(L, r, ta - breaks[k], tb - ta, skip_start=_on_grid(ta, fc)):
+                full = np.zeros(n)
+                full[k * C : (k + 1) * C] = b_row
+                G += [full, -full]
+                h += [bound, bound]
     G_arr = np.array(G) if G else np.zeros((0, n))
     return RefProblem(D, L, fc, H, A_eq, b_eq, G_arr, np.array(h), ticks)
+
+
+def _on_grid(t: float, fc: float) -> bool:
+    return t == 0.0 or abs(t * fc - round(t * fc)) < 1e-6
+
+
+def _pieces(breaks: np.ndarray, ticks: np.ndarray, L: int, bounds):
+    """(order, segment, t_a, t_b, bound) for each piece between consecutive knots (0, ticks, breaks)."""
+    knots = sorted(set(np.round(np.concatenate(([0.0], ticks, breaks)), 12)))
+    for ta, tb in itertools.pairwise(knots):
+        k = int(np.clip(np.searchsorted(breaks, 0.5 * (ta + tb), side="right") - 1, 0, breaks.size - 2))
+        for r, bound in bounds:
+            if bound is not None and L - r >= 1:
+                yield r, k, ta, tb, bound
+
+
+def _bernstein_rows(L: int, r: int, tau_a: float, h: float, skip_start: bool) -> list[np.ndarray]:
+    """Rows (over a segment's monomial coefficients) of the degree-(L - 1) Bernstein coefficients
+    of the r-th derivative on [tau_a, tau_a + h] (degree L - r, elevated for r > 1, as the planner
+    does): the interior ones, and the first unless ``skip_start``."""
+    from math import comb
+
+    n = L - 1
+    # e[j] (rows): coefficient of u^j of g(tau_a + h u), g = d^r q / dtau^r = sum_m f_m tau^(m - r)
+    e = np.zeros((n + 1, L + 1))  # rows j > L - r stay zero
+    for m in range(r, L + 1):
+        f = factorial(m) / factorial(m - r)
+        p = m - r
+        for j in range(p + 1):
+            e[j, m] += f * comb(p, j) * tau_a ** (p - j) * h**j
+    rows = []
+    for i in range(0 if not skip_start else 1, n):
+        rows.append(sum(comb(i, j) / comb(n, j) * e[j] for j in range(i + 1)))
+    return rows
 
 
 def solve_equality_only(p: RefProblem) -> np.ndarray:
@@ -236,17 +281,22 @@ def condition_residuals(traj, initial: np.ndarray, waypoints: np.ndarray) -> dic
     return res
 
 
-def limit_excess(traj, limits, fc: float) -> dict[str, float]:
-    """Largest relative excess over each limit at the ticks start + j / fc (<= 0 when all hold)."""
+def limit_excess(traj, limits, fc: float, between_ticks: bool = True) -> dict[str, float]:
+    """Largest relative excess over each limit at the ticks start + j / fc, and (``between_ticks``)
+    for velocity and acceleration also at 20 points per tick interval (<= 0 when all hold)."""
     t = traj.start_time + tick_times(traj.duration, fc)
     st = traj.sample(t)
+    vel_acc = st
+    if between_ticks:
+        dense = traj.sample(np.linspace(traj.start_time, traj.end_time, 20 * max(len(t), 1) + 1))
+        vel_acc = np.concatenate((st, dense))
     out = {
         "position": float(
             max(np.max((st[:, 0] - limits.q_max) / np.abs(limits.q_max).clip(1.0)),
                 np.max((limits.q_min - st[:, 0]) / np.abs(limits.q_min).clip(1.0)))
         ),
-        "velocity": float(np.max(np.abs(st[:, 1]) / limits.v_max - 1.0)),
-        "acceleration": float(np.max(np.abs(st[:, 2]) / limits.a_max - 1.0)),
+        "velocity": float(np.max(np.abs(vel_acc[:, 1]) / limits.v_max - 1.0)),
+        "acceleration": float(np.max(np.abs(vel_acc[:, 2]) / limits.a_max - 1.0)),
     }
     if limits.j_max is not None:
         out["jerk"] = float(np.max(np.abs(st[:, 3]) / limits.j_max - 1.0))

@@ -27,10 +27,9 @@ BINDING = {
 
 
 
-@pytest.mark.parametrize(
-    "name", list(BINDING)
-)
-def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: str) -> None:
+@pytest.mark.parametrize("between", [True, False], ids=["between_ticks", "ticks_only"])
+@pytest.mark.parametrize("name", list(BINDING))
+def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: str, between: bool) -> None:
     kw, L, W, D, v0 = BINDING[name]
     lim = make_limits(1, **kw)
     W, D = np.array(W), np.array(D)
@@ -38,11 +37,11 @@ def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: st
     bounds = dict(v_max=lim.v_max[0], a_max=lim.a_max[0], q_lim=(lim.q_min[0], lim.q_max[0]))
     free = build_reference(D, 0.0, v0, 0.0, W, L=L)
     x_free = solve_equality_only(free)
-    ref = build_reference(D, 0.0, v0, 0.0, W, L=L, **bounds)
+    ref = build_reference(D, 0.0, v0, 0.0, W, L=L, between_ticks=between, **bounds)
     assert (ref.G @ x_free - ref.h).max() > 1e-3, "the limit must bind for this test to mean anything"
     x_ref = solve_slsqp(ref)
 
-    sol = Planner(lim, degree=L, control_hz=FC).solve(init, W[:, None], D)
+    sol = Planner(lim, degree=L, control_hz=FC, between_ticks=between).solve(init, W[:, None], D)
     assert sol.found, sol.error
     assert sol.joint_paths == ("osqp",)
     assert sol.osqp_iters > 0
@@ -54,8 +53,26 @@ def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: st
     c_plan, c_ref, c_free = jerk_cost(sol.trajectory), ref.cost(x_ref), free.cost(x_free)
     assert c_plan == pytest.approx(c_ref, rel=1e-6)
     assert c_plan > c_free * (1.0 + 1e-6)
-    assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
+    assert max(limit_excess(sol.trajectory, lim, FC, between_ticks=between).values()) <= 1e-6
     assert max(condition_residuals(sol.trajectory, init, W[:, None]).values()) <= 1e-6
+
+
+def test_limits_hold_between_the_ticks_only_with_the_hull_rows() -> None:
+    """The paper's QP bounds velocity at the ticks only; here the ticks-only plan exceeds v_max
+    between them (so the check can fail) and the default plan, with the hull rows, does not."""
+    kw, L, W, D, v0 = BINDING["velocity_moving_start"]
+    lim = make_limits(1, **kw)
+    init = np.array([[0.0], [v0], [0.0]])
+    W, D = np.array(W)[:, None], np.array(D)
+    paper = Planner(lim, degree=L, control_hz=FC, between_ticks=False).solve(init, W, D)
+    ours = Planner(lim, degree=L, control_hz=FC).solve(init, W, D)
+    assert paper.found and ours.found
+    assert max(limit_excess(paper.trajectory, lim, FC, between_ticks=False).values()) <= 1e-6
+    assert limit_excess(paper.trajectory, lim, FC)["velocity"] > 1e-6
+    assert max(limit_excess(ours.trajectory, lim, FC).values()) <= 1e-6
+    # the hull is conservative, but only just: the extra jerk is small
+    assert jerk_cost(ours.trajectory) >= jerk_cost(paper.trajectory)
+    assert jerk_cost(ours.trajectory) <= 1.05 * jerk_cost(paper.trajectory)
 
 
 @pytest.mark.parametrize(

@@ -18,10 +18,6 @@ from websockets.sync.client import connect
 
 from wosplan.bench.soak import _raw_close, joint_path
 
-#: Known off-grid acceleration overshoot in real time (see test_rel_limits.py): the relative
-#: tolerance on the acceleration limit in realtime traces until that bug is fixed.
-RT_A_TOL = 0.5
-
 
 def _wait(pred: Any, timeout: float = 5.0) -> bool:
     deadline = time.monotonic() + timeout
@@ -107,10 +103,10 @@ def test_driver_dies_mid_motion(rt_server, log_guard, how):
         5,
     )
     for r in ("fr3", "ur5"):
-        assert_within_limits(s, r, t0, a_tol=RT_A_TOL)
+        assert_within_limits(s, r, t0)
     # the faulted robot: within limits except at the fault (the reference freezes) and the reset
     # (it takes the measured position): those two ticks are intended discontinuities
-    assert_within_limits(s, "lite6", t0, breaks=(t_fault, t_reset), a_tol=RT_A_TOL)
+    assert_within_limits(s, "lite6", t0, breaks=(t_fault, t_reset))
 
 
 def test_reset_while_the_driver_is_still_broken_is_refused_cleanly(rt_server, log_guard):
@@ -196,4 +192,4 @@ def test_client_vanishing_mid_teleop_leaves_the_arm_decelerating_to_rest(rt_serv
     assert np.all(lim.q_min <= q_rest) and np.all(q_rest <= lim.q_max)
     status = lambda: s.ok("GET", f"/v1/robots/{robot}/motions/{last['motion_id']}")["status"]  # noqa: E731
     assert _wait(lambda: status() == "succeeded")
-    assert_within_limits(s, robot, t_drop - 1.2, a_tol=RT_A_TOL)
+    assert_within_limits(s, robot, t_drop - 1.2)

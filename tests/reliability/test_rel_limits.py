@@ -2,8 +2,9 @@
 
 The planner enforces the limits at the control-rate grid; a realtime dispatcher evaluates the
 reference at the time each tick actually runs (up to a period late), so what is sent between grid
-points must be within the limits too. Two planner bugs found by the reliability suite are pinned
-here by strict xfail tests (deterministic, planner-level, fast).
+points must be within the limits too. The reliability suite found the planner enforcing them only
+at the grid (50 Hz teleop plans reached 1.05-1.3 × a_max between ticks); these deterministic,
+planner-level tests pin the fix (convex-hull rows between the ticks, QPStructure._hull_rows).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from wosplan.bench.soak import BEGIN, END, joint_path
 from wosplan.config import load_cell
@@ -43,28 +43,26 @@ def _dense(traj, t0: float, t1: float, n: int = 2001) -> np.ndarray:
     return traj.sample(np.linspace(t0, t1, n))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (planner): acceleration limit enforced only at the control-rate "
-    "grid; the 50 Hz teleop plans (5 × 20 ms, tail) reach 1.05-1.3 × a_max between ticks, which a "
-    "realtime dispatcher sends (it evaluates at the actual tick time)",
-)
-def test_teleop_plans_stay_within_the_acceleration_limit_between_ticks():
+def test_teleop_plans_stay_within_the_velocity_and_acceleration_limits_between_ticks():
     cfg = load_cell().robot("lite6")
     lim = cfg.limits
     planner = Planner(lim, degree=cfg.degree, control_hz=cfg.control_hz)
     path = joint_path(cfg.home, lim.q_min, lim.q_max, 0.2, 0.5)
     state = np.zeros((3, cfg.dof))
     state[0] = cfg.home
-    worst = 0.0
+    worst_v = worst_a = 0.0
     t = 0.0
     for k in range(100):  # 2 s of the load test's stream, each request preempting the last
         W = np.array([path(k * 0.02 + 0.02 * (i + 1)) for i in range(5)])
         traj = planner.plan(state, W, np.full(5, 0.02), start_time=t, policy="tail").trajectory
-        worst = max(worst, float(np.max(np.abs(_dense(traj, t, traj.end_time)[:, 2]) / lim.a_max)))
+        d = _dense(traj, t, traj.end_time)
+        worst_v = max(worst_v, float(np.max(np.abs(d[:, 1]) / lim.v_max)))
+        worst_a = max(worst_a, float(np.max(np.abs(d[:, 2]) / lim.a_max)))
         t += 0.02
         state = traj.state_at(t)[:3]
-    assert worst <= 1 + 1e-6, f"max |qdd| between ticks = {worst:.3f} × a_max"
+    assert worst_a <= 1 + 1e-6, f"max |qdd| between ticks = {worst_a:.3f} × a_max"
+    assert worst_v <= 1 + 1e-6, f"max |qd| between ticks = {worst_v:.3f} × v_max"
+    assert worst_a > 0.5, "the stream never came near the acceleration limit: the test proves nothing"
 
 
 @functools.cache

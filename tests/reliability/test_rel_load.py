@@ -13,8 +13,6 @@ import os
 import subprocess
 import sys
 
-from test_rel_faults import RT_A_TOL
-
 from wosplan.bench.soak import LIMIT_TOL, POS_TOL, rss_bytes
 
 SECONDS = float(os.environ.get("WOSPLAN_LOAD_SECONDS", "30"))
@@ -79,7 +77,7 @@ def test_load_three_teleop_streams_subscriber_and_poller(rt_server, log_guard):
         assert after[r]["fault"] is None
         # limits (realtime acceleration: the known off-grid bug, see test_rel_limits.py)
         assert li["v"] <= 1 + LIMIT_TOL and li["pos_excess"] <= POS_TOL, li
-        assert li["a"] <= 1 + RT_A_TOL, li
+        assert li["a"] <= 1 + LIMIT_TOL, li
         if li["j"] is not None:  # FR3: libfranka's 5000 rad/s³ at the control rate
             assert li["j"] <= 1 + LIMIT_TOL, li
         assert fig["at_rest_qd_ref"][r] == 0.0

@@ -89,6 +89,9 @@ class Planner:
     limits: the arm's joint limits. degree: polynomial degree L (>= 4). control_hz: rate of the
     inequality samples, the dispatcher's rate [Hz]. cost: ``exact`` jerk integral or the paper's
     ``sampled`` sum. max_waypoints: cap on N. cache_size: QP structures kept (by durations).
+    between_ticks: also keep velocity and acceleration within their limits between the control
+    ticks (convex-hull rows, default), not only at them as the paper does; a realtime tick that
+    runs late samples between the ticks.
 
     Not thread-safe: use one planner per planning thread (the daemon plans each robot's requests
     one at a time).
@@ -103,6 +106,7 @@ class Planner:
         cost: CostKind = "exact",
         max_waypoints: int = 10_000,
         cache_size: int = 256,
+        between_ticks: bool = True,
     ) -> None:
         if not isinstance(degree, int | np.integer) or degree < 4:
             raise ValidationError(
@@ -126,6 +130,7 @@ class Planner:
         self.cache_hits = 0
         self.cache_misses = 0
         self._with_jerk = limits.j_max is not None
+        self.between_ticks = bool(between_ticks)
 
     @property
     def dof(self) -> int:
@@ -141,7 +146,9 @@ class Planner:
             self.cache_hits += 1
             return st
         self.cache_misses += 1
-        st = QPStructure(durations, self.degree, self.control_hz, self.cost, self._with_jerk)
+        st = QPStructure(
+            durations, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks
+        )
         self._cache[key] = st
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
@@ -497,12 +504,10 @@ class Planner:
         span = np.maximum(np.abs(hi), 1e-12)
         excess = np.maximum(vals - hi, lo - vals) / span
         row = int(np.argmax(excess))
-        limit, sample, factor = st.unscale_row(row)
-        seg = int(st.samples.segment[sample]) if st.n_samples else st.n_seg - 1
+        limit, seg, t, factor = st.unscale_row(row)
         value = float(vals[row] * factor)
         bound = float((hi[row] if vals[row] > hi[row] else lo[row]) * factor)
         name = self.limits.joint_name(j)
-        t = float(st.samples.times[sample]) if st.n_samples else 0.0
         return InfeasibleError(
             f"{name} cannot meet its {limit} limit in segment {seg}: the plan needs {value:.6g} at "
             f"t = {t:.3f} s but the limit is {bound:.6g}",

@@ -17,8 +17,10 @@ equilibration of ``../shared/NOTES.md``. The jerk cost block of segment k is ``H
 integral) and the whole cost is divided by its largest entry.
 
 Inequalities are sampled at the control-rate ticks ``t_j = j / f_c`` after the plan's start
-(j >= 1; the tick at t = 0 is the switch tick itself, fixed by the initial state). Sample rows of
-order r are scaled by ``D_min^r``.
+(j >= 1; the tick at t = 0 is the switch tick itself, fixed by the initial state). Velocity and
+acceleration are also bounded between the ticks, by the Bernstein coefficients of each piece
+between consecutive ticks and segment breaks (convex hull; see ``QPStructure._hull_rows``). Sample
+rows of order r are scaled by ``D_min^r``.
 """
 
 from __future__ import annotations
@@ -61,6 +63,20 @@ def _deriv_factors(n_coef: int, order: int, s: np.ndarray) -> np.ndarray:
     return fac * s**exps
 
 
+def _deriv_stack(n_coef: int, orders: tuple[int, ...], s: np.ndarray) -> np.ndarray:
+    """Rows of d^r/ds^r [1, s, ..., s^L] for each r in ``orders`` at each s (1-D):
+    shape (len(orders), len(s), n_coef). Powers by repeated products (a float ``**`` costs far more)."""
+    s = np.asarray(s, dtype=float)
+    pw = np.empty((s.size, n_coef))
+    pw[:, 0] = 1.0
+    for k in range(1, n_coef):
+        np.multiply(pw[:, k - 1], s, out=pw[:, k])
+    out = np.zeros((len(orders), *pw.shape))
+    for i, r in enumerate(orders):
+        out[i, :, r:] = pw[:, : n_coef - r] * _factor_table(n_coef, r)[0][r:]
+    return out
+
+
 def _jerk_gram(n_coef: int) -> np.ndarray:
     """H0[m, n] = integral over [0, 1] of (d³/ds³ s^m)(d³/ds³ s^n) ds (closed form)."""
     H0 = np.zeros((n_coef, n_coef))
@@ -68,6 +84,25 @@ def _jerk_gram(n_coef: int) -> np.ndarray:
         for n in range(3, n_coef):
             H0[m, n] = (m * (m - 1) * (m - 2) * n * (n - 1) * (n - 2)) / (m + n - 5)
     return H0
+
+
+@lru_cache(maxsize=16)
+def _unit_nodes(k: int) -> np.ndarray:
+    """k equally spaced points on [0, 1] (read-only)."""
+    u = np.linspace(0.0, 1.0, k)
+    u.flags.writeable = False
+    return u
+
+
+@lru_cache(maxsize=16)
+def _bernstein_interior(n: int) -> np.ndarray:
+    """Map from the values of a polynomial of degree <= n at u = 0, 1/n, ..., 1 to its interior
+    degree-n Bernstein coefficients (i = 1 .. n - 1): shape (n - 1, n + 1)."""
+    from math import comb
+
+    u = _unit_nodes(n + 1)
+    B = np.array([[comb(n, i) * x**i * (1.0 - x) ** (n - i) for i in range(n + 1)] for x in u])
+    return np.linalg.inv(B)[1:n]
 
 
 #: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
@@ -115,7 +150,8 @@ class QPStructure:
 
     durations: segment durations D_k [s]. degree: polynomial degree L >= 4.
     control_hz: rate of the inequality samples [Hz]. cost: ``exact`` jerk integral or the paper's
-    ``sampled`` sum at the control-rate samples. with_jerk: add jerk sample rows.
+    ``sampled`` sum at the control-rate samples. with_jerk: add jerk sample rows. hull: add the
+    rows that bound velocity and acceleration between the samples (:meth:`_hull_pieces`).
     """
 
     def __init__(
@@ -125,6 +161,7 @@ class QPStructure:
         control_hz: float,
         cost: CostKind = "exact",
         with_jerk: bool = False,
+        hull: bool = True,
     ) -> None:
         D = np.asarray(durations, dtype=float).reshape(-1)
         self.durations = D
@@ -132,6 +169,7 @@ class QPStructure:
         self.control_hz = control_hz
         self.cost = cost
         self.with_jerk = with_jerk
+        self.hull = hull
         N = D.size
         C = degree + 1
         self.n_seg, self.n_coef = N, C
@@ -253,14 +291,16 @@ class QPStructure:
         return SampleLayout(t, seg, s)
 
     def _build_samples(self) -> None:
+        """The inequality rows: q, qd, qdd (and jerk) at the ticks, then the hull rows
+        (:meth:`_hull_pieces`); values, order, segment and time of every row. One evaluation of
+        the derivative rows serves both (this runs once per new set of durations)."""
         layout = self._sample_layout()
         self.samples = layout
         C, D = self.n_coef, self.durations
         J = layout.times.size
-        orders = [0, 1, 2] + ([3] if self.with_jerk else [])
-        self.orders = orders
+        orders = (0, 1, 2, 3) if self.with_jerk else (0, 1, 2)
+        self.orders = list(orders)
         self.n_samples = J
-        seg = layout.segment
         # Position samples that fall on a waypoint are fixed by an equality row (and waypoints are
         # validated within the position limits): a duplicate bound there makes the QP degenerate
         # when the waypoint sits on a limit, so those rows are left out.
@@ -269,19 +309,75 @@ class QPStructure:
         on_wp = (np.abs(breaks[near] - layout.times) <= 1e-9) | (
             np.abs(breaks[np.maximum(near - 1, 0)] - layout.times) <= 1e-9
         )
-        ratio = self.d_ref / D[seg]
-        vals, row_order, row_sample = [], [], []
-        idx = np.arange(J)
-        for r in orders:
-            keep = ~on_wp if r == 0 else np.ones(J, dtype=bool)
-            vals.append(_deriv_factors(C, r, layout.s[keep]) * (ratio[keep] ** r)[:, None])
-            row_order.append(np.full(int(keep.sum()), r))
-            row_sample.append(idx[keep])
-        self._sample_vals = np.concatenate(vals) if vals else np.zeros((0, C))
-        self.row_order = np.concatenate(row_order).astype(int)
-        self.row_sample = np.concatenate(row_sample).astype(int)
-        self._sample_seg = seg[self.row_sample]
+        if self.hull:
+            a, seg_p, nodes, free = self._hull_pieces()
+            P, n_nodes = nodes.shape
+        else:
+            a, seg_p, free = np.zeros(0), np.zeros(0, dtype=int), np.zeros(0, dtype=bool)
+            nodes = np.zeros((0, 0))
+            P = n_nodes = 0
+        seg_all = np.concatenate((layout.segment, np.repeat(seg_p, n_nodes)))
+        ratio = self.d_ref / D[seg_all]
+        stack = _deriv_stack(C, orders, np.concatenate((layout.s, nodes.reshape(-1))))
+        scale = ratio
+        for i in range(1, len(orders)):  # row of order r times ratio^r
+            stack[i] *= scale[:, None]
+            scale = scale * ratio
+        keep0 = ~on_wp
+        vals = [stack[0, :J][keep0]] + [stack[i, :J] for i in range(1, len(orders))]
+        order = [np.zeros(int(keep0.sum()), dtype=int)] + [np.full(J, r) for r in orders[1:]]
+        segs = [layout.segment[keep0]] + [layout.segment] * (len(orders) - 1)
+        times = [layout.times[keep0]] + [layout.times] * (len(orders) - 1)
+        if P:
+            n = n_nodes - 1
+            at_nodes = stack[1:3, J:].reshape(2, P, n_nodes, C)
+            vals.append(np.matmul(_bernstein_interior(n), at_nodes).reshape(-1, C))
+            order.append(np.repeat(np.array([1, 2]), P * (n - 1)))
+            seg_i, t_i = np.repeat(seg_p, n - 1), np.repeat(a, n - 1)
+            segs += [seg_i, seg_i]
+            times += [t_i, t_i]
+            if free.any():  # the value at a break between two ticks (the start of its piece)
+                vals.append(at_nodes[:, free, 0, :].reshape(-1, C))
+                order.append(np.repeat(np.array([1, 2]), int(free.sum())))
+                segs += [seg_p[free]] * 2
+                times += [a[free]] * 2
+        self._sample_vals = np.concatenate(vals)
+        self.row_order = np.concatenate(order)
+        self._sample_seg = np.concatenate(segs)
+        self.row_time = np.concatenate(times)
         self._S_dense: np.ndarray | bool | None = None  # built on first use when small
+
+    def _hull_pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where the rows that keep velocity and acceleration within their limits *between* the
+        ticks are evaluated.
+
+        Between two knots (the ticks and the segment breaks), velocity and acceleration are
+        polynomials of degree <= L - 1; their degree-(L - 1) Bernstein coefficients on that piece
+        bound them (convex hull property), and they are linear in the segment's coefficients (here
+        from the values at L equally spaced nodes of the piece). The end coefficients are the values
+        at the knots: ticks have their own rows, the start and the end are fixed by the equalities,
+        so only the interior coefficients, and the values at breaks that fall between ticks, are
+        rows. A dispatcher tick that runs late samples between the ticks; with these rows it still
+        sees a reference within the limits.
+
+        Returns ``(start [s], segment, nodes, free)`` per piece: its start time since the plan's
+        start, its segment, the local times s of its L nodes, and whether it starts at a break
+        strictly between two ticks.
+        """
+        D, fc = self.durations, self.control_hz
+        breaks = np.concatenate(([0.0], np.cumsum(D)))
+        ticks = np.arange(0, int(np.floor(self.total * fc + 1e-9)) + 1, dtype=float) / fc
+        knots = np.concatenate((ticks, breaks))
+        knots.sort()
+        knots = knots[np.concatenate(([True], np.diff(knots) > 1e-9 * (1.0 + self.total)))]
+        a, b = knots[:-1], knots[1:]
+        seg = np.searchsorted(breaks, 0.5 * (a + b), side="right") - 1
+        np.minimum(seg, self.n_seg - 1, out=seg)
+        Dk = D[seg]
+        nodes = ((a - breaks[seg]) / Dk)[:, None] + ((b - a) / Dk)[:, None] * _unit_nodes(self.n_coef - 1)
+        np.clip(nodes, 0.0, 1.0, out=nodes)
+        free = (np.abs(a * fc - np.round(a * fc)) > 1e-6) & (a > 0.0)
+        return a, seg, nodes, free
 
     def dense_samples(self) -> np.ndarray | None:
         """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
@@ -357,11 +453,12 @@ class QPStructure:
             self._bounds_cache[id(limits)] = (limits, lo, hi, lo_t, hi_t)
         return lo, hi, lo_t, hi_t
 
-    def unscale_row(self, row: int) -> tuple[str, int, float]:
-        """(limit name, sample index, factor to physical units) of a sample row."""
+    def unscale_row(self, row: int) -> tuple[str, int, float, float]:
+        """(limit name, segment, time [s] since the plan's start, factor to physical units) of a
+        sample row (for a row between ticks, the time of the piece's start)."""
         order = int(self.row_order[row])
         name = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}[order]
-        return name, int(self.row_sample[row]), 1.0 / self.d_ref**order
+        return name, int(self._sample_seg[row]), float(self.row_time[row]), 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
     def _build_solution_map(self, A: np.ndarray, H: np.ndarray):
