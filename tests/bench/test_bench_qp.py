@@ -25,7 +25,8 @@ REPO = Path(__file__).resolve().parents[2]
 def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     plot = tmp_path / "fig4.png"
     code = wosplan_main(
-        ["bench", "qp", "--samples", "5", "--ruckig-samples", "5", "--json", "--plot", str(plot)]
+        ["bench", "qp", "--samples", "5", "--ruckig-samples", "5", "--binding-samples", "3", "--json",
+         "--plot", str(plot)]
     )
     assert code == 0
     r = json.loads(capsys.readouterr().out)
@@ -36,7 +37,14 @@ def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_
     for block in ("plan", "qp", "ik", "request", "baseline"):
         assert r[block]["n"] == 5 and r[block]["p50_ms"] > 0
     assert sum(r["path_counts"].values()) == 5
-    assert set(r["path_counts"]) <= {"fast", "osqp", "mixed"}
+    assert set(r["path_counts"]) <= {"fast", "qp", "mixed"}
+    bd = r["binding"]
+    assert bd["samples"] == 3
+    for block in ("active-set", "osqp", "refused"):
+        assert bd[block]["n"] == 3 and bd[block]["p50_ms"] > 0, block
+    # the cases are built so that a limit binds and the QP is feasible; 5 % faster it is not
+    assert bd["active-set"]["found"] == 3 and bd["osqp"]["found"] == 3 and bd["refused"]["refused"] == 3
+    assert bd["active-set"]["joint_paths"].get("active-set", 0) >= 3
     assert r["waypoint_error_max"] >= 0 and r["baseline_waypoint_error_max"] > 0
     m = r["machine"]
     assert m["cpu"] and m["cores"] >= 1 and m["python"] and m["numpy"] and m["osqp"]
@@ -49,20 +57,22 @@ def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_
 
 
 def test_bench_qp_text_and_script(capsys: pytest.CaptureFixture[str]) -> None:
-    assert wosplan_main(["bench", "qp", "--samples", "3", "--ruckig-samples", "0", "--robot", "fr3"]) == 0
+    assert wosplan_main(["bench", "qp", "--samples", "3", "--ruckig-samples", "0", "--binding-samples", "2",
+                         "--robot", "fr3"]) == 0
     out = capsys.readouterr().out
     assert "fr3 (7 joints)" in out and "paper baseline" in out and "ruckig: not" in out
+    assert "binding limits: 2 requests" in out and "active-set (ours)" in out
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks/bench_qp.py"), "--samples", "3", "--ruckig-samples", "0",
-         "--json"],
+         "--binding-samples", "0", "--json"],
         capture_output=True, text=True, timeout=120, check=True,
     )
     r = json.loads(proc.stdout)
-    assert r["p50_ms"] > 0 and r["ruckig"] is None
+    assert r["p50_ms"] > 0 and r["ruckig"] is None and r["binding"] is None
 
 
 def test_bench_qp_unknown_robot_is_a_clean_error(capsys: pytest.CaptureFixture[str]) -> None:
-    assert wosplan_main(["bench", "qp", "--samples", "2", "--robot", "nope"]) == 2
+    assert wosplan_main(["bench", "qp", "--samples", "2", "--binding-samples", "0", "--robot", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
 
 

@@ -53,11 +53,12 @@ def test_single_rest_to_rest_segment_is_the_minimum_jerk_quintic(rng: np.random.
 # -- random requests ------------------------------------------------------------------------------
 
 
-def test_random_requests_meet_every_condition_and_limit(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("solver", ["active-set", "osqp"])
+def test_random_requests_meet_every_condition_and_limit(rng: np.random.Generator, solver: str) -> None:
     """30 seeded requests, N in 1..20; durations chosen so that most are feasible, some bind."""
     lim = make_limits(6, q=3.0, v=2.0, a=10.0)
-    planner = Planner(lim, degree=5, control_hz=FC)
-    seen = {"fast": 0, "osqp": 0, "infeasible": 0}
+    planner = Planner(lim, degree=5, control_hz=FC, qp_solver=solver)
+    seen = {"fast": 0, "qp": 0, "infeasible": 0}
     for _ in range(30):
         N = int(rng.integers(1, 21))
         init = np.stack(
@@ -71,12 +72,12 @@ def test_random_requests_meet_every_condition_and_limit(rng: np.random.Generator
             seen["infeasible"] += 1
             assert sol.error is not None and sol.error.limit in ("velocity", "acceleration")
             continue
-        ran_osqp = "osqp" in sol.joint_paths
-        seen["osqp" if ran_osqp else "fast"] += 1
-        tol = 1e-6 if ran_osqp else 1e-8
+        ran_qp = any(p != "fast" for p in sol.joint_paths)
+        seen["qp" if ran_qp else "fast"] += 1
+        tol = 1e-6 if ran_qp else 1e-8
         # the planner accepts OSQP answers within 1e-6 of a bound in its scaled units (O(1e-5)
         # relative here, D_min >= 0.12 s); the fast path within 1e-9
-        lim_tol = 1e-5 if ran_osqp else 1e-9
+        lim_tol = 1e-5 if ran_qp else 1e-9
         res = condition_residuals(sol.trajectory, init, W)
         assert max(res.values()) <= tol, (N, res)
         np.testing.assert_array_equal(sol.trajectory.durations, D)
@@ -84,7 +85,7 @@ def test_random_requests_meet_every_condition_and_limit(rng: np.random.Generator
         assert max(excess.values()) <= lim_tol, excess
         assert sol.waypoint_error <= tol
     # both paths were exercised, and most requests were feasible
-    assert seen["fast"] >= 5 and seen["osqp"] >= 5, seen
+    assert seen["fast"] >= 5 and seen["qp"] >= 5, seen
     assert seen["infeasible"] <= 15, seen
 
 
@@ -155,7 +156,7 @@ def test_mixed_durations_with_a_binding_limit_keep_equalities_exact(
     planner = Planner(lim, degree=L, control_hz=FC)
     sol = planner.solve(init, W, D)
     assert sol.found, sol.error
-    assert "osqp" in sol.joint_paths
+    assert "active-set" in sol.joint_paths
     res = condition_residuals(sol.trajectory, init, W)
     assert max(res.values()) <= 1e-9, res
     assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
@@ -199,7 +200,7 @@ def test_jerk_limit_holds_at_the_samples_when_configured() -> None:
     lim = make_limits(2, v=5.0, a=50.0, j=j_max)
     sol = Planner(lim, degree=6, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("osqp", "fast")
+    assert sol.joint_paths == ("active-set", "fast")
     exc = limit_excess(sol.trajectory, lim, FC)
     assert exc["jerk"] <= 1e-6, exc
     res = condition_residuals(sol.trajectory, init, W)
@@ -219,7 +220,7 @@ def test_position_limit_binds_on_an_overshooting_path() -> None:
     assert ref.evaluate(x, ref.ticks).max() > 1.0 + 5e-3  # the unconstrained optimum overshoots
     sol = Planner(lim, degree=5, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("osqp",)
+    assert sol.joint_paths == ("active-set",)
     exc = limit_excess(sol.trajectory, lim, FC)
     assert exc["position"] <= 1e-6, exc
     res = condition_residuals(sol.trajectory, init, W)

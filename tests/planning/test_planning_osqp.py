@@ -1,4 +1,5 @@
-"""When a limit binds: OSQP against an independent SLSQP reference; fast path against forced OSQP."""
+"""When a limit binds: both QP solvers (the dual active set and OSQP) against an independent SLSQP
+reference; fast path against forced OSQP."""
 
 from __future__ import annotations
 
@@ -27,9 +28,12 @@ BINDING = {
 
 
 
+@pytest.mark.parametrize("solver", ["active-set", "osqp"])
 @pytest.mark.parametrize("between", [True, False], ids=["between_ticks", "ticks_only"])
 @pytest.mark.parametrize("name", list(BINDING))
-def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: str, between: bool) -> None:
+def test_qp_matches_an_independent_slsqp_reference_when_a_limit_binds(
+    name: str, between: bool, solver: str
+) -> None:
     kw, L, W, D, v0 = BINDING[name]
     lim = make_limits(1, **kw)
     W, D = np.array(W), np.array(D)
@@ -41,9 +45,12 @@ def test_osqp_matches_an_independent_slsqp_reference_when_a_limit_binds(name: st
     assert (ref.G @ x_free - ref.h).max() > 1e-3, "the limit must bind for this test to mean anything"
     x_ref = solve_slsqp(ref)
 
-    sol = Planner(lim, degree=L, control_hz=FC, between_ticks=between).solve(init, W[:, None], D)
+    planner = Planner(lim, degree=L, control_hz=FC, between_ticks=between, qp_solver=solver)
+    sol = planner.solve(init, W[:, None], D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("osqp",)
+    assert sol.path == "qp"
+    # the active-set solver always settles it; with OSQP first, it finishes what OSQP did not polish
+    assert sol.joint_paths == ("active-set",) if solver == "active-set" else sol.joint_paths[0] != "fast"
     assert sol.osqp_iters > 0
     t = np.concatenate([ref.ticks, np.linspace(0.0, D.sum(), 301)[:-1]])
     got = sol.trajectory.sample(t)
@@ -100,7 +107,7 @@ def test_feasible_position_bound_problems_are_solved(W: list[float], D: list[flo
 
 def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Generator) -> None:
     lim = make_limits(6, v=3.0, a=30.0)
-    planner = Planner(lim, degree=5, control_hz=FC)
+    planner = Planner(lim, degree=5, control_hz=FC, qp_solver="osqp")
     D = np.array([0.4, 0.3, 0.5, 0.4, 0.6])
     init = np.stack([rng.uniform(-1, 1, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform(-1, 1, 6)])
     W = init[0] + np.cumsum(rng.uniform(-0.2, 0.2, (5, 6)), axis=0)
@@ -113,8 +120,8 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
     n = st.n
     for j in range(6):
         # the planner's OSQP step (with exact equality projection), cold-started from zero
-        xj, iters, ok = planner._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], np.zeros(n))
-        assert ok and iters > 0
+        xj, solver, iters, ok = planner._qp_joint(st, b[:, j], lo[:, j], hi[:, j], np.zeros(n), np.zeros(0))
+        assert ok and iters > 0 and solver == "osqp"
         np.testing.assert_allclose(xj, X_fast[:, j], rtol=0, atol=1e-6)
         # and the structure's raw OSQP problem, before any projection
         prob = st.osqp_solver()

@@ -20,6 +20,16 @@ problem per joint per request, default OSQP settings) solves the same waypoints 
 initial state with the durations our plan used, in the same run; ``speedup_p50`` is its p50 over
 our ``plan`` p50. With ruckig installed, one rest-to-rest target per sample is timed with ruckig and
 with ``Planner.solve`` (N = 1, the duration found once by ``stretch`` for that target).
+
+Binding limits (``--binding-samples``; 0 skips): seeded random requests from a rest state near home
+(N in 1..5, steps up to 0.6 rad per joint, durations 0.2-0.6 s), each scaled, outside the timing,
+to a uniform duration scale between the smallest one the QP can meet and the one the equality
+optimum needs. So a limit binds on at least one joint and the QP is feasible: the case issue 3's
+"when limits bind: p99 <= 5 ms" is about. Every request has new durations (a cold structure), as a
+fresh request does. Timed: ``Planner.solve(policy="reject")`` with ``qp_solver="active-set"``
+(ours, the default) and with ``qp_solver="osqp"`` (OSQP first, the paper's solver) in the same
+run, and the same requests 5 % faster than the QP can meet (refused, with the ``min_scale`` search
+the ``reject`` answer carries).
 """
 
 from __future__ import annotations
@@ -52,7 +62,8 @@ class QPBenchConfig:
 
     robot: robot id in the cell. samples: timed requests. waypoints: buffer length n.
     degree: polynomial degree L (None: the robot's). rate: client rate [Hz].
-    ruckig_samples: rest-to-rest targets timed against ruckig (0 to skip). seed: RNG seed.
+    ruckig_samples: rest-to-rest targets timed against ruckig (0 to skip). binding_samples:
+    binding-limit requests (0 to skip). seed: RNG seed.
     """
 
     robot: str = "ur5"
@@ -61,6 +72,7 @@ class QPBenchConfig:
     degree: int | None = 5
     rate: float = 20.0
     ruckig_samples: int = 1000
+    binding_samples: int = 100
     seed: int = 0
 
     def check(self) -> None:
@@ -75,6 +87,8 @@ class QPBenchConfig:
             raise ValidationError("--rate must be a positive number [Hz]", field="rate")
         if self.ruckig_samples < 0:
             raise ValidationError("--ruckig-samples must be >= 0", field="ruckig_samples")
+        if self.binding_samples < 0:
+            raise ValidationError("--binding-samples must be >= 0", field="binding_samples")
 
 
 def machine_info() -> dict[str, Any]:
@@ -283,6 +297,71 @@ def _ruckig(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | 
     }
 
 
+def _binding_cases(cfg: QPBenchConfig, robot, degree: int) -> list[tuple[np.ndarray, ...]]:
+    """(initial state, waypoints, durations, the shortest feasible durations) of requests where a
+    limit binds (module docstring)."""
+    from wosplan.planning.planner import Planner
+
+    lim, dof = robot.limits, robot.dof
+    planner = Planner(lim, degree=degree, control_hz=robot.control_hz)
+    rng = np.random.default_rng(cfg.seed + 1)
+    timing = {"build_ms": 0.0, "solve_ms": 0.0}
+    cases = []
+    for _ in range(50 * cfg.binding_samples):
+        if len(cases) == cfg.binding_samples:
+            break
+        N = int(rng.integers(1, 6))
+        q0 = np.clip(robot.home + rng.uniform(-0.3, 0.3, dof), lim.q_min + 0.05, lim.q_max - 0.05)
+        steps = np.cumsum(rng.uniform(-0.6, 0.6, (N, dof)), axis=0)
+        W = np.clip(q0 + steps, lim.q_min + 0.01, lim.q_max - 0.01)
+        D = rng.uniform(0.2, 0.6, N)
+        init = np.zeros((3, dof))
+        init[0] = q0
+        # the scale the equality optimum needs (fast-path trials) and the one the QP needs
+        a_fast, _, _ = planner._search_scale(
+            D, q0, init[1], init[2], W, timing, refine=False, osqp_fallback=False
+        )
+        sol = planner.solve(init, W, D, policy="stretch")
+        if a_fast is None or not sol.found or a_fast < sol.scale * 1.01:
+            continue
+        cases.append((init, W, D * sol.scale * rng.uniform(1.002, a_fast / sol.scale), D * sol.scale))
+    return cases
+
+
+def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | None:
+    """Binding-limit requests: active-set (ours) against OSQP first, and refusals (docstring)."""
+    if cfg.binding_samples == 0:
+        return None
+    from wosplan.planning.planner import Planner
+
+    robot = _robot_config(robot_id)
+    cases = _binding_cases(cfg, robot, degree)
+    if not cases:
+        return None
+    out: dict[str, Any] = {"samples": len(cases)}
+    for solver in ("active-set", "osqp"):
+        planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz, qp_solver=solver)
+        times, found, used = [], 0, {}
+        for init, W, D, _ in cases:
+            t0 = time.perf_counter()
+            sol = planner.solve(init, W, D, policy="reject")
+            times.append((time.perf_counter() - t0) * 1e3)
+            found += sol.found
+            for p in sol.joint_paths:
+                used[p] = used.get(p, 0) + 1
+        out[solver] = {**summarize(times), "found": found, "joint_paths": used}
+    planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
+    times, refused = [], 0
+    for init, W, _, D_min in cases:
+        t0 = time.perf_counter()
+        sol = planner.solve(init, W, D_min / 1.05, policy="reject")
+        times.append((time.perf_counter() - t0) * 1e3)
+        refused += not sol.found
+    out["refused"] = {**summarize(times), "refused": refused}
+    out["osqp_over_active_set_p50"] = out["osqp"]["p50_ms"] / out["active-set"]["p50_ms"]
+    return out
+
+
 def run(cfg: QPBenchConfig) -> dict[str, Any]:
     """Run the bench; every figure in one JSON-able dict (timings in ms, errors in rad)."""
     cfg.check()
@@ -326,6 +405,7 @@ def run(cfg: QPBenchConfig) -> dict[str, Any]:
         "baseline_waypoint_error_p50": s["baseline_waypoint_error_p50"],
         "speedup_p50": base["p50_ms"] / plan["p50_ms"],
         "ruckig": _ruckig(cfg, s["robot"], s["degree"]),
+        "binding": _binding(cfg, s["robot"], s["degree"]),
         "_histogram_ms": rows["plan"],
         "_baseline_ms": rows["baseline"],
         "_qp_ms": rows["qp"],
@@ -359,7 +439,7 @@ def format_text(r: dict[str, Any]) -> str:
     ]
     rk = r["ruckig"]
     if rk is None:
-        lines.append("ruckig: not installed (pip install wosplan[bench]) - skipped")
+        lines.append("ruckig: not run (--ruckig-samples 0, or not installed: pip install wosplan[bench])")
     else:
         lines.append(
             f"ruckig, {rk['dof']}-joint rest-to-rest ({rk['samples']} targets, jerk {rk['jerk_limit']}): "
@@ -369,6 +449,21 @@ def format_text(r: dict[str, Any]) -> str:
             f"(durations p50: ruckig {rk['ruckig_duration_p50_s']:.3f} s, "
             f"ours {rk['ours_duration_p50_s']:.3f} s)"
         )
+    bd = r["binding"]
+    if bd is not None:
+        lines += [
+            "",
+            f"binding limits: {bd['samples']} requests with new durations, a limit binding on at least "
+            "one joint (Planner.solve, reject):",
+            summary_header(),
+            format_summary("active-set (ours)", bd["active-set"]),
+            format_summary("OSQP first", bd["osqp"]),
+            format_summary("refused (5 % too fast)", bd["refused"]),
+            f"found: active-set {bd['active-set']['found']}, OSQP first {bd['osqp']['found']}; "
+            f"refused {bd['refused']['refused']}; OSQP first / active-set at p50: "
+            f"{bd['osqp_over_active_set_p50']:.1f}x; joint answers by solver: active-set "
+            f"{bd['active-set']['joint_paths']}, OSQP first {bd['osqp']['joint_paths']}",
+        ]
     lines += ["", "plan time histogram:", histogram_text(r["_histogram_ms"])]
     return "\n".join(lines)
 
@@ -420,6 +515,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
     p.add_argument("--rate", type=float, default=20.0, help="client request rate [Hz] (default 20)")
     p.add_argument("--ruckig-samples", type=int, default=1000,
                    help="rest-to-rest targets timed against ruckig (0 skips; default 1000)")
+    p.add_argument("--binding-samples", type=int, default=100,
+                   help="binding-limit requests, active-set vs OSQP first (0 skips; default 100)")
     p.add_argument("--seed", type=int, default=0, help="RNG seed")
     p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     p.add_argument("--plot", metavar="FILE.png", help="write a histogram PNG like Fig. 4")
@@ -436,6 +533,7 @@ def run_cli(args: argparse.Namespace) -> int:
         degree=args.degree,
         rate=args.rate,
         ruckig_samples=args.ruckig_samples,
+        binding_samples=args.binding_samples,
         seed=args.seed,
     )
     try:

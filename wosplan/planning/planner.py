@@ -16,13 +16,15 @@ from typing import Literal
 import numpy as np
 
 from wosplan.errors import InfeasibleError, SolverError, ValidationError
+from wosplan.planning.active_set import dual_active_set
 from wosplan.planning.limits import JointLimits
 from wosplan.planning.qp import CostKind, QPStructure
 from wosplan.planning.trajectory import Trajectory
 
-__all__ = ["InfeasiblePolicy", "Planner", "Solution"]
+__all__ = ["InfeasiblePolicy", "Planner", "QPSolver", "Solution"]
 
 InfeasiblePolicy = Literal["reject", "stretch", "tail"]
+QPSolver = Literal["active-set", "osqp"]
 _POLICIES = ("reject", "stretch", "tail")
 
 #: Relative slack on the sampled limits, and absolute floor (scaled units).
@@ -31,8 +33,8 @@ _LIMIT_RTOL = 1e-9
 MAX_SCALE = 64.0
 #: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
 REFINE_ITER_BUDGET = 8_000
-#: What one exact fallback (active-set polish or SLSQP) is charged, in OSQP iterations.
-FALLBACK_ITER_COST = 5_000
+#: What one step of the dual active-set solver is charged against search budgets, in OSQP iterations.
+ACTIVE_SET_STEP_COST = 10
 #: Largest tail the tail policy tries before it falls back to stretch [s].
 MAX_TAIL = 10.0
 
@@ -43,8 +45,9 @@ class Solution:
 
     found: whether a trajectory within all limits was found.
     trajectory: the planned trajectory (``None`` when not found).
-    path: ``fast`` (equality-only optimum, exact when no limit binds), ``osqp`` (every joint needed
-        the QP) or ``mixed``; ``joint_paths`` gives it per joint.
+    path: ``fast`` (equality-only optimum, exact when no limit binds), ``qp`` (every joint needed
+        the QP) or ``mixed``; ``joint_paths`` gives it per joint: ``fast``, or the solver that
+        produced the joint's answer, ``active-set`` or ``osqp``.
     durations: the segment durations used [s] (after any policy). requested_durations: as asked.
     policy: the ``on_infeasible`` policy asked; applied: ``none``, ``stretch`` or ``tail``.
     scale: uniform duration scale applied (1.0 unless stretched).
@@ -71,6 +74,10 @@ class Solution:
     searches: int = 0
 
 
+class _InfeasibleError(Exception):
+    """Internal: a solver proved one joint's QP infeasible."""
+
+
 @dataclass
 class _Attempt:
     """Internal: one solve at fixed durations."""
@@ -92,6 +99,9 @@ class Planner:
     between_ticks: also keep velocity and acceleration within their limits between the control
     ticks (convex-hull rows, default), not only at them as the paper does; a realtime tick that
     runs late samples between the ticks.
+    qp_solver: what solves a joint whose equality optimum breaks a limit: ``active-set`` (default;
+    exact, a few unknowns after eliminating the equalities) or ``osqp`` (OSQP first, the paper's
+    choice; the active-set solver finishes what OSQP does not polish). See :meth:`_qp_joint`.
 
     Not thread-safe: use one planner per planning thread (the daemon plans each robot's requests
     one at a time).
@@ -107,6 +117,7 @@ class Planner:
         max_waypoints: int = 10_000,
         cache_size: int = 256,
         between_ticks: bool = True,
+        qp_solver: QPSolver = "active-set",
     ) -> None:
         if not isinstance(degree, int | np.integer) or degree < 4:
             raise ValidationError(
@@ -131,6 +142,11 @@ class Planner:
         self.cache_misses = 0
         self._with_jerk = limits.j_max is not None
         self.between_ticks = bool(between_ticks)
+        if qp_solver not in ("active-set", "osqp"):
+            raise ValidationError(
+                f"qp_solver must be 'active-set' or 'osqp', got {qp_solver!r}", field="qp_solver"
+            )
+        self.qp_solver = qp_solver
 
     @property
     def dof(self) -> int:
@@ -324,7 +340,7 @@ class Planner:
         path = (
             "fast"
             if all(p == "fast" for p in paths)
-            else ("osqp" if all(p == "osqp" for p in paths) else "mixed")
+            else ("qp" if all(p != "fast" for p in paths) else "mixed")
         )
         if not att.ok:
             return Solution(
@@ -383,8 +399,8 @@ class Planner:
         locate: describe the failure (joint, segment, limit); without it, the first failing joint
         ends the attempt (feasibility trials of the policy searches). use_osqp: False makes the
         attempt fast-path only (a limit broken by the equality optimum fails the attempt).
-        robust: effort per joint: 0 fast OSQP only, 1 also the robust OSQP set-up, 2 also the exact
-        fallbacks (default: 2 with ``locate``, else 0).
+        robust: effort per joint after OSQP and the exact active-set finish: 0 nothing more, 1 the
+        robust OSQP set-up with a short cap, 2 with a long one (default: 2 with ``locate``, else 0).
         """
         if robust is None:
             robust = 2 if locate else 0
@@ -415,9 +431,10 @@ class Planner:
         error = None
         for j in bad_joints:
             if use_osqp:
-                xj, it, ok = self._osqp_joint(st, b[:, j], lo[:, j], hi[:, j], X[:, j], robust=robust)
+                xj, paths[j], it, ok = self._qp_joint(
+                    st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j], robust=robust
+                )
                 iters += it
-                paths[j] = "osqp"
             else:
                 ok = False
             if ok:
@@ -434,23 +451,33 @@ class Planner:
             tables = None  # OSQP changed some joints: the tables are rebuilt from X
         return _Attempt(error is None, X, paths, error, iters, tables)
 
-    def _osqp_joint(self, st: QPStructure, b, lo, hi, x0, *, robust: int = 2) -> tuple[np.ndarray, int, bool]:
-        """Solve one joint's QP with OSQP, then make it exact.
+    def _qp_joint(
+        self, st: QPStructure, b, lo, hi, x0, vals0, *, robust: int = 2
+    ) -> tuple[np.ndarray, str, int, bool]:
+        """Solve one joint's QP exactly.
 
-        OSQP's iterate is finished by an active-set polish (:func:`_active_set_polish`, seeded with
-        OSQP's duals) when OSQP did not converge or its answer misses a limit, and always by an
-        exact equality projection. Returns ``(x, osqp iterations, within limits)``.
+        x0, vals0: the joint's equality-only optimum and its sample values.
+
+        * ``qp_solver="active-set"`` (default): the dual active-set solver
+          (:mod:`wosplan.planning.active_set`) settles the QP from the equality optimum, optimum or
+          proof of infeasibility, in the null space of the equalities (a few unknowns). OSQP runs
+          when the problem is too large for that dense form or the solver hits its step cap.
+        * ``qp_solver="osqp"``: OSQP first; an answer it polished within the limits is the exact
+          optimum on its active set. Otherwise (iteration cap, no polish) the active-set solver
+          finishes.
+
+        The robust OSQP set-up (fixed rho) is the last resort when ``robust >= 1``. Every answer
+        ends with an exact equality projection. Returns ``(x, solver, effort in OSQP iterations,
+        within limits)``.
         """
         lower = np.concatenate((b, lo))
         upper = np.concatenate((b, hi))
         iters = 0
-        x, y = x0, None
         feasible: list[np.ndarray] = []  # within limits but not polished (near, not at, the optimum)
 
-        def jerk(z: np.ndarray) -> float:
-            return float(z @ (st.H @ z))
-
-        for use_robust in (False, True) if robust >= 1 else (False,):
+        def run_osqp(use_robust: bool) -> tuple[np.ndarray, bool] | None:
+            """(x, polished) within the limits, or None; raises _InfeasibleError on a clear verdict."""
+            nonlocal iters
             prob = st.osqp_solver(use_robust)
             try:
                 if use_robust:  # searches get a shorter leash than the request's own attempt
@@ -463,35 +490,56 @@ class Planner:
             iters += int(res.info.iter)
             status = res.info.status
             if res.x is None or not np.all(np.isfinite(res.x)):
-                continue
+                return None
             if status.startswith(("primal infeasible", "dual infeasible")) and not status.endswith(
                 "inaccurate"
             ):
-                return x0, iters, False
+                raise _InfeasibleError
             x = self._project(st, b, res.x)
-            y = res.y[st.m_eq :] if res.y is not None and np.all(np.isfinite(res.y)) else None
-            vals = st.sample_values(x)
-            if _within(vals, lo, hi):
-                if status == "solved" and getattr(res.info, "status_polish", 1) == 1:
-                    return x, iters, True  # polished: the exact optimum on OSQP's active set
-                feasible.append(x)
-        # exact fallbacks, only when OSQP ended close to feasible (a stalled ADMM, not a hopeless QP)
-        if (
-            robust >= 2
-            and x is not x0
-            and np.max(np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))) < 1e-2
-        ):
-            xp = _active_set_polish(st, b, lo, hi, x, y)
-            iters += FALLBACK_ITER_COST  # the fallbacks count against search budgets
-            if xp is None:  # nothing exact yet: an SQP solve from the best point we have
-                seed = min(feasible, key=jerk) if feasible else x
-                xp = _slsqp_fallback(st, b, lo, hi, seed)
-                iters += FALLBACK_ITER_COST
-            if xp is not None:
-                feasible.append(xp)
+            if not _within(st.sample_values(x), lo, hi):
+                return None
+            return x, status == "solved" and getattr(res.info, "status_polish", 1) == 1
+
+        def run_active_set() -> np.ndarray | None:
+            """The exact optimum, or None (step cap); raises _InfeasibleError on a proof."""
+            nonlocal iters
+            rq = st.reduced()
+            if rq is None:
+                return None
+            res = dual_active_set(rq, vals0, lo, hi)
+            iters += res.steps * ACTIVE_SET_STEP_COST
+            if res.status == "infeasible":
+                raise _InfeasibleError
+            if res.status != "solved":
+                return None
+            x = self._project(st, b, x0 + rq.Z @ res.y)
+            return x if _within(st.sample_values(x), lo, hi) else None
+
+        solver = self.qp_solver
+        try:
+            if solver == "active-set":
+                x = run_active_set()
+                if x is not None:
+                    return x, "active-set", iters, True
+            solver = "osqp"
+            got = run_osqp(False)
+            if got is not None:
+                if got[1]:
+                    return got[0], "osqp", iters, True
+                feasible.append(got[0])
+            if self.qp_solver == "osqp":
+                x = run_active_set()
+                if x is not None:
+                    return x, "active-set", iters, True
+            if robust >= 1:
+                got = run_osqp(True)
+                if got is not None:
+                    feasible.append(got[0])
+        except _InfeasibleError:
+            pass
         if feasible:
-            return min(feasible, key=jerk), iters, True
-        return x, iters, False
+            return min(feasible, key=lambda z: float(z @ (st.H @ z))), solver, iters, True
+        return x0, solver, iters, False
 
     @staticmethod
     def _project(st: QPStructure, b: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -667,108 +715,6 @@ def _within(vals: np.ndarray, lo: np.ndarray, hi: np.ndarray, rtol: float = 1e-6
     """Whether scaled sample values lie within their bounds, with a relative slack."""
     slack = rtol * (1.0 + np.abs(hi))
     return bool(np.all(vals <= hi + slack) and np.all(vals >= lo - slack))
-
-
-def _active_set_polish(
-    st: QPStructure,
-    b: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray | None,
-    max_iter: int = 60,
-) -> np.ndarray | None:
-    """Exact solution of one joint's QP by a primal-dual active-set loop seeded from OSQP.
-
-    The working set starts with the rows OSQP reports active (nonzero duals) or that are near or
-    past a bound; each step solves the equality-constrained QP with the working rows held at their
-    bounds (a small dense KKT system, least squares when rows are dependent), then adds the most
-    violated row or drops the row whose multiplier has the wrong sign. Returns None when it does
-    not settle (the caller then reports the joint infeasible) or the problem is too large.
-    """
-    S = st.dense_samples()
-    if S is None:
-        return None
-    n, m = st.n, st.m_eq
-    vals = S @ x
-    span = 1.0 + np.abs(hi)
-    near_hi = vals >= hi - 1e-6 * span
-    near_lo = vals <= lo + 1e-6 * span
-    side = np.zeros(vals.size, dtype=int)  # +1: held at hi, -1: held at lo, 0: free
-    side[near_hi] = 1
-    side[near_lo & ~near_hi] = -1
-    if y is not None:
-        ytol = 1e-9 * max(1.0, float(np.abs(y).max()))
-        side[y > ytol] = 1
-        side[y < -ytol] = -1
-    H2 = 2.0 * st.H
-    for _ in range(max_iter):
-        act = np.nonzero(side)[0]
-        k = act.size
-        K = np.zeros((n + m + k, n + m + k))
-        K[:n, :n] = H2
-        K[:n, n : n + m] = st.A_eq.T
-        K[n : n + m, :n] = st.A_eq
-        if k:
-            K[:n, n + m :] = S[act].T
-            K[n + m :, :n] = S[act]
-        rhs = np.zeros(n + m + k)
-        rhs[n : n + m] = b
-        rhs[n + m :] = np.where(side[act] > 0, hi[act], lo[act])
-        sol, *_ = np.linalg.lstsq(K, rhs, rcond=1e-13)
-        xk = sol[:n]
-        lam = -sol[n + m :]  # multiplier of S x <= hi (>= 0 when the upper bound pushes)
-        v = S @ xk
-        over = np.maximum(v - hi, lo - v) / span
-        over[act] = -np.inf
-        # Bland's rule (lowest index first) for both adding and dropping: the sample rows near a
-        # touched limit are nearly dependent, and most-violated choices cycle there.
-        violated = np.nonzero(over > 1e-9)[0]
-        if violated.size:
-            r = int(violated[0])
-            side[r] = 1 if v[r] > hi[r] else -1
-            continue
-        wrong = lam * side[act]  # upper rows need lam >= 0, lower rows lam <= 0
-        bad = np.nonzero(wrong < -1e-9 * max(1.0, float(np.abs(lam).max())))[0] if k else ()
-        if len(bad):
-            side[act[int(bad[0])]] = 0
-            continue
-        if np.abs(st.A_eq @ xk - b).max() > 1e-9 * (1.0 + np.abs(b).max()):
-            return None
-        return xk
-    return None
-
-
-def _slsqp_fallback(st: QPStructure, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray):
-    """Last resort when OSQP and the active-set polish both fail (ADMM can stall for thousands of
-    iterations on a limit touched right next to a waypoint): SciPy's SLSQP, an SQP method that is
-    exact on a QP, seeded with OSQP's iterate. Small problems only; None when it fails too."""
-    S = st.dense_samples()
-    if S is None or st.n > 600:
-        return None
-    from scipy.optimize import minimize
-
-    H2 = 2.0 * st.H
-    cons = [
-        {"type": "eq", "fun": lambda z: st.A_eq @ z - b, "jac": lambda z: st.A_eq},
-        {"type": "ineq", "fun": lambda z: hi - S @ z, "jac": lambda z: -S},
-        {"type": "ineq", "fun": lambda z: S @ z - lo, "jac": lambda z: S},
-    ]
-    try:
-        res = minimize(
-            lambda z: z @ st.H @ z,
-            x,
-            jac=lambda z: H2 @ z,
-            constraints=cons,
-            method="SLSQP",
-            options={"maxiter": 100, "ftol": 1e-15},
-        )
-    except (ValueError, np.linalg.LinAlgError):
-        return None
-    if not np.all(np.isfinite(res.x)):
-        return None
-    xk = Planner._project(st, b, res.x)
-    return xk if _within(S @ xk, lo, hi) else None
 
 
 def _pad_state(init: np.ndarray) -> np.ndarray:

@@ -185,6 +185,7 @@ class QPStructure:
         self._jp_rows = 3 + N + 3 * np.arange(N - 1)
         self._osqp = None
         self._osqp_robust = None
+        self._reduced = None
         self._fast_maps: tuple[np.ndarray, np.ndarray] | None = None
         self._uses = 0
         self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
@@ -521,6 +522,19 @@ class QPStructure:
         rhs = np.zeros((self.n + self.m_eq, residual.shape[1]))
         rhs[self.n :] = residual
         return self._kkt_lu.solve(rhs)[: self.n]
+
+    def reduced(self):
+        """The null-space form of the per-joint QP (:class:`~wosplan.planning.active_set.ReducedQP`),
+        built on first use; None when the problem is too large for dense matrices."""
+        if self._reduced is None:
+            S = self.dense_samples() if self.M is not None else None
+            if S is None:
+                self._reduced = False
+            else:
+                from wosplan.planning.active_set import ReducedQP
+
+                self._reduced = ReducedQP.build(self.A_eq, self.H, S)
+        return self._reduced or None
 
     # -- OSQP ------------------------------------------------------------------------------------
     def osqp_solver(self, robust: bool = False):

@@ -1,0 +1,155 @@
+"""An exact dual active-set solver for one joint's QP in the null space of its equalities.
+
+Per joint the QP is ``min x'Hx`` subject to ``A_eq x = b`` and ``lo <= S x <= hi``. With ``x*`` the
+equality-only optimum (the fast path's answer) and ``Z`` a basis of the null space of ``A_eq``
+scaled so that ``Z'HZ = I``, every feasible ``x`` is ``x* + Z y`` and the cost is
+``x*'Hx* + y'y`` (``Z'Hx* = 0`` by the optimality of ``x*``). What is left is a projection,
+
+    min ||y||²  subject to  lo <= c + G y <= hi,   c = S x*,  G = S Z,
+
+in ``p = N (L - 3) - 2`` unknowns (8 for the paper's N = 5, L = 5) whatever the number of samples.
+:func:`dual_active_set` solves it by the dual method of Goldfarb and Idnani (1983): start at the
+unconstrained optimum ``y = 0``, add the most violated constraint, take the step that keeps the
+multipliers non-negative (dropping a constraint when one would turn negative), repeat. Every
+step raises the dual objective, so it ends in finitely many steps, either at the exact optimum or
+with a proof of infeasibility (a violated constraint that no step can satisfy). The planner uses it
+after OSQP when OSQP's own answer is not polished (see ``Planner._qp_joint``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+
+__all__ = ["ActiveSetResult", "ReducedQP", "dual_active_set"]
+
+ActiveSetStatus = Literal["solved", "infeasible", "max_iter"]
+
+
+@dataclass(frozen=True)
+class ReducedQP:
+    """The null-space form of a QPStructure's per-joint QP (shared by all joints of a request).
+
+    Z: (n, p) null-space basis of A_eq with Z'HZ = I. G: (rows, p) = S Z, row-normalised.
+    norms: (rows,) the norms of S Z's rows that were divided out (0 for rows that ``y`` cannot move).
+    """
+
+    Z: np.ndarray
+    G: np.ndarray
+    norms: np.ndarray
+
+    @classmethod
+    def build(cls, A_eq: np.ndarray, H: np.ndarray, S: np.ndarray) -> ReducedQP:
+        """From the dense equality rows, cost and sample rows of a structure."""
+        m = A_eq.shape[0]
+        Q, _ = np.linalg.qr(A_eq.T, mode="complete")
+        Z0 = Q[:, m:]
+        if Z0.shape[1]:
+            L = np.linalg.cholesky(Z0.T @ H @ Z0)
+            Z = scipy.linalg.solve_triangular(L, Z0.T, lower=True).T  # Z0 L^-T
+        else:
+            Z = Z0
+        G = S @ Z
+        norms = np.linalg.norm(G, axis=1)
+        tiny = norms <= 1e-12 * max(1.0, float(norms.max(initial=0.0)))
+        norms[tiny] = 0.0
+        scale = np.where(tiny, 1.0, norms)
+        return cls(Z, G / scale[:, None], norms)
+
+
+@dataclass
+class ActiveSetResult:
+    """Outcome of :func:`dual_active_set`: ``y`` (p,), the status, steps taken, active rows."""
+
+    y: np.ndarray
+    status: ActiveSetStatus
+    steps: int
+    active: tuple[int, ...]
+
+
+def dual_active_set(
+    rq: ReducedQP,
+    c: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    tol: float = 1e-10,
+    max_steps: int = 400,
+) -> ActiveSetResult:
+    """Solve ``min ||y||²`` s.t. ``lo <= c + G y <= hi`` (module docstring) exactly.
+
+    c, lo, hi: (rows,) sample values of x* and their bounds (scaled units). tol: relative violation
+    accepted, in units of ``1 + |bound|``. Returns status ``solved``, ``infeasible`` or ``max_iter``.
+    """
+    G, norms = rq.G, rq.norms
+    p = G.shape[1]
+    y = np.zeros(p)
+    slack_tol = tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    fixed = norms == 0.0
+    if fixed.any() and (
+        (c[fixed] > hi[fixed] + slack_tol[fixed]).any() or (c[fixed] < lo[fixed] - slack_tol[fixed]).any()
+    ):
+        return ActiveSetResult(y, "infeasible", 0, ())
+    safe = np.where(fixed, 1.0, norms)
+    # constraints in the normalised form lo_n <= c_n + G y <= hi_n (|G row| = 1)
+    c_n, lo_n, hi_n, tol_n = c / safe, lo / safe, hi / safe, slack_tol / safe
+    tol_n[fixed] = np.inf  # already checked
+    act_rows: list[int] = []
+    act_side: list[float] = []  # +1 upper bound held, -1 lower
+    u = np.zeros(0)  # multipliers of the active constraints (>= 0)
+    steps = 0
+    while steps < max_steps:
+        v = c_n + G @ y
+        over = np.maximum(v - hi_n, lo_n - v) - tol_n
+        r = int(np.argmax(over))
+        if over[r] <= 0.0:
+            return ActiveSetResult(y, "solved", steps, tuple(act_rows))
+        side = 1.0 if v[r] > hi_n[r] else -1.0
+        # constraint n'y >= b: upper row: -g y >= c - hi; lower row: g y >= lo - c
+        n_p = -side * G[r]
+        b_p = c_n[r] - hi_n[r] if side > 0 else lo_n[r] - c_n[r]
+        u_p = 0.0
+        while True:
+            steps += 1
+            if steps > max_steps:
+                return ActiveSetResult(y, "max_iter", steps, tuple(act_rows))
+            q = len(act_rows)
+            if q:
+                N_act = (-np.asarray(act_side)[None, :]) * G[act_rows].T  # (p, q) active normals
+                Qf, R = np.linalg.qr(N_act, mode="complete")
+                d = Qf.T @ n_p
+                z = Qf[:, q:] @ d[q:]
+                r_dir = np.linalg.solve(R[:q, :q], d[:q])  # R is triangular; q is small
+            else:
+                z = n_p.copy()
+                r_dir = np.zeros(0)
+            # partial (dual) step: the largest t keeping u - t r_dir >= 0
+            t1, k = np.inf, -1
+            pos = np.nonzero(r_dir > 1e-12)[0]
+            if pos.size:
+                ratios = u[pos] / r_dir[pos]
+                i = int(np.argmin(ratios))
+                t1, k = float(ratios[i]), int(pos[i])
+            zz = float(z @ z)
+            s_p = float(n_p @ y) - b_p  # < 0 while the constraint is violated
+            t2 = -s_p / zz if zz > 1e-14 else np.inf
+            t = min(t1, t2)
+            if not np.isfinite(t):
+                return ActiveSetResult(y, "infeasible", steps, tuple(act_rows))
+            if np.isfinite(t2):
+                y = y + t * z
+            u = u - t * r_dir
+            u_p += t
+            if t2 <= t1:  # full step: the constraint joins the active set
+                act_rows.append(r)
+                act_side.append(side)
+                u = np.concatenate((u, (u_p,)))
+                break
+            # partial step: constraint k leaves the active set, then try again
+            del act_rows[k]
+            del act_side[k]
+            u = np.delete(u, k)
+    return ActiveSetResult(y, "max_iter", steps, tuple(act_rows))
