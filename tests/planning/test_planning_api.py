@@ -200,3 +200,18 @@ def test_two_thousand_waypoints_solve_within_a_few_seconds() -> None:
     assert sol.waypoint_error <= 1e-8
     assert max(condition_residuals(sol.trajectory, init, W).values()) <= 1e-8
     assert elapsed < 5.0, elapsed
+
+
+def test_the_structure_cache_stays_within_its_byte_budget(rng: np.random.Generator) -> None:
+    """Structures grow as they are used; the cache re-measures them and evicts the oldest."""
+    lim = make_limits(6, v=2.0, a=10.0)
+    budget = 2 * 2**20
+    planner = Planner(lim, control_hz=FC, cache_bytes=budget)
+    init = np.zeros((3, 6))
+    for _ in range(40):  # stretch searches build several structures per request
+        D = rng.uniform(0.1, 1.0, 5)
+        W = np.cumsum(rng.uniform(-0.3, 0.3, (5, 6)), axis=0)
+        planner.solve(init, W, D, policy="stretch")
+        assert planner.cached_bytes <= budget or len(planner._cache) == 1
+    assert planner.cached_bytes == sum(st.nbytes() for st in planner._cache.values())
+    assert planner.cache_misses > len(planner._cache)  # something was evicted

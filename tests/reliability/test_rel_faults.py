@@ -185,8 +185,10 @@ def test_client_vanishing_mid_teleop_leaves_the_arm_decelerating_to_rest(rt_serv
     assert qd[-1] == 0.0 and np.all(qd[t > end + 1e-6] == 0.0)  # at rest after its end
     q_rest = tr["q_ref"][after][-1]
     assert np.allclose(q_rest, last["joint_waypoints"][-1], atol=1e-9)  # on its last plan's end
-    # never frozen mid-velocity: while the reference has a velocity its position keeps moving
-    moving = qd[1:] > 1e-3
+    # never frozen mid-velocity: while the reference has a velocity its position keeps moving (a
+    # row with a velocity is followed by a position step; from the first row after the drop, since
+    # a slow arm may finish its stop within one tick)
+    moving = qd[:-1] > 1e-3
     step = np.abs(np.diff(tr["q_ref"][after], axis=0)).max(axis=1)
     assert moving.any() and np.all(step[moving] > 0.0)
     assert np.all(lim.q_min <= q_rest) and np.all(q_rest <= lim.q_max)

@@ -33,8 +33,12 @@ _LIMIT_RTOL = 1e-9
 MAX_SCALE = 64.0
 #: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
 REFINE_ITER_BUDGET = 8_000
+#: Step cap of the dual active-set solver in quick looks (policy search trials, robust = 0).
+QUICK_ACTIVE_SET_STEPS = 60
 #: What one step of the dual active-set solver is charged against search budgets, in OSQP iterations.
 ACTIVE_SET_STEP_COST = 10
+#: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
+TAIL_STRETCH_STEP = 0.01
 #: Largest tail the tail policy tries before it falls back to stretch [s].
 MAX_TAIL = 10.0
 
@@ -96,6 +100,8 @@ class Planner:
     limits: the arm's joint limits. degree: polynomial degree L (>= 4). control_hz: rate of the
     inequality samples, the dispatcher's rate [Hz]. cost: ``exact`` jerk integral or the paper's
     ``sampled`` sum. max_waypoints: cap on N. cache_size: QP structures kept (by durations).
+    cache_bytes: memory the kept structures may hold [bytes] (their arrays and OSQP set-ups, as
+    measured when used); the least recently used go first when either cap is reached.
     between_ticks: also keep velocity and acceleration within their limits between the control
     ticks (convex-hull rows, default), not only at them as the paper does; a realtime tick that
     runs late samples between the ticks.
@@ -116,6 +122,7 @@ class Planner:
         cost: CostKind = "exact",
         max_waypoints: int = 10_000,
         cache_size: int = 256,
+        cache_bytes: int = 128 * 2**20,
         between_ticks: bool = True,
         qp_solver: QPSolver = "active-set",
     ) -> None:
@@ -137,7 +144,12 @@ class Planner:
         self.cost = cost
         self.max_waypoints = max_waypoints
         self.cache_size = cache_size
-        self._cache: OrderedDict[tuple, QPStructure] = OrderedDict()
+        self.cache_bytes = cache_bytes
+        self._cache: OrderedDict[bytes, QPStructure] = OrderedDict()
+        self._cache_sizes: dict[bytes, int] = {}
+        self.cached_bytes = 0
+        self._last_stretch_k = 1  # where the tail policy's stretch search starts (streams repeat)
+        self._last_applied = "none"  # what the tail policy applied last
         self.cache_hits = 0
         self.cache_misses = 0
         self._with_jerk = limits.j_max is not None
@@ -166,9 +178,22 @@ class Planner:
             durations, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks
         )
         self._cache[key] = st
-        if len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
+        self._account(key, st)
         return st
+
+    def _account(self, key: bytes, st: QPStructure) -> None:
+        """Re-measure a structure after use (they grow: sample matrices, solution maps, OSQP
+        set-ups), then evict the least recently used beyond ``cache_size`` / ``cache_bytes``."""
+        if self._cache.get(key) is not st:
+            return  # already evicted
+        size = st.nbytes()
+        self.cached_bytes += size - self._cache_sizes.get(key, 0)
+        self._cache_sizes[key] = size
+        while len(self._cache) > 1 and (
+            len(self._cache) > self.cache_size or self.cached_bytes > self.cache_bytes
+        ):
+            old, _ = self._cache.popitem(last=False)
+            self.cached_bytes -= self._cache_sizes.pop(old)
 
     # -- validation ------------------------------------------------------------------------------
     def validate(
@@ -447,8 +472,9 @@ class Planner:
             )
             break
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
+        self._account(D.tobytes(), st)
         if len(bad_joints):
-            tables = None  # OSQP changed some joints: the tables are rebuilt from X
+            tables = None  # the QP changed some joints: the tables are rebuilt from X
         return _Attempt(error is None, X, paths, error, iters, tables)
 
     def _qp_joint(
@@ -506,7 +532,7 @@ class Planner:
             rq = st.reduced()
             if rq is None:
                 return None
-            res = dual_active_set(rq, vals0, lo, hi)
+            res = dual_active_set(rq, vals0, lo, hi, max_steps=400 if robust else QUICK_ACTIVE_SET_STEPS)
             iters += res.steps * ACTIVE_SET_STEP_COST
             if res.status == "infeasible":
                 raise _InfeasibleError
@@ -517,10 +543,12 @@ class Planner:
 
         solver = self.qp_solver
         try:
-            if solver == "active-set":
+            if solver == "active-set" and st.reduced() is not None:
                 x = run_active_set()
                 if x is not None:
                     return x, "active-set", iters, True
+                if robust == 0:
+                    raise _InfeasibleError  # a quick look (policy search trials) ends at the step cap
             solver = "osqp"
             got = run_osqp(False)
             if got is not None:
@@ -624,37 +652,98 @@ class Planner:
     def _tail_policy(self, D, q0, qd0, qdd0, W, timing, first: _Attempt):
         """The ``tail`` policy, cheapest options first (it is on the streaming hot path):
 
-        1. lengthen the last segment, fast-path trials only;
-        2. else stretch all durations, fast-path trials only (no OSQP refinement);
-        3. else (the equality optimum breaks a limit at every length and scale, e.g. a position
-           limit) OSQP at the original durations, then along the tail, then OSQP stretch.
+        1. lengthen the last segment, fast-path trials only (one matmul each);
+        2. else the QP at the original durations (one attempt: a limit that binds mid-buffer);
+        3. else stretch all durations on a 1 % grid of scales, fast-path trials (the grid makes
+           repeated stream requests hit the structure cache);
+        4. else lengthen the last segment with QP trials, then stretch with QP trials.
 
         Returns ``(durations, attempt, applied, scale, tail_extension, trials)``.
         """
         n_total = 0
-        Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, first, use_osqp=False)
+        # a stream that needed a stretch last time is catching up: the first segments bind, so the
+        # stretch grid goes first and the QP looks last
+        catching_up = self._last_applied == "stretch"
+        Dk, att_k, n = self._search_tail(
+            D, q0, qd0, qdd0, W, timing, first, use_osqp=False, longest_first=catching_up
+        )
         n_total += n
         if att_k is not None:
-            return Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total
-        alpha, att_s, n = self._search_scale(D, q0, qd0, qdd0, W, timing, refine=False, osqp_fallback=False)
+            return self._tail_done(Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total)
+        att = None
+        if not catching_up:
+            att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)  # a quick QP look only
+            if att.ok:
+                return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
+        alpha, att_s, n = self._search_scale_grid(D, q0, qd0, qdd0, W, timing)
         n_total += n
         if att_s is not None:
-            return D * alpha, att_s, "stretch", alpha, 0.0, n_total
-        att = self._attempt(D, q0, qd0, qdd0, W, timing)
-        if att.ok:
-            return D, att, "none", 1.0, 0.0, n_total
+            return self._tail_done(D * alpha, att_s, "stretch", alpha, 0.0, n_total)
+        if att is None:
+            att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)
+            if att.ok:
+                return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
         Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, first, use_osqp=True)
         n_total += n
         if att_k is not None:
-            return Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total
+            return self._tail_done(Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total)
         alpha, att_s, n = self._search_scale(D, q0, qd0, qdd0, W, timing, refine=False)
         n_total += n
         if att_s is not None:
-            return D * alpha, att_s, "stretch", alpha, 0.0, n_total
-        return D, att, "none", 1.0, 0.0, n_total
+            return self._tail_done(D * alpha, att_s, "stretch", alpha, 0.0, n_total)
+        return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
+
+    def _tail_done(self, D, att: _Attempt, applied: str, scale: float, tail: float, n: int):
+        """Record what the tail policy applied (the next request's search order) and return it."""
+        self._last_applied = applied
+        return D, att, applied, scale, tail, n
+
+    def _search_scale_grid(
+        self, D, q0, qd0, qdd0, W, timing, step: float = TAIL_STRETCH_STEP
+    ) -> tuple[float | None, _Attempt | None, int]:
+        """Smallest scale ``(1 + step)^k``, k >= 1, at which the equality optimum is within limits
+        (fast-path trials). The search starts at the k this planner found last (a stream's
+        consecutive requests need similar scales), brackets by doubling the distance from it, then
+        bisects. Returns ``(alpha, attempt, trials)`` or ``(None, None, trials)``."""
+        k_max = int(math.log(MAX_SCALE) / math.log1p(step))
+        n = 0
+        tried: dict[int, _Attempt] = {}
+
+        def ok(k: int) -> bool:
+            nonlocal n
+            if k not in tried:
+                n += 1
+                tried[k] = self._attempt(
+                    D * (1.0 + step) ** k, q0, qd0, qdd0, W, timing, locate=False, use_osqp=False
+                )
+            return tried[k].ok
+
+        k0 = min(max(1, self._last_stretch_k), k_max)
+        if ok(k0):  # bracket below: lo fails (k = 0 is the original durations, known to fail)
+            hi, d = k0, 1
+            lo = max(0, k0 - d)
+            while lo > 0 and ok(lo):
+                hi, d = lo, 2 * d
+                lo = max(0, hi - d)
+        else:  # bracket above
+            lo, d = k0, 1
+            hi = min(k_max, k0 + d)
+            while not ok(hi):
+                if hi == k_max:
+                    return None, None, n
+                lo, d = hi, 2 * d
+                hi = min(k_max, hi + d)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if ok(mid):
+                hi = mid
+            else:
+                lo = mid
+        self._last_stretch_k = hi
+        return (1.0 + step) ** hi, tried[hi], n
 
     def _search_tail(
-        self, D, q0, qd0, qdd0, W, timing, first: _Attempt, *, use_osqp: bool
+        self, D, q0, qd0, qdd0, W, timing, first: _Attempt, *, use_osqp: bool, longest_first: bool = False
     ) -> tuple[np.ndarray | None, _Attempt | None, int]:
         """Shortest last segment, on the control-period grid, that makes the plan feasible.
 
@@ -691,13 +780,21 @@ class Planner:
         k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))
         k_guess = min(k_guess, k_max)  # a wild speed estimate must never size a huge problem
         lo_k, hi_k = 0, k_guess
+        if longest_first and k_guess < k_max and not trial(k_max).ok:
+            return None, None, n
         att = trial(hi_k)
-        while not att.ok:
-            lo_k = hi_k
-            hi_k *= 2
-            if hi_k > k_max:
+        if not att.ok and hi_k < k_max:
+            # the longest tail first: when even that fails (a limit that binds before the stop, as
+            # in a stream that must catch up), the search ends after two trials
+            top = trial(k_max)
+            if not top.ok:
                 return None, None, n
-            att = trial(hi_k)
+            while not att.ok:
+                lo_k = hi_k
+                hi_k = min(2 * hi_k, k_max)
+                att = top if hi_k == k_max else trial(hi_k)
+        elif not att.ok:
+            return None, None, n
         best_k, best = hi_k, att
         while best_k - lo_k > 1:
             mid = (lo_k + best_k) // 2

@@ -523,6 +523,25 @@ class QPStructure:
         rhs[self.n :] = residual
         return self._kkt_lu.solve(rhs)[: self.n]
 
+    def nbytes(self) -> int:
+        """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for
+        OSQP: its matrices and factorisation, ~40 bytes per stored entry). The core (equality rows,
+        cost, solution map) is shared with structures of the same duration ratios and counted too."""
+        total = 0
+        own = (self._sample_vals, self.row_order, self._sample_seg, self.row_time)
+        for v in (*own, self.A_eq, self.H, self.M):
+            total += getattr(v, "nbytes", 0)
+        if isinstance(self._S_dense, np.ndarray):
+            total += self._S_dense.nbytes
+        if self._fast_maps is not None:
+            total += self._fast_maps[0].nbytes + self._fast_maps[1].nbytes
+        if self._reduced:
+            total += self._reduced.G.nbytes + self._reduced.Z.nbytes
+        for prob in (self._osqp, self._osqp_robust):
+            if prob is not None:
+                total += 40 * (self._sample_vals.size + self.m_eq * self.n_coef + self.n * self.n_coef)
+        return total
+
     def reduced(self):
         """The null-space form of the per-joint QP (:class:`~wosplan.planning.active_set.ReducedQP`),
         built on first use; None when the problem is too large for dense matrices."""
