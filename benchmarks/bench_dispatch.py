@@ -11,7 +11,7 @@ dispatchers' traces (the actual tick times) and counters:
 
 Targets (issue 5, this 2-core machine): mean period within 0.1 %; p99 lateness ≤ 0.5 ms at 100 Hz
 and ≤ 0.2 ms at 1 kHz. Usage: ``python benchmarks/bench_dispatch.py [--seconds 6] [--rates 100 1000]
-[--no-load] [--switch-interval S] [--json]``.
+[--no-load] [--switch-interval S] [--rt-priority N | --compare-rt N] [--json]``.
 """
 
 from __future__ import annotations
@@ -74,7 +74,12 @@ def bare_loop_baseline(hz: float, seconds: float = 2.0) -> dict:
 
 
 def run_rate(
-    hz: float, seconds: float, load: bool, switch_interval: float | None, warmup: float = 0.5
+    hz: float,
+    seconds: float,
+    load: bool,
+    switch_interval: float | None,
+    warmup: float = 0.5,
+    rt_priority: int | None = None,
 ) -> dict:
     cell = load_cell(None)
     cell = dataclasses.replace(
@@ -82,7 +87,11 @@ def run_rate(
     )
     counters = {"iterations": 0, "plans": 0, "late_offers": 0, "faults": 0}
     with SimRuntime(
-        cell, clock_mode="realtime", trace_seconds=seconds + warmup + 5, switch_interval=switch_interval
+        cell,
+        clock_mode="realtime",
+        trace_seconds=seconds + warmup + 5,
+        switch_interval=switch_interval,
+        rt_priority=rt_priority,
     ) as rt:
         stop = threading.Event()
         loader = threading.Thread(target=planning_load, args=(rt, stop, counters), name="bench-load")
@@ -115,6 +124,7 @@ def run_rate(
                 "missed_ticks": d.missed_ticks - missed0[robot_id],
                 "histogram_p99_ms": d.metrics()["lateness_p99"] * 1e3,
                 "fault": d.fault,
+                "scheduling": d.scheduling,
             }
         physics_missed = rt.world.missed_steps - phys_missed0
     worst = {
@@ -129,6 +139,7 @@ def run_rate(
         "seconds": seconds,
         "load": load,
         "switch_interval_s": switch_interval,
+        "rt_priority": rt_priority,
         "loadavg_1min": os.getloadavg()[0],
         "load_counters": counters,
         "physics_missed_steps": physics_missed,
@@ -146,11 +157,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-load", action="store_true", help="without the planning-load thread")
     ap.add_argument("--switch-interval", type=float, default=DEFAULT_SWITCH_INTERVAL,
                     help="GIL switch interval while running [s]; 0 = leave CPython's 5 ms")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of the dispatcher threads (physics one below); default normal")
+    ap.add_argument("--compare-rt", type=int, metavar="N", default=None,
+                    help="run each rate twice, normal scheduling then SCHED_FIFO N, and print both")
     ap.add_argument("--json", action="store_true", help="print JSON only")
     args = ap.parse_args(argv)
     si = args.switch_interval or None
     baseline = [bare_loop_baseline(hz) for hz in args.rates]
-    results = [run_rate(hz, args.seconds, not args.no_load, si) for hz in args.rates]
+    prios = [None, args.compare_rt] if args.compare_rt is not None else [args.rt_priority]
+    results = [
+        run_rate(hz, args.seconds, not args.no_load, si, rt_priority=prio)
+        for hz in args.rates
+        for prio in prios
+    ]
     out = {"cpus": os.cpu_count(), "loadavg_1min": os.getloadavg()[0], "bare_loop_baseline": baseline,
            "results": results}
     if args.json:
@@ -164,8 +184,9 @@ def main(argv: list[str] | None = None) -> int:
               f"max {b['lateness_max_ms']:.3f} ms")
     for res in results:
         w = res["worst"]
-        print(f"\n{res['control_hz']:.0f} Hz, {res['seconds']:.0f} s, 3 robots, "
-              f"load avg {res['loadavg_1min']:.1f} "
+        sched = "normal scheduling" if res["rt_priority"] is None else f"SCHED_FIFO {res['rt_priority']}"
+        print(f"\n{res['control_hz']:.0f} Hz, {res['seconds']:.0f} s, 3 robots, {sched} "
+              f"({next(iter(res['robots'].values()))['scheduling']}), load avg {res['loadavg_1min']:.1f} "
               f"(physics steps dropped: {res['physics_missed_steps']}; load: {res['load_counters']})")
         print(f"  {'robot':6} {'ticks':>6} {'period err %':>12} {'p50 ms':>8} {'p99 ms':>8} "
               f"{'max ms':>8} {'missed':>6}")

@@ -134,6 +134,7 @@ def test_sim_routes_openapi_metrics_and_access_log(secured, caplog):
         'wosplan_missed_ticks_total{robot="fr3"}',
         'wosplan_requests_total{robot="fr3",type="rt-move-cartesian",transport="http",outcome="ok"}',
         'wosplan_errors_total{robot="ur5",code="no_gripper"} 1',
+        'wosplan_dispatcher_rt_priority{robot="fr3"} 0',  # lockstep: no dispatcher thread of its own
     ):
         assert name in text, name
     assert secured.get("/metrics").headers["content-type"].startswith("text/plain")

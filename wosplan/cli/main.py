@@ -38,6 +38,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--max-body-bytes", metavar="N", type=int, help="HTTP body / WebSocket frame cap (default 1000000)"
     )
     p.add_argument("--max-waypoints", metavar="N", type=int, help="waypoints per request (default 10000)")
+    p.add_argument(
+        "--rt-priority",
+        metavar="N",
+        type=int,
+        help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads (Linux, needs CAP_SYS_NICE)",
+    )
     p.set_defaults(func=_serve)
 
 
@@ -58,6 +64,7 @@ def _serve(args: argparse.Namespace) -> int:
             "log_level": args.log_level,
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
+            "rt_priority": args.rt_priority,
         }.items()
         if v is not None
     }

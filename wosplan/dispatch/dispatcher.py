@@ -25,6 +25,7 @@ import numpy as np
 from wosplan.dispatch.box import EventFn, TrajectoryBox, _Pending
 from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, Clock
 from wosplan.dispatch.metrics import LatencyHistogram
+from wosplan.dispatch.priority import apply_realtime_priority
 from wosplan.dispatch.threads import join_thread
 from wosplan.dispatch.trace import TraceBuffer
 from wosplan.drivers.base import Driver
@@ -44,7 +45,8 @@ class Dispatcher:
         trace_seconds: history kept by :attr:`trace` [s]. on_event: event callback (also settable
             as the :attr:`on_event` attribute). spin_margin: seconds spun before each deadline in
             real time; default: adaptive (:class:`~wosplan.dispatch.clock.AdaptiveSpin`, at most
-            the clock's margin and half a period).
+            the clock's margin and half a period). rt_priority: opt-in ``SCHED_FIFO`` priority
+            (1..99) of the real-time thread (:mod:`wosplan.dispatch.priority`); None: normal.
 
     Attributes:
         fault: ``None``, or why the robot is faulted. trace: the tick ring buffer.
@@ -63,6 +65,7 @@ class Dispatcher:
         trace_seconds: float = 60.0,
         on_event: EventFn | None = None,
         spin_margin: float | None = None,
+        rt_priority: int | None = None,
     ) -> None:
         if not (0.0 < control_hz <= 1000.0 + 1e-9):
             raise ValidationError(
@@ -80,6 +83,9 @@ class Dispatcher:
         box.emit = self._emit
         self.on_event = on_event
         self.spin_margin = spin_margin
+        self.rt_priority = rt_priority
+        #: ``SCHED_FIFO <n>`` once the thread runs with it, ``normal`` otherwise (or why not)
+        self.scheduling = "normal"
         dof = driver.dof
         self.dof = dof
         self.trace = TraceBuffer(dof, control_hz, trace_seconds)
@@ -243,6 +249,9 @@ class Dispatcher:
         return True
 
     def _run(self) -> None:
+        if self.rt_priority is not None:
+            why = apply_realtime_priority(self.rt_priority, f"dispatcher {self.robot_id}")
+            self.scheduling = f"SCHED_FIFO {self.rt_priority}" if why is None else f"normal ({why})"
         clock = self.clock
         f = self.control_hz
         period = self.period
@@ -305,7 +314,8 @@ class Dispatcher:
     def metrics(self) -> dict[str, Any]:
         """Snapshot: ``ticks``, ``missed_ticks``, ``lateness`` (histogram: ``buckets`` [s],
         cumulative ``counts``, ``sum`` [s], ``count``, ``max``), ``lateness_p50`` / ``lateness_p99``
-        / ``lateness_max`` [s], ``callback_errors``, ``fault``, ``control_hz``."""
+        / ``lateness_max`` [s], ``callback_errors``, ``fault``, ``control_hz``, ``rt_priority`` (the
+        SCHED_FIFO priority the thread runs with, 0 for normal scheduling)."""
         snap = self.lateness.snapshot()
         return {
             "robot_id": self.robot_id,
@@ -318,4 +328,5 @@ class Dispatcher:
             "lateness_max": snap["max"],
             "callback_errors": self.callback_errors,
             "fault": self.fault,
+            "rt_priority": self.rt_priority if self.scheduling.startswith("SCHED_FIFO") else 0,
         }

@@ -38,6 +38,8 @@ class SimRuntime:
         switch_interval: in real time, the CPython GIL switch interval [s] set while running
             (restored by :meth:`stop`); the default 5 ms lets any Python thread delay a waking
             dispatcher by up to 5 ms. None leaves it alone.
+        rt_priority: opt-in ``SCHED_FIFO`` priority (1..99) of the dispatcher threads and, one
+            below, of the physics thread (:mod:`wosplan.dispatch.priority`); None: normal.
 
     Attributes:
         clock, world, drivers, boxes, dispatchers (dicts by robot id), runner (lockstep only).
@@ -52,6 +54,7 @@ class SimRuntime:
         on_event: CellEventFn | None = None,
         trace_seconds: float = 60.0,
         switch_interval: float | None = DEFAULT_SWITCH_INTERVAL,
+        rt_priority: int | None = None,
     ) -> None:
         if clock_mode not in ("realtime", "lockstep"):
             raise ValidationError(
@@ -80,7 +83,9 @@ class SimRuntime:
                 self.dispatchers[cfg.id] = Dispatcher(
                     cfg.id, driver, cfg.control_hz, self.clock, box, trace_seconds=trace_seconds,
                     on_event=partial(on_event, cfg.id) if on_event is not None else None,
+                    rt_priority=rt_priority,
                 )
+            self.world.rt_priority = None if rt_priority is None else max(1, rt_priority - 1)
             if clock_mode == "lockstep":
                 self.runner = LockstepRunner(self.world, self.dispatchers.values(), self.clock)  # type: ignore[arg-type]
         except BaseException:

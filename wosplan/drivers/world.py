@@ -131,6 +131,8 @@ class SimWorld:
         self.models: dict[str, RobotModel] = {}
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        #: opt-in SCHED_FIFO priority of the physics thread (set by the runtime), None: normal
+        self.rt_priority: int | None = None
         self._tmp = Path(tempfile.mkdtemp(prefix="wosplan-urdf-"))
         self._closed = False
         try:
@@ -268,6 +270,10 @@ class SimWorld:
         return True
 
     def _run(self) -> None:
+        if self.rt_priority is not None:
+            from wosplan.dispatch.priority import apply_realtime_priority
+
+            apply_realtime_priority(self.rt_priority, "physics thread")
         clock: RealtimeClock = self.clock  # type: ignore[assignment]  # checked in start()
         dt = self.physics_dt
         stop = self._stop

@@ -17,7 +17,8 @@ class ServerSettings(BaseSettings):
     (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. log_level: Python
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
-    gui: open the pybullet GUI.
+    gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
+    threads (physics one below; Linux, needs CAP_SYS_NICE; refused → normal priority and a warning).
     """
 
     model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
@@ -30,3 +31,4 @@ class ServerSettings(BaseSettings):
     log_level: str = "info"
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False
+    rt_priority: int | None = Field(None, ge=1, le=99)

@@ -124,6 +124,12 @@ def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCoun
             "Dispatcher rate [Hz].",
             lambda m: float(m["dispatcher"]["control_hz"]),
         ),
+        (
+            "wosplan_dispatcher_rt_priority",
+            "gauge",
+            "SCHED_FIFO priority the dispatcher thread runs with (0: normal scheduling).",
+            lambda m: m["dispatcher"].get("rt_priority", 0),
+        ),
     )
     for name, kind, text, get in scalars:
         w.declare(name, kind, text)

@@ -119,6 +119,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
         clock_mode=settings.clock,
         gui=settings.gui,
         limits=ServiceLimits(max_waypoints=settings.max_waypoints),
+        rt_priority=settings.rt_priority,
     )
     try:
         app = create_app(

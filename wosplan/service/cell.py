@@ -39,11 +39,17 @@ class CellService:
         gui: bool = False,
         limits: ServiceLimits | None = None,
         trace_seconds: float = 60.0,
+        rt_priority: int | None = None,
     ) -> None:
         self.cell = cell
         self.on_motion: MotionSink | None = None
         self.runtime = SimRuntime(
-            cell, clock_mode=clock_mode, gui=gui, on_event=self._on_event, trace_seconds=trace_seconds
+            cell,
+            clock_mode=clock_mode,
+            gui=gui,
+            on_event=self._on_event,
+            trace_seconds=trace_seconds,
+            rt_priority=rt_priority,
         )
         self.robots: dict[str, RobotService] = {}
         try:
