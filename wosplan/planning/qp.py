@@ -67,14 +67,14 @@ def _deriv_stack(n_coef: int, orders: tuple[int, ...], s: np.ndarray) -> np.ndar
     """Rows of d^r/ds^r [1, s, ..., s^L] for each r in ``orders`` at each s (1-D):
     shape (len(orders), len(s), n_coef). Powers by repeated products (a float ``**`` costs far more)."""
     s = np.asarray(s, dtype=float)
-    pw = np.empty((s.size, n_coef))
-    pw[:, 0] = 1.0
+    pw = np.empty((n_coef, s.size))  # powers by rows: contiguous products
+    pw[0] = 1.0
     for k in range(1, n_coef):
-        np.multiply(pw[:, k - 1], s, out=pw[:, k])
-    out = np.zeros((len(orders), *pw.shape))
+        np.multiply(pw[k - 1], s, out=pw[k])
+    out = np.zeros((len(orders), n_coef, s.size))
     for i, r in enumerate(orders):
-        out[i, :, r:] = pw[:, : n_coef - r] * _factor_table(n_coef, r)[0][r:]
-    return out
+        out[i, r:] = pw[: n_coef - r] * _factor_table(n_coef, r)[0][r:, None]
+    return out.transpose(0, 2, 1)
 
 
 def _jerk_gram(n_coef: int) -> np.ndarray:
@@ -346,6 +346,9 @@ class QPStructure:
         self.row_order = np.concatenate(order)
         self._sample_seg = np.concatenate(segs)
         self.row_time = np.concatenate(times)
+        # runs of equal order (the rows come in a few blocks): (order of each run, its length)
+        starts = np.flatnonzero(np.concatenate(([True], np.diff(self.row_order) != 0)))
+        self._order_runs = (self.row_order[starts], np.diff(np.append(starts, self.row_order.size)))
         self._S_dense: np.ndarray | bool | None = None  # built on first use when small
 
     def _hull_pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -384,7 +387,9 @@ class QPStructure:
         """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
         if self._S_dense is None:
             rows, C = self._sample_vals.shape
-            if rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
+            if self.n_seg == 1:  # one segment: the rows are the matrix
+                self._S_dense = self._sample_vals
+            elif rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
                 S = np.zeros((rows, self.n))
                 cols = self._sample_seg[:, None] * C + np.arange(C)[None, :]
                 S[np.arange(rows)[:, None], cols] = self._sample_vals
@@ -446,10 +451,12 @@ class QPStructure:
             jm = limits.j_max * dr**3
             lo_parts.append(-jm)
             hi_parts.append(jm)
-        lo = np.stack(lo_parts)[self.row_order]
-        hi = np.stack(hi_parts)[self.row_order]
-        slack = slack_rtol * (1.0 + np.abs(hi))
-        lo_t, hi_t = lo - slack, hi + slack
+        # per order first, then one repeat per array over the rows' runs of equal order
+        small_lo, small_hi = np.stack(lo_parts), np.stack(hi_parts)
+        slack = slack_rtol * (1.0 + np.abs(small_hi))
+        seq, counts = self._order_runs
+        parts = (small_lo, small_hi, small_lo - slack, small_hi + slack)
+        lo, hi, lo_t, hi_t = (np.repeat(x[seq], counts, axis=0) for x in parts)
         if inside:
             self._bounds_cache[id(limits)] = (limits, lo, hi, lo_t, hi_t)
         return lo, hi, lo_t, hi_t
