@@ -122,7 +122,7 @@ class Planner:
         cost: CostKind = "exact",
         max_waypoints: int = 10_000,
         cache_size: int = 256,
-        cache_bytes: int = 128 * 2**20,
+        cache_bytes: int = 48 * 2**20,
         between_ticks: bool = True,
         qp_solver: QPSolver = "active-set",
     ) -> None:

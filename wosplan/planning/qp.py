@@ -509,6 +509,8 @@ class QPStructure:
             from wosplan.planning.trajectory import table_map
 
             self._fast_maps = (S @ self.M, table_map(self.durations, self.n_coef) @ self.M)
+            if S is not self._sample_vals:
+                self._S_dense = None  # the largest array; rebuilt on demand (QP checks only)
         return self._fast_maps
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
@@ -544,6 +546,8 @@ class QPStructure:
             total += self._fast_maps[0].nbytes + self._fast_maps[1].nbytes
         if self._reduced:
             total += self._reduced.G.nbytes + self._reduced.Z.nbytes
+        for hit in self._bounds_cache.values():
+            total += sum(a.nbytes for a in hit[1:])
         for prob in (self._osqp, self._osqp_robust):
             if prob is not None:
                 total += 40 * (self._sample_vals.size + self.m_eq * self.n_coef + self.n * self.n_coef)
