@@ -130,3 +130,25 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
         res = prob.solve(raise_error=False)
         assert res.info.status == "solved", res.info.status
         np.testing.assert_allclose(res.x, X_fast[:, j], rtol=0, atol=1e-5)
+
+
+def test_a_position_bound_problem_too_large_for_the_dense_sample_matrix_is_solved_exactly() -> None:
+    """Regression (review of the second session): with the between-ticks rows, 16 segments of
+    0.3-0.6 s exceed the dense sample-matrix cap; the active-set solver must still get its reduced
+    rows (built block by block), or OSQP alone stalls at the touched position limit and the
+    request is refused."""
+    from wosplan.planning import qp
+
+    N = 16
+    W = np.array([0.95, 0.99, 0.2] + [0.2] * (N - 3))[:, None]
+    D = np.array([0.6, 0.3, 0.6] + [0.5] * (N - 3))
+    lim = make_limits(1, q=1.0, v=10.0, a=100.0)
+    planner = Planner(lim, degree=5, control_hz=FC)
+    st = planner.structure(D)
+    assert st.dense_samples() is None  # the case: no dense sample matrix
+    assert st._sample_vals.shape[0] * st.n > qp.DENSE_MAX_SAMPLE_ENTRIES
+    sol = planner.solve(np.zeros((3, 1)), W, D)
+    assert sol.found, sol.error
+    assert sol.joint_paths == ("active-set",)
+    assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
+    assert max(condition_residuals(sol.trajectory, np.zeros((3, 1)), W).values()) <= 1e-6

@@ -42,8 +42,9 @@ class ReducedQP:
     norms: np.ndarray
 
     @classmethod
-    def build(cls, A_eq: np.ndarray, H: np.ndarray, S: np.ndarray) -> ReducedQP:
-        """From the dense equality rows, cost and sample rows of a structure."""
+    def build(cls, A_eq: np.ndarray, H: np.ndarray, S) -> ReducedQP:
+        """From the dense equality rows and cost of a structure, and its sample rows: a matrix, or a
+        function ``Z -> S Z`` (so that large sample sets need no dense matrix)."""
         m = A_eq.shape[0]
         Q, _ = np.linalg.qr(A_eq.T, mode="complete")
         Z0 = Q[:, m:]
@@ -52,7 +53,7 @@ class ReducedQP:
             Z = scipy.linalg.solve_triangular(L, Z0.T, lower=True).T  # Z0 L^-T
         else:
             Z = Z0
-        G = S @ Z
+        G = S(Z) if callable(S) else S @ Z
         norms = np.linalg.norm(G, axis=1)
         tiny = norms <= 1e-12 * max(1.0, float(norms.max(initial=0.0)))
         norms[tiny] = 0.0

@@ -691,6 +691,9 @@ class Planner:
         n_total += n
         if att_s is not None:
             return self._tail_done(D * alpha, att_s, "stretch", alpha, 0.0, n_total)
+        # nothing worked: a full-effort QP at the original durations (the quick looks above may
+        # have stopped at a step cap), whose failure is the one reported
+        att = self._attempt(D, q0, qd0, qdd0, W, timing)
         return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
 
     def _tail_done(self, D, att: _Attempt, applied: str, scale: float, tail: float, n: int):
@@ -769,12 +772,16 @@ class Planner:
         k_guess = max(1, math.ceil(max(need - D[-1], 0.0) / dt))
         n = 0
 
+        seen: dict[int, _Attempt] = {}
+
         def trial(k: int) -> _Attempt:
             nonlocal n
-            n += 1
-            Dk = D.copy()
-            Dk[-1] = D[-1] + k * dt
-            return self._attempt(Dk, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+            if k not in seen:
+                n += 1
+                Dk = D.copy()
+                Dk[-1] = D[-1] + k * dt
+                seen[k] = self._attempt(Dk, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+            return seen[k]
 
         # a stop that needs far more than the streaming-stop bound will not be found by lengthening
         k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))

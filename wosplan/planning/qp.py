@@ -40,6 +40,8 @@ __all__ = ["CostKind", "QPStructure"]
 
 #: Sample rows are kept as a dense matrix (one matmul per check) up to this many entries.
 DENSE_MAX_SAMPLE_ENTRIES = 400_000
+#: The active-set solver's reduced rows (sample rows x free unknowns) up to this many entries.
+DENSE_MAX_REDUCED_ENTRIES = 2_000_000
 
 CostKind = Literal["exact", "sampled"]
 
@@ -110,7 +112,29 @@ def _bernstein_interior(n: int) -> np.ndarray:
 #: stream whose durations change only in scale (or stay equal) reuses one factorisation.
 _CORE_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
 _CORE_CACHE_SIZE = 512
+#: Memory the shared cores may hold, all planners together [bytes].
+_CORE_CACHE_BYTES = 64 * 2**20
+_CORE_SIZES: dict[tuple, int] = {}
 _CORE_LOCK = threading.Lock()
+
+
+def _array_bytes(a: object) -> int:
+    """Bytes of a dense array, a scipy sparse matrix or a SuperLU factorisation (else 0)."""
+    if a is None:
+        return 0
+    if isinstance(a, np.ndarray):
+        return a.nbytes
+    if sp.issparse(a):
+        return a.data.nbytes + getattr(a, "indices", np.zeros(0)).nbytes
+    if hasattr(a, "L") and hasattr(a, "U"):  # SuperLU
+        return _array_bytes(a.L) + _array_bytes(a.U)
+    return 0
+
+
+def core_cache_bytes() -> int:
+    """Memory held by the shared equality/cost cores [bytes]."""
+    with _CORE_LOCK:
+        return sum(_CORE_SIZES.values())
 
 
 def _core_for(st: QPStructure) -> tuple:
@@ -129,10 +153,16 @@ def _core_for(st: QPStructure) -> tuple:
     H = st._build_cost()
     M, lu = st._build_solution_map(A, H)
     core = (A, H, M, lu)
+    size = sum(_array_bytes(a) for a in core)
     with _CORE_LOCK:
-        _CORE_CACHE[key] = core
-        if len(_CORE_CACHE) > _CORE_CACHE_SIZE:
-            _CORE_CACHE.popitem(last=False)
+        if key not in _CORE_CACHE:
+            _CORE_CACHE[key] = core
+            _CORE_SIZES[key] = size
+        while len(_CORE_CACHE) > 1 and (
+            len(_CORE_CACHE) > _CORE_CACHE_SIZE or sum(_CORE_SIZES.values()) > _CORE_CACHE_BYTES
+        ):
+            old, _ = _CORE_CACHE.popitem(last=False)
+            _CORE_SIZES.pop(old, None)
     return core
 
 
@@ -535,12 +565,12 @@ class QPStructure:
     def nbytes(self) -> int:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for
         OSQP: its matrices and factorisation, ~40 bytes per stored entry). The core (equality rows,
-        cost, solution map) is shared with structures of the same duration ratios and counted too."""
+        cost, solution map) is shared between structures of the same duration ratios and bounded
+        by its own cache (:func:`core_cache_bytes`), so it is not counted here."""
         total = 0
-        own = (self._sample_vals, self.row_order, self._sample_seg, self.row_time)
-        for v in (*own, self.A_eq, self.H, self.M):
-            total += getattr(v, "nbytes", 0)
-        if isinstance(self._S_dense, np.ndarray):
+        for v in (self._sample_vals, self.row_order, self._sample_seg, self.row_time):
+            total += v.nbytes
+        if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self._sample_vals:
             total += self._S_dense.nbytes
         if self._fast_maps is not None:
             total += self._fast_maps[0].nbytes + self._fast_maps[1].nbytes
@@ -555,15 +585,23 @@ class QPStructure:
 
     def reduced(self):
         """The null-space form of the per-joint QP (:class:`~wosplan.planning.active_set.ReducedQP`),
-        built on first use; None when the problem is too large for dense matrices."""
+        built on first use from the sample rows block by block (no full sample matrix needed);
+        None when the equalities are sparse (large N) or the reduced rows would be too large."""
         if self._reduced is None:
-            S = self.dense_samples() if self.M is not None else None
-            if S is None:
+            p = self.n - self.m_eq
+            if not self.dense or self._sample_vals.shape[0] * max(p, 1) > DENSE_MAX_REDUCED_ENTRIES:
                 self._reduced = False
             else:
                 from wosplan.planning.active_set import ReducedQP
 
-                self._reduced = ReducedQP.build(self.A_eq, self.H, S)
+                def times_samples(Z: np.ndarray) -> np.ndarray:
+                    S = self._S_dense
+                    if isinstance(S, np.ndarray):
+                        return S @ Z
+                    Zr = Z.reshape(self.n_seg, self.n_coef, -1)
+                    return np.einsum("rc,rcp->rp", self._sample_vals, Zr[self._sample_seg])
+
+                self._reduced = ReducedQP.build(self.A_eq, self.H, times_samples)
         return self._reduced or None
 
     # -- OSQP ------------------------------------------------------------------------------------
