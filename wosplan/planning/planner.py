@@ -661,8 +661,8 @@ class Planner:
         Returns ``(durations, attempt, applied, scale, tail_extension, trials)``.
         """
         n_total = 0
-        # a stream that needed a stretch last time is catching up: the first segments bind, so the
-        # stretch grid goes first and the QP looks last
+        # a stream that needed a stretch last time is catching up: its first segments bind, so the
+        # longest tail is tried first (one trial when, as usual then, even that fails)
         catching_up = self._last_applied == "stretch"
         Dk, att_k, n = self._search_tail(
             D, q0, qd0, qdd0, W, timing, first, use_osqp=False, longest_first=catching_up
@@ -670,19 +670,13 @@ class Planner:
         n_total += n
         if att_k is not None:
             return self._tail_done(Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total)
-        att = None
-        if not catching_up:
-            att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)  # a quick QP look only
-            if att.ok:
-                return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
+        att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)  # a quick QP look only
+        if att.ok:
+            return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
         alpha, att_s, n = self._search_scale_grid(D, q0, qd0, qdd0, W, timing)
         n_total += n
         if att_s is not None:
             return self._tail_done(D * alpha, att_s, "stretch", alpha, 0.0, n_total)
-        if att is None:
-            att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)
-            if att.ok:
-                return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
         Dk, att_k, n = self._search_tail(D, q0, qd0, qdd0, W, timing, first, use_osqp=True)
         n_total += n
         if att_k is not None:
