@@ -101,6 +101,10 @@ def dual_active_set(
     act_rows: list[int] = []
     act_side: list[float] = []  # +1 upper bound held, -1 lower
     u = np.zeros(0)  # multipliers of the active constraints (>= 0)
+    # the active normals N = J R: J (p, q) orthonormal, R (q, q) upper triangular; extended by one
+    # Gram-Schmidt column when a constraint joins, refactorised when one leaves
+    J = np.zeros((p, 0))
+    R = np.zeros((0, 0))
     steps = 0
     while steps < max_steps:
         v = c_n + G @ y
@@ -117,14 +121,15 @@ def dual_active_set(
             steps += 1
             if steps > max_steps:
                 return ActiveSetResult(y, "max_iter", steps, tuple(act_rows))
-            q = len(act_rows)
-            if q:
-                N_act = (-np.asarray(act_side)[None, :]) * G[act_rows].T  # (p, q) active normals
-                Qf, R = np.linalg.qr(N_act, mode="complete")
-                d = Qf.T @ n_p
-                z = Qf[:, q:] @ d[q:]
-                r_dir = np.linalg.solve(R[:q, :q], d[:q])  # R is triangular; q is small
+            if act_rows:
+                d = J.T @ n_p
+                z = n_p - J @ d
+                d2 = J.T @ z  # re-orthogonalise once ("twice is enough")
+                z -= J @ d2
+                d += d2
+                r_dir = np.linalg.solve(R, d)  # R is triangular; q is small
             else:
+                d = np.zeros(0)
                 z = n_p.copy()
                 r_dir = np.zeros(0)
             # partial (dual) step: the largest t keeping u - t r_dir >= 0
@@ -148,9 +153,21 @@ def dual_active_set(
                 act_rows.append(r)
                 act_side.append(side)
                 u = np.concatenate((u, (u_p,)))
+                norm = float(np.sqrt(zz))
+                q = R.shape[0]
+                R_new = np.zeros((q + 1, q + 1))
+                R_new[:q, :q] = R
+                R_new[:q, q] = d
+                R_new[q, q] = norm
+                R = R_new
+                J = np.column_stack((J, z / norm))
                 break
             # partial step: constraint k leaves the active set, then try again
             del act_rows[k]
             del act_side[k]
             u = np.delete(u, k)
+            if act_rows:
+                J, R = np.linalg.qr((-np.asarray(act_side)[None, :]) * G[act_rows].T)
+            else:
+                J, R = np.zeros((p, 0)), np.zeros((0, 0))
     return ActiveSetResult(y, "max_iter", steps, tuple(act_rows))
