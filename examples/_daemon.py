@@ -14,19 +14,14 @@ it with ``POST /v1/sim/advance``.
 from __future__ import annotations
 
 import contextlib
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
 
-import uvicorn
-
 from wosplan.config import load_cell
 from wosplan.server.app import create_app
 from wosplan.server.config import ServerSettings
-from wosplan.server.run import uvicorn_config
+from wosplan.server.run import serve_in_thread
 from wosplan.service.cell import CellService
 
 __all__ = ["EmbeddedDaemon", "embedded_daemon"]
@@ -45,13 +40,6 @@ class EmbeddedDaemon:
     clock: Clock
 
 
-def _free_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    return sock
-
-
 @contextlib.contextmanager
 def embedded_daemon(clock: Clock = "lockstep", *, start_timeout: float = 60.0) -> Iterator[EmbeddedDaemon]:
     """Run the default cell behind uvicorn on a free loopback port until the ``with`` block ends.
@@ -66,28 +54,10 @@ def embedded_daemon(clock: Clock = "lockstep", *, start_timeout: float = 60.0) -
     cell = CellService(load_cell(), clock_mode=clock)
     try:
         app = create_app(cell, owns_cell=True, start_paused=clock == "lockstep")
-        sock = _free_socket()
-    except BaseException:
-        cell.stop()
-        raise
-    port = sock.getsockname()[1]
-    settings = ServerSettings(host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(uvicorn_config(app, settings))
-    thread = threading.Thread(
-        target=server.run, kwargs={"sockets": [sock]}, name="example-uvicorn", daemon=True
-    )
-    thread.start()
-    try:
-        deadline = time.monotonic() + start_timeout
-        while not server.started:
-            if not thread.is_alive():
-                raise RuntimeError("the embedded daemon died during start-up")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the embedded daemon did not start within {start_timeout} s")
-            time.sleep(0.01)
-        yield EmbeddedDaemon(f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/v1/ws", cell, clock)
+        settings = ServerSettings(log_level="warning")
+        with serve_in_thread(
+            app, settings, start_timeout=start_timeout, thread_name="example-uvicorn"
+        ) as srv:
+            yield EmbeddedDaemon(srv.url, srv.ws_url, cell, clock)
     finally:
-        server.should_exit = True
-        thread.join(20)
-        sock.close()
         cell.stop()  # idempotent; the app's lifespan normally stopped it already

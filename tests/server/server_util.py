@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -13,13 +12,12 @@ from typing import Any
 
 import httpx
 import numpy as np
-import uvicorn
 
 from wosplan.config import load_cell
 from wosplan.kinematics.model import RobotModel
 from wosplan.server.app import create_app
 from wosplan.server.config import ServerSettings
-from wosplan.server.run import uvicorn_config
+from wosplan.server.run import serve_in_thread
 from wosplan.service.cell import CellService
 from wosplan.service.robot import ServiceLimits
 
@@ -63,13 +61,6 @@ class Served:
         return {k: np.asarray(v, dtype=float) for k, v in data.items()}
 
 
-def free_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    return sock
-
-
 @contextlib.contextmanager
 def running_server(
     *,
@@ -83,32 +74,23 @@ def running_server(
     before = set(threading.enumerate())
     cell = CellService(load_cell(), clock_mode=clock, limits=ServiceLimits(max_waypoints=max_waypoints))  # type: ignore[arg-type]
     app = create_app(cell, token=token, max_body_bytes=max_body_bytes, owns_cell=True, start_paused=paused)
-    sock = free_socket()
-    port = sock.getsockname()[1]
-    settings = ServerSettings(host="127.0.0.1", port=port, max_body_bytes=max_body_bytes, log_level="warning")
-    server = uvicorn.Server(uvicorn_config(app, settings))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="test-uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert thread.is_alive(), "uvicorn died during start-up"
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.01)
-    url = f"http://127.0.0.1:{port}"
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    client = httpx.Client(base_url=url, headers=headers, timeout=30)
+    settings = ServerSettings(max_body_bytes=max_body_bytes, log_level="warning")
+    srv = None
     try:
-        yield Served(url, f"ws://127.0.0.1:{port}/v1/ws", cell, client, token)
+        with serve_in_thread(app, settings, thread_name="test-uvicorn") as srv:
+            headers = {"Authorization": f"Bearer {token}"} if token else {}
+            client = httpx.Client(base_url=srv.url, headers=headers, timeout=30)
+            try:
+                yield Served(srv.url, srv.ws_url, cell, client, token)
+            finally:
+                client.close()
     finally:
-        client.close()
-        server.should_exit = True
-        thread.join(20)
-        sock.close()
         cell.stop()
-        assert not thread.is_alive(), "uvicorn did not stop"
-        time.sleep(0.05)
-        stray = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
-        assert not stray, f"threads left behind: {stray}"
+        if srv is not None:
+            assert not srv.thread.is_alive(), "uvicorn did not stop"
+            time.sleep(0.05)
+            stray = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+            assert not stray, f"threads left behind: {stray}"
 
 
 # -- trace checks ------------------------------------------------------------------------------------

@@ -193,41 +193,26 @@ def _serve_subprocess(clock: str) -> Iterator[_Served]:
 def _serve_inprocess(clock: str) -> Iterator[_Served]:
     """The real daemon on a free loopback port (cell + app + uvicorn thread); stopped on exit."""
     import httpx
-    import uvicorn
 
     from wosplan.config import load_cell
     from wosplan.server.app import create_app
     from wosplan.server.config import ServerSettings
-    from wosplan.server.run import uvicorn_config
+    from wosplan.server.run import ServeRefusedError, serve_in_thread
     from wosplan.service.cell import CellService
 
     logging.getLogger("wosplan.access").setLevel(logging.WARNING)
     cell = CellService(load_cell(), clock_mode=clock)  # type: ignore[arg-type]
-    app = create_app(cell, owns_cell=True, start_paused=False)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    settings = ServerSettings(host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(uvicorn_config(app, settings))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            sock.close()
-            cell.stop()
-            raise WosplanError("the daemon did not start")
-        time.sleep(0.01)
-    url = f"http://127.0.0.1:{port}"
-    http = httpx.Client(base_url=url, timeout=30)
     try:
-        yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", http, "inprocess", cell=cell)
+        app = create_app(cell, owns_cell=True, start_paused=False)
+        with serve_in_thread(app, ServerSettings(log_level="warning"), thread_name="uvicorn") as srv:
+            http = httpx.Client(base_url=srv.url, timeout=30)
+            try:
+                yield _Served(srv.url, srv.ws_url, http, "inprocess", cell=cell)
+            finally:
+                http.close()
+    except ServeRefusedError as exc:
+        raise WosplanError(f"the daemon did not start: {exc}") from exc
     finally:
-        http.close()
-        server.should_exit = True
-        thread.join(20)
-        sock.close()
         cell.stop()
 
 

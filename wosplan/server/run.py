@@ -12,13 +12,25 @@ import ipaddress
 import logging
 import socket
 import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import uvicorn
 
 from wosplan.server.config import ServerSettings
 
-__all__ = ["ServeRefusedError", "check_bind", "configure_logging", "is_loopback", "serve", "uvicorn_config"]
+__all__ = [
+    "BackgroundServer",
+    "ServeRefusedError",
+    "check_bind",
+    "configure_logging",
+    "is_loopback",
+    "serve",
+    "serve_in_thread",
+    "uvicorn_config",
+]
 
 log = logging.getLogger("wosplan.server")
 
@@ -100,6 +112,61 @@ def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
         timeout_graceful_shutdown=5,
         log_config=None,
     )
+
+
+@dataclass(frozen=True)
+class BackgroundServer:
+    """A uvicorn server run by :func:`serve_in_thread`: its loopback ``port`` and ``thread``."""
+
+    port: int
+    thread: threading.Thread
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}/v1/ws"
+
+
+@contextlib.contextmanager
+def serve_in_thread(
+    app: object,
+    settings: ServerSettings,
+    *,
+    start_timeout: float = 30.0,
+    thread_name: str = "wosplan-uvicorn",
+) -> Iterator[BackgroundServer]:
+    """Run ``app`` under uvicorn on a free 127.0.0.1 port in a background thread until the ``with``
+    block ends (the examples' embedded daemon, the tests' server, ``bench e2e --daemon inprocess``).
+
+    settings: as for :func:`uvicorn_config` (host and port are replaced by the free loopback port).
+    Raises :class:`ServeRefusedError` when uvicorn dies or does not start within ``start_timeout``
+    [s]. On exit the server is asked to stop and its thread joined (20 s at most); stopping the
+    cell is the caller's.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = int(sock.getsockname()[1])
+    loopback = settings.model_copy(update={"host": "127.0.0.1", "port": port})
+    server = uvicorn.Server(uvicorn_config(app, loopback))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name=thread_name, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + start_timeout
+        while not server.started:
+            if not thread.is_alive():
+                raise ServeRefusedError("uvicorn died during start-up")
+            if time.monotonic() > deadline:
+                raise ServeRefusedError(f"uvicorn did not start within {start_timeout:g} s")
+            time.sleep(0.01)
+        yield BackgroundServer(port, thread)
+    finally:
+        server.should_exit = True
+        thread.join(20)
+        sock.close()
 
 
 def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None:
