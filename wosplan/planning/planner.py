@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -703,18 +704,12 @@ class Planner:
         consecutive requests need similar scales), brackets by doubling the distance from it, then
         bisects. Returns ``(alpha, attempt, trials)`` or ``(None, None, trials)``."""
         k_max = int(math.log(MAX_SCALE) / math.log1p(step))
-        n = 0
-        tried: dict[int, _Attempt] = {}
-
-        def ok(k: int) -> bool:
-            nonlocal n
-            if k not in tried:
-                n += 1
-                tried[k] = self._attempt(
-                    D * (1.0 + step) ** k, q0, qd0, qdd0, W, timing, locate=False, use_osqp=False
-                )
-            return tried[k].ok
-
+        trials = _Trials(
+            lambda k: self._attempt(
+                D * (1.0 + step) ** k, q0, qd0, qdd0, W, timing, locate=False, use_osqp=False
+            )
+        )
+        ok = trials.ok
         k0 = min(max(1, self._last_stretch_k), k_max)
         if ok(k0):  # bracket below: lo fails (k = 0 is the original durations, known to fail)
             hi, d = k0, 1
@@ -727,17 +722,12 @@ class Planner:
             hi = min(k_max, k0 + d)
             while not ok(hi):
                 if hi == k_max:
-                    return None, None, n
+                    return None, None, trials.n
                 lo, d = hi, 2 * d
                 hi = min(k_max, hi + d)
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if ok(mid):
-                hi = mid
-            else:
-                lo = mid
+        hi = _smallest_passing(ok, lo, hi)
         self._last_stretch_k = hi
-        return (1.0 + step) ** hi, tried[hi], n
+        return (1.0 + step) ** hi, trials(hi), trials.n
 
     def _search_tail(
         self, D, q0, qd0, qdd0, W, timing, first: _Attempt, *, use_osqp: bool, longest_first: bool = False
@@ -764,49 +754,67 @@ class Planner:
             v = np.abs(qd0)
         need = float(np.max(3.0 * v / self.limits.a_max))
         k_guess = max(1, math.ceil(max(need - D[-1], 0.0) / dt))
-        n = 0
 
-        seen: dict[int, _Attempt] = {}
+        def with_tail(k: int) -> np.ndarray:
+            Dk = D.copy()
+            Dk[-1] = D[-1] + k * dt
+            return Dk
 
-        def trial(k: int) -> _Attempt:
-            nonlocal n
-            if k not in seen:
-                n += 1
-                Dk = D.copy()
-                Dk[-1] = D[-1] + k * dt
-                seen[k] = self._attempt(Dk, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
-            return seen[k]
-
+        trials = _Trials(
+            lambda k: self._attempt(with_tail(k), q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+        )
+        ok = trials.ok
         # a stop that needs far more than the streaming-stop bound will not be found by lengthening
         k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))
         k_guess = min(k_guess, k_max)  # a wild speed estimate must never size a huge problem
-        lo_k, hi_k = 0, k_guess
-        if longest_first and k_guess < k_max and not trial(k_max).ok:
-            return None, None, n
-        att = trial(hi_k)
-        if not att.ok and hi_k < k_max:
-            # the longest tail first: when even that fails (a limit that binds before the stop, as
+        if longest_first and not ok(k_max):
+            return None, None, trials.n
+        lo, hi = 0, k_guess
+        if not ok(hi):
+            # the longest tail next: when even that fails (a limit that binds before the stop, as
             # in a stream that must catch up), the search ends after two trials
-            top = trial(k_max)
-            if not top.ok:
-                return None, None, n
-            while not att.ok:
-                lo_k = hi_k
-                hi_k = min(2 * hi_k, k_max)
-                att = top if hi_k == k_max else trial(hi_k)
-        elif not att.ok:
-            return None, None, n
-        best_k, best = hi_k, att
-        while best_k - lo_k > 1:
-            mid = (lo_k + best_k) // 2
-            a = trial(mid)
-            if a.ok:
-                best_k, best = mid, a
-            else:
-                lo_k = mid
-        Dk = D.copy()
-        Dk[-1] = D[-1] + best_k * dt
-        return Dk, best, n
+            if not ok(k_max):
+                return None, None, trials.n
+            while not ok(hi):
+                lo, hi = hi, min(2 * hi, k_max)
+        best_k = _smallest_passing(ok, lo, hi)
+        return with_tail(best_k), trials(best_k), trials.n
+
+
+class _Trials:
+    """Memoised feasibility trials on an integer grid (tail lengths, scale exponents).
+
+    make: k -> the attempt at grid point k. ``n``: attempts actually made.
+    """
+
+    def __init__(self, make: Callable[[int], _Attempt]) -> None:
+        self._make = make
+        self._seen: dict[int, _Attempt] = {}
+
+    def __call__(self, k: int) -> _Attempt:
+        att = self._seen.get(k)
+        if att is None:
+            att = self._seen[k] = self._make(k)
+        return att
+
+    def ok(self, k: int) -> bool:
+        return self(k).ok
+
+    @property
+    def n(self) -> int:
+        return len(self._seen)
+
+
+def _smallest_passing(ok: Callable[[int], bool], lo: int, hi: int) -> int:
+    """Integer bisection: the smallest k in (lo, hi] with ``ok(k)``, given ``ok(hi)``, not ``ok(lo)``
+    and a monotone ``ok``."""
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
 
 
 def _within(vals: np.ndarray, lo: np.ndarray, hi: np.ndarray, rtol: float = 1e-6) -> bool:
