@@ -4,7 +4,7 @@ The planner enforces the limits at the control-rate grid; a realtime dispatcher 
 reference at the time each tick actually runs (up to a period late), so what is sent between grid
 points must be within the limits too. The reliability suite found the planner enforcing them only
 at the grid (50 Hz teleop plans reached 1.05-1.3 × a_max between ticks); these deterministic,
-planner-level tests pin the fix (convex-hull rows between the ticks, QPStructure._hull_rows).
+planner-level tests pin the fix (convex-hull rows between the ticks, QPStructure._hull_pieces).
 """
 
 from __future__ import annotations

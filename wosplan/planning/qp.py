@@ -19,7 +19,7 @@ integral) and the whole cost is divided by its largest entry.
 Inequalities are sampled at the control-rate ticks ``t_j = j / f_c`` after the plan's start
 (j >= 1; the tick at t = 0 is the switch tick itself, fixed by the initial state). Velocity and
 acceleration are also bounded between the ticks, by the Bernstein coefficients of each piece
-between consecutive ticks and segment breaks (convex hull; see ``QPStructure._hull_rows``). Sample
+between consecutive ticks and segment breaks (convex hull; see ``QPStructure._hull_pieces``). Sample
 rows of order r are scaled by ``D_min^r``.
 """
 
@@ -330,7 +330,6 @@ class QPStructure:
         C, D = self.n_coef, self.durations
         J = layout.times.size
         orders = (0, 1, 2, 3) if self.with_jerk else (0, 1, 2)
-        self.orders = list(orders)
         self.n_samples = J
         # Position samples that fall on a waypoint are fixed by an equality row (and waypoints are
         # validated within the position limits): a duplicate bound there makes the QP degenerate
@@ -585,7 +584,8 @@ class QPStructure:
 
     def reduced(self):
         """The null-space form of the per-joint QP (:class:`~wosplan.planning.active_set.ReducedQP`),
-        built on first use from the sample rows block by block (no full sample matrix needed);
+        built on first use through :meth:`sample_values` (block by block when the sample matrix
+        would be too large to hold);
         None when the equalities are sparse (large N) or the reduced rows would be too large."""
         if self._reduced is None:
             p = self.n - self.m_eq
@@ -594,14 +594,7 @@ class QPStructure:
             else:
                 from wosplan.planning.active_set import ReducedQP
 
-                def times_samples(Z: np.ndarray) -> np.ndarray:
-                    S = self._S_dense
-                    if isinstance(S, np.ndarray):
-                        return S @ Z
-                    Zr = Z.reshape(self.n_seg, self.n_coef, -1)
-                    return np.einsum("rc,rcp->rp", self._sample_vals, Zr[self._sample_seg])
-
-                self._reduced = ReducedQP.build(self.A_eq, self.H, times_samples)
+                self._reduced = ReducedQP.build(self.A_eq, self.H, self.sample_values)
         return self._reduced or None
 
     # -- OSQP ------------------------------------------------------------------------------------
