@@ -130,3 +130,33 @@ def test_structure_cache_is_reused_for_equal_durations() -> None:
     assert planner.cache_hits == hits + 3
     assert planner.solve(init, W, D * 1.1).found
     assert planner.cache_misses == misses + 1
+
+
+def _catch_up_request(gap: float) -> tuple[Planner, np.ndarray, np.ndarray, np.ndarray]:
+    """A stream that fell behind: the first waypoint is ``gap`` rad ahead, 0.05 s out, so segment
+    0 binds (lengthening the stop cannot help) and ``tail`` must fall back to a stretch."""
+    lim = make_limits(1, v=3.0, a=15.0)
+    planner = Planner(lim, degree=5, control_hz=FC)
+    init = np.zeros((3, 1))
+    D = np.full(5, 0.05)
+    W = (gap + 0.05 * np.arange(5))[:, None]
+    return planner, init, W, D
+
+
+def test_tail_falls_back_to_the_smallest_stretch_on_its_one_percent_grid_whatever_came_before() -> None:
+    planner, init, W, D = _catch_up_request(0.1)
+    sol = planner.solve(init, W, D, policy="tail")
+    assert sol.found and sol.applied == "stretch", sol.applied
+    k = round(np.log(sol.scale) / np.log(1.01))
+    assert k >= 1 and sol.scale == pytest.approx(1.01**k, rel=1e-12)
+    np.testing.assert_allclose(sol.durations, D * sol.scale, rtol=1e-12)
+    assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-6
+    timing = {"build_ms": 0.0, "solve_ms": 0.0}
+    below = planner._attempt(D * 1.01 ** (k - 1), init[0], init[1], init[2], W, timing, use_osqp=False)
+    assert not below.ok  # the grid point below does not work (in the fast-path sense the grid uses)
+    # a planner whose last stretch was much larger (its search starts there) answers the same
+    other, *_ = _catch_up_request(0.6)
+    assert other.solve(init, W * 6.0, D, policy="tail").applied == "stretch"
+    assert other._last_stretch_k > k + 20  # its grid search starts far from this request's answer
+    again = other.solve(init, W, D, policy="tail")
+    assert again.applied == "stretch" and again.scale == sol.scale
