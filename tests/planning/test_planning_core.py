@@ -225,3 +225,63 @@ def test_position_limit_binds_on_an_overshooting_path() -> None:
     assert exc["position"] <= 1e-6, exc
     res = condition_residuals(sol.trajectory, init, W)
     assert max(res.values()) <= 1e-6, res
+
+
+# -- equality-only solution map: lazy, and the same on a structure's first and later uses ---------
+def test_the_lazy_solution_map_equals_the_factorised_solve(rng: np.random.Generator) -> None:
+    st = QPStructure(np.array([0.05, 0.3, 0.02, 1.5, 0.1]), 5, FC)
+    core = st._core
+    b = rng.normal(size=(st.m_eq, 6))
+    x_solve = core.solve(b)
+    tol = 1e-11 * (1 + np.abs(x_solve).max())
+    np.testing.assert_allclose(core.solution_map @ b, x_solve, rtol=0, atol=tol)
+    np.testing.assert_allclose(st.A_eq @ x_solve, b, atol=1e-10)
+
+
+def test_a_structure_plans_the_same_on_its_first_and_later_uses(rng: np.random.Generator) -> None:
+    """The first use solves with the factorisation; later ones use the stacked maps F @ b."""
+    limits = make_limits(6)
+    D = rng.uniform(0.3, 0.5, 4)
+    D[0] += 1e-7 * rng.random()  # duration ratios no other test uses: a cold shared core too
+    init = np.zeros((3, 6))
+    init[1] = rng.uniform(-0.2, 0.2, 6)
+    W = np.cumsum(rng.uniform(-0.1, 0.1, (4, 6)), axis=0)
+    planner = Planner(limits, control_hz=FC)
+    first = planner.plan(init, W, D)
+    st = planner.structure(D)
+    assert st._fast_maps is None  # the first use built no maps
+    later = [planner.plan(init, W, D) for _ in range(2)]
+    assert st._fast_maps is not None
+    for sol in later:
+        assert sol.path == "fast"
+        np.testing.assert_allclose(sol.trajectory.coeffs, first.trajectory.coeffs, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            sol.trajectory.sample(np.linspace(0, D.sum(), 50)),
+            first.trajectory.sample(np.linspace(0, D.sum(), 50)),
+            rtol=0,
+            atol=1e-10,
+        )
+
+
+def test_a_start_beyond_a_limit_is_planned_back_within_it() -> None:
+    """Bounds widen to include an initial state outside the limits (numerics, a changed config):
+    the plan starts there exactly and is within the limits everywhere after the first ticks."""
+    limits = make_limits(2, v=1.0, a=10.0)
+    init = np.zeros((3, 2))
+    init[1] = [1.02, -0.3]  # joint 1 starts 2 % over v_max
+    W = np.array([[0.5, -0.1]])
+    planner = Planner(limits, control_hz=FC)
+    sol = planner.plan(init, W, np.array([1.0]))
+    traj = sol.trajectory
+    np.testing.assert_allclose(traj.state_at(0.0)[:3], init, atol=1e-9)
+    t = np.linspace(0.0, 1.0, 401)
+    qd = traj.sample(t)[:, 1]
+    assert np.abs(qd).max() <= 1.02 + 1e-6  # never faster than where it started
+    late = t >= 0.2
+    assert np.abs(qd[late]).max() <= 1.0 + 1e-6
+    # the same request from within the limits uses the plain (cached) bounds and is refused or
+    # planned like any other: the widened bounds did not leak into the cache
+    init[1] = [0.9, -0.3]
+    again = planner.solve(init, W, np.array([1.0]))
+    assert again.found
+    assert np.abs(again.trajectory.sample(t)[:, 1]).max() <= 1.0 + 1e-6

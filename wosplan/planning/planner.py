@@ -216,7 +216,7 @@ class Planner:
             raise ValidationError(
                 f"initial state must have shape (3, {dof}) (q, qd, qdd), got {init.shape}", field="initial"
             )
-        if not np.all(np.isfinite(init[:3])):
+        if not np.isfinite(init[:3]).all():
             raise ValidationError("initial state must be finite", field="initial")
         if D.ndim != 1 or D.size == 0:
             raise ValidationError("durations must be a non-empty list", field="durations")
@@ -234,6 +234,17 @@ class Planner:
                 f"got {W.shape}",
                 field="waypoints",
             )
+        lim = self.limits
+        dt = 1.0 / self.control_hz
+        if (
+            D.min() >= dt - 1e-9  # NaN compares False: falls to the detailed checks below
+            and np.isfinite(D).all()
+            and (lim.q_min <= W).all()  # NaN compares False too
+            and (lim.q_max >= W).all()
+            and policy in _POLICIES
+            and (self.degree > 4 or N > 1)
+        ):
+            return init, W, D  # the common case: all checks pass (each is repeated below on failure)
         bad = np.argwhere(~np.isfinite(W)) if not np.isfinite(W).all() else ()
         if len(bad):
             i, j = (int(v) for v in bad[0])
@@ -254,7 +265,6 @@ class Planner:
                 waypoint=i,
                 value=float(D[i]),
             )
-        dt = 1.0 / self.control_hz
         if D.min() < dt - 1e-9:
             i = int(np.argmin(D))
             # the limits are kept at the control ticks: a segment shorter than one tick has no tick
@@ -278,7 +288,6 @@ class Planner:
             raise ValidationError(
                 f"on_infeasible must be one of {', '.join(_POLICIES)}; got {policy!r}", field="on_infeasible"
             )
-        lim = self.limits
         outside = (lim.q_min > W) | (lim.q_max < W)
         out = np.argwhere(outside) if outside.any() else ()
         if len(out):
@@ -435,17 +444,21 @@ class Planner:
         ts = time.perf_counter()
         timing["build_ms"] += (ts - tb) * 1e3
         b = st.rhs(q0, qd0, qdd0, W)
-        lo, hi, lo_t, hi_t = st.bounds(self.limits, q0, qd0, qdd0, _LIMIT_RTOL)
+        lo, hi, lo_t, hi_t = st.limit_bounds(self.limits, _LIMIT_RTOL)
         maps = st.fast_maps()
-        if maps is not None:  # dense: sample values and trajectory tables straight from b
-            vals = maps[0] @ b
-            tables = maps[1] @ b
+        if maps is not None:  # dense: sample values, trajectory tables and coefficients from b
+            F, rows, n_tab = maps
+            Y = F @ b
+            vals, tables, X = Y[:rows], Y[rows : rows + n_tab], Y[rows + n_tab :]
         else:
             tables = None
-        X = st.equality_optimum(b)
-        if maps is None:
+            X = st.equality_optimum(b)
             vals = st.sample_values(X)
-        if vals.size == 0 or ((vals <= hi_t).all() and (vals >= lo_t).all()):
+        within = vals.size == 0 or bool((vals <= hi_t).all() and (vals >= lo_t).all())
+        if not within:  # the bounds widened to include the initial state (see QPStructure.bounds)
+            lo, hi, lo_t, hi_t = st.bounds(self.limits, q0, qd0, qdd0, _LIMIT_RTOL)
+            within = bool((vals <= hi_t).all() and (vals >= lo_t).all())
+        if within:
             bad_joints = ()
         else:
             excess = np.maximum(vals - hi, lo - vals) / (1.0 + np.abs(hi))

@@ -33,6 +33,7 @@ from math import factorial
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg
 
@@ -107,6 +108,59 @@ def _bernstein_interior(n: int) -> np.ndarray:
     return np.linalg.inv(B)[1:n]
 
 
+@lru_cache(maxsize=64)
+def _equality_pattern(N: int, C: int) -> tuple[np.ndarray, ...]:
+    """Where the 4N + 2 equality rows put their values (module docstring), for N segments of C
+    coefficients: ``(row, column, value)`` of every entry, and per block of C entries its junction
+    (-1 for none), the order r of its row and its segment; a junction block is later scaled by
+    ``(D_min / D_seg)^r``. Read-only arrays."""
+    at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
+    at1 = [_deriv_factors(C, r, np.array([1.0]))[0] for r in range(3)]
+    rows: list[int] = []
+    segs: list[int] = []
+    vals: list[np.ndarray] = []
+    junction: list[int] = []
+    order: list[int] = []
+
+    def put(row: int, seg: int, v: np.ndarray, k: int = -1, r: int = 0) -> None:
+        rows.append(row)
+        segs.append(seg)
+        vals.append(v)
+        junction.append(k)
+        order.append(r)
+
+    row = 0
+    for r in range(3):  # initial state: RHS q0, qd0*D0, qdd0*D0^2
+        put(row, 0, at0[r])
+        row += 1
+    for k in range(N):  # waypoints
+        put(row, k, at1[0])
+        row += 1
+    for k in range(N - 1):  # junctions: next segment starts at the waypoint; qd, qdd continuous
+        put(row, k + 1, at0[0])
+        row += 1
+        for r in (1, 2):
+            put(row, k, at1[r], k, r)
+            put(row, k + 1, -at0[r], k, r)
+            row += 1
+    for r in (1, 2):  # terminal rest
+        put(row, N - 1, at1[r])
+        row += 1
+    if row != 4 * N + 2:  # construction invariant
+        raise RuntimeError(f"built {row} equality rows, expected {4 * N + 2}")
+    out = (
+        np.repeat(np.array(rows), C),
+        (np.array(segs)[:, None] * C + np.arange(C)[None, :]).reshape(-1),
+        np.concatenate(vals),
+        np.array(junction),
+        np.array(order),
+        np.array(segs),
+    )
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 #: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
 #: A_eq, H and the solution map are invariant under a uniform scaling of all durations, so a
 #: stream whose durations change only in scale (or stay equal) reuses one factorisation.
@@ -137,8 +191,8 @@ def core_cache_bytes() -> int:
         return sum(_CORE_SIZES.values())
 
 
-def _core_for(st: QPStructure) -> tuple:
-    """(A_eq, H, M, kkt_lu) of a structure, shared between structures with the same ratios."""
+def _core_for(st: QPStructure) -> _Core:
+    """The :class:`_Core` of a structure, shared between structures with the same ratios."""
     D = st.durations
     if st.cost == "exact":
         key = (st.degree, "exact", np.round(D / D.min(), 12).tobytes())
@@ -149,21 +203,90 @@ def _core_for(st: QPStructure) -> tuple:
         if core is not None:
             _CORE_CACHE.move_to_end(key)
             return core
-    A = st._build_equalities()
-    H = st._build_cost()
-    M, lu = st._build_solution_map(A, H)
-    core = (A, H, M, lu)
-    size = sum(_array_bytes(a) for a in core)
+    core = _Core(st._build_equalities(), st._build_cost(), st.dense)
+    size = core.nbytes()
     with _CORE_LOCK:
         if key not in _CORE_CACHE:
             _CORE_CACHE[key] = core
             _CORE_SIZES[key] = size
-        while len(_CORE_CACHE) > 1 and (
-            len(_CORE_CACHE) > _CORE_CACHE_SIZE or sum(_CORE_SIZES.values()) > _CORE_CACHE_BYTES
-        ):
+        total = sum(_CORE_SIZES.values())
+        while len(_CORE_CACHE) > 1 and (len(_CORE_CACHE) > _CORE_CACHE_SIZE or total > _CORE_CACHE_BYTES):
             old, _ = _CORE_CACHE.popitem(last=False)
-            _CORE_SIZES.pop(old, None)
+            total -= _CORE_SIZES.pop(old, 0)
     return core
+
+
+class _Core:
+    """The equality rows, the cost and the equality-only solution of one set of duration ratios.
+
+    Dense (small N): the KKT matrix ``[[H, A'], [A, 0]]``, equilibrated by symmetric Ruiz scaling
+    and LU-factorised once; :meth:`solve` is a pair of triangular solves plus one step of iterative
+    refinement. The explicit map :attr:`solution_map` (``x = M b``, the warm fast path's) is built
+    from the same factorisation on first use, so a structure used once (new durations) never pays
+    for it.
+    Sparse (large N): a sparse LU of the KKT matrix. Shared between threads: the lazy map is
+    computed idempotently (a race computes it twice, both equal).
+    """
+
+    __slots__ = ("A", "H", "_K", "_M", "_d", "_lu", "dense", "m", "n")
+
+    def __init__(self, A, H, dense: bool) -> None:
+        self.A, self.H, self.dense = A, H, dense
+        self.m, self.n = A.shape
+        self._M: np.ndarray | None = None
+        n, m = self.n, self.m
+        if dense:
+            K = np.zeros((n + m, n + m))
+            K[:n, :n] = H
+            K[:n, n:] = A.T
+            K[n:, :n] = A
+            # symmetric Ruiz equilibration (the rows are pre-scaled, so few passes do)
+            d = np.ones(n + m)
+            Ks = K
+            for _ in range(3):
+                norms = np.sqrt(np.abs(Ks).max(axis=1))
+                norms[norms == 0] = 1.0
+                d /= norms
+                Ks = K * d[:, None] * d[None, :]
+            self._K, self._d = K, d[:, None]
+            self._lu = scipy.linalg.lu_factor(Ks, check_finite=False)
+        else:
+            K = sp.bmat([[sp.csc_matrix(H), sp.csr_matrix(A).T], [sp.csr_matrix(A), None]], format="csc")
+            self._K, self._d = K, None
+            self._lu = scipy.sparse.linalg.splu(K)
+
+    def _kkt_solve(self, rhs: np.ndarray) -> np.ndarray:
+        d = self._d
+        if d is None:
+            return self._lu.solve(rhs)
+        return d * scipy.linalg.lu_solve(self._lu, d * rhs, check_finite=False)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """The minimum-cost x with A x = b: shape (n, k) for b of shape (m, k); one refinement step."""
+        n = self.n
+        rhs = np.zeros((n + self.m, b.shape[1]))
+        rhs[n:] = b
+        z = self._kkt_solve(rhs)
+        z += self._kkt_solve(rhs - self._K @ z)
+        return z[:n]
+
+    @property
+    def solution_map(self) -> np.ndarray | None:
+        """The explicit solution map (n, m), x = M b (dense only; built on first use)."""
+        if not self.dense:
+            return None
+        if self._M is None:
+            self._M = self.solve(np.eye(self.m))
+        return self._M
+
+    def nbytes(self) -> int:
+        """Bytes held, the lazy map counted as if built (so the cache's budget is an upper bound)."""
+        total = _array_bytes(self.A) + _array_bytes(self.H) + _array_bytes(self._K)
+        if self.dense:
+            total += self._lu[0].nbytes + self.n * self.m * 8
+        else:
+            total += _array_bytes(self._lu)
+        return total
 
 
 @dataclass(frozen=True)
@@ -209,62 +332,35 @@ class QPStructure:
         self.d_ref = float(D.min())
         self.dense = N <= DENSE_MAX_SEGMENTS
         self._build_samples()
-        core = _core_for(self)
-        self.A_eq, self.H, self.M, self._kkt_lu = core
+        self._core = core = _core_for(self)
+        self.A_eq, self.H = core.A, core.H
         self._wp_rows = np.arange(3, 3 + N)
         self._jp_rows = 3 + N + 3 * np.arange(N - 1)
         self._osqp = None
         self._osqp_robust = None
         self._reduced = None
-        self._fast_maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._fast_maps: tuple[np.ndarray, int, int] | None = None
         self._uses = 0
-        self._bounds_cache: dict[int, tuple[object, np.ndarray, np.ndarray]] = {}
+        self._bounds_cache: dict[tuple[int, float], tuple] = {}
 
     # -- equalities -------------------------------------------------------------------------------
     def _build_equalities(self):
-        """The 4N + 2 equality rows: dense (small problems) or sparse CSR (large ones)."""
+        """The 4N + 2 equality rows: dense (small problems) or sparse CSR (large ones).
+
+        Their pattern depends on N and L only (:func:`_equality_pattern`); the durations enter as
+        the junction rows' scale factors ``(D_min / D_k)^r``.
+        """
         N, C, D = self.n_seg, self.n_coef, self.durations
-        at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
-        at1 = [_deriv_factors(C, r, np.array([1.0]))[0] for r in range(3)]
-        rows: list[int] = []
-        segs: list[int] = []
-        vals: list[np.ndarray] = []
-
-        def put(row: int, seg: int, v: np.ndarray) -> None:
-            rows.append(row)
-            segs.append(seg)
-            vals.append(v)
-
-        row = 0
-        # initial state: rows scaled by D_0^r, RHS q0, qd0*D0, qdd0*D0^2
-        for r in range(3):
-            put(row, 0, at0[r])
-            row += 1
-        # waypoints
-        for k in range(N):
-            put(row, k, at1[0])
-            row += 1
-        # junctions: next segment starts at the waypoint; qd, qdd continuous
-        for k in range(N - 1):
-            put(row, k + 1, at0[0])
-            row += 1
-            dmin = min(D[k], D[k + 1])
-            for r in (1, 2):
-                put(row, k, at1[r] * (dmin / D[k]) ** r)
-                put(row, k + 1, -at0[r] * (dmin / D[k + 1]) ** r)
-                row += 1
-        # terminal rest
-        for r in (1, 2):
-            put(row, N - 1, at1[r])
-            row += 1
-        if row != self.m_eq:  # construction invariant: 4N + 2 rows
-            raise RuntimeError(f"built {row} equality rows, expected {self.m_eq}")
-        r_idx = np.repeat(np.array(rows), C)
-        c_idx = (np.array(segs)[:, None] * C + np.arange(C)[None, :]).reshape(-1)
-        data = np.concatenate(vals)
+        r_idx, c_idx, base, junction, order, seg = _equality_pattern(N, C)
+        factor = np.ones(junction.size)
+        if N > 1:
+            dmin = np.minimum(D[:-1], D[1:])
+            j = junction >= 0
+            factor[j] = (dmin[junction[j]] / D[seg[j]]) ** order[j]
+        data = base * np.repeat(factor, C)
         if self.dense:
             A = np.zeros((self.m_eq, self.n))
-            np.add.at(A, (r_idx, c_idx), data)
+            A[r_idx, c_idx] = data  # every (row, column) appears once
             return A
         return sp.csr_matrix((data, (r_idx, c_idx)), shape=(self.m_eq, self.n))
 
@@ -289,8 +385,8 @@ class QPStructure:
         blocks /= np.abs(blocks).max()
         if self.dense:
             H = np.zeros((self.n, self.n))
-            for k in range(N):
-                H[k * C : (k + 1) * C, k * C : (k + 1) * C] = blocks[k]
+            ar = np.arange(N)
+            H.reshape(N, C, N, C)[ar, :, ar, :] = blocks
             return H
         base = np.arange(N)[:, None, None] * C
         r_idx = np.broadcast_to(base + np.arange(C)[None, :, None], blocks.shape).reshape(-1)
@@ -456,8 +552,8 @@ class QPStructure:
         two widened by a relative ``slack_rtol`` for feasibility checks. Do not modify them.
 
         Bounds are widened to include the initial state, so a robot that starts marginally out of
-        a limit (numerics, a changed config) can still be brought back. The common case, an initial
-        state within limits, is cached per limits object.
+        a limit (numerics, a changed config) can still be brought back. For an initial state within
+        the limits they are :meth:`limit_bounds` (cached).
         """
         inside = bool(
             (np.abs(qd0) <= limits.v_max).all()
@@ -466,14 +562,32 @@ class QPStructure:
             and (q0 <= limits.q_max).all()
         )
         if inside:
-            hit = self._bounds_cache.get(id(limits))
-            if hit is not None and hit[0] is limits:
-                return hit[1], hit[2], hit[3], hit[4]
+            return self.limit_bounds(limits, slack_rtol)
+        return self._make_bounds(limits, slack_rtol, q0, qd0, qdd0)
+
+    def limit_bounds(
+        self, limits, slack_rtol: float = 1e-9
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`bounds` of the limits themselves (no widening), cached per limits object. Values
+        within these are within :meth:`bounds` for any initial state (which only widens them)."""
+        key = (id(limits), slack_rtol)
+        hit = self._bounds_cache.get(key)
+        if hit is not None and hit[0] is limits:
+            return hit[1], hit[2], hit[3], hit[4]
+        out = self._make_bounds(limits, slack_rtol)
+        self._bounds_cache[key] = (limits, *out)
+        return out
+
+    def _make_bounds(self, limits, slack_rtol: float, q0=None, qd0=None, qdd0=None):
         dr = self.d_ref
-        lo_parts = [np.minimum(limits.q_min, q0)]
-        hi_parts = [np.maximum(limits.q_max, q0)]
-        v = np.maximum(limits.v_max, np.abs(qd0)) * dr
-        a = np.maximum(limits.a_max, np.abs(qdd0)) * dr**2
+        if q0 is None:
+            lo_parts, hi_parts = [limits.q_min], [limits.q_max]
+            v, a = limits.v_max * dr, limits.a_max * dr**2
+        else:
+            lo_parts = [np.minimum(limits.q_min, q0)]
+            hi_parts = [np.maximum(limits.q_max, q0)]
+            v = np.maximum(limits.v_max, np.abs(qd0)) * dr
+            a = np.maximum(limits.a_max, np.abs(qdd0)) * dr**2
         lo_parts += [-v, -a]
         hi_parts += [v, a]
         if self.with_jerk:
@@ -486,8 +600,6 @@ class QPStructure:
         seq, counts = self._order_runs
         parts = (small_lo, small_hi, small_lo - slack, small_hi + slack)
         lo, hi, lo_t, hi_t = (np.repeat(x[seq], counts, axis=0) for x in parts)
-        if inside:
-            self._bounds_cache[id(limits)] = (limits, lo, hi, lo_t, hi_t)
         return lo, hi, lo_t, hi_t
 
     def unscale_row(self, row: int) -> tuple[str, int, float, float]:
@@ -498,68 +610,35 @@ class QPStructure:
         return name, int(self._sample_seg[row]), float(self.row_time[row]), 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
-    def _build_solution_map(self, A: np.ndarray, H: np.ndarray):
-        """(M, None) with x = M b for small problems, or (None, sparse LU of the KKT matrix)."""
-        n, m = self.n, self.m_eq
-        if self.dense:
-            K = np.zeros((n + m, n + m))
-            K[:n, :n] = H
-            K[:n, n:] = A.T
-            K[n:, :n] = A
-            # symmetric Ruiz equilibration of the KKT matrix (rows are pre-scaled, so few passes do)
-            d = np.ones(n + m)
-            Ks = K
-            for _ in range(3):
-                norms = np.sqrt(np.abs(Ks).max(axis=1))
-                norms[norms == 0] = 1.0
-                d /= norms
-                Ks = K * d[:, None] * d[None, :]
-            Kinv = np.linalg.inv(Ks)
-            rhs = np.zeros((n + m, m))
-            rhs[n:, :] = np.diag(d[n:])
-            Z = Kinv[:, n:] * d[None, n:]
-            # one step of iterative refinement in the scaled system
-            Z += Kinv @ (rhs - Ks @ Z)
-            return Z[:n, :] * d[:n, None], None
-        else:
-            K = sp.bmat([[sp.csc_matrix(H), sp.csr_matrix(A).T], [sp.csr_matrix(A), None]], format="csc")
-            return None, scipy.sparse.linalg.splu(K)
-
-    def fast_maps(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(S·M, T·M) for the dense case: the sample-row values and the trajectory tables of the
-        equality optimum straight from the right-hand sides, one matmul each; None when large."""
+    def fast_maps(self) -> tuple[np.ndarray, int, int] | None:
+        """``(F, rows, tables)`` for the dense case, with ``F = [S·M; T·M; M]``: one matmul ``F @ b``
+        gives the sample-row values (the first ``rows`` rows), the trajectory tables (the next
+        ``tables`` rows) and the coefficients (the rest) of the equality optimum straight from the
+        right-hand sides; None when large, or on a structure's first use."""
         if self._fast_maps is None:
             # built on the second use: a structure seen once (new durations) would pay more to
             # build the maps than one request saves
             self._uses += 1
-            S = self.dense_samples() if self._uses >= 2 and self.M is not None else None
+            S = self.dense_samples() if self._uses >= 2 and self.dense else None
             if S is None:
                 return None
             from wosplan.planning.trajectory import table_map
 
-            self._fast_maps = (S @ self.M, table_map(self.durations, self.n_coef) @ self.M)
+            M = self._core.solution_map
+            T = table_map(self.durations, self.n_coef)
+            self._fast_maps = (np.vstack((S @ M, T @ M, M)), S.shape[0], T.shape[0])
             if S is not self._sample_vals:
                 self._S_dense = None  # the largest array; rebuilt on demand (QP checks only)
         return self._fast_maps
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
         """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""
-        if self.M is not None:
-            return self.M @ b
-        rhs = np.zeros((self.n + self.m_eq, b.shape[1]))
-        rhs[self.n :] = b
-        X = self._kkt_lu.solve(rhs)[: self.n]
-        # refinement: one correction with the same factorisation
-        r = b - self.A_eq @ X
-        return X + self.correction(r)
+        M = self._core._M
+        return M @ b if M is not None else self._core.solve(b)
 
     def correction(self, residual: np.ndarray) -> np.ndarray:
         """The smallest-jerk change y with A_eq y = residual (an H-metric projection step)."""
-        if self.M is not None:
-            return self.M @ residual
-        rhs = np.zeros((self.n + self.m_eq, residual.shape[1]))
-        rhs[self.n :] = residual
-        return self._kkt_lu.solve(rhs)[: self.n]
+        return self.equality_optimum(residual)
 
     def nbytes(self) -> int:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for
@@ -572,7 +651,7 @@ class QPStructure:
         if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self._sample_vals:
             total += self._S_dense.nbytes
         if self._fast_maps is not None:
-            total += self._fast_maps[0].nbytes + self._fast_maps[1].nbytes
+            total += self._fast_maps[0].nbytes
         if self._reduced:
             total += self._reduced.G.nbytes + self._reduced.Z.nbytes
         for hit in self._bounds_cache.values():

@@ -95,7 +95,7 @@ class Trajectory:
             raise ValueError(
                 f"coeffs must have shape (N, L+1, dof) with N={durations.size}, got {coeffs.shape}"
             )
-        if durations.size == 0 or np.any(durations <= 0):
+        if durations.size == 0 or not durations.min() > 0:
             raise ValueError("durations must be positive")
         n_seg, n_coef, dof = coeffs.shape
         self.start_time = float(start_time)
@@ -103,8 +103,12 @@ class Trajectory:
         self.degree = n_coef - 1
         self.dof = dof
         self._durations = durations
-        self._breaks = self.start_time + np.concatenate(([0.0], np.cumsum(durations)))
-        self._breaks_list = self._breaks[:-1].tolist()
+        breaks = np.empty(n_seg + 1)
+        breaks[0] = 0.0
+        np.cumsum(durations, out=breaks[1:])
+        breaks += self.start_time
+        self._breaks = breaks
+        self._breaks_list = breaks[:-1].tolist()
         self.end_time = float(self._breaks[-1])
         self.duration = self.end_time - self.start_time
         # G[k, p, d*dof + j] = (p+d)!/p! * c[k, p+d, j] / D_k^d: the d-th time derivative's coefficient
