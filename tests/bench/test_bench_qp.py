@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from wosplan.bench.qp import WARMUP
 from wosplan.bench.stats import histogram_text, summarize
 from wosplan.cli.main import main as wosplan_main
 from wosplan.planning.baseline import PaperBaselinePlanner
@@ -46,6 +47,15 @@ def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_
     assert bd["active-set"]["found"] == 3 and bd["osqp"]["found"] == 3 and bd["refused"]["refused"] == 3
     assert bd["active-set"]["joint_paths"].get("active-set", 0) >= 3
     assert r["waypoint_error_max"] >= 0 and r["baseline_waypoint_error_max"] > 0
+    # the fixed-duration stream builds one structure; the new-durations stream one per request
+    assert r["cache_misses"] == 1
+    nd = r["new_durations"]
+    assert nd["plan"]["n"] == 5 and nd["cache_misses"] == 5 + WARMUP  # the warm-up requests too
+    # every target is reported against this run's figure, with whether it was met
+    names = {t["name"] for t in r["targets"]}
+    assert {"durations seen before, p50", "new durations, no limit binds, p99", "limits bind, p99"} <= names
+    for t in r["targets"]:
+        assert t["met"] == (t["measured_ms"] <= t["goal_ms"]), t
     m = r["machine"]
     assert m["cpu"] and m["cores"] >= 1 and m["python"] and m["numpy"] and m["osqp"]
     rk = r["ruckig"]

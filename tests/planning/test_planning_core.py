@@ -285,3 +285,73 @@ def test_a_start_beyond_a_limit_is_planned_back_within_it() -> None:
     again = planner.solve(init, W, np.array([1.0]))
     assert again.found
     assert np.abs(again.trajectory.sample(t)[:, 1]).max() <= 1.0 + 1e-6
+
+
+# -- the whole-segment hull test of new durations ---------------------------------------------------
+def test_the_piecewise_bernstein_map_bounds_every_derivative(rng: np.random.Generator) -> None:
+    from wosplan.planning.qp import HULL_TEST_PIECES, _bernstein_map
+
+    C = 6
+    B, order = _bernstein_map(C, True)
+    c = rng.normal(size=C)
+    coef = B @ c
+    s_all = np.linspace(0.0, 1.0, 4001)
+    powers = s_all[:, None] ** np.arange(C)[None, :]
+    row = 0
+    for r in range(4):
+        n = C - 1 - r
+        # r-th derivative in s of sum c_m s^m, evaluated densely
+        dc = np.array([c[m + r] * np.prod(np.arange(m + 1, m + r + 1)) for m in range(n + 1)])
+        vals = powers[:, : n + 1] @ dc
+        for p in range(HULL_TEST_PIECES):
+            b = coef[row : row + n + 1]
+            assert (order[row : row + n + 1] == r).all()
+            inside = (s_all >= p / HULL_TEST_PIECES) & (s_all <= (p + 1) / HULL_TEST_PIECES)
+            piece = vals[inside]
+            # ends of the Bernstein polygon are the values at the piece's ends; all values within it
+            assert b[0] == pytest.approx(piece[0], abs=1e-9) and b[-1] == pytest.approx(piece[-1], abs=1e-9)
+            assert piece.min() >= b.min() - 1e-9 and piece.max() <= b.max() + 1e-9
+            row += n + 1
+    assert row == B.shape[0]
+
+
+def test_passing_the_hull_test_implies_every_sample_row_holds(rng: np.random.Generator) -> None:
+    """Sufficient: over random requests, whenever hull_within says yes, every tick and between-tick
+    row is within its bounds; and a request that fails it is still checked row by row."""
+    from wosplan.planning.qp import hull_bounds
+
+    limits = make_limits(6, v=1.0, a=6.0)
+    lo, hi = hull_bounds(limits, 6, False)
+    passed = failed = 0
+    for _ in range(150):
+        N = int(rng.integers(1, 6))
+        D = rng.uniform(0.1, 0.5, N)
+        st = QPStructure(D, 5, FC)
+        init = np.zeros((3, 6))
+        init[1] = rng.uniform(-0.3, 0.3, 6)
+        W = np.cumsum(rng.uniform(-0.1, 0.1, (N, 6)), axis=0)
+        X = st.equality_optimum(st.rhs(init[0], init[1], init[2], W))
+        vals = st.sample_values(X)
+        blo, bhi, _, _ = st.limit_bounds(limits, 1e-9)
+        rows_hold = bool((vals <= bhi + 1e-12).all() and (vals >= blo - 1e-12).all())
+        if st.hull_within(X, lo, hi):
+            passed += 1
+            assert rows_hold
+        else:
+            failed += 1
+    assert passed > 20 and failed > 20, (passed, failed)  # both branches were exercised
+
+
+def test_a_request_passing_the_hull_test_builds_no_sample_rows() -> None:
+    limits = make_limits(6)
+    planner = Planner(limits, control_hz=FC)
+    D = np.array([0.3, 0.4, 0.35]) * (1 + 1e-7)
+    W = np.array([[0.05] * 6, [0.1] * 6, [0.12] * 6])
+    sol = planner.plan(np.zeros((3, 6)), W, D)
+    st = planner.structure(D)
+    assert sol.path == "fast"
+    assert "_sample_vals" not in st.__dict__  # proven within limits without the rows
+    excess = limit_excess(sol.trajectory, limits, FC)
+    assert max(excess.values()) <= 0.0
+    # the rows are still there on demand (the QP path, policy searches)
+    assert st.sample_values(planner.structure(D)._core.solve(st.rhs(*np.zeros((3, 6)), W))).shape[0] > 0

@@ -17,9 +17,17 @@ Timings per request [ms]: ``plan`` = Planner.solve (IK excluded), ``request`` = 
 ``qp`` = ``Solution.timing['solve_ms']`` (the QP work alone), ``ik`` = IK alone. The baseline
 (:class:`~wosplan.planning.baseline.PaperBaselinePlanner`: absolute-time monomials, one fresh OSQP
 problem per joint per request, default OSQP settings) solves the same waypoints from the same
-initial state with the durations our plan used, in the same run; ``speedup_p50`` is its p50 over
-our ``plan`` p50. With ruckig installed, one rest-to-rest target per sample is timed with ruckig and
-with ``Planner.solve`` (N = 1, the duration found once by ``stretch`` for that target).
+initial state with the durations our plan used, in the same run but in a pass of its own after
+ours (interleaved, its fresh OSQP set-ups evict our caches between requests and inflate our p50
+~2.5x, which no daemon request sees); ``speedup_p50`` is its p50 over our ``plan`` p50.
+
+New durations: the same stream again with each duration ``1/rate`` times a seeded uniform factor
+in ``[0.8, 1.2]``, new in every request, as a timestamped stream's durations are: every request
+builds its QP structure (issue 3's "including building the problem, when no limit binds").
+The report ends with issue 3's speed targets against this run's figures.
+
+With ruckig installed, one rest-to-rest target per sample is timed with ruckig and with
+``Planner.solve`` (N = 1, the duration found once by ``stretch`` for that target).
 
 Binding limits (``--binding-samples``; 0 skips): seeded random requests from a rest state near home
 (N in 1..5, steps up to 0.6 rad per joint, durations 0.2-0.6 s), each scaled, outside the timing,
@@ -147,8 +155,12 @@ def _target(t: float, p0: np.ndarray) -> np.ndarray:
     )
 
 
-def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
-    """Run the streaming scenario: our planner and the paper baseline on the same requests."""
+def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> dict[str, Any]:
+    """Run the streaming scenario: our planner on every request as the daemon runs it (IK, then
+    plan), then, with ``baseline``, the paper baseline on the same recorded requests in a second
+    pass. ``jitter`` > 0: each request's durations are ``1/rate`` times a uniform factor in
+    ``[1 - jitter, 1 + jitter]``, new every request (as a timestamped stream's are), so no QP
+    structure is ever reused."""
     from wosplan.kinematics import IKSolver, RobotModel
     from wosplan.planning.baseline import PaperBaselinePlanner
     from wosplan.planning.planner import Planner
@@ -158,11 +170,10 @@ def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
     model = RobotModel(robot)
     ik = IKSolver(model)
     planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
-    baseline = PaperBaselinePlanner(robot.limits, degree=degree, control_hz=robot.control_hz)
     R0, p0 = model.fk_rp(robot.home)
     dt_req = 1.0 / cfg.rate
     n = cfg.waypoints
-    D = np.full(n, dt_req)
+    rng = np.random.default_rng(cfg.seed + 2)
     dt_ctrl = 1.0 / robot.control_hz
     init = np.zeros((3, robot.dof))
     init[0] = robot.home
@@ -173,11 +184,14 @@ def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
     base_status: dict[str, int] = {}
     ours_err: list[float] = []
     base_err: list[float] = []
+    recorded: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for k in range(WARMUP + cfg.samples):
         # the switch tick: the client's send time rounded up to the robot's control grid
         t_k = np.ceil((k * dt_req) / dt_ctrl - 1e-9) * dt_ctrl
+        D = np.full(n, dt_req) if jitter == 0.0 else dt_req * rng.uniform(1 - jitter, 1 + jitter, n)
         state = init if traj is None else traj.state_at(t_k)[:3]
-        targets = [(R0, _target(t_k + (i + 1) * dt_req, p0)) for i in range(n)]
+        times = t_k + np.cumsum(D)
+        targets = [(R0, _target(float(ti), p0)) for ti in times]
         t0 = time.perf_counter()
         W = ik.solve_path(targets, state[0])
         t1 = time.perf_counter()
@@ -185,9 +199,6 @@ def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
         t2 = time.perf_counter()
         if not sol.found:
             raise WosplanError(f"bench request {k} was not planned: {sol.error}")
-        bsol_t0 = time.perf_counter()
-        bsol = baseline.plan(state, W, sol.durations)
-        bsol_t1 = time.perf_counter()
         traj = sol.trajectory
         if k < WARMUP:
             continue
@@ -195,14 +206,11 @@ def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
         rows["plan"].append((t2 - t1) * 1e3)
         rows["request"].append((t2 - t0) * 1e3)
         rows["qp"].append(sol.timing["solve_ms"])
-        rows["baseline"].append((bsol_t1 - bsol_t0) * 1e3)
         paths[sol.path] = paths.get(sol.path, 0) + 1
         applied[sol.applied] = applied.get(sol.applied, 0) + 1
-        for s in bsol.statuses:
-            base_status[s] = base_status.get(s, 0) + 1
         ours_err.append(sol.waypoint_error)
-        base_err.append(bsol.waypoint_error(W))
-    return {
+        recorded.append((state, W, sol.durations))
+    out = {
         "robot": robot.id,
         "dof": robot.dof,
         "degree": degree,
@@ -210,11 +218,27 @@ def _stream(cfg: QPBenchConfig) -> dict[str, Any]:
         "rows": rows,
         "path_counts": paths,
         "applied_counts": applied,
-        "baseline_status_counts": base_status,
+        "cache_misses": planner.cache_misses,
         "waypoint_error_max": float(max(ours_err)),
-        "baseline_waypoint_error_max": float(max(base_err)),
-        "baseline_waypoint_error_p50": float(np.median(base_err)),
     }
+    if not baseline:
+        return out
+    # a pass of its own: interleaved with ours, the baseline's fresh OSQP set-ups evict our caches
+    # and inflate our p50 ~2.5x, which no daemon request sees (NOTES.md)
+    base = PaperBaselinePlanner(robot.limits, degree=degree, control_hz=robot.control_hz)
+    for state, W, D in recorded:
+        t0 = time.perf_counter()
+        bsol = base.plan(state, W, D)
+        rows["baseline"].append((time.perf_counter() - t0) * 1e3)
+        for s in bsol.statuses:
+            base_status[s] = base_status.get(s, 0) + 1
+        base_err.append(bsol.waypoint_error(W))
+    out.update(
+        baseline_status_counts=base_status,
+        baseline_waypoint_error_max=float(max(base_err)),
+        baseline_waypoint_error_p50=float(np.median(base_err)),
+    )
+    return out
 
 
 def _ruckig(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | None:
@@ -339,6 +363,18 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
     if not cases:
         return None
     out: dict[str, Any] = {"samples": len(cases)}
+    # the same requests again, twice, each with a fresh planner and a 1e-9 change of scale (new
+    # structures; only the shared duration-ratio cores are warm): a request's median of the three
+    # runs is its deterministic cost, which a hiccup of a shared VM does not reach
+    runs = []
+    for rep in range(1, BINDING_REPEATS):
+        planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
+        times = []
+        for init, W, D, _ in cases:
+            t0 = time.perf_counter()
+            planner.solve(init, W, D * (1.0 + 1e-9 * rep), policy="reject")
+            times.append((time.perf_counter() - t0) * 1e3)
+        runs.append(times)
     for solver in ("active-set", "osqp"):
         planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz, qp_solver=solver)
         times, found, used = [], 0, {}
@@ -350,6 +386,8 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
             for p in sol.joint_paths:
                 used[p] = used.get(p, 0) + 1
         out[solver] = {**summarize(times), "found": found, "joint_paths": used}
+        if solver == "active-set":
+            out["active-set median of runs"] = summarize(np.median(np.array([times, *runs]), axis=0).tolist())
     planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
     times, refused = [], 0
     for init, W, _, D_min in cases:
@@ -404,13 +442,60 @@ def run(cfg: QPBenchConfig) -> dict[str, Any]:
         "baseline_waypoint_error_max": s["baseline_waypoint_error_max"],
         "baseline_waypoint_error_p50": s["baseline_waypoint_error_p50"],
         "speedup_p50": base["p50_ms"] / plan["p50_ms"],
+        "new_durations": _new_durations(cfg),
         "ruckig": _ruckig(cfg, s["robot"], s["degree"]),
         "binding": _binding(cfg, s["robot"], s["degree"]),
+        "cache_misses": s["cache_misses"],
         "_histogram_ms": rows["plan"],
         "_baseline_ms": rows["baseline"],
         "_qp_ms": rows["qp"],
     }
+    result["targets"] = _targets(result)
     return result
+
+
+#: times each binding request is planned by the active set (a fresh planner each time)
+BINDING_REPEATS = 3
+
+#: jitter of the new-durations stream: each duration 1/rate x U(1 - j, 1 + j)
+NEW_DURATIONS_JITTER = 0.2
+
+
+def _new_durations(cfg: QPBenchConfig) -> dict[str, Any]:
+    """The same stream with new durations in every request (no structure reused): issue 3's
+    "p50 <= 0.15 ms, p99 <= 0.5 ms ... including building the problem, when no limit binds"."""
+    s = _stream(cfg, jitter=NEW_DURATIONS_JITTER, baseline=False)
+    rows = s["rows"]
+    return {
+        "jitter": NEW_DURATIONS_JITTER,
+        "plan": summarize(rows["plan"]),
+        "qp": summarize(rows["qp"]),
+        "path_counts": s["path_counts"],
+        "applied_counts": s["applied_counts"],
+        "cache_misses": s["cache_misses"],
+    }
+
+
+def _targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 3's speed targets against this run's figures (goal, measured, met)."""
+    out = []
+
+    def add(name: str, goal: float, measured: float | None, note: str) -> None:
+        if measured is not None:
+            out.append({"name": name, "goal_ms": goal, "measured_ms": measured, "met": measured <= goal,
+                         "note": note})
+
+    add("durations seen before, p50", 0.05, r["plan"]["p50_ms"], "the stream above (one set of durations)")
+    nd = r["new_durations"]
+    add("new durations, no limit binds, p50", 0.15, nd["plan"]["p50_ms"], "the new-durations stream")
+    add("new durations, no limit binds, p99", 0.5, nd["plan"]["p99_ms"], "the new-durations stream")
+    bd = r["binding"]
+    add("limits bind, p99", 5.0, None if bd is None else bd["active-set"]["p99_ms"], "binding limits, ours")
+    add("limits bind, p99 of per-request medians", 5.0,
+        None if bd is None else bd["active-set median of runs"]["p99_ms"],
+        f"each binding request timed {BINDING_REPEATS} times")
+    add("paper's Fig. 4 setup on a desktop, p50", 0.5, r["plan"]["p50_ms"], "this machine, not a desktop")
+    return out
 
 
 def format_text(r: dict[str, Any]) -> str:
@@ -431,7 +516,8 @@ def format_text(r: dict[str, Any]) -> str:
         format_summary("request (IK + plan)", r["request"]),
         format_summary("paper baseline", r["baseline"]),
         "",
-        f"paths {r['path_counts']}, policy applied {r['applied_counts']}",
+        f"paths {r['path_counts']}, policy applied {r['applied_counts']}, structures built "
+        f"{r['cache_misses']} (durations seen before: the rest hit the cache)",
         f"speedup at p50 vs the paper baseline: {r['speedup_p50']:.1f}x "
         f"(baseline OSQP statuses {r['baseline_status_counts']})",
         f"waypoint error max: ours {r['waypoint_error_max']:.2e} rad, baseline "
@@ -449,6 +535,17 @@ def format_text(r: dict[str, Any]) -> str:
             f"(durations p50: ruckig {rk['ruckig_duration_p50_s']:.3f} s, "
             f"ours {rk['ours_duration_p50_s']:.3f} s)"
         )
+    nd = r["new_durations"]
+    lines += [
+        "",
+        f"new durations: the same stream, each duration x U(1 - {nd['jitter']:g}, 1 + {nd['jitter']:g}) "
+        "in every request (as a timestamped stream's), so every request builds its structure:",
+        summary_header(),
+        format_summary("plan (Planner.solve)", nd["plan"]),
+        format_summary("QP alone (solve_ms)", nd["qp"]),
+        f"paths {nd['path_counts']}, policy applied {nd['applied_counts']}, structures built "
+        f"{nd['cache_misses']}",
+    ]
     bd = r["binding"]
     if bd is not None:
         lines += [
@@ -457,6 +554,7 @@ def format_text(r: dict[str, Any]) -> str:
             "one joint (Planner.solve, reject):",
             summary_header(),
             format_summary("active-set (ours)", bd["active-set"]),
+            format_summary(f"  median of {BINDING_REPEATS} runs", bd["active-set median of runs"]),
             format_summary("OSQP first", bd["osqp"]),
             format_summary("refused (5 % too fast)", bd["refused"]),
             f"found: active-set {bd['active-set']['found']}, OSQP first {bd['osqp']['found']}; "
@@ -464,6 +562,12 @@ def format_text(r: dict[str, Any]) -> str:
             f"{bd['osqp_over_active_set_p50']:.1f}x; joint answers by solver: active-set "
             f"{bd['active-set']['joint_paths']}, OSQP first {bd['osqp']['joint_paths']}",
         ]
+    lines += ["", "targets (issue 3):"]
+    for t in r["targets"]:
+        lines.append(
+            f"  {t['name']}: goal {t['goal_ms']:g} ms, measured {t['measured_ms']:.3f} ms, "
+            f"{'met' if t['met'] else 'MISSED'} ({t['note']})"
+        )
     lines += ["", "plan time histogram:", histogram_text(r["_histogram_ms"])]
     return "\n".join(lines)
 

@@ -19,7 +19,7 @@ import numpy as np
 from wosplan.errors import InfeasibleError, SolverError, ValidationError
 from wosplan.planning.active_set import dual_active_set
 from wosplan.planning.limits import JointLimits
-from wosplan.planning.qp import CostKind, QPStructure
+from wosplan.planning.qp import CostKind, QPStructure, hull_bounds
 from wosplan.planning.trajectory import Trajectory
 
 __all__ = ["InfeasiblePolicy", "Planner", "QPSolver", "Solution"]
@@ -160,6 +160,7 @@ class Planner:
                 f"qp_solver must be 'active-set' or 'osqp', got {qp_solver!r}", field="qp_solver"
             )
         self.qp_solver = qp_solver
+        self._hull_bounds = hull_bounds(limits, self.degree + 1, self._with_jerk)
 
     @property
     def dof(self) -> int:
@@ -444,8 +445,8 @@ class Planner:
         ts = time.perf_counter()
         timing["build_ms"] += (ts - tb) * 1e3
         b = st.rhs(q0, qd0, qdd0, W)
-        lo, hi, lo_t, hi_t = st.limit_bounds(self.limits, _LIMIT_RTOL)
         maps = st.fast_maps()
+        vals = None
         if maps is not None:  # dense: sample values, trajectory tables and coefficients from b
             F, rows, n_tab = maps
             Y = F @ b
@@ -453,8 +454,14 @@ class Planner:
         else:
             tables = None
             X = st.equality_optimum(b)
-            vals = st.sample_values(X)
-        within = vals.size == 0 or bool((vals <= hi_t).all() and (vals >= lo_t).all())
+            # new durations: a whole-segment hull test first, which needs no sample rows at all
+            if not st.hull_within(X, *self._hull_bounds):
+                vals = st.sample_values(X)
+        if vals is None:
+            within = True
+        else:
+            lo, hi, lo_t, hi_t = st.limit_bounds(self.limits, _LIMIT_RTOL)
+            within = vals.size == 0 or bool((vals <= hi_t).all() and (vals >= lo_t).all())
         if not within:  # the bounds widened to include the initial state (see QPStructure.bounds)
             lo, hi, lo_t, hi_t = st.bounds(self.limits, q0, qd0, qdd0, _LIMIT_RTOL)
             within = bool((vals <= hi_t).all() and (vals >= lo_t).all())

@@ -34,10 +34,13 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse as sp
 import scipy.sparse.linalg
 
-__all__ = ["CostKind", "QPStructure"]
+from wosplan.errors import SolverError
+
+__all__ = ["CostKind", "QPStructure", "hull_bounds"]
 
 #: Sample rows are kept as a dense matrix (one matmul per check) up to this many entries.
 DENSE_MAX_SAMPLE_ENTRIES = 400_000
@@ -45,6 +48,10 @@ DENSE_MAX_SAMPLE_ENTRIES = 400_000
 DENSE_MAX_REDUCED_ENTRIES = 2_000_000
 
 CostKind = Literal["exact", "sampled"]
+
+#: Largest ratio of the longest to the shortest duration for which the dense KKT matrix is
+#: factorised without Ruiz equilibration (its cost blocks then span at most RUIZ_FREE_SPREAD^5).
+RUIZ_FREE_SPREAD = 2.0
 
 #: Problems up to this many segments keep a dense explicit solution map (one matmul per request);
 #: larger ones keep a sparse LU factorisation of the KKT matrix instead.
@@ -161,6 +168,70 @@ def _equality_pattern(N: int, C: int) -> tuple[np.ndarray, ...]:
     return out
 
 
+#: Pieces per segment of the whole-segment hull test (:meth:`QPStructure.hull_within`): 1 passed
+#: 31 % of a teleop stream's new-duration requests, 2 passed 99.5 %, 4 all (docs/NOTES.md).
+HULL_TEST_PIECES = 4
+
+
+@lru_cache(maxsize=16)
+def _bernstein_map(
+    n_coef: int, with_jerk: bool, pieces: int = HULL_TEST_PIECES
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(B, order)``: B maps a segment's power coefficients c_0..c_L (in s) to the Bernstein
+    coefficients of its derivatives d^r/ds^r, r = 0, 1, 2 (and 3 with jerk), on each of ``pieces``
+    equal parts of [0, 1], stacked; ``order[i]`` is the r of row i. For a part [u0, u0 + h] the
+    derivative (power coefficients a_m = (m + r)! / m! c_{m + r}, degree n = L - r) is re-expanded
+    in t with s = u0 + h t, then b_i = sum_{m <= i} C(i, m) / C(n, m) a'_m. Read-only."""
+    from math import comb
+
+    L = n_coef - 1
+    blocks, order = [], []
+    for r in (0, 1, 2, 3) if with_jerk else (0, 1, 2):
+        n = L - r
+        deriv = np.zeros((n + 1, n_coef))
+        for m in range(n + 1):
+            deriv[m, m + r] = factorial(m + r) / factorial(m)
+        to_bern = np.array(
+            [[comb(i, m) / comb(n, m) if m <= i else 0.0 for m in range(n + 1)] for i in range(n + 1)]
+        )
+        for p in range(pieces):
+            u0, h = p / pieces, 1.0 / pieces
+            shift = np.array(
+                [
+                    [comb(m, k) * u0 ** (m - k) * h**k if m >= k else 0.0 for m in range(n + 1)]
+                    for k in range(n + 1)
+                ]
+            )
+            blocks.append(to_bern @ shift @ deriv)
+            order += [r] * (n + 1)
+    B, o = np.vstack(blocks), np.array(order, dtype=float)
+    B.flags.writeable = False
+    o.flags.writeable = False
+    return B, o
+
+
+def hull_bounds(limits, n_coef: int, with_jerk: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, shape (rows, dof): the limits of each row of :func:`_bernstein_map` in
+    physical units (position, velocity, acceleration, jerk), for :meth:`QPStructure.hull_within`."""
+    _, order = _bernstein_map(n_coef, with_jerk)
+    per = {
+        0: (limits.q_min, limits.q_max),
+        1: (-limits.v_max, limits.v_max),
+        2: (-limits.a_max, limits.a_max),
+    }
+    if with_jerk:
+        per[3] = (-limits.j_max, limits.j_max)
+    lo = np.stack([np.asarray(per[int(r)][0], dtype=float) for r in order])
+    hi = np.stack([np.asarray(per[int(r)][1], dtype=float) for r in order])
+    return lo, hi
+
+
+_SAMPLE_ATTRS = frozenset(
+    ("samples", "n_samples", "_sample_vals", "row_order", "_sample_seg", "row_time", "_order_runs",
+     "_S_dense")
+)
+"""QPStructure attributes that :meth:`QPStructure._build_samples` sets (built on first access)."""
+
 #: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
 #: A_eq, H and the solution map are invariant under a uniform scaling of all durations, so a
 #: stream whose durations change only in scale (or stay equal) reuses one factorisation.
@@ -203,7 +274,7 @@ def _core_for(st: QPStructure) -> _Core:
         if core is not None:
             _CORE_CACHE.move_to_end(key)
             return core
-    core = _Core(st._build_equalities(), st._build_cost(), st.dense)
+    core = _Core(st._build_equalities(), st._build_cost(), st.dense, float(D.max() / D.min()))
     size = core.nbytes()
     with _CORE_LOCK:
         if key not in _CORE_CACHE:
@@ -230,7 +301,7 @@ class _Core:
 
     __slots__ = ("A", "H", "_K", "_M", "_d", "_lu", "dense", "m", "n")
 
-    def __init__(self, A, H, dense: bool) -> None:
+    def __init__(self, A, H, dense: bool, spread: float = np.inf) -> None:
         self.A, self.H, self.dense = A, H, dense
         self.m, self.n = A.shape
         self._M: np.ndarray | None = None
@@ -240,34 +311,47 @@ class _Core:
             K[:n, :n] = H
             K[:n, n:] = A.T
             K[n:, :n] = A
-            # symmetric Ruiz equilibration (the rows are pre-scaled, so few passes do)
-            d = np.ones(n + m)
-            Ks = K
-            for _ in range(3):
-                norms = np.sqrt(np.abs(Ks).max(axis=1))
-                norms[norms == 0] = 1.0
-                d /= norms
-                Ks = K * d[:, None] * d[None, :]
-            self._K, self._d = K, d[:, None]
-            self._lu = scipy.linalg.lu_factor(Ks, check_finite=False)
+            if spread <= RUIZ_FREE_SPREAD:
+                # durations within a factor 2: the cost blocks span <= 2^5 and the rows are O(1)
+                d = None
+                Ks = K
+            else:
+                # symmetric Ruiz equilibration (the rows are pre-scaled, so few passes do)
+                d = np.ones(n + m)
+                Ks = K
+                for _ in range(3):
+                    norms = np.sqrt(np.abs(Ks).max(axis=1))
+                    norms[norms == 0] = 1.0
+                    d /= norms
+                    Ks = K * d[:, None] * d[None, :]
+                d = d[:, None]
+            lu, piv, info = scipy.linalg.lapack.dgetrf(Ks)
+            if info != 0:
+                raise SolverError(f"the equality system is singular (LAPACK dgetrf info {info})")
+            self._K, self._d, self._lu = K, d, (lu, piv)
         else:
             K = sp.bmat([[sp.csc_matrix(H), sp.csr_matrix(A).T], [sp.csr_matrix(A), None]], format="csc")
             self._K, self._d = K, None
             self._lu = scipy.sparse.linalg.splu(K)
 
     def _kkt_solve(self, rhs: np.ndarray) -> np.ndarray:
+        if not self.dense:
+            return self._lu.solve(rhs)
+        lu, piv = self._lu
         d = self._d
         if d is None:
-            return self._lu.solve(rhs)
-        return d * scipy.linalg.lu_solve(self._lu, d * rhs, check_finite=False)
+            return scipy.linalg.lapack.dgetrs(lu, piv, rhs)[0]
+        return d * scipy.linalg.lapack.dgetrs(lu, piv, d * rhs)[0]
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """The minimum-cost x with A x = b: shape (n, k) for b of shape (m, k); one refinement step."""
+        """The minimum-cost x with A x = b: shape (n, k) for b of shape (m, k) (with one step of
+        iterative refinement unless the durations are within RUIZ_FREE_SPREAD)."""
         n = self.n
         rhs = np.zeros((n + self.m, b.shape[1]))
         rhs[n:] = b
         z = self._kkt_solve(rhs)
-        z += self._kkt_solve(rhs - self._K @ z)
+        if self._d is not None or not self.dense:  # equilibrated or sparse: one refinement step
+            z += self._kkt_solve(rhs - self._K @ z)
         return z[:n]
 
     @property
@@ -283,7 +367,7 @@ class _Core:
         """Bytes held, the lazy map counted as if built (so the cache's budget is an upper bound)."""
         total = _array_bytes(self.A) + _array_bytes(self.H) + _array_bytes(self._K)
         if self.dense:
-            total += self._lu[0].nbytes + self.n * self.m * 8
+            total += self._lu[0].nbytes + self.n * self.m * 8  # (the lazy map counted as built)
         else:
             total += _array_bytes(self._lu)
         return total
@@ -331,7 +415,8 @@ class QPStructure:
         self.total = float(D.sum())
         self.d_ref = float(D.min())
         self.dense = N <= DENSE_MAX_SEGMENTS
-        self._build_samples()
+        # the sample rows are built on first use (__getattr__): a request whose equality optimum
+        # passes the whole-segment hull test (hull_within) never needs them
         self._core = core = _core_for(self)
         self.A_eq, self.H = core.A, core.H
         self._wp_rows = np.arange(3, 3 + N)
@@ -342,6 +427,14 @@ class QPStructure:
         self._fast_maps: tuple[np.ndarray, int, int] | None = None
         self._uses = 0
         self._bounds_cache: dict[tuple[int, float], tuple] = {}
+
+    def __getattr__(self, name: str):
+        """Build the sample rows on the first access of one of their attributes (only called when
+        an attribute is missing, so it costs nothing once they exist)."""
+        if name in _SAMPLE_ATTRS and "durations" in self.__dict__:
+            self._build_samples()
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # -- equalities -------------------------------------------------------------------------------
     def _build_equalities(self):
@@ -508,6 +601,21 @@ class QPStructure:
         free = (np.abs(a * fc - np.round(a * fc)) > 1e-6) & (a > 0.0)
         return a, seg, nodes, free
 
+    def hull_within(self, X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Whether coefficients ``X`` (n, dof) keep every joint within ``lo``/``hi``
+        (:func:`hull_bounds`) over every whole segment: the Bernstein coefficients of q, qd, qdd
+        (and jerk) of each segment lie within the limits. Every value of a segment, and every
+        Bernstein coefficient of a piece of it (the tick and hull rows), is a convex combination of
+        those, so True proves that all sample rows hold; False only means "check the rows" (the
+        test is sufficient, not necessary). Needs no sample rows: ~4 array operations."""
+        B, order = _bernstein_map(self.n_coef, self.with_jerk)
+        inv = self.__dict__.get("_inv_dpow")
+        if inv is None:  # 1 / D_k^r per segment and row: d^r/dt^r = D^-r d^r/ds^r
+            inv = self._inv_dpow = (1.0 / self.durations[:, None] ** order[None, :])[:, :, None]
+        Y = np.matmul(B, X.reshape(self.n_seg, self.n_coef, -1))
+        Y *= inv
+        return bool((hi >= Y).all() and (lo <= Y).all())
+
     def dense_samples(self) -> np.ndarray | None:
         """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
         if self._S_dense is None:
@@ -646,10 +754,12 @@ class QPStructure:
         cost, solution map) is shared between structures of the same duration ratios and bounded
         by its own cache (:func:`core_cache_bytes`), so it is not counted here."""
         total = 0
-        for v in (self._sample_vals, self.row_order, self._sample_seg, self.row_time):
-            total += v.nbytes
-        if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self._sample_vals:
-            total += self._S_dense.nbytes
+        built = self.__dict__
+        if "_sample_vals" in built:  # (not building them here)
+            for v in (self._sample_vals, self.row_order, self._sample_seg, self.row_time):
+                total += v.nbytes
+            if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self._sample_vals:
+                total += self._S_dense.nbytes
         if self._fast_maps is not None:
             total += self._fast_maps[0].nbytes
         if self._reduced:
