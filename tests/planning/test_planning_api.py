@@ -229,4 +229,5 @@ def test_the_shared_core_cache_is_bounded_by_bytes(rng: np.random.Generator, mon
         D = rng.uniform(0.1, 0.5, 30)  # new ratios every time: a new core each
         planner.solve(np.zeros((3, 2)), np.cumsum(rng.uniform(-0.05, 0.05, (30, 2)), axis=0), D)
     assert qp.core_cache_bytes() <= 1 * 2**20 or len(qp._CORE_CACHE) == 1
+    assert qp.core_cache_bytes() == sum(qp._CORE_SIZES.values())  # the running total is exact
     assert len(qp._CORE_CACHE) < 40  # some were evicted: each of these cores is ~0.6 MB

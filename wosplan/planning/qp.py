@@ -87,12 +87,14 @@ def _deriv_stack(n_coef: int, orders: tuple[int, ...], s: np.ndarray) -> np.ndar
     return out.transpose(0, 2, 1)
 
 
+@lru_cache(maxsize=16)
 def _jerk_gram(n_coef: int) -> np.ndarray:
     """H0[m, n] = integral over [0, 1] of (d³/ds³ s^m)(d³/ds³ s^n) ds (closed form)."""
     H0 = np.zeros((n_coef, n_coef))
     for m in range(3, n_coef):
         for n in range(3, n_coef):
             H0[m, n] = (m * (m - 1) * (m - 2) * n * (n - 1) * (n - 2)) / (m + n - 5)
+    H0.flags.writeable = False
     return H0
 
 
@@ -240,6 +242,7 @@ _CORE_CACHE_SIZE = 512
 #: Memory the shared cores may hold, all planners together [bytes].
 _CORE_CACHE_BYTES = 64 * 2**20
 _CORE_SIZES: dict[tuple, int] = {}
+_CORE_TOTAL = 0  # sum of _CORE_SIZES, kept as the cache changes
 _CORE_LOCK = threading.Lock()
 
 
@@ -259,7 +262,7 @@ def _array_bytes(a: object) -> int:
 def core_cache_bytes() -> int:
     """Memory held by the shared equality/cost cores [bytes]."""
     with _CORE_LOCK:
-        return sum(_CORE_SIZES.values())
+        return _CORE_TOTAL
 
 
 def _core_for(st: QPStructure) -> _Core:
@@ -277,13 +280,16 @@ def _core_for(st: QPStructure) -> _Core:
     core = _Core(st._build_equalities(), st._build_cost(), st.dense, float(D.max() / D.min()))
     size = core.nbytes()
     with _CORE_LOCK:
+        global _CORE_TOTAL
         if key not in _CORE_CACHE:
             _CORE_CACHE[key] = core
             _CORE_SIZES[key] = size
-        total = sum(_CORE_SIZES.values())
-        while len(_CORE_CACHE) > 1 and (len(_CORE_CACHE) > _CORE_CACHE_SIZE or total > _CORE_CACHE_BYTES):
+            _CORE_TOTAL += size
+        while len(_CORE_CACHE) > 1 and (
+            len(_CORE_CACHE) > _CORE_CACHE_SIZE or _CORE_TOTAL > _CORE_CACHE_BYTES
+        ):
             old, _ = _CORE_CACHE.popitem(last=False)
-            total -= _CORE_SIZES.pop(old, 0)
+            _CORE_TOTAL -= _CORE_SIZES.pop(old, 0)
     return core
 
 
@@ -611,10 +617,13 @@ class QPStructure:
         B, order = _bernstein_map(self.n_coef, self.with_jerk)
         inv = self.__dict__.get("_inv_dpow")
         if inv is None:  # 1 / D_k^r per segment and row: d^r/dt^r = D^-r d^r/ds^r
-            inv = self._inv_dpow = (1.0 / self.durations[:, None] ** order[None, :])[:, :, None]
-        Y = np.matmul(B, X.reshape(self.n_seg, self.n_coef, -1))
+            inv = self._inv_dpow = (1.0 / self.durations[None, :] ** order[:, None])[:, :, None]
+        N, C = self.n_seg, self.n_coef
+        dof = X.shape[1] if X.ndim == 2 else 1
+        # one 2-D product: columns (segment, joint)
+        Y = (B @ X.reshape(N, C, dof).transpose(1, 0, 2).reshape(C, N * dof)).reshape(B.shape[0], N, dof)
         Y *= inv
-        return bool((hi >= Y).all() and (lo <= Y).all())
+        return bool((hi[:, None, :] >= Y).all() and (lo[:, None, :] <= Y).all())
 
     def dense_samples(self) -> np.ndarray | None:
         """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
