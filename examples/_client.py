@@ -336,8 +336,9 @@ class Session:
 
 
 @contextlib.contextmanager
-def session(args: argparse.Namespace) -> Iterator[Session]:
-    """Connect to ``--url``, or start the embedded daemon; close everything on exit."""
+def session(args: argparse.Namespace, *, needs_world: bool = False) -> Iterator[Session]:
+    """Connect to ``--url``, or start the embedded daemon (``needs_world``: with its pybullet world
+    in this process, see ``embedded_daemon``); close everything on exit."""
     with contextlib.ExitStack() as stack:
         if args.url:
             url, token, daemon = args.url, args.token, None
@@ -346,7 +347,7 @@ def session(args: argparse.Namespace) -> Iterator[Session]:
         else:
             from _daemon import embedded_daemon
 
-            daemon = stack.enter_context(embedded_daemon(args.clock))
+            daemon = stack.enter_context(embedded_daemon(args.clock, needs_world=needs_world))
             url, ws_url, token = daemon.url, daemon.ws_url, None
         client = WosplanClient(url, token)
         stack.callback(client.close)

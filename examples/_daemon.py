@@ -5,7 +5,8 @@
 server on a free loopback port in a background thread, and yields an :class:`EmbeddedDaemon` with
 the URL. The examples then talk to it exactly as to ``wosplan serve``: over HTTP and WebSocket
 only. The handle also exposes the cell, for the one thing a wire client cannot do: put objects into
-the simulated world (``daemon.cell.runtime.world``, pybullet under ``world.lock``).
+the simulated world (``daemon.cell.runtime.world``, pybullet under ``world.lock``; in real time
+only with ``needs_world=True``, since the daemon's physics otherwise runs in a child process).
 
 A lockstep daemon starts paused at t = 0, like ``wosplan serve --clock lockstep``; clients pace
 it with ``POST /v1/sim/advance``.
@@ -41,17 +42,22 @@ class EmbeddedDaemon:
 
 
 @contextlib.contextmanager
-def embedded_daemon(clock: Clock = "lockstep", *, start_timeout: float = 60.0) -> Iterator[EmbeddedDaemon]:
+def embedded_daemon(
+    clock: Clock = "lockstep", *, start_timeout: float = 60.0, needs_world: bool = False
+) -> Iterator[EmbeddedDaemon]:
     """Run the default cell behind uvicorn on a free loopback port until the ``with`` block ends.
 
     Args:
         clock: ``lockstep`` (starts paused at t = 0; advance it over HTTP) or ``realtime``.
         start_timeout: seconds to wait for uvicorn to accept connections.
+        needs_world: the example sets up the scene in the pybullet world itself
+            (``cell.runtime.world``), so in real time the physics runs in this process
+            (``physics="thread"``) instead of the daemon's default physics process.
 
     Yields:
         The running daemon. On exit the server, the dispatchers, the physics and pybullet stop.
     """
-    cell = CellService(load_cell(), clock_mode=clock)
+    cell = CellService(load_cell(), clock_mode=clock, physics="thread" if needs_world else None)
     try:
         app = create_app(cell, owns_cell=True, start_paused=clock == "lockstep")
         settings = ServerSettings(log_level="warning")

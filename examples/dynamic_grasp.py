@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     scale = 0.7 if args.quick else 1.0  # --quick: the base runs the same course faster
-    with session(args) as s:
+    with session(args, needs_world=True) as s:
         client = s.client
         t_begin = client.now()
         scene = Scene(s.daemon, base_profile(scale), t_begin)

@@ -33,6 +33,8 @@ def _resources(res: dict[str, Any], robots: set[str], subprocess: bool) -> None:
     else:
         assert "client_cpu_fraction" not in res and res["cpu_threads"]
     assert len(res["loadavg"]) == 3
+    # the realtime daemon's physics runs in its child process, which steps at 1 kHz: it uses CPU
+    assert math.isfinite(res["physics_cpu_fraction"]) and res["physics_cpu_fraction"] > 0
     assert set(res["dispatch"]) == robots
     for d in res["dispatch"].values():
         assert d["ticks"] > 0 and d["missed_ticks"] >= 0

@@ -50,16 +50,36 @@ def test_serve_refuses_off_loopback_without_token(capsys, monkeypatch):
     assert main(["serve", "--host", "0.0.0.0"]) == 2
     assert "token" in capsys.readouterr().err
     assert main(["serve", "--log-level", "loud", "--port", "1"]) == 2
+    capsys.readouterr()
+    # the physics process cannot serve a lockstep clock (which steps the world in the daemon)
+    assert main(["serve", "--clock", "lockstep", "--physics", "process", "--port", "1"]) == 2
+    assert "--physics thread" in capsys.readouterr().err
 
 
-def test_serve_and_ctrl_c_shut_down_cleanly():
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat", encoding="ascii") as fh:
+                    if int(fh.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except OSError:
+                continue
+    return out
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_serve_and_ctrl_c_shut_down_cleanly(clock):
+    """Ctrl-C (SIGINT to the daemon) stops it cleanly; in real time the physics process, which
+    ignores SIGINT itself, is stopped by the daemon and leaves nothing behind."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "WOSPLAN_TOKEN": ""}
     env.pop("WOSPLAN_TOKEN")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", "lockstep"],
+        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", clock],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -77,6 +97,9 @@ def test_serve_and_ctrl_c_shut_down_cleanly():
             assert time.monotonic() < deadline
             time.sleep(0.2)
         assert httpx.get(f"http://127.0.0.1:{port}/v1/robots").status_code == 200
+        children = _children(proc.pid) if os.path.isdir("/proc") else []
+        if clock == "realtime" and os.path.isdir("/proc"):
+            assert len(children) == 1  # the physics process
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
     finally:
@@ -85,3 +108,5 @@ def test_serve_and_ctrl_c_shut_down_cleanly():
     assert proc.returncode == 0, out
     assert "Traceback" not in out
     assert "no thread left" in out, out
+    for child in children:
+        assert not os.path.exists(f"/proc/{child}"), f"physics process {child} left behind"

@@ -137,19 +137,26 @@ def test_simulator_disconnect_faults_the_robots_with_a_driver_error(cell):
         assert rt.runner.step_errors > 0
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_start_stop_leaks_no_thread(cell, mode):
+@pytest.mark.parametrize(
+    ("mode", "physics"), [("lockstep", None), ("realtime", "thread"), ("realtime", "process")]
+)
+def test_start_stop_leaks_no_thread(cell, mode, physics):
     before = set(threading.enumerate())
     for _ in range(2):
-        rt = SimRuntime(cell, clock_mode=mode)
+        rt = SimRuntime(cell, clock_mode=mode, physics=physics)
         rt.start()
         time.sleep(0.15)
         names = {t.name for t in threading.enumerate()} - {t.name for t in before}
         if mode == "lockstep":
             assert names == {"wosplan-lockstep"}
-        else:
+        elif physics == "thread":
             assert names == {"wosplan-physics", "wosplan-dispatch-lite6", "wosplan-dispatch-ur5"}
+        else:  # the physics thread is in the child; here only the link to it
+            assert names == {"wosplan-sim-link", "wosplan-dispatch-lite6", "wosplan-dispatch-ur5"}
         assert all(d.ticks > 0 for d in rt.dispatchers.values())
         rt.stop()
         assert set(threading.enumerate()) == before
-        assert not rt.world.connected
+        if physics == "process":
+            assert rt.world is None and not rt.sim.alive  # the child is gone too
+        else:
+            assert not rt.world.connected

@@ -345,15 +345,17 @@ def test_a_gripper_command_in_flight_does_not_delay_arm_ticks_in_lockstep(rt, gr
     assert np.abs(t_busy["q"] - t_busy["q_ref"]).max() < 1e-3
 
 
-def test_realtime_gripper_commands_cause_no_missed_arm_ticks(default_cell, cell_of):
+@pytest.mark.parametrize("physics", ["thread", "process"])
+def test_realtime_gripper_commands_cause_no_missed_arm_ticks(default_cell, cell_of, physics):
     """Real time: missed arm ticks while open, close runs in this thread, against the same
     duration with the gripper idle. On a quiet machine both are 0. On a loaded one (other test runs
     on 2 cores) both windows miss ticks at random: measured at load 4, 11 idle vs 14 busy over
     6 rounds of 40 ticks in a bare process, up to 10 idle vs 41 busy (of 80) inside a pytest run.
     So this test catches a gripper that slows the arm grossly (a heavy hook, a lock held across
     the wait), not jitter: the bound is a quarter of the ticks plus twice the idle baseline."""
-    with SimRuntime(cell_of(default_cell, "fr3"), clock_mode="realtime") as rt:
-        g = SimGripper(rt.world, rt.cell.robot("fr3"))
+    with SimRuntime(cell_of(default_cell, "fr3"), clock_mode="realtime", physics=physics) as rt:
+        # in process mode the gripper runs in the physics process; this is its RemoteGripper
+        g = SimGripper(rt.world, rt.cell.robot("fr3")) if physics == "thread" else rt.sim.grippers["fr3"]
         try:
             rt.start()
             d = rt.dispatchers["fr3"]

@@ -31,9 +31,9 @@ daemon's ``plan_ms`` / ``ik_ms`` from the replies; dispatcher tick lateness p50 
 missed ticks of every robot, as the delta of ``Dispatcher.metrics()`` over the scenario (p50 / p99
 are bucket interpolations of the lateness histogram; max is exact when the scenario raised the
 daemon's running max, else the upper bound of the highest bucket hit - always so over ``/metrics``,
-which has no max); CPU time / wall time (1.0 = one core) of the daemon process (``/proc/<pid>/stat``)
-and of the client process separately (in-process: of the one process) with its busiest threads;
-the load average.
+which has no max); CPU time / wall time (1.0 = one core) of the daemon process (``/proc/<pid>/stat``),
+of its physics process (its child in real time, ``physics_cpu_fraction``) and of the client process
+separately (in-process: of the one process) with its busiest threads; the load average.
 """
 
 from __future__ import annotations
@@ -259,6 +259,7 @@ class _Meter:
         self.before = s.dispatch_metrics()
         self.threads0 = _thread_cpu()
         self.daemon0 = _proc_cpu(s.pid) if s.pid is not None else math.nan
+        self.children0 = _children_cpu(s.pid if s.pid is not None else os.getpid())
         self.cpu0 = time.process_time()
         self.wall0 = time.perf_counter()
 
@@ -276,7 +277,10 @@ class _Meter:
         dispatch = {
             rid: _lateness_delta(self.before[rid], m1, _hist_of(self.s, rid, m1)) for rid, m1 in after.items()
         }
-        out: dict[str, Any] = {"wall_s": wall}
+        children1 = _children_cpu(self.s.pid if self.s.pid is not None else os.getpid())
+        # the daemon's child processes: the physics process (SimRuntime physics="process")
+        physics = sum(v - self.children0.get(k, 0.0) for k, v in children1.items())
+        out: dict[str, Any] = {"wall_s": wall, "physics_cpu_fraction": physics / wall}
         if self.s.pid is not None:
             out["cpu_fraction"] = daemon / wall  # the daemon process
             out["cpu_scope"] = "daemon process"
@@ -299,6 +303,24 @@ def _proc_cpu(pid: int) -> float:
     except OSError:
         return math.nan
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu(pid: int) -> dict[int, float]:
+    """CPU seconds of every child process of ``pid`` (by scanning ``/proc``), by child pid."""
+    out: dict[int, float] = {}
+    try:
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
+    except OSError:
+        return out
+    for entry in entries:
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out[int(entry)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
 
 
 def _hist_of(s: _Served, rid: str, m1: dict[str, Any]) -> Any:
@@ -819,10 +841,16 @@ def _res_line(res: dict[str, Any]) -> str:
     )
     if "client_cpu_fraction" in res:
         top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["client_cpu_threads"].items())[:3])
-        cpu = f"daemon cpu {res['cpu_fraction']:.2f} core, client {res['client_cpu_fraction']:.2f} ({top})"
+        cpu = (
+            f"daemon cpu {res['cpu_fraction']:.2f} core (+ physics process "
+            f"{res.get('physics_cpu_fraction', 0.0):.2f}), client {res['client_cpu_fraction']:.2f} ({top})"
+        )
     else:
         top = ", ".join(f"{k} {v:.2f}" for k, v in list(res["cpu_threads"].items())[:4])
-        cpu = f"cpu {res['cpu_fraction']:.2f} core (threads: {top})"
+        cpu = (
+            f"cpu {res['cpu_fraction']:.2f} core (threads: {top}; + physics process "
+            f"{res.get('physics_cpu_fraction', 0.0):.2f})"
+        )
     return f"    {cpu}; load {res['loadavg'][0]:.2f}\n    dispatch {disp}"
 
 

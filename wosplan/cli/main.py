@@ -44,6 +44,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         type=int,
         help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads (Linux, needs CAP_SYS_NICE)",
     )
+    p.add_argument(
+        "--physics",
+        choices=("process", "thread"),
+        help="where the realtime physics runs: process (default on POSIX: pybullet in a child "
+        "process, off the daemon's GIL) or thread (in the daemon; always so in lockstep or with --gui)",
+    )
     p.set_defaults(func=_serve)
 
 
@@ -65,6 +71,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
             "rt_priority": args.rt_priority,
+            "physics": args.physics,
         }.items()
         if v is not None
     }

@@ -68,13 +68,21 @@ class RealtimeClock:
     Args:
         spin_margin: default seconds before a deadline at which :meth:`sleep_until` switches from
             sleeping to spinning.
+        origin: the :func:`time.perf_counter` reading of robot time 0 (default: now), to share
+            one robot clock between processes.
     """
 
     is_lockstep = False
 
-    def __init__(self, spin_margin: float = DEFAULT_SPIN_MARGIN) -> None:
-        self._t0 = time.perf_counter()
+    def __init__(self, spin_margin: float = DEFAULT_SPIN_MARGIN, origin: float | None = None) -> None:
+        self._t0 = time.perf_counter() if origin is None else float(origin)
         self.spin_margin = float(spin_margin)
+
+    @property
+    def origin(self) -> float:
+        """The :func:`time.perf_counter` reading at robot time 0 (system-wide on Linux, macOS and
+        Windows: another process's clock built with this ``origin`` reads the same robot time)."""
+        return self._t0
 
     def now(self) -> float:
         """Seconds since this clock was created."""

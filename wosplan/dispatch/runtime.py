@@ -12,15 +12,21 @@ from wosplan.dispatch.box import TrajectoryBox
 from wosplan.dispatch.clock import LockstepClock, RealtimeClock
 from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.runner import LockstepRunner
+from wosplan.drivers.base import Driver
 from wosplan.drivers.factory import create_sim_driver
-from wosplan.drivers.sim import PybulletDriver
+from wosplan.drivers.process import SimProcess
+from wosplan.drivers.process import supported as process_supported
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import ValidationError
 
-__all__ = ["DEFAULT_SWITCH_INTERVAL", "CellEventFn", "SimRuntime"]
+__all__ = ["DEFAULT_SWITCH_INTERVAL", "CellEventFn", "PhysicsMode", "SimRuntime"]
 
 DEFAULT_SWITCH_INTERVAL = 0.0005
 """[s] GIL switch interval while a real-time runtime runs."""
+
+PhysicsMode = Literal["process", "thread"]
+"""Where a realtime cell's physics runs: a child process (:mod:`wosplan.drivers.process`) or a
+thread of this process (lockstep always steps the world here)."""
 
 CellEventFn = Callable[[str, str, "str | None", float, dict[str, Any]], None]
 """``on_event(robot_id, kind, motion_id, t, info)``."""
@@ -40,9 +46,13 @@ class SimRuntime:
             dispatcher by up to 5 ms. None leaves it alone.
         rt_priority: opt-in ``SCHED_FIFO`` priority (1..99) of the dispatcher threads and, one
             below, of the physics thread (:mod:`wosplan.dispatch.priority`); None: normal.
+        physics: ``"process"`` (the default in real time without GUI, on POSIX: pybullet and the
+            drivers' physics-rate hooks in a child process, off this interpreter's GIL) or
+            ``"thread"`` (a physics thread here; always so in lockstep).
 
     Attributes:
-        clock, world, drivers, boxes, dispatchers (dicts by robot id), runner (lockstep only).
+        clock, world (physics="thread") or sim (physics="process"), drivers, boxes, dispatchers
+        (dicts by robot id), runner (lockstep only).
     """
 
     def __init__(
@@ -55,18 +65,33 @@ class SimRuntime:
         trace_seconds: float = 60.0,
         switch_interval: float | None = DEFAULT_SWITCH_INTERVAL,
         rt_priority: int | None = None,
+        physics: PhysicsMode | None = None,
     ) -> None:
         if clock_mode not in ("realtime", "lockstep"):
             raise ValidationError(
                 f"clock_mode must be 'realtime' or 'lockstep', got {clock_mode!r}", field="clock_mode"
             )
+        if physics is None:
+            physics = "process" if clock_mode == "realtime" and not gui and process_supported() else "thread"
+        if physics not in ("process", "thread"):
+            raise ValidationError(f"physics must be 'process' or 'thread', got {physics!r}", field="physics")
+        if physics == "process" and (clock_mode == "lockstep" or gui):
+            raise ValidationError(
+                "physics='process' needs the realtime clock and no GUI (lockstep steps the world in "
+                "this process); use physics='thread'",
+                field="physics",
+            )
         self.cell = cell
         self.clock_mode = clock_mode
+        self.physics = physics
         self.clock: RealtimeClock | LockstepClock = (
             LockstepClock(cell.physics_dt) if clock_mode == "lockstep" else RealtimeClock()
         )
-        self.world = SimWorld(cell, gui=gui, clock=self.clock)
-        self.drivers: dict[str, PybulletDriver] = {}
+        #: the in-process world (physics="thread"), or None
+        self.world: SimWorld | None = None
+        #: the physics process (physics="process"), or None
+        self.sim: SimProcess | None = None
+        self.drivers: dict[str, Driver] = {}
         self.boxes: dict[str, TrajectoryBox] = {}
         self.dispatchers: dict[str, Dispatcher] = {}
         self.runner: LockstepRunner | None = None
@@ -74,9 +99,17 @@ class SimRuntime:
         self._closed = False
         self.switch_interval = switch_interval
         self._saved_switch_interval: float | None = None
+        prio = None if rt_priority is None else max(1, rt_priority - 1)  # physics one below
         try:
+            if physics == "process":
+                self.sim = SimProcess(cell, self.clock, rt_priority=prio)
+            else:
+                self.world = SimWorld(cell, gui=gui, clock=self.clock)
+                self.world.rt_priority = prio
             for cfg in cell.robots:
-                driver = create_sim_driver(self.world, cfg)
+                driver = (
+                    self.sim.drivers[cfg.id] if self.sim is not None else create_sim_driver(self.world, cfg)
+                )
                 self.drivers[cfg.id] = driver
                 box = TrajectoryBox(cfg.dof, cfg.home)
                 self.boxes[cfg.id] = box
@@ -85,7 +118,6 @@ class SimRuntime:
                     on_event=partial(on_event, cfg.id) if on_event is not None else None,
                     rt_priority=rt_priority,
                 )
-            self.world.rt_priority = None if rt_priority is None else max(1, rt_priority - 1)
             if clock_mode == "lockstep":
                 self.runner = LockstepRunner(self.world, self.dispatchers.values(), self.clock)  # type: ignore[arg-type]
         except BaseException:
@@ -108,7 +140,10 @@ class SimRuntime:
         if self.switch_interval is not None and self._saved_switch_interval is None:
             self._saved_switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(self.switch_interval)
-        self.world.start()
+        if self.sim is not None:
+            self.sim.start()
+        else:
+            self.world.start()  # type: ignore[union-attr]
         for d in self.dispatchers.values():
             d.start()
 
@@ -121,10 +156,14 @@ class SimRuntime:
             self.runner.stop(timeout)
         for d in self.dispatchers.values():
             d.stop(timeout)
-        self.world.stop(timeout)
+        if self.world is not None:
+            self.world.stop(timeout)
         for drv in self.drivers.values():
             drv.close()
-        self.world.close()
+        if self.world is not None:
+            self.world.close()
+        if self.sim is not None:
+            self.sim.close(timeout)
         if self._saved_switch_interval is not None:
             sys.setswitchinterval(self._saved_switch_interval)
             self._saved_switch_interval = None

@@ -200,10 +200,11 @@ class SimWorld:
         return self._joints[robot_id][joint_name]
 
     # -- stepping -------------------------------------------------------------------------------
-    def add_step_hook(self, fn: StepHook) -> None:
-        """Run ``fn()`` before every physics step, with :attr:`lock` held (physics thread)."""
+    def add_step_hook(self, fn: StepHook, *, first: bool = False) -> None:
+        """Run ``fn()`` before every physics step, with :attr:`lock` held (physics thread); after the
+        hooks registered before it, or (``first``) before all of them."""
         with self.lock:
-            self._hooks = [*self._hooks, fn]
+            self._hooks = [fn, *self._hooks] if first else [*self._hooks, fn]
 
     def add_post_step_hook(self, fn: StepHook) -> None:
         """Run ``fn()`` after every physics step, with :attr:`lock` held (e.g. sampling the state)."""

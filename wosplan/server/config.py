@@ -19,6 +19,8 @@ class ServerSettings(BaseSettings):
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
     threads (physics one below; Linux, needs CAP_SYS_NICE; refused → normal priority and a warning).
+    physics: where the realtime physics runs: ``process`` (default on POSIX: pybullet in a child
+    process, off the daemon's GIL) or ``thread`` (in the daemon; lockstep and the GUI always).
     """
 
     model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
@@ -32,3 +34,4 @@ class ServerSettings(BaseSettings):
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False
     rt_priority: int | None = Field(None, ge=1, le=99)
+    physics: Literal["process", "thread"] | None = None

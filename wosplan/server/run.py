@@ -64,6 +64,15 @@ def check_bind(settings: ServerSettings) -> None:
         )
 
 
+def check_physics(settings: ServerSettings) -> None:
+    """Refuse ``physics=process`` where it cannot run (raises :class:`ServeRefusedError`)."""
+    if settings.physics == "process" and (settings.clock == "lockstep" or settings.gui):
+        raise ServeRefusedError(
+            "--physics process needs --clock realtime without --gui: lockstep and the GUI step the "
+            "world in the daemon's own process; use --physics thread (or leave it out)"
+        )
+
+
 def configure_logging(level: str) -> None:
     """Log to stderr at ``level`` (name like ``info`` or ``debug``) for wosplan and uvicorn."""
     numeric = logging.getLevelName(level.upper())
@@ -173,6 +182,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     """Run the daemon until interrupted. Raises :class:`ServeRefusedError` before building anything when
     the configuration is unsafe or invalid."""
     check_bind(settings)
+    check_physics(settings)
     configure_logging(settings.log_level)
     from wosplan.config import load_cell
     from wosplan.server.app import create_app
@@ -187,6 +197,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
         gui=settings.gui,
         limits=ServiceLimits(max_waypoints=settings.max_waypoints),
         rt_priority=settings.rt_priority,
+        physics=settings.physics,
     )
     try:
         app = create_app(

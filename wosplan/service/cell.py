@@ -7,8 +7,9 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 from wosplan.config.schema import CellConfig, RobotConfig
-from wosplan.dispatch.runtime import SimRuntime
+from wosplan.dispatch.runtime import PhysicsMode, SimRuntime
 from wosplan.drivers.gripper import SimGripper
+from wosplan.drivers.process import RemoteGripper
 from wosplan.errors import UnknownRobotError
 from wosplan.service.robot import RobotService, ServiceLimits
 
@@ -25,6 +26,8 @@ class CellService:
     Args:
         cell: the cell config. clock_mode: ``realtime`` or ``lockstep``. gui: pybullet GUI.
         limits: request caps, shared by all robots. trace_seconds: trace history [s].
+        rt_priority: opt-in SCHED_FIFO priority of the dispatchers. physics: where the realtime
+            physics runs (``process`` by default, or ``thread``; see SimRuntime).
 
     Attributes:
         runtime: the :class:`~wosplan.dispatch.runtime.SimRuntime`. robots: services by id.
@@ -40,6 +43,7 @@ class CellService:
         limits: ServiceLimits | None = None,
         trace_seconds: float = 60.0,
         rt_priority: int | None = None,
+        physics: PhysicsMode | None = None,
     ) -> None:
         self.cell = cell
         self.on_motion: MotionSink | None = None
@@ -50,6 +54,7 @@ class CellService:
             on_event=self._on_event,
             trace_seconds=trace_seconds,
             rt_priority=rt_priority,
+            physics=physics,
         )
         self.robots: dict[str, RobotService] = {}
         try:
@@ -66,9 +71,13 @@ class CellService:
             self.runtime.stop()
             raise
 
-    def _make_gripper(self, cfg: RobotConfig) -> SimGripper | None:
+    def _make_gripper(self, cfg: RobotConfig) -> SimGripper | RemoteGripper | None:
         """The robot's simulated gripper, or None for a robot without one."""
-        return None if cfg.gripper is None else SimGripper(self.runtime.world, cfg)
+        if cfg.gripper is None:
+            return None
+        if self.runtime.sim is not None:
+            return self.runtime.sim.grippers[cfg.id]
+        return SimGripper(self.runtime.world, cfg)
 
     # -- events ----------------------------------------------------------------------------------
     def _on_event(

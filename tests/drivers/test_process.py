@@ -1,0 +1,125 @@
+"""The physics process: shared-memory read/write, the shared robot clock, fault drills, grippers,
+errors from the child, a child that dies, and a clean stop (real time, a real child process)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from wosplan.dispatch.clock import RealtimeClock
+from wosplan.dispatch.runtime import SimRuntime
+from wosplan.drivers.process import SimProcess, supported
+from wosplan.errors import ConfigError, DriverError, ValidationError
+
+pytestmark = pytest.mark.skipif(not supported(), reason="the physics process needs POSIX")
+
+
+def _wait(pred, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+@pytest.fixture(scope="module")
+def sim(default_cell, cell_of):
+    """One child with fr3 (position driver, gripper) and ur5 (torque PID), stepping in real time."""
+    clock = RealtimeClock()
+    before = set(threading.enumerate())
+    s = SimProcess(cell_of(default_cell, "fr3", "ur5"), clock)
+    s.start()
+    yield s, clock
+    s.close()
+    assert not s.alive
+    assert set(threading.enumerate()) == before  # the link thread is joined
+
+
+def test_references_reach_the_child_and_states_come_back(sim) -> None:
+    s, clock = sim
+    d = s.drivers["fr3"]
+    assert _wait(lambda: s.steps > 50)
+    # the child steps on this process's robot clock: ~1 kHz since its start, never ahead of it
+    steps, now = s.steps, clock.now()
+    assert steps * 0.001 <= now + 0.002
+    q0, _ = d.read()
+    target = q0.copy()
+    target[0] += 0.1
+    t_end = time.monotonic() + 0.6
+    while time.monotonic() < t_end:  # a dispatcher would write every tick; hold the target
+        d.write(target, np.zeros(7), np.zeros(7))
+        time.sleep(0.01)
+    q1, qd1 = d.read()
+    assert abs(q1[0] - target[0]) < 2e-3 and np.abs(q1[1:] - q0[1:]).max() < 2e-3
+    assert np.abs(qd1).max() < 0.05  # settled
+    # the torque-controlled arm in the same child holds its home under gravity
+    qu, _ = s.drivers["ur5"].read()
+    np.testing.assert_allclose(qu, s.cell.robot("ur5").home, atol=5e-3)
+
+
+def test_a_fault_drill_blocks_read_and_write_until_reset(sim) -> None:
+    s, _ = sim
+    d = s.drivers["fr3"]
+    d.inject_fault("servo overheated")
+    with pytest.raises(DriverError, match="servo overheated"):
+        d.read()
+    with pytest.raises(DriverError, match="servo overheated"):
+        d.write(np.zeros(7), np.zeros(7), np.zeros(7))
+    assert s.drivers["ur5"].fault is None  # the other robot is untouched
+    d.reset()
+    assert d.fault is None
+    q, _ = d.read()
+    time.sleep(0.2)
+    np.testing.assert_allclose(d.read()[0], q, atol=1e-3)  # reset holds the current position
+    assert d.fault is None  # the drill's fault report from the child did not come back after reset
+
+
+def test_gripper_commands_run_in_the_child_and_its_errors_come_back_typed(sim) -> None:
+    s, _ = sim
+    assert set(s.grippers) == {"fr3"}  # ur5 has none
+    g = s.grippers["fr3"]
+    out = g.command("open", timeout=5.0)
+    assert out["action"] == "open" and out["width"] > 0.07 and out["grasped"] is False
+    st = g.state()
+    assert st["width"] > 0.07 and st["moving"] is False
+    with pytest.raises(ValidationError) as info:
+        g.command("close", width=5.0)
+    assert info.value.details["field"] == "width" and info.value.details["max"] == pytest.approx(0.08)
+    with pytest.raises(ValidationError, match="action"):
+        g.command("squeeze")
+
+
+def test_a_child_that_dies_faults_every_robot_and_stops_cleanly(default_cell, cell_of) -> None:
+    s = SimProcess(cell_of(default_cell, "lite6"), RealtimeClock())
+    s.start()
+    d = s.drivers["lite6"]
+    d.read()
+    os.kill(s.pid, signal.SIGKILL)
+    assert _wait(lambda: d.fault is not None)
+    assert "exited" in d.fault
+    with pytest.raises(DriverError, match="exited"):
+        d.read()
+    with pytest.raises(DriverError):
+        d.reset()
+    s.close()
+    s.close()  # idempotent
+
+
+def test_a_world_the_child_cannot_build_raises_the_childs_error(default_cell, cell_of) -> None:
+    bad = dataclasses.replace(cell_of(default_cell, "lite6"), physics_dt=0.01)
+    with pytest.raises(ConfigError, match="physics_dt"):
+        SimProcess(bad, RealtimeClock())
+
+
+def test_process_physics_needs_the_realtime_clock(default_cell, cell_of) -> None:
+    with pytest.raises(ValidationError, match="physics"):
+        SimRuntime(cell_of(default_cell, "lite6"), clock_mode="lockstep", physics="process")
+    with pytest.raises(ValidationError, match="physics"):
+        SimRuntime(cell_of(default_cell, "lite6"), clock_mode="realtime", physics="elsewhere")  # type: ignore[arg-type]

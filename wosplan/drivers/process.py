@@ -1,0 +1,545 @@
+"""The simulated cell's physics in a child process of its own (real time).
+
+pybullet's ``stepSimulation`` holds the GIL for ~0.1 ms a step and the drivers' physics-rate hooks
+are Python: at 1 kHz that is ~40 % of a core inside the daemon's interpreter, and every planning,
+IK and server thread queues for the GIL behind it (docs/NOTES.md: a WebSocket teleop reply took
+p50 5.0 / p99 166 ms with the physics thread in the daemon, 2.5 / 11 ms without it). So in real
+time the daemon runs the world the way a real arm's controller runs, outside its process:
+:class:`SimProcess` starts a child that steps the same :class:`~wosplan.drivers.world.SimWorld`,
+drivers and grippers on the same robot clock, and the daemon sees each arm through a
+:class:`RemoteDriver` and each gripper through a :class:`RemoteGripper`.
+
+* References and measured states cross in shared memory, one slot per robot guarded by a
+  sequence counter (a seqlock: the writer makes the counter odd, writes, makes it even; a reader
+  retries while it is odd or changed). A dispatcher tick only copies a few floats: no pipe, no
+  lock, no wait. (x86 keeps stores, and loads, in order; that is what the seqlock relies on.)
+* The child's pre-step hook hands a new reference to the pybullet driver (which extrapolates it
+  at the physics rate, as in process); its post-step hook publishes the joint state, the gripper
+  state and the step counters, and reports a new driver fault as a message.
+* Everything else is a message on a pipe: reset, fault drills and gripper commands (those run in
+  threads of their own in the child and block only the caller, a server worker). Errors come back
+  as the same :mod:`wosplan.errors` class, message and details.
+* The child ignores SIGINT (Ctrl-C reaches the daemon, which stops it) and exits when the pipe
+  closes (the daemon died). If the child dies, every driver faults with that reason.
+
+The in-process physics thread stays available (``SimRuntime(physics="thread")``): lockstep needs
+it, and so does code that reaches into the pybullet world (the dynamic-grasp example).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import logging
+import mmap
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from wosplan import errors as _errors
+from wosplan.config.schema import CellConfig, RobotConfig
+from wosplan.drivers.base import Driver
+from wosplan.errors import DriverError, WosplanError
+
+__all__ = ["RemoteDriver", "RemoteGripper", "SimProcess"]
+
+log = logging.getLogger("wosplan.sim")
+
+#: [s] to wait for the child to build the world (a first start imports pybullet and pinocchio)
+START_TIMEOUT = 60.0
+#: [s] to wait for an answer to a reset or a fault drill
+CALL_TIMEOUT = 15.0
+#: [s] to wait for the child to stop before it is terminated
+STOP_TIMEOUT = 5.0
+
+
+def supported() -> bool:
+    """Whether the physics can run in a child process here (POSIX: fd passing, fork-free spawn)."""
+    return os.name == "posix"
+
+
+def _shm_dir() -> str | None:
+    """Where the shared block's file lives: RAM-backed /dev/shm when there is one."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+class _Layout:
+    """Where each robot's slots sit in the shared float block, and its three sequence counters
+    (reference, measured state, gripper state). The block ends with two globals: physics steps
+    taken and steps dropped."""
+
+    def __init__(self, cell: CellConfig) -> None:
+        self.index: dict[str, int] = {}
+        self.ref: dict[str, slice] = {}
+        self.meas: dict[str, slice] = {}
+        self.grip: dict[str, slice] = {}
+        off = 0
+        for i, cfg in enumerate(cell.robots):
+            d = cfg.dof
+            self.index[cfg.id] = i
+            self.ref[cfg.id] = slice(off, off + 3 * d)
+            off += 3 * d
+            self.meas[cfg.id] = slice(off, off + 2 * d)
+            off += 2 * d
+            self.grip[cfg.id] = slice(off, off + 3)  # width [m], grasped, moving
+            off += 3
+        self.steps = off
+        self.missed = off + 1
+        self.n_floats = off + 2
+        self.n_seqs = 3 * len(cell.robots)
+        self.nbytes = 8 * (self.n_floats + self.n_seqs)
+
+    def views(self, buf) -> tuple[np.ndarray, np.ndarray]:
+        """(floats, sequence counters) over a shared buffer of :attr:`nbytes`."""
+        floats = np.frombuffer(buf, dtype=np.float64, count=self.n_floats)
+        seqs = np.frombuffer(buf, dtype=np.int64, count=self.n_seqs, offset=8 * self.n_floats)
+        return floats, seqs
+
+
+def _seq_write(seq: np.ndarray, i: int, view: np.ndarray, values: Any) -> None:
+    s = int(seq[i])
+    seq[i] = s + 1
+    view[...] = values
+    seq[i] = s + 2
+
+
+def _seq_read(seq: np.ndarray, i: int, view: np.ndarray, out: np.ndarray) -> int:
+    """Copy a consistent ``view`` into ``out``; returns its counter (-1 if no consistent copy was
+    made in 1000 tries, ``out`` then holds the last attempt: the writer stalled mid-write)."""
+    for _ in range(1000):
+        s1 = int(seq[i])
+        if s1 & 1:
+            continue
+        np.copyto(out, view)
+        if int(seq[i]) == s1:
+            return s1
+    return -1
+
+
+def _error_payload(exc: BaseException) -> tuple[str, str, dict[str, Any]]:
+    if isinstance(exc, WosplanError):
+        return type(exc).__name__, exc.message, dict(exc.details)
+    return "DriverError", f"{type(exc).__name__}: {exc}", {}
+
+
+def _rebuild_error(name: str, message: str, details: dict[str, Any]) -> WosplanError:
+    cls = getattr(_errors, name, None)
+    if not (isinstance(cls, type) and issubclass(cls, WosplanError)):
+        cls = DriverError
+    try:
+        return cls(message, **details)
+    except TypeError:  # a class with a different signature: keep the message
+        return DriverError(message, **details)
+
+
+# -- the child ----------------------------------------------------------------------------------
+class _ChildBridge:
+    """The child's side: step hooks between the shared block and the drivers (physics thread)."""
+
+    def __init__(self, layout, floats, seqs, drivers, grippers, world, send) -> None:
+        self.layout, self.f, self.seq = layout, floats, seqs
+        self.drivers, self.grippers, self.world, self.send = drivers, grippers, world, send
+        self.ids = list(drivers)
+        self.last_ref = {rid: 0 for rid in self.ids}
+        self.reported: dict[str, str | None] = {rid: None for rid in self.ids}
+        self.buf = {rid: np.zeros(3 * drivers[rid].dof) for rid in self.ids}
+
+    def pull(self) -> None:
+        """Before each step: hand every new reference to its driver."""
+        lay = self.layout
+        for rid in self.ids:
+            i = 3 * lay.index[rid]
+            s = int(self.seq[i])
+            if s == self.last_ref[rid] or s & 1:
+                continue
+            buf = self.buf[rid]
+            got = _seq_read(self.seq, i, self.f[lay.ref[rid]], buf)
+            if got < 0:
+                continue
+            self.last_ref[rid] = got
+            d = self.drivers[rid].dof
+            with contextlib.suppress(DriverError):  # faulted: the daemon knows (a fault message)
+                self.drivers[rid].write(buf[:d], buf[d : 2 * d], buf[2 * d :])
+
+    def push(self) -> None:
+        """After each step: publish states and counters; report new faults."""
+        lay = self.layout
+        for rid in self.ids:
+            drv = self.drivers[rid]
+            i = 3 * lay.index[rid]
+            q, qd = drv._meas
+            _seq_write(self.seq, i + 1, self.f[lay.meas[rid]], np.concatenate((q, qd)))
+            g = self.grippers.get(rid)
+            if g is not None:
+                st = g.state()
+                _seq_write(self.seq, i + 2, self.f[lay.grip[rid]],
+                           (st["width"], float(st["grasped"]), float(st["moving"])))
+            fault = drv.fault
+            if fault != self.reported[rid]:
+                self.reported[rid] = fault
+                if fault is not None:
+                    self.send(("fault", rid, fault))
+        self.f[lay.steps] = float(self.world.steps)
+        self.f[lay.missed] = float(self.world.missed_steps)
+
+
+def _child_entry(fd: int) -> None:
+    """``python -m wosplan.drivers.process FD``: the physics process. Its first message on the
+    socket ``FD`` says what to build: the cell, the clock origin, the shared file, the priority."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the daemon's; it stops us
+    conn = Connection(fd)
+    _, cell, origin, path, rt_priority = conn.recv()
+    with open(path, "r+b") as fh:
+        buf = mmap.mmap(fh.fileno(), _Layout(cell).nbytes)
+    _child_main(cell, origin, buf, conn, rt_priority)
+
+
+def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | None) -> None:
+    """Build the world, then serve commands until ``stop`` or until the daemon is gone."""
+    send_lock = threading.Lock()
+
+    def send(msg: tuple) -> None:
+        with send_lock, contextlib.suppress(OSError, EOFError, BrokenPipeError):
+            conn.send(msg)
+
+    world = None
+    try:
+        from wosplan.dispatch.clock import RealtimeClock
+        from wosplan.drivers.factory import create_sim_driver
+        from wosplan.drivers.gripper import SimGripper
+        from wosplan.drivers.world import SimWorld
+
+        layout = _Layout(cell)
+        floats, seqs = layout.views(buf)
+        world = SimWorld(cell, clock=RealtimeClock(origin=origin))
+        world.rt_priority = rt_priority
+        drivers = {cfg.id: create_sim_driver(world, cfg) for cfg in cell.robots}
+        grippers = {cfg.id: SimGripper(world, cfg) for cfg in cell.robots if cfg.gripper is not None}
+        bridge = _ChildBridge(layout, floats, seqs, drivers, grippers, world, send)
+        world.add_step_hook(bridge.pull, first=True)
+        world.add_post_step_hook(bridge.push)
+        with world.lock:
+            bridge.push()  # the initial state, before anyone reads it
+    except BaseException as exc:
+        send(("failed", *_error_payload(exc)))
+        if world is not None:
+            world.close()
+        return
+    send(("ready",))
+
+    def run(req_id: int, fn, *args) -> None:
+        try:
+            send(("reply", req_id, True, fn(*args)))
+        except BaseException as exc:
+            send(("reply", req_id, False, _error_payload(exc)))
+
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break  # the daemon is gone
+            op = msg[0]
+            if op == "stop":
+                break
+            if op == "start":
+                world.start()
+            elif op == "reset":
+                run(msg[1], drivers[msg[2]].reset)
+            elif op == "fault":
+                run(msg[1], drivers[msg[2]].inject_fault, msg[3])
+            elif op == "gripper":
+                req_id, rid, args = msg[1], msg[2], msg[3]
+                threading.Thread(
+                    target=run, args=(req_id, grippers[rid].command, *args), daemon=True,
+                    name=f"wosplan-gripper-{rid}",
+                ).start()
+    finally:
+        world.stop()
+        for g in grippers.values():
+            g.close()
+        for drv in drivers.values():
+            drv.close()
+        world.close()
+        send(("bye",))
+        with contextlib.suppress(OSError):
+            conn.close()
+
+
+# -- the daemon's side --------------------------------------------------------------------------
+class SimProcess:
+    """The physics of ``cell`` in a child process (module docstring).
+
+    Args:
+        cell: the cell. clock: the daemon's robot clock (its origin is shared with the child).
+        rt_priority: opt-in SCHED_FIFO priority of the child's physics thread.
+        start_timeout: seconds to wait for the child to build the world.
+
+    Attributes:
+        drivers: a :class:`RemoteDriver` per robot id. grippers: a :class:`RemoteGripper` per robot
+            with a gripper. pid: the child's process id.
+
+    Raises:
+        DriverError (or the child's own error class): the child could not build the world.
+    """
+
+    def __init__(self, cell: CellConfig, clock: Any, *, rt_priority: int | None = None,
+                 start_timeout: float = START_TIMEOUT) -> None:
+        if not supported():
+            raise DriverError("the physics process needs POSIX; use physics='thread'", platform=sys.platform)
+        self.cell = cell
+        self.layout = layout = _Layout(cell)
+        self._send_lock = threading.Lock()
+        self._pending: dict[int, list] = {}
+        self._pending_lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._closed = False
+        self.exit_reason: str | None = None
+        # the shared block: a RAM-backed file both processes map; unlinked once the child has it
+        fd, path = tempfile.mkstemp(prefix="wosplan-sim-", dir=_shm_dir())
+        try:
+            os.ftruncate(fd, layout.nbytes)
+            self._mm = mmap.mmap(fd, layout.nbytes)
+        finally:
+            os.close(fd)
+        self.floats, self.seqs = layout.views(self._mm)
+        ours, theirs = socket.socketpair()
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "wosplan.drivers.process", str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+            )
+        except OSError as exc:
+            ours.close()
+            os.unlink(path)
+            raise DriverError(f"cannot start the physics process: {exc}") from exc
+        finally:
+            theirs.close()
+        self.pid = self._proc.pid
+        self._conn = Connection(ours.detach())
+        try:
+            self._conn.send(("init", cell, clock.origin, path, rt_priority))
+            if not self._conn.poll(start_timeout):
+                raise DriverError(f"the physics process did not start within {start_timeout:g} s",
+                                  timeout=start_timeout)
+            msg = self._conn.recv()
+            if msg[0] == "failed":
+                raise _rebuild_error(*msg[1:])
+            if msg[0] != "ready":
+                raise DriverError(f"the physics process sent {msg[0]!r} instead of 'ready'")
+        except (EOFError, OSError) as exc:
+            self._kill()
+            code = self._proc.poll()
+            raise DriverError(f"the physics process exited during start-up (code {code})") from exc
+        except BaseException:
+            self._kill()
+            raise
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        self.drivers: dict[str, RemoteDriver] = {cfg.id: RemoteDriver(self, cfg) for cfg in cell.robots}
+        self.grippers: dict[str, RemoteGripper] = {
+            cfg.id: RemoteGripper(self, cfg) for cfg in cell.robots if cfg.gripper is not None
+        }
+        self._reader = threading.Thread(target=self._read_loop, name="wosplan-sim-link", daemon=True)
+        self._reader.start()
+
+    # -- messages -------------------------------------------------------------------------------
+    def _send(self, msg: tuple) -> None:
+        with self._send_lock:
+            try:
+                self._conn.send(msg)
+            except (OSError, EOFError, BrokenPipeError) as exc:
+                raise DriverError(f"the physics process is gone: {self.exit_reason or exc}") from exc
+
+    def call(self, op: str, robot_id: str, *args: Any, timeout: float = CALL_TIMEOUT) -> Any:
+        """Run ``op`` for a robot in the child and wait for its answer (re-raising its error)."""
+        if self._closed:
+            raise DriverError("the physics process was stopped", robot_id=robot_id)
+        req_id = next(self._ids)
+        slot: list = [threading.Event(), None]
+        with self._pending_lock:
+            self._pending[req_id] = slot
+        try:
+            if op == "gripper":
+                self._send(("gripper", req_id, robot_id, args))
+            else:
+                self._send((op, req_id, robot_id, *args))
+            if not slot[0].wait(timeout):
+                raise DriverError(f"the physics process did not answer {op} for {robot_id!r} within "
+                                  f"{timeout:g} s", robot_id=robot_id, timeout=timeout)
+        finally:
+            with self._pending_lock:
+                self._pending.pop(req_id, None)
+        ok, payload = slot[1]
+        if not ok:
+            raise _rebuild_error(*payload)
+        return payload
+
+    def _read_loop(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError):
+                break
+            kind = msg[0]
+            if kind == "reply":
+                with self._pending_lock:
+                    slot = self._pending.get(msg[1])
+                if slot is not None:
+                    slot[1] = (msg[2], msg[3])
+                    slot[0].set()
+            elif kind == "fault":
+                drv = self.drivers.get(msg[1])
+                if drv is not None and drv.fault != msg[2]:  # (a drill set it here already)
+                    drv.fault = msg[2]
+                    log.error("simulated robot %s faulted: %s", msg[1], msg[2])
+            elif kind == "bye":
+                break
+        # the child is gone (stopped, or died): nothing will answer or step any more
+        if not self._closed:
+            code = self._proc.poll()
+            self.exit_reason = f"the physics process exited (code {code})"
+            log.error("%s; every simulated robot is faulted", self.exit_reason)
+            for drv in self.drivers.values():
+                drv.fault = drv.fault or self.exit_reason
+        with self._pending_lock:
+            for slot in self._pending.values():
+                slot[1] = (False, ("DriverError", self.exit_reason or "the physics process was stopped", {}))
+                slot[0].set()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start stepping physics in the child."""
+        self._send(("start",))
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    @property
+    def steps(self) -> int:
+        """Physics steps the child has taken."""
+        return int(self.floats[self.layout.steps])
+
+    @property
+    def missed_steps(self) -> int:
+        """Real-time physics steps the child dropped (too far behind)."""
+        return int(self.floats[self.layout.missed])
+
+    def close(self, timeout: float = STOP_TIMEOUT) -> None:
+        """Stop the child (it closes pybullet) and join it and the link thread (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(DriverError):
+            self._send(("stop",))
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(timeout)
+        self._kill()
+        if self._reader.is_alive():
+            self._reader.join(timeout)
+        with contextlib.suppress(OSError):
+            self._conn.close()
+
+    def _kill(self) -> None:
+        for stop in (self._proc.terminate, self._proc.kill):
+            if self._proc.poll() is not None:
+                return
+            stop()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(2.0)
+
+
+class RemoteDriver(Driver):
+    """A robot of a :class:`SimProcess`: read and write go through shared memory (module docstring),
+    reset and fault drills are messages to the child."""
+
+    def __init__(self, sim: SimProcess, config: RobotConfig) -> None:
+        self.sim = sim
+        self.config = config
+        self.robot_id = config.id
+        self.dof = config.dof
+        self.fault = None
+        lay = sim.layout
+        i = 3 * lay.index[config.id]
+        self._ref_seq, self._meas_seq = i, i + 1
+        self._ref_view = sim.floats[lay.ref[config.id]]
+        self._meas_view = sim.floats[lay.meas[config.id]]
+        self._meas = np.zeros(2 * self.dof)
+        self._ref = np.zeros(3 * self.dof)
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint state after the child's latest physics step (copies)."""
+        self._check()
+        _seq_read(self.sim.seqs, self._meas_seq, self._meas_view, self._meas)
+        d = self.dof
+        return self._meas[:d].copy(), self._meas[d:].copy()
+
+    def write(self, q_ref: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> None:
+        self._check()
+        d = self.dof
+        ref = self._ref
+        ref[:d] = q_ref
+        ref[d : 2 * d] = qd_ref
+        ref[2 * d :] = qdd_ref
+        _seq_write(self.sim.seqs, self._ref_seq, self._ref_view, ref)
+
+    def reset(self) -> None:
+        """Clear the fault: the child holds the current position and re-initialises the motors."""
+        if not self.sim.alive:
+            raise DriverError(f"cannot reset: {self.sim.exit_reason or 'the physics process is gone'}",
+                              robot=self.robot_id)
+        self.sim.call("reset", self.robot_id)
+        self.fault = None
+
+    def inject_fault(self, reason: str = "injected fault") -> None:
+        """Fault drill: read/write raise DriverError until reset; the child's brakes hold the joints."""
+        self.fault = reason
+        with contextlib.suppress(DriverError):
+            self.sim.call("fault", self.robot_id, reason)
+
+
+class RemoteGripper:
+    """A robot's :class:`~wosplan.drivers.gripper.SimGripper`, running in the physics process.
+
+    ``command`` blocks its caller until the child's gripper reports the stop (or raises the
+    child's ValidationError / DriverError); ``state`` reads the shared block (no message).
+    """
+
+    def __init__(self, sim: SimProcess, config: RobotConfig) -> None:
+        self.sim = sim
+        self.robot_id = config.id
+        self.config = config
+        lay = sim.layout
+        self._seq = 3 * lay.index[config.id] + 2
+        self._view = sim.floats[lay.grip[config.id]]
+        self._buf = np.zeros(3)
+        self._closed = False
+
+    def command(self, action: str, width: float | None = None, force: float | None = None, *,
+                timeout: float = 10.0) -> dict[str, Any]:
+        """Open or close the fingers and block until they stop (see SimGripper.command)."""
+        if self._closed:
+            raise DriverError(f"robot {self.robot_id!r} gripper was shut down", robot_id=self.robot_id)
+        return self.sim.call("gripper", self.robot_id, action, width, force, timeout=timeout + 5.0)
+
+    def state(self) -> dict[str, Any]:
+        """``{"width" [m], "grasped", "moving"}`` as of the child's latest step."""
+        _seq_read(self.sim.seqs, self._seq, self._view, self._buf)
+        return {"width": float(self._buf[0]), "grasped": bool(self._buf[1]), "moving": bool(self._buf[2])}
+
+    def close(self) -> None:
+        self._closed = True
+
+
+if __name__ == "__main__":
+    _child_entry(int(sys.argv[1]))
