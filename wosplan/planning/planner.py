@@ -167,9 +167,11 @@ class Planner:
         return self.limits.dof
 
     # -- structure cache -------------------------------------------------------------------------
-    def structure(self, durations: np.ndarray) -> QPStructure:
-        """The (cached) QP structure for these durations."""
-        key = durations.tobytes()
+    def structure(self, durations: np.ndarray, key: bytes | None = None) -> QPStructure:
+        """The (cached) QP structure for these durations (``key``: ``durations.tobytes()`` if the
+        caller has it already)."""
+        if key is None:
+            key = durations.tobytes()
         st = self._cache.get(key)
         if st is not None:
             self._cache.move_to_end(key)
@@ -373,11 +375,8 @@ class Planner:
             err.args = (err.message,)
         timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         paths = tuple(att.joint_paths)
-        path = (
-            "fast"
-            if all(p == "fast" for p in paths)
-            else ("qp" if all(p != "fast" for p in paths) else "mixed")
-        )
+        n_fast = paths.count("fast")
+        path = "fast" if n_fast == len(paths) else ("qp" if n_fast == 0 else "mixed")
         if not att.ok:
             return Solution(
                 False,
@@ -441,7 +440,8 @@ class Planner:
         if robust is None:
             robust = 2 if locate else 0
         tb = time.perf_counter()
-        st = self.structure(D)
+        key = D.tobytes()
+        st = self.structure(D, key)
         ts = time.perf_counter()
         timing["build_ms"] += (ts - tb) * 1e3
         b = st.rhs(q0, qd0, qdd0, W)
@@ -493,7 +493,7 @@ class Planner:
             )
             break
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
-        self._account(D.tobytes(), st)
+        self._account(key, st)
         if len(bad_joints):
             tables = None  # the QP changed some joints: the tables are rebuilt from X
         return _Attempt(error is None, X, paths, error, iters, tables)

@@ -425,8 +425,8 @@ class QPStructure:
         # passes the whole-segment hull test (hull_within) never needs them
         self._core = core = _core_for(self)
         self.A_eq, self.H = core.A, core.H
-        self._wp_rows = np.arange(3, 3 + N)
-        self._jp_rows = 3 + N + 3 * np.arange(N - 1)
+        self._wp_rows = slice(3, 3 + N)  # the waypoint rows, then every third junction row
+        self._jp_rows = slice(3 + N, 3 + N + 3 * (N - 1), 3)
         self._osqp = None
         self._osqp_robust = None
         self._reduced = None
