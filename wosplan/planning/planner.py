@@ -517,6 +517,7 @@ class Planner:
         ends with an exact equality projection. Returns ``(x, solver, effort in OSQP iterations,
         within limits)``.
         """
+        st.prepare_qp()
         lower = np.concatenate((b, lo))
         upper = np.concatenate((b, hi))
         iters = 0

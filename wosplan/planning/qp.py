@@ -748,6 +748,12 @@ class QPStructure:
                 self._S_dense = None  # the largest array; rebuilt on demand (QP checks only)
         return self._fast_maps
 
+    def prepare_qp(self) -> None:
+        """Before QP work on this structure: build the explicit solution map (dense; once per
+        duration ratios, shared), so that the QP's many equality projections are products."""
+        if self.dense:
+            self._core.solution_map  # noqa: B018 - built and cached on access
+
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
         """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""
         M = self._core._M
