@@ -20,6 +20,12 @@ from wosplan.errors import ConfigError, DriverError, ValidationError
 pytestmark = pytest.mark.skipif(not supported(), reason="the physics process needs POSIX")
 
 
+def _shm_files() -> set[str]:
+    if not os.path.isdir("/dev/shm"):
+        return set()
+    return {f for f in os.listdir("/dev/shm") if f.startswith("wosplan-sim-")}
+
+
 def _wait(pred, timeout: float = 5.0) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -123,3 +129,73 @@ def test_process_physics_needs_the_realtime_clock(default_cell, cell_of) -> None
         SimRuntime(cell_of(default_cell, "lite6"), clock_mode="lockstep", physics="process")
     with pytest.raises(ValidationError, match="physics"):
         SimRuntime(cell_of(default_cell, "lite6"), clock_mode="realtime", physics="elsewhere")  # type: ignore[arg-type]
+
+
+# -- the review's cases: torn reads, timeouts, hangs, stray messages, signals, leftovers ---------
+def test_a_reader_never_returns_a_torn_state(default_cell, cell_of) -> None:
+    """A writer stopped mid-write (odd counter) leaves the reader on its last consistent copy."""
+    s = SimProcess(cell_of(default_cell, "ur5"), RealtimeClock())  # not started: nobody writes
+    try:
+        d = s.drivers["ur5"]
+        q, qd = d.read()
+        i = d._meas_seq
+        saved = int(s.seqs[i])
+        s.seqs[i] = saved + 1  # stand in for the child: counter odd, half the slot rewritten
+        s.floats[s.layout.meas["ur5"]][:3] = 99.0
+        q2, qd2 = d.read()
+        assert not np.any(q2 == 99.0)
+        np.testing.assert_array_equal(q2, q)
+        np.testing.assert_array_equal(qd2, qd)
+        s.seqs[i] = saved + 2  # the write completes: now the new values are consistent
+        assert (d.read()[0][:3] == 99.0).all()
+    finally:
+        s.close()
+
+
+def test_a_message_the_child_cannot_handle_is_an_error_not_a_crash(sim) -> None:
+    s, _ = sim
+    with pytest.raises(DriverError):
+        s.call("reset", "no-such-robot")
+    assert s.alive and s.drivers["fr3"].fault is None
+
+
+def test_gripper_timeout_reaches_the_child(default_cell, cell_of) -> None:
+    s = SimProcess(cell_of(default_cell, "fr3"), RealtimeClock())  # not started: fingers frozen
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(DriverError) as info:
+            s.grippers["fr3"].command("open", timeout=0.5)
+        assert time.monotonic() - t0 < 3.0  # the child's own 0.5 s, not its 10 s default
+        assert info.value.details.get("timeout") == 0.5 and info.value.details.get("action") == "open"
+    finally:
+        s.close()
+
+
+def test_a_hung_child_faults_its_robots_and_sigterm_to_it_is_ignored(default_cell, cell_of) -> None:
+    before = _shm_files()
+    s = SimProcess(cell_of(default_cell, "lite6"), RealtimeClock())
+    try:
+        assert _shm_files() == before  # the shared file is unlinked from the start: nothing to leak
+        s.start()
+        d = s.drivers["lite6"]
+        assert _wait(lambda: s.steps > 10)
+        os.kill(s.pid, signal.SIGTERM)  # a service manager's SIGTERM to the group: the daemon's to handle
+        time.sleep(0.3)
+        assert s.alive
+        d.read()
+        os.kill(s.pid, signal.SIGSTOP)  # hung: alive, but no step
+        try:
+            with pytest.raises(DriverError, match="no step"):
+                end = time.monotonic() + 5.0
+                while time.monotonic() < end:
+                    d.read()
+                    time.sleep(0.05)
+        finally:
+            os.kill(s.pid, signal.SIGCONT)
+        assert _wait(lambda: s.steps > 0)
+        d.reset()  # stepping again: reset clears the fault
+        assert d.fault is None
+        d.read()
+    finally:
+        s.close()
+    assert not s.alive

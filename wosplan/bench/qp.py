@@ -403,6 +403,9 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
 def run(cfg: QPBenchConfig) -> dict[str, Any]:
     """Run the bench; every figure in one JSON-able dict (timings in ms, errors in rad)."""
     cfg.check()
+    from wosplan.planning.blas import limit_blas_threads
+
+    limit_blas_threads(1)  # as the daemon runs (planning/blas.py)
     s = _stream(cfg)
     rows = s.pop("rows")
     stats = {k: summarize(v) for k, v in rows.items()}

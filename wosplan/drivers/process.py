@@ -29,16 +29,19 @@ it, and so does code that reaches into the pybullet world (the dynamic-grasp exa
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import logging
 import mmap
 import os
+import platform
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import threading
+import time
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -59,11 +62,15 @@ START_TIMEOUT = 60.0
 CALL_TIMEOUT = 15.0
 #: [s] to wait for the child to stop before it is terminated
 STOP_TIMEOUT = 5.0
+#: [s] of wall time without a physics step after which a RemoteDriver faults (a hung child)
+STALL_TIMEOUT = 1.0
 
 
 def supported() -> bool:
-    """Whether the physics can run in a child process here (POSIX: fd passing, fork-free spawn)."""
-    return os.name == "posix"
+    """Whether the physics can run in a child process here: POSIX (descriptor passing) on x86,
+    whose memory order (stores, and loads, never reordered among themselves) the seqlocks rely
+    on; elsewhere (ARM) the runtime keeps its physics thread."""
+    return os.name == "posix" and platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
 
 
 def _shm_dir() -> str | None:
@@ -111,15 +118,17 @@ def _seq_write(seq: np.ndarray, i: int, view: np.ndarray, values: Any) -> None:
     seq[i] = s + 2
 
 
-def _seq_read(seq: np.ndarray, i: int, view: np.ndarray, out: np.ndarray) -> int:
-    """Copy a consistent ``view`` into ``out``; returns its counter (-1 if no consistent copy was
-    made in 1000 tries, ``out`` then holds the last attempt: the writer stalled mid-write)."""
+def _seq_read(seq: np.ndarray, i: int, view: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> int:
+    """Copy a consistent ``view`` into ``out`` (through ``scratch``, same shape); returns its
+    counter, or -1 when no consistent copy was made in 1000 tries (the writer stopped mid-write):
+    ``out`` then keeps its last consistent value. Never a torn mix."""
     for _ in range(1000):
         s1 = int(seq[i])
         if s1 & 1:
             continue
-        np.copyto(out, view)
+        np.copyto(scratch, view)
         if int(seq[i]) == s1:
+            np.copyto(out, scratch)
             return s1
     return -1
 
@@ -151,6 +160,7 @@ class _ChildBridge:
         self.last_ref = {rid: 0 for rid in self.ids}
         self.reported: dict[str, str | None] = {rid: None for rid in self.ids}
         self.buf = {rid: np.zeros(3 * drivers[rid].dof) for rid in self.ids}
+        self.scratch = {rid: np.zeros(3 * drivers[rid].dof) for rid in self.ids}
 
     def pull(self) -> None:
         """Before each step: hand every new reference to its driver."""
@@ -161,7 +171,7 @@ class _ChildBridge:
             if s == self.last_ref[rid] or s & 1:
                 continue
             buf = self.buf[rid]
-            got = _seq_read(self.seq, i, self.f[lay.ref[rid]], buf)
+            got = _seq_read(self.seq, i, self.f[lay.ref[rid]], buf, self.scratch[rid])
             if got < 0:
                 continue
             self.last_ref[rid] = got
@@ -191,14 +201,18 @@ class _ChildBridge:
         self.f[lay.missed] = float(self.world.missed_steps)
 
 
-def _child_entry(fd: int) -> None:
-    """``python -m wosplan.drivers.process FD``: the physics process. Its first message on the
-    socket ``FD`` says what to build: the cell, the clock origin, the shared file, the priority."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the daemon's; it stops us
-    conn = Connection(fd)
-    _, cell, origin, path, rt_priority = conn.recv()
-    with open(path, "r+b") as fh:
-        buf = mmap.mmap(fh.fileno(), _Layout(cell).nbytes)
+def _child_entry(sock_fd: int, shm_fd: int) -> None:
+    """``python -m wosplan.drivers.process SOCK_FD SHM_FD``: the physics process. Its first message
+    on the socket says what to build: the cell, the clock origin, the priority; ``SHM_FD`` is the
+    shared block (an already unlinked file)."""
+    # Ctrl-C and a service manager's SIGTERM to the whole group are the daemon's to handle: it
+    # stops us (and if it dies, our socket closes and we exit)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn = Connection(sock_fd)
+    _, cell, origin, rt_priority = conn.recv()
+    buf = mmap.mmap(shm_fd, _Layout(cell).nbytes)
+    os.close(shm_fd)
     _child_main(cell, origin, buf, conn, rt_priority)
 
 
@@ -213,6 +227,9 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
     world = None
     try:
         from wosplan.dispatch.clock import RealtimeClock
+        from wosplan.planning.blas import limit_blas_threads
+
+        limit_blas_threads(1)  # the torque PID's RNEA and the drivers' small arrays
         from wosplan.drivers.factory import create_sim_driver
         from wosplan.drivers.gripper import SimGripper
         from wosplan.drivers.world import SimWorld
@@ -238,8 +255,16 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
     def run(req_id: int, fn, *args) -> None:
         try:
             send(("reply", req_id, True, fn(*args)))
-        except BaseException as exc:
+        except BaseException as exc:  # to the caller, including a KeyError for an unknown robot
             send(("reply", req_id, False, _error_payload(exc)))
+
+    def gripper_command(rid: str, action, width, force, timeout: float) -> dict[str, Any]:
+        return grippers[rid].command(action, width, force, timeout=timeout)
+
+    def reset(rid: str) -> None:
+        drivers[rid].reset()
+        with world.lock:
+            bridge.push()  # the state the reset holds, before the daemon's first read after it
 
     try:
         while True:
@@ -253,14 +278,14 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
             if op == "start":
                 world.start()
             elif op == "reset":
-                run(msg[1], drivers[msg[2]].reset)
+                run(msg[1], reset, msg[2])
             elif op == "fault":
-                run(msg[1], drivers[msg[2]].inject_fault, msg[3])
+                run(msg[1], lambda rid, why: drivers[rid].inject_fault(why), msg[2], msg[3])
             elif op == "gripper":
-                req_id, rid, args = msg[1], msg[2], msg[3]
+                req_id, rid, (action, width, force, timeout) = msg[1], msg[2], msg[3]
                 threading.Thread(
-                    target=run, args=(req_id, grippers[rid].command, *args), daemon=True,
-                    name=f"wosplan-gripper-{rid}",
+                    target=run, daemon=True, name=f"wosplan-gripper-{rid}",
+                    args=(req_id, functools.partial(gripper_command, rid, action, width, force, timeout)),
                 ).start()
     finally:
         world.stop()
@@ -302,31 +327,31 @@ class SimProcess:
         self._pending_lock = threading.Lock()
         self._ids = itertools.count(1)
         self._closed = False
+        self.started = False
         self.exit_reason: str | None = None
-        # the shared block: a RAM-backed file both processes map; unlinked once the child has it
+        # the shared block: a RAM-backed file, unlinked at once (nothing to leak), mapped here and
+        # inherited by the child as an open descriptor
         fd, path = tempfile.mkstemp(prefix="wosplan-sim-", dir=_shm_dir())
+        os.unlink(path)
+        ours, theirs = socket.socketpair()
         try:
             os.ftruncate(fd, layout.nbytes)
             self._mm = mmap.mmap(fd, layout.nbytes)
-        finally:
-            os.close(fd)
-        self.floats, self.seqs = layout.views(self._mm)
-        ours, theirs = socket.socketpair()
-        try:
+            self.floats, self.seqs = layout.views(self._mm)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "wosplan.drivers.process", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                [sys.executable, "-m", "wosplan.drivers.process", str(theirs.fileno()), str(fd)],
+                pass_fds=(theirs.fileno(), fd), stdin=subprocess.DEVNULL,
             )
         except OSError as exc:
             ours.close()
-            os.unlink(path)
             raise DriverError(f"cannot start the physics process: {exc}") from exc
         finally:
             theirs.close()
+            os.close(fd)
         self.pid = self._proc.pid
         self._conn = Connection(ours.detach())
         try:
-            self._conn.send(("init", cell, clock.origin, path, rt_priority))
+            self._conn.send(("init", cell, clock.origin, rt_priority))
             if not self._conn.poll(start_timeout):
                 raise DriverError(f"the physics process did not start within {start_timeout:g} s",
                                   timeout=start_timeout)
@@ -342,9 +367,6 @@ class SimProcess:
         except BaseException:
             self._kill()
             raise
-        finally:
-            with contextlib.suppress(OSError):
-                os.unlink(path)
         self.drivers: dict[str, RemoteDriver] = {cfg.id: RemoteDriver(self, cfg) for cfg in cell.robots}
         self.grippers: dict[str, RemoteGripper] = {
             cfg.id: RemoteGripper(self, cfg) for cfg in cell.robots if cfg.gripper is not None
@@ -360,12 +382,17 @@ class SimProcess:
             except (OSError, EOFError, BrokenPipeError) as exc:
                 raise DriverError(f"the physics process is gone: {self.exit_reason or exc}") from exc
 
-    def call(self, op: str, robot_id: str, *args: Any, timeout: float = CALL_TIMEOUT) -> Any:
-        """Run ``op`` for a robot in the child and wait for its answer (re-raising its error)."""
+    def call(self, op: str, robot_id: str, *args: Any, timeout: float = CALL_TIMEOUT,
+             on_ok: Any = None) -> Any:
+        """Run ``op`` for a robot in the child and wait for its answer (re-raising its error).
+
+        on_ok: run by the link thread when the answer is a success, before the caller wakes, so
+        that it is ordered with the child's other messages (a reset clears the fault this way).
+        """
         if self._closed:
             raise DriverError("the physics process was stopped", robot_id=robot_id)
         req_id = next(self._ids)
-        slot: list = [threading.Event(), None]
+        slot: list = [threading.Event(), None, on_ok]
         with self._pending_lock:
             self._pending[req_id] = slot
         try:
@@ -395,6 +422,8 @@ class SimProcess:
                 with self._pending_lock:
                     slot = self._pending.get(msg[1])
                 if slot is not None:
+                    if msg[2] and slot[2] is not None:
+                        slot[2]()
                     slot[1] = (msg[2], msg[3])
                     slot[0].set()
             elif kind == "fault":
@@ -406,6 +435,8 @@ class SimProcess:
                 break
         # the child is gone (stopped, or died): nothing will answer or step any more
         if not self._closed:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(1.0)  # reap it, for its exit code
             code = self._proc.poll()
             self.exit_reason = f"the physics process exited (code {code})"
             log.error("%s; every simulated robot is faulted", self.exit_reason)
@@ -420,6 +451,7 @@ class SimProcess:
     def start(self) -> None:
         """Start stepping physics in the child."""
         self._send(("start",))
+        self.started = True
 
     @property
     def alive(self) -> bool:
@@ -475,12 +507,28 @@ class RemoteDriver(Driver):
         self._ref_view = sim.floats[lay.ref[config.id]]
         self._meas_view = sim.floats[lay.meas[config.id]]
         self._meas = np.zeros(2 * self.dof)
+        self._scratch = np.zeros(2 * self.dof)
         self._ref = np.zeros(3 * self.dof)
+        self._steps_idx = lay.steps
+        self._last_steps = -1.0
+        self._steps_seen_at = time.monotonic()
+        _seq_read(sim.seqs, self._meas_seq, self._meas_view, self._meas, self._scratch)  # initial
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
-        """The joint state after the child's latest physics step (copies)."""
+        """The joint state after the child's latest physics step (copies).
+
+        Raises DriverError when faulted, and faults the driver when the child has taken no physics
+        step for :data:`STALL_TIMEOUT` s of wall time since it was started (stopped or hung: its
+        state would be frozen)."""
         self._check()
-        _seq_read(self.sim.seqs, self._meas_seq, self._meas_view, self._meas)
+        steps = self.sim.floats[self._steps_idx]
+        now = time.monotonic()
+        if steps != self._last_steps:
+            self._last_steps, self._steps_seen_at = steps, now
+        elif self.sim.started and now - self._steps_seen_at > STALL_TIMEOUT:
+            self.fault = f"the physics process took no step for {now - self._steps_seen_at:.1f} s"
+            self._check()
+        _seq_read(self.sim.seqs, self._meas_seq, self._meas_view, self._meas, self._scratch)
         d = self.dof
         return self._meas[:d].copy(), self._meas[d:].copy()
 
@@ -498,7 +546,10 @@ class RemoteDriver(Driver):
         if not self.sim.alive:
             raise DriverError(f"cannot reset: {self.sim.exit_reason or 'the physics process is gone'}",
                               robot=self.robot_id)
-        self.sim.call("reset", self.robot_id)
+        self.sim.call("reset", self.robot_id, on_ok=self._clear_fault)
+        self._steps_seen_at = time.monotonic()
+
+    def _clear_fault(self) -> None:  # link thread, ordered with the child's fault messages
         self.fault = None
 
     def inject_fault(self, reason: str = "injected fault") -> None:
@@ -523,6 +574,7 @@ class RemoteGripper:
         self._seq = 3 * lay.index[config.id] + 2
         self._view = sim.floats[lay.grip[config.id]]
         self._buf = np.zeros(3)
+        self._scratch = np.zeros(3)
         self._closed = False
 
     def command(self, action: str, width: float | None = None, force: float | None = None, *,
@@ -530,11 +582,11 @@ class RemoteGripper:
         """Open or close the fingers and block until they stop (see SimGripper.command)."""
         if self._closed:
             raise DriverError(f"robot {self.robot_id!r} gripper was shut down", robot_id=self.robot_id)
-        return self.sim.call("gripper", self.robot_id, action, width, force, timeout=timeout + 5.0)
+        return self.sim.call("gripper", self.robot_id, action, width, force, timeout, timeout=timeout + 5.0)
 
     def state(self) -> dict[str, Any]:
         """``{"width" [m], "grasped", "moving"}`` as of the child's latest step."""
-        _seq_read(self.sim.seqs, self._seq, self._view, self._buf)
+        _seq_read(self.sim.seqs, self._seq, self._view, self._buf, self._scratch)
         return {"width": float(self._buf[0]), "grasped": bool(self._buf[1]), "moving": bool(self._buf[2])}
 
     def close(self) -> None:
@@ -542,4 +594,4 @@ class RemoteGripper:
 
 
 if __name__ == "__main__":
-    _child_entry(int(sys.argv[1]))
+    _child_entry(int(sys.argv[1]), int(sys.argv[2]))

@@ -4,9 +4,18 @@ Pure library: no server, thread or simulator. :class:`Planner` plans; :class:`So
 was found; :class:`Trajectory` evaluates the result at any time.
 """
 
+from wosplan.planning.blas import limit_blas_threads
 from wosplan.planning.limits import JointLimits
 from wosplan.planning.planner import InfeasiblePolicy, Planner, Solution
 from wosplan.planning.qp import QPStructure
 from wosplan.planning.trajectory import Trajectory
 
-__all__ = ["InfeasiblePolicy", "JointLimits", "Planner", "QPStructure", "Solution", "Trajectory"]
+__all__ = [
+    "InfeasiblePolicy",
+    "JointLimits",
+    "Planner",
+    "QPStructure",
+    "Solution",
+    "Trajectory",
+    "limit_blas_threads",
+]

@@ -11,6 +11,7 @@ from wosplan.dispatch.runtime import PhysicsMode, SimRuntime
 from wosplan.drivers.gripper import SimGripper
 from wosplan.drivers.process import RemoteGripper
 from wosplan.errors import UnknownRobotError
+from wosplan.planning.blas import limit_blas_threads
 from wosplan.service.robot import RobotService, ServiceLimits
 
 __all__ = ["CellService"]
@@ -47,6 +48,7 @@ class CellService:
     ) -> None:
         self.cell = cell
         self.on_motion: MotionSink | None = None
+        limit_blas_threads(1)  # small matrices: BLAS threads only fight the daemon's (planning/blas.py)
         self.runtime = SimRuntime(
             cell,
             clock_mode=clock_mode,
