@@ -231,3 +231,21 @@ def test_the_shared_core_cache_is_bounded_by_bytes(rng: np.random.Generator, mon
     assert qp.core_cache_bytes() <= 1 * 2**20 or len(qp._CORE_CACHE) == 1
     assert qp.core_cache_bytes() == sum(qp._CORE_SIZES.values())  # the running total is exact
     assert len(qp._CORE_CACHE) < 40  # some were evicted: each of these cores is ~0.6 MB
+
+
+@pytest.mark.parametrize("n", [3, 100])  # the few-segment (Python) and the many-segment (numpy) paths
+def test_trajectory_refuses_non_positive_durations_and_places_its_breaks(n: int) -> None:
+    coeffs = np.zeros((n, 6, 2))
+    coeffs[:, 0, :] = np.arange(n)[:, None]
+    coeffs[:, 1, :] = 1.0  # q(s) = k + s on segment k: continuous, ends at n
+    D = np.linspace(0.1, 0.3, n)
+    traj = Trajectory(2.0, D, coeffs)
+    np.testing.assert_allclose(traj.end_time, 2.0 + D.sum())
+    t_mid = 2.0 + np.cumsum(D) - D / 2  # middle of each segment
+    np.testing.assert_allclose(traj.sample(t_mid)[:, 0, 0], np.arange(n) + 0.5, atol=1e-12)
+    np.testing.assert_allclose(traj.state_at(traj.end_time + 1.0)[0], [n, n], atol=1e-12)  # final q
+    for bad in (0.0, -0.1, np.nan):
+        D_bad = D.copy()
+        D_bad[n // 2] = bad
+        with pytest.raises(ValueError, match="positive"):
+            Trajectory(0.0, D_bad, coeffs)

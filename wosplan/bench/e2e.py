@@ -306,21 +306,10 @@ def _proc_cpu(pid: int) -> float:
 
 
 def _children_cpu(pid: int) -> dict[int, float]:
-    """CPU seconds of every child process of ``pid`` (by scanning ``/proc``), by child pid."""
-    out: dict[int, float] = {}
-    try:
-        entries = [e for e in os.listdir("/proc") if e.isdigit()]
-    except OSError:
-        return out
-    for entry in entries:
-        try:
-            with open(f"/proc/{entry}/stat", encoding="ascii") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out[int(entry)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return out
+    """CPU seconds of every child process of ``pid`` (the physics process), by child pid."""
+    from wosplan.bench.soak import child_pids
+
+    return {c: _proc_cpu(c) for c in child_pids(pid)}
 
 
 def _hist_of(s: _Served, rid: str, m1: dict[str, Any]) -> Any:

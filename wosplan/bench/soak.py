@@ -85,6 +85,23 @@ def rss_bytes(pid: int | str = "self") -> int:
     return int(m.group(1)) * 1024 if m else 0
 
 
+def child_pids(pid: int) -> list[int]:
+    """The child processes of ``pid`` (the realtime daemon's physics process), by scanning ``/proc``."""
+    out = []
+    try:
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
+    except OSError:
+        return out
+    for entry in entries:
+        try:
+            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(entry))
+    return out
+
+
 def _pct(values: Sequence[float], q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else math.nan
 
@@ -487,6 +504,7 @@ def run_load(
         elapsed = time.monotonic() - start
         m1 = metrics_snapshot(client.get("/metrics").text)
         rss1 = rss_bytes(pid) if pid is not None else 0
+        rss_children = sum(rss_bytes(c) for c in child_pids(int(pid))) if pid is not None else 0
         rest = {r: max(abs(v) for v in client.get(f"/v1/robots/{r}/state").json()["qd_ref"]) for r in robots}
     finally:
         client.close()
@@ -531,6 +549,7 @@ def run_load(
         "at_rest_qd_ref": rest,
         "rss_before_mb": rss0 / 2**20,
         "rss_after_mb": rss1 / 2**20,
+        "physics_rss_mb": rss_children / 2**20,  # the daemon's child processes (physics), after
     }
 
 
@@ -718,7 +737,8 @@ def render_report(fig: dict[str, Any]) -> str:
         f"HTTP poller: {poll.get('requests')} requests, non-200: {poll.get('non_200') or 'none'}; "
         f"`/state` p50 / p99 {_f(poll['state']['p50_ms'])} / {_f(poll['state']['p99_ms'])} ms, "
         f"`/healthz` p99 {_f(poll['healthz']['p99_ms'])} ms. Daemon RSS {_f(load['rss_before_mb'])} → "
-        f"{_f(load['rss_after_mb'])} MB.",
+        f"{_f(load['rss_after_mb'])} MB (its physics process: "
+        f"{_f(load.get('physics_rss_mb', 0.0))} MB more).",
     ]
     ab = fig.get("abuse")
     if ab:

@@ -239,10 +239,15 @@ class Planner:
             )
         lim = self.limits
         dt = 1.0 / self.control_hz
+        d_lo = dt - 1e-9
         if (
-            D.min() >= dt - 1e-9  # NaN compares False: falls to the detailed checks below
-            and np.isfinite(D).all()
-            and (lim.q_min <= W).all()  # NaN compares False too
+            # NaN compares False, and inf fails the bound: both fall to the detailed checks below
+            (
+                all(d_lo <= d < math.inf for d in D.tolist())
+                if N <= 64
+                else bool((d_lo <= D).all() and np.isfinite(D).all())
+            )
+            and (lim.q_min <= W).all()
             and (lim.q_max >= W).all()
             and policy in _POLICIES
             and (self.degree > 4 or N > 1)
@@ -445,6 +450,7 @@ class Planner:
         ts = time.perf_counter()
         timing["build_ms"] += (ts - tb) * 1e3
         b = st.rhs(q0, qd0, qdd0, W)
+        fresh = st._fast_maps is None  # else a pure fast-map use: the structure cannot grow
         maps = st.fast_maps()
         vals = None
         if maps is not None:  # dense: sample values, trajectory tables and coefficients from b
@@ -493,7 +499,8 @@ class Planner:
             )
             break
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
-        self._account(key, st)
+        if fresh or len(bad_joints):
+            self._account(key, st)
         if len(bad_joints):
             tables = None  # the QP changed some joints: the tables are rebuilt from X
         return _Attempt(error is None, X, paths, error, iters, tables)

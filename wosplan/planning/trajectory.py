@@ -7,6 +7,7 @@ durations and coefficients and evaluated at any time on the robot clock.
 from __future__ import annotations
 
 import bisect
+import itertools
 from functools import lru_cache
 from math import factorial
 
@@ -26,6 +27,21 @@ def _derivative_map(n_coef: int) -> np.ndarray:
         for p in range(n_coef - d):
             out[d * n_coef + p, p + d] = factorial(p + d) / factorial(p)
     return out
+
+
+@lru_cache(maxsize=16)
+def _exponents(n_coef: int) -> np.ndarray:
+    """0, 1, ..., L as floats (read-only)."""
+    e = np.arange(n_coef, dtype=float)
+    e.flags.writeable = False
+    return e
+
+
+@lru_cache(maxsize=16)
+def _ones(n: int) -> np.ndarray:
+    o = np.ones(n)
+    o.flags.writeable = False
+    return o
 
 
 def table_map(durations: np.ndarray, n_coef: int) -> np.ndarray:
@@ -95,7 +111,8 @@ class Trajectory:
             raise ValueError(
                 f"coeffs must have shape (N, L+1, dof) with N={durations.size}, got {coeffs.shape}"
             )
-        if durations.size == 0 or not durations.min() > 0:
+        n = durations.size
+        if n == 0 or not (all(d > 0 for d in durations.tolist()) if n <= 64 else durations.min() > 0):
             raise ValueError("durations must be positive")
         n_seg, n_coef, dof = coeffs.shape
         self.start_time = float(start_time)
@@ -103,12 +120,17 @@ class Trajectory:
         self.degree = n_coef - 1
         self.dof = dof
         self._durations = durations
-        breaks = np.empty(n_seg + 1)
-        breaks[0] = 0.0
-        np.cumsum(durations, out=breaks[1:])
-        breaks += self.start_time
+        if n_seg <= 64:  # Python floats: cheaper than numpy calls for a few segments
+            acc = list(itertools.accumulate(durations.tolist(), initial=self.start_time))
+            breaks = np.array(acc)
+        else:
+            breaks = np.empty(n_seg + 1)
+            breaks[0] = 0.0
+            np.cumsum(durations, out=breaks[1:])
+            breaks += self.start_time
+            acc = breaks.tolist()
         self._breaks = breaks
-        self._breaks_list = breaks[:-1].tolist()
+        self._breaks_list = acc[:-1]
         self.end_time = float(self._breaks[-1])
         self.duration = self.end_time - self.start_time
         # G[k, p, d*dof + j] = (p+d)!/p! * c[k, p+d, j] / D_k^d: the d-th time derivative's coefficient
@@ -120,12 +142,12 @@ class Trajectory:
             Gd = np.matmul(_derivative_map(n_coef), coeffs).reshape(n_seg, _N_DERIV, n_coef, dof)
             Gd *= (1.0 / durations[:, None] ** np.arange(_N_DERIV))[:, :, None, None]
             self._G = np.ascontiguousarray(Gd.transpose(0, 2, 1, 3)).reshape(n_seg, n_coef, _N_DERIV * dof)
-        self._exps = np.arange(n_coef, dtype=float)
+        self._exps = _exponents(n_coef)
         self._pows = np.empty(n_coef)
         self._flat = np.empty(_N_DERIV * dof)
         self._out = self._flat.reshape(_N_DERIV, dof)
         final = np.zeros((_N_DERIV, dof))
-        final[0] = coeffs[-1].sum(axis=0)
+        final[0] = _ones(n_coef) @ coeffs[-1]  # q at s = 1 (a product: cheaper than a sum here)
         self._final = final
         if initial_state is None:
             initial_state = self._segment_state(0, 0.0)
