@@ -204,6 +204,24 @@ def test_realtime_thread_ticks_starts_and_stops_without_leaking():
     assert m["ticks"] == d.ticks and m["lateness"]["count"] == d.ticks
 
 
+def test_realtime_spin_never_exceeds_its_ceiling():
+    """The adaptive spin before each deadline stays within DISPATCH_SPIN_CEILING however late the
+    sleeps wake (spinning longer on a loaded machine only takes the GIL from the other threads)."""
+    from wosplan.dispatch.dispatcher import DISPATCH_SPIN_CEILING
+
+    d, _, _, _ = make(clock=RealtimeClock())
+    d.start()
+    try:
+        time.sleep(0.15)
+        spin = d.spin
+        assert spin.high <= DISPATCH_SPIN_CEILING
+        for late in (0.0, 0.004, 0.05):  # however late a sleep woke up
+            spin.observe(late)
+            assert spin.margin <= DISPATCH_SPIN_CEILING
+    finally:
+        assert d.stop(1.0)
+
+
 def test_realtime_slow_driver_counts_missed_ticks():
     class Slow(FakeDriver):
         def write(self, q_ref, qd_ref, qdd_ref):

@@ -34,6 +34,13 @@ from wosplan.planning.trajectory import Trajectory
 
 __all__ = ["Dispatcher"]
 
+#: [s] the most a dispatcher spins before a deadline. The adaptive margin follows the sleep
+#: overshoot, which on a loaded machine is milliseconds: with three dispatchers spinning up to 2 ms
+#: each per 10 ms tick, the daemon used 27 % of a core against 18 % without spinning, its teleop
+#: replies were ~0.5 ms slower (every ``sleep(0)`` is a GIL hand-off), and it missed no fewer
+#: ticks (docs/NOTES.md). On a quiet machine the margin settles near 0.15 ms, below this ceiling.
+DISPATCH_SPIN_CEILING = 0.0005
+
 
 class Dispatcher:
     """Fixed-rate reference dispatcher of one robot.
@@ -45,8 +52,9 @@ class Dispatcher:
         trace_seconds: history kept by :attr:`trace` [s]. on_event: event callback (also settable
             as the :attr:`on_event` attribute). spin_margin: seconds spun before each deadline in
             real time; default: adaptive (:class:`~wosplan.dispatch.clock.AdaptiveSpin`, at most
-            the clock's margin and half a period). rt_priority: opt-in ``SCHED_FIFO`` priority
-            (1..99) of the real-time thread (:mod:`wosplan.dispatch.priority`); None: normal.
+            the clock's margin, :data:`DISPATCH_SPIN_CEILING` and half a period). rt_priority:
+            opt-in ``SCHED_FIFO`` priority (1..99) of the real-time thread
+            (:mod:`wosplan.dispatch.priority`); None: normal.
 
     Attributes:
         fault: ``None``, or why the robot is faulted. trace: the tick ring buffer.
@@ -83,6 +91,7 @@ class Dispatcher:
         box.emit = self._emit
         self.on_event = on_event
         self.spin_margin = spin_margin
+        self.spin: float | AdaptiveSpin | None = None  # set when the real-time thread starts
         self.rt_priority = rt_priority
         #: ``SCHED_FIFO <n>`` once the thread runs with it, ``normal`` otherwise (or why not)
         self.scheduling = "normal"
@@ -259,7 +268,9 @@ class Dispatcher:
         if self.spin_margin is not None:
             margin: float | AdaptiveSpin = self.spin_margin
         else:
-            margin = AdaptiveSpin(high=min(getattr(clock, "spin_margin", DEFAULT_SPIN_MARGIN), 0.5 * period))
+            ceiling = min(getattr(clock, "spin_margin", DEFAULT_SPIN_MARGIN), DISPATCH_SPIN_CEILING)
+            margin = AdaptiveSpin(high=min(ceiling, 0.5 * period))
+        self.spin = margin  # the margin in use (an AdaptiveSpin adapts it), for inspection
         hist = self.lateness
         k = math.ceil(clock.now() * f)
         while not stop.is_set():
