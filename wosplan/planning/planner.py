@@ -242,11 +242,7 @@ class Planner:
         d_lo = dt - 1e-9
         if (
             # NaN compares False, and inf fails the bound: both fall to the detailed checks below
-            (
-                all(d_lo <= d < math.inf for d in D.tolist())
-                if N <= 64
-                else bool((d_lo <= D).all() and np.isfinite(D).all())
-            )
+            all(d_lo <= d < math.inf for d in D.tolist())
             and (lim.q_min <= W).all()
             and (lim.q_max >= W).all()
             and policy in _POLICIES
@@ -273,7 +269,7 @@ class Planner:
                 waypoint=i,
                 value=float(D[i]),
             )
-        if D.min() < dt - 1e-9:
+        if D.min() < d_lo:
             i = int(np.argmin(D))
             # the limits are kept at the control ticks: a segment shorter than one tick has no tick
             # inside it, so nothing would bound it (and policy searches on it blow up)
@@ -602,7 +598,8 @@ class Planner:
     def _project(st: QPStructure, b: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Exact equality projection: the smallest-jerk correction that restores every equality row."""
         x = x.reshape(-1, 1)
-        return (x + st.correction(b.reshape(-1, 1) - st.A_eq @ x))[:, 0]
+        # the smallest-jerk change y with A_eq y = residual is the equality optimum of the residual
+        return (x + st.equality_optimum(b.reshape(-1, 1) - st.A_eq @ x))[:, 0]
 
     def _describe(self, st: QPStructure, j: int, vals, lo, hi) -> InfeasibleError:
         """An InfeasibleError naming the joint, segment and limit that binds worst."""

@@ -373,7 +373,7 @@ class _Core:
         """Bytes held, the lazy map counted as if built (so the cache's budget is an upper bound)."""
         total = _array_bytes(self.A) + _array_bytes(self.H) + _array_bytes(self._K)
         if self.dense:
-            total += self._lu[0].nbytes + self.n * self.m * 8  # (the lazy map counted as built)
+            total += self._lu[0].nbytes + self.n * self.m * 8
         else:
             total += _array_bytes(self._lu)
         return total
@@ -758,10 +758,6 @@ class QPStructure:
         """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""
         M = self._core._M
         return M @ b if M is not None else self._core.solve(b)
-
-    def correction(self, residual: np.ndarray) -> np.ndarray:
-        """The smallest-jerk change y with A_eq y = residual (an H-metric projection step)."""
-        return self.equality_optimum(residual)
 
     def nbytes(self) -> int:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for

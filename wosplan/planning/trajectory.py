@@ -111,8 +111,8 @@ class Trajectory:
             raise ValueError(
                 f"coeffs must have shape (N, L+1, dof) with N={durations.size}, got {coeffs.shape}"
             )
-        n = durations.size
-        if n == 0 or not (all(d > 0 for d in durations.tolist()) if n <= 64 else durations.min() > 0):
+        d_list = durations.tolist()
+        if not d_list or not all(d > 0 for d in d_list):  # (NaN fails too)
             raise ValueError("durations must be positive")
         n_seg, n_coef, dof = coeffs.shape
         self.start_time = float(start_time)
@@ -120,16 +120,9 @@ class Trajectory:
         self.degree = n_coef - 1
         self.dof = dof
         self._durations = durations
-        if n_seg <= 64:  # Python floats: cheaper than numpy calls for a few segments
-            acc = list(itertools.accumulate(durations.tolist(), initial=self.start_time))
-            breaks = np.array(acc)
-        else:
-            breaks = np.empty(n_seg + 1)
-            breaks[0] = 0.0
-            np.cumsum(durations, out=breaks[1:])
-            breaks += self.start_time
-            acc = breaks.tolist()
-        self._breaks = breaks
+        # in Python floats: cheaper than numpy calls for the few segments of a request
+        acc = list(itertools.accumulate(d_list, initial=self.start_time))
+        self._breaks = np.array(acc)
         self._breaks_list = acc[:-1]
         self.end_time = float(self._breaks[-1])
         self.duration = self.end_time - self.start_time
