@@ -19,7 +19,7 @@ from wosplan.drivers.process import supported as process_supported
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import ValidationError
 
-__all__ = ["DEFAULT_SWITCH_INTERVAL", "CellEventFn", "PhysicsMode", "SimRuntime"]
+__all__ = ["DEFAULT_SWITCH_INTERVAL", "CellEventFn", "PhysicsMode", "SimRuntime", "resolve_physics"]
 
 DEFAULT_SWITCH_INTERVAL = 0.0005
 """[s] GIL switch interval while a real-time runtime runs."""
@@ -27,6 +27,28 @@ DEFAULT_SWITCH_INTERVAL = 0.0005
 PhysicsMode = Literal["process", "thread"]
 """Where a realtime cell's physics runs: a child process (:mod:`wosplan.drivers.process`) or a
 thread of this process (lockstep always steps the world here)."""
+
+def resolve_physics(physics: PhysicsMode | None, clock_mode: str, gui: bool) -> PhysicsMode:
+    """Where a runtime's physics runs: ``physics``, or by default ``process`` in real time without
+    the GUI where :func:`~wosplan.drivers.process.supported`, else ``thread``.
+
+    Raises:
+        ValidationError: an unknown mode, or ``process`` with the lockstep clock or the GUI (both
+            step the world in this process).
+    """
+    if physics is None:
+        return "process" if clock_mode == "realtime" and not gui and process_supported() else "thread"
+    if physics not in ("process", "thread"):
+        raise ValidationError(f"physics must be 'process' or 'thread', got {physics!r}", field="physics")
+    if physics == "process" and (clock_mode == "lockstep" or gui):
+        raise ValidationError(
+            "physics='process' needs the realtime clock without the GUI (lockstep and the GUI step "
+            "the world in the daemon's own process); use physics='thread' (--physics thread) or "
+            "leave it out",
+            field="physics",
+        )
+    return physics
+
 
 CellEventFn = Callable[[str, str, "str | None", float, dict[str, Any]], None]
 """``on_event(robot_id, kind, motion_id, t, info)``."""
@@ -71,16 +93,7 @@ class SimRuntime:
             raise ValidationError(
                 f"clock_mode must be 'realtime' or 'lockstep', got {clock_mode!r}", field="clock_mode"
             )
-        if physics is None:
-            physics = "process" if clock_mode == "realtime" and not gui and process_supported() else "thread"
-        if physics not in ("process", "thread"):
-            raise ValidationError(f"physics must be 'process' or 'thread', got {physics!r}", field="physics")
-        if physics == "process" and (clock_mode == "lockstep" or gui):
-            raise ValidationError(
-                "physics='process' needs the realtime clock and no GUI (lockstep steps the world in "
-                "this process); use physics='thread'",
-                field="physics",
-            )
+        physics = resolve_physics(physics, clock_mode, gui)
         self.cell = cell
         self.clock_mode = clock_mode
         self.physics = physics

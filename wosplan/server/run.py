@@ -66,11 +66,13 @@ def check_bind(settings: ServerSettings) -> None:
 
 def check_physics(settings: ServerSettings) -> None:
     """Refuse ``physics=process`` where it cannot run (raises :class:`ServeRefusedError`)."""
-    if settings.physics == "process" and (settings.clock == "lockstep" or settings.gui):
-        raise ServeRefusedError(
-            "--physics process needs --clock realtime without --gui: lockstep and the GUI step the "
-            "world in the daemon's own process; use --physics thread (or leave it out)"
-        )
+    from wosplan.dispatch.runtime import resolve_physics
+    from wosplan.errors import ValidationError
+
+    try:
+        resolve_physics(settings.physics, settings.clock, settings.gui)
+    except ValidationError as exc:
+        raise ServeRefusedError(str(exc)) from exc
 
 
 def configure_logging(level: str) -> None:
