@@ -156,6 +156,10 @@ def test_a_message_the_child_cannot_handle_is_an_error_not_a_crash(sim) -> None:
     s, _ = sim
     with pytest.raises(DriverError):
         s.call("reset", "no-such-robot")
+    t0 = time.monotonic()
+    with pytest.raises(DriverError, match="unknown operation"):  # answered, not left to time out
+        s.call("no-such-op", "fr3", timeout=5.0)
+    assert time.monotonic() - t0 < 2.0
     assert s.alive and s.drivers["fr3"].fault is None
 
 

@@ -29,7 +29,6 @@ it, and so does code that reaches into the pybullet world (the dynamic-grasp exa
 from __future__ import annotations
 
 import contextlib
-import functools
 import itertools
 import logging
 import mmap
@@ -84,14 +83,16 @@ class _Layout:
     taken and steps dropped."""
 
     def __init__(self, cell: CellConfig) -> None:
-        self.index: dict[str, int] = {}
+        self.ref_seq: dict[str, int] = {}  # the index of each slot's sequence counter
+        self.meas_seq: dict[str, int] = {}
+        self.grip_seq: dict[str, int] = {}
         self.ref: dict[str, slice] = {}
         self.meas: dict[str, slice] = {}
         self.grip: dict[str, slice] = {}
         off = 0
         for i, cfg in enumerate(cell.robots):
             d = cfg.dof
-            self.index[cfg.id] = i
+            self.ref_seq[cfg.id], self.meas_seq[cfg.id], self.grip_seq[cfg.id] = 3 * i, 3 * i + 1, 3 * i + 2
             self.ref[cfg.id] = slice(off, off + 3 * d)
             off += 3 * d
             self.meas[cfg.id] = slice(off, off + 2 * d)
@@ -166,7 +167,7 @@ class _ChildBridge:
         """Before each step: hand every new reference to its driver."""
         lay = self.layout
         for rid in self.ids:
-            i = 3 * lay.index[rid]
+            i = lay.ref_seq[rid]
             s = int(self.seq[i])
             if s == self.last_ref[rid] or s & 1:
                 continue
@@ -184,13 +185,12 @@ class _ChildBridge:
         lay = self.layout
         for rid in self.ids:
             drv = self.drivers[rid]
-            i = 3 * lay.index[rid]
             q, qd = drv._meas
-            _seq_write(self.seq, i + 1, self.f[lay.meas[rid]], np.concatenate((q, qd)))
+            _seq_write(self.seq, lay.meas_seq[rid], self.f[lay.meas[rid]], np.concatenate((q, qd)))
             g = self.grippers.get(rid)
             if g is not None:
                 st = g.state()
-                _seq_write(self.seq, i + 2, self.f[lay.grip[rid]],
+                _seq_write(self.seq, lay.grip_seq[rid], self.f[lay.grip[rid]],
                            (st["width"], float(st["grasped"]), float(st["moving"])))
             fault = drv.fault
             if fault != self.reported[rid]:
@@ -258,13 +258,18 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
         except BaseException as exc:  # to the caller, including a KeyError for an unknown robot
             send(("reply", req_id, False, _error_payload(exc)))
 
-    def gripper_command(rid: str, action, width, force, timeout: float) -> dict[str, Any]:
-        return grippers[rid].command(action, width, force, timeout=timeout)
-
     def reset(rid: str) -> None:
         drivers[rid].reset()
         with world.lock:
             bridge.push()  # the state the reset holds, before the daemon's first read after it
+
+    def fault(rid: str, why: str) -> None:
+        drivers[rid].inject_fault(why)
+
+    def gripper(rid: str, action, width, force, timeout: float) -> dict[str, Any]:
+        return grippers[rid].command(action, width, force, timeout=timeout)
+
+    calls = {"reset": reset, "fault": fault, "gripper": gripper}  # (op, request id, robot id, args)
 
     try:
         while True:
@@ -277,16 +282,17 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
                 break
             if op == "start":
                 world.start()
-            elif op == "reset":
-                run(msg[1], reset, msg[2])
-            elif op == "fault":
-                run(msg[1], lambda rid, why: drivers[rid].inject_fault(why), msg[2], msg[3])
-            elif op == "gripper":
-                req_id, rid, (action, width, force, timeout) = msg[1], msg[2], msg[3]
+                continue
+            req_id, rid, args = msg[1:]
+            fn = calls.get(op)
+            if fn is None:
+                send(("reply", req_id, False, ("DriverError", f"unknown operation {op!r}", {})))
+            elif op == "gripper":  # blocks until the fingers stop: a thread of its own
                 threading.Thread(
-                    target=run, daemon=True, name=f"wosplan-gripper-{rid}",
-                    args=(req_id, functools.partial(gripper_command, rid, action, width, force, timeout)),
+                    target=run, args=(req_id, fn, rid, *args), daemon=True, name=f"wosplan-gripper-{rid}"
                 ).start()
+            else:
+                run(req_id, fn, rid, *args)
     finally:
         world.stop()
         for g in grippers.values():
@@ -319,7 +325,8 @@ class SimProcess:
     def __init__(self, cell: CellConfig, clock: Any, *, rt_priority: int | None = None,
                  start_timeout: float = START_TIMEOUT) -> None:
         if not supported():
-            raise DriverError("the physics process needs POSIX; use physics='thread'", platform=sys.platform)
+            raise DriverError("the physics process needs POSIX on x86; use physics='thread'",
+                              platform=sys.platform, machine=platform.machine())
         self.cell = cell
         self.layout = layout = _Layout(cell)
         self._send_lock = threading.Lock()
@@ -396,10 +403,7 @@ class SimProcess:
         with self._pending_lock:
             self._pending[req_id] = slot
         try:
-            if op == "gripper":
-                self._send(("gripper", req_id, robot_id, args))
-            else:
-                self._send((op, req_id, robot_id, *args))
+            self._send((op, req_id, robot_id, args))
             if not slot[0].wait(timeout):
                 raise DriverError(f"the physics process did not answer {op} for {robot_id!r} within "
                                   f"{timeout:g} s", robot_id=robot_id, timeout=timeout)
@@ -502,8 +506,7 @@ class RemoteDriver(Driver):
         self.dof = config.dof
         self.fault = None
         lay = sim.layout
-        i = 3 * lay.index[config.id]
-        self._ref_seq, self._meas_seq = i, i + 1
+        self._ref_seq, self._meas_seq = lay.ref_seq[config.id], lay.meas_seq[config.id]
         self._ref_view = sim.floats[lay.ref[config.id]]
         self._meas_view = sim.floats[lay.meas[config.id]]
         self._meas = np.zeros(2 * self.dof)
@@ -571,7 +574,7 @@ class RemoteGripper:
         self.robot_id = config.id
         self.config = config
         lay = sim.layout
-        self._seq = 3 * lay.index[config.id] + 2
+        self._seq = lay.grip_seq[config.id]
         self._view = sim.floats[lay.grip[config.id]]
         self._buf = np.zeros(3)
         self._scratch = np.zeros(3)
