@@ -363,39 +363,34 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
     if not cases:
         return None
     out: dict[str, Any] = {"samples": len(cases)}
+
+    def timed(scale: float = 1.0, qp_solver: str = "active-set", refused: bool = False):
+        """Each case solved once by a fresh planner (``refused``: 5 % faster than feasible):
+        (times [ms], solutions)."""
+        planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz, qp_solver=qp_solver)
+        times, sols = [], []
+        for init, W, D, D_min in cases:
+            Dr = D_min / 1.05 if refused else D * scale
+            t0 = time.perf_counter()
+            sols.append(planner.solve(init, W, Dr, policy="reject"))
+            times.append((time.perf_counter() - t0) * 1e3)
+        return times, sols
+
     # the same requests again, twice, each with a fresh planner and a 1e-9 change of scale (new
     # structures; only the shared duration-ratio cores are warm): a request's median of the three
     # runs is its deterministic cost, which a hiccup of a shared VM does not reach
-    runs = []
-    for rep in range(1, BINDING_REPEATS):
-        planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
-        times = []
-        for init, W, D, _ in cases:
-            t0 = time.perf_counter()
-            planner.solve(init, W, D * (1.0 + 1e-9 * rep), policy="reject")
-            times.append((time.perf_counter() - t0) * 1e3)
-        runs.append(times)
+    runs = [timed(1.0 + 1e-9 * rep)[0] for rep in range(1, BINDING_REPEATS)]
     for solver in ("active-set", "osqp"):
-        planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz, qp_solver=solver)
-        times, found, used = [], 0, {}
-        for init, W, D, _ in cases:
-            t0 = time.perf_counter()
-            sol = planner.solve(init, W, D, policy="reject")
-            times.append((time.perf_counter() - t0) * 1e3)
-            found += sol.found
+        times, sols = timed(qp_solver=solver)
+        used: dict[str, int] = {}
+        for sol in sols:
             for p in sol.joint_paths:
                 used[p] = used.get(p, 0) + 1
-        out[solver] = {**summarize(times), "found": found, "joint_paths": used}
+        out[solver] = {**summarize(times), "found": sum(s.found for s in sols), "joint_paths": used}
         if solver == "active-set":
             out["active-set median of runs"] = summarize(np.median(np.array([times, *runs]), axis=0).tolist())
-    planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz)
-    times, refused = [], 0
-    for init, W, _, D_min in cases:
-        t0 = time.perf_counter()
-        sol = planner.solve(init, W, D_min / 1.05, policy="reject")
-        times.append((time.perf_counter() - t0) * 1e3)
-        refused += not sol.found
-    out["refused"] = {**summarize(times), "refused": refused}
+    times, sols = timed(refused=True)
+    out["refused"] = {**summarize(times), "refused": sum(not s.found for s in sols)}
     out["osqp_over_active_set_p50"] = out["osqp"]["p50_ms"] / out["active-set"]["p50_ms"]
     return out
 
