@@ -168,6 +168,43 @@ def test_multi_turn_joint_returns_solution_nearest_the_seed(models):
     assert sol[5] == pytest.approx(-0.5 + 2 * np.pi, abs=1e-6)
 
 
+def test_whole_turn_shift_is_the_in_range_equivalent_nearest_the_seed(models):
+    """The closed-form shift against a brute-force search over whole turns, seeds inside and
+    beyond the range (then the nearest equivalent sits a turn back inside)."""
+    m = models["ur5"]
+    solver = IKSolver(m)
+    lim = m.config.limits
+    rng = np.random.default_rng(7)
+    wrap = [j for j in range(m.dof) if lim.q_max[j] - lim.q_min[j] > 2 * np.pi]
+    assert wrap
+    for _ in range(300):
+        q = rng.uniform(lim.q_min, lim.q_max)
+        seed = rng.uniform(lim.q_min - 3.0, lim.q_max + 3.0)
+        got = solver._nearest_turn(q, seed)
+        for j in range(m.dof):
+            if j not in wrap:
+                assert got[j] == q[j]
+                continue
+            turns = q[j] + 2 * np.pi * np.arange(-4, 5)
+            turns = turns[(turns >= lim.q_min[j]) & (turns <= lim.q_max[j])]
+            best = turns[np.argmin(np.abs(turns - seed[j]))]
+            assert abs(got[j] - seed[j]) == pytest.approx(abs(best - seed[j]), abs=1e-12)
+            assert lim.q_min[j] <= got[j] <= lim.q_max[j]
+
+
+def test_dls_step_falls_back_when_the_system_is_singular():
+    """A zero Jacobian with no damping makes J J^T + λI singular: Cholesky fails, and the
+    least-squares fallback answers with no motion instead of NaN."""
+    from wosplan.kinematics.ik import _dls_step
+
+    dq = _dls_step(np.zeros((6, 7)), np.ones(6), 0.0, None)
+    assert dq.shape == (7,) and np.all(dq == 0.0)
+    J = np.random.default_rng(1).normal(size=(6, 7))
+    e = np.arange(6.0) * 1e-3
+    expected = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e)
+    assert np.allclose(_dls_step(J, e, 1e-4, None), expected, atol=1e-14)
+
+
 def test_joint_limits_hold_when_the_seed_sits_on_a_limit(models):
     m = models["fr3"]
     solver = IKSolver(m)

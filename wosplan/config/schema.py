@@ -115,7 +115,7 @@ class Workspace:
     upper: np.ndarray
 
     def contains(self, p: np.ndarray) -> bool:
-        return bool(np.all(p >= self.lower) and np.all(p <= self.upper))
+        return bool((p >= self.lower).all() and (p <= self.upper).all())
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from collections import OrderedDict
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv as _dposv
 
 from wosplan.errors import BranchJumpError, OutOfWorkspaceError, UnreachableError, ValidationError
 from wosplan.kinematics.model import RobotModel
@@ -27,6 +28,29 @@ __all__ = ["IKSolver"]
 
 _TWO_PI = 2.0 * math.pi
 _MAX_STEP = 0.5  # largest joint change per iteration [rad]
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_EYE6 = np.eye(6)
+
+
+def _dls_step(J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None) -> np.ndarray:
+    """DLS step ``dq0 + J^T (J J^T + λI)^-1 (e − J dq0)``, scaled to at most _MAX_STEP rad.
+
+    J J^T + λI is symmetric positive definite for λ > 0: a LAPACK Cholesky solve (``dposv``, ~1 µs
+    against ~4 µs for ``np.linalg.solve``), with a least-squares fallback if it is numerically not.
+    """
+    A = J @ J.T
+    A += lam * _EYE6
+    r = e if dq0 is None else e - J @ dq0
+    _, x, info = _dposv(A, r)
+    if info != 0:
+        x = np.linalg.lstsq(A, r, rcond=None)[0]
+    dq = J.T @ x
+    if dq0 is not None:
+        dq += dq0
+    m = float(np.abs(dq).max())
+    if m > _MAX_STEP:
+        dq *= _MAX_STEP / m
+    return dq
 
 
 class IKSolver:
@@ -59,8 +83,9 @@ class IKSolver:
             [self._model.joints[i].shortname().startswith("JointModelR") for i in range(1, self.dof + 1)]
         )
         self._wrap = revolute & ((self._q_max - self._q_min) > _TWO_PI)
+        self._wrap_idx = [int(j) for j in np.nonzero(self._wrap)[0]]
+        self._q_min_l, self._q_max_l = self._q_min.tolist(), self._q_max.tolist()
         self._redundant = self.dof > 6
-        self._eye6 = np.eye(6)
         self._eye3 = np.eye(3)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.cache_hits = 0
@@ -85,7 +110,7 @@ class IKSolver:
         R, p, seed = self._check_inputs(R, p, seed, index)
         key = R.tobytes() + p.tobytes()
         cached = self._cache.get(key)
-        if cached is not None and float(np.max(np.abs(cached - seed))) <= self.settings.max_branch_jump:
+        if cached is not None and float(np.abs(cached - seed).max()) <= self.settings.max_branch_jump:
             self._cache.move_to_end(key)
             self.cache_hits += 1
             return cached.copy()
@@ -142,7 +167,7 @@ class IKSolver:
     # -- internals ------------------------------------------------------------------------------
     def _vector(self, x: np.ndarray, name: str, index: int | None) -> np.ndarray:
         arr = np.asarray(x, dtype=float)
-        if arr.shape != (self.dof,) or not np.all(np.isfinite(arr)):
+        if arr.shape != (self.dof,) or not np.isfinite(arr).all():
             raise ValidationError(
                 f"{name} must be {self.dof} finite joint positions [rad], got {np.asarray(x).tolist()}",
                 field=name,
@@ -155,7 +180,7 @@ class IKSolver:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R = np.ascontiguousarray(R, dtype=float)
         p = np.ascontiguousarray(p, dtype=float)
-        if R.shape != (3, 3) or p.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(p))):
+        if R.shape != (3, 3) or p.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(p).all()):
             raise ValidationError(
                 f"waypoint {index}: the target must be a finite rotation (3, 3) and position (3,), "
                 f"got shapes {R.shape} and {p.shape}",
@@ -166,7 +191,9 @@ class IKSolver:
 
     def _check_target(self, R: np.ndarray, p: np.ndarray, index: int) -> None:
         """A proper rotation, and a position inside the workspace box (cache misses only)."""
-        if float(np.abs(R.T @ R - self._eye3).max()) > 1e-6 or np.linalg.det(R) < 0:
+        (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        if float(np.abs(R.T @ R - self._eye3).max()) > 1e-6 or det < 0:
             raise ValidationError(
                 f"waypoint {index}: the target rotation is not orthonormal with det +1",
                 field="pose",
@@ -209,73 +236,69 @@ class IKSolver:
     def _iterate(
         self, R_t: np.ndarray, p_t: np.ndarray, seed: np.ndarray
     ) -> tuple[np.ndarray | None, float, float]:
-        """DLS from ``seed``: (solution or None, position residual [m], rotation residual [rad])."""
+        """DLS from ``seed``: (solution or None, position residual [m], rotation residual [rad]).
+
+        The loop runs ~2-3 times per streamed pose, and numpy's per-call overhead (~1 µs) is most
+        of its cost (pinocchio's kinematics take < 1 µs): it keeps the calls few (NOTES.md).
+        """
         model, data, fid = self._model, self._data, self._fid
         s = self.settings
+        pos_tol, rot_tol, damping = s.pos_tol, s.rot_tol, s.damping
         q_min, q_max = self._q_min, self._q_max
-        q = np.clip(seed, q_min, q_max)
-        q_ref = q.copy()
+        q = np.minimum(np.maximum(seed, q_min), q_max)
+        q_ref = q
         e = np.empty(6)
-        eye6 = self._eye6
         k_null = s.nullspace_gain if self._redundant else 0.0
         best_p = best_r = math.inf
         for _ in range(s.max_iters):
-            pin.forwardKinematics(model, data, q)
+            # joint Jacobians and placements in one pass (the frame Jacobian is then a lookup)
+            pin.computeJointJacobians(model, data, q)
             oMf = pin.updateFramePlacement(model, data, fid)
-            R = oMf.rotation
             e[:3] = p_t - oMf.translation
-            e[3:] = pin.log3(R_t @ R.T)
-            ep = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-            er = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+            e[3:] = pin.log3(R_t @ oMf.rotation.T)
+            e0, e1, e2_, e3, e4, e5 = e.tolist()
+            ep = math.sqrt(e0 * e0 + e1 * e1 + e2_ * e2_)
+            er = math.sqrt(e3 * e3 + e4 * e4 + e5 * e5)
             if ep + er < best_p + best_r:
                 best_p, best_r = ep, er
-            if ep <= s.pos_tol and er <= s.rot_tol:
+            if ep <= pos_tol and er <= rot_tol:
                 return q, ep, er
-            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            e2 = ep * ep + er * er
+            J = pin.getFrameJacobian(model, data, fid, _LWA)
             # Damping: |e|² far from the target; the floor fades below 1 cm/10 mrad of error so that
             # near-singular (but reachable) poses still converge to 1e-6 m.
-            lam = e2 + s.damping * min(1.0, 100.0 * (ep + er))
+            lam = ep * ep + er * er + damping * min(1.0, 100.0 * (ep + er))
             # Null-space pull only while far: near the target, pure Gauss-Newton steps converge fast.
             dq0 = k_null * (q_ref - q) if k_null and ep + er > 1e-3 else None
-            dq = self._step(J, e, lam, dq0, eye6)
+            dq = _dls_step(J, e, lam, dq0)
             q_new = q + dq
-            blocked = ((q_new < q_min) & (dq < 0)) | ((q_new > q_max) & (dq > 0))
+            q_clip = np.minimum(np.maximum(q_new, q_min), q_max)
+            # q is within the limits, so a clipped joint is one the step pushed through a limit
+            blocked = q_clip != q_new
             if blocked.any():
                 # Hold the joints that would cross a limit there, and redistribute the motion.
-                dq_lim = np.clip(q_new, q_min, q_max) - q
+                dq_lim = q_clip - q
                 Jf = J.copy()
                 Jf[:, blocked] = 0.0
                 e_rest = e - J[:, blocked] @ dq_lim[blocked]
-                dq = self._step(Jf, e_rest, lam, None if dq0 is None else np.where(blocked, 0.0, dq0), eye6)
+                dq = _dls_step(Jf, e_rest, lam, None if dq0 is None else np.where(blocked, 0.0, dq0))
                 dq[blocked] = dq_lim[blocked]
-                q_new = q + dq
-            q = np.clip(q_new, q_min, q_max)
+                q_clip = np.minimum(np.maximum(q + dq, q_min), q_max)
+            q = q_clip
         return None, best_p, best_r
-
-    @staticmethod
-    def _step(
-        J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None, eye6: np.ndarray
-    ) -> np.ndarray:
-        """DLS step ``dq0 + J^T (J J^T + λI)^-1 (e − J dq0)``, scaled to at most _MAX_STEP rad."""
-        A = J @ J.T
-        A += lam * eye6
-        if dq0 is None:
-            dq = J.T @ np.linalg.solve(A, e)
-        else:
-            dq = dq0 + J.T @ np.linalg.solve(A, e - J @ dq0)
-        m = float(np.max(np.abs(dq)))
-        if m > _MAX_STEP:
-            dq *= _MAX_STEP / m
-        return dq
 
     def _nearest_turn(self, q: np.ndarray, seed: np.ndarray) -> np.ndarray:
         """Shift multi-turn revolute joints by whole turns toward ``seed``, staying within limits."""
-        if not self._wrap.any():
+        if not self._wrap_idx:
             return q
         q = q.copy()
-        for j in np.nonzero(self._wrap)[0]:
-            turns = np.arange(-3, 4) * _TWO_PI + q[j]
-            turns = turns[(turns >= self._q_min[j]) & (turns <= self._q_max[j])]
-            q[j] = turns[np.argmin(np.abs(turns - seed[j]))]
+        for j in self._wrap_idx:
+            lo, hi, qj = self._q_min_l[j], self._q_max_l[j], float(q[j])
+            # the whole-turn shift nearest the seed, then a turn back inside if that left the range
+            c = qj + _TWO_PI * round((float(seed[j]) - qj) / _TWO_PI)
+            if c > hi:
+                c -= _TWO_PI * math.ceil((c - hi) / _TWO_PI)
+            elif c < lo:
+                c += _TWO_PI * math.ceil((lo - c) / _TWO_PI)
+            if lo <= c <= hi:
+                q[j] = c
         return q
