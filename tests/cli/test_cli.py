@@ -110,3 +110,15 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock):
     assert "no thread left" in out, out
     for child in children:
         assert not os.path.exists(f"/proc/{child}"), f"physics process {child} left behind"
+
+
+def test_serve_flags_reach_the_settings(monkeypatch):
+    """--ws-compression (and its absence) arrive in the ServerSettings that serve() runs with."""
+    import wosplan.server.run as run
+
+    seen = []
+    monkeypatch.setattr(run, "serve", lambda settings, *args, **kw: seen.append(settings))
+    monkeypatch.delenv("WOSPLAN_WS_COMPRESSION", raising=False)
+    assert main(["serve", "--port", "1"]) == 0
+    assert main(["serve", "--port", "1", "--ws-compression"]) == 0
+    assert [s.ws_compression for s in seen] == [False, True]

@@ -38,3 +38,31 @@ def test_a_server_that_dies_during_start_up_is_a_clear_error() -> None:
         _app(fail=True), ServerSettings(log_level="critical")
     ):
         pass
+
+
+def _ws_app() -> Starlette:
+    from starlette.routing import WebSocketRoute
+
+    async def echo(ws) -> None:
+        await ws.accept()
+        await ws.send_text(await ws.receive_text())
+        await ws.close()
+
+    return Starlette(routes=[WebSocketRoute("/ws", echo)])
+
+
+@pytest.mark.parametrize("compression", [False, True])
+def test_websocket_compression_is_offered_only_when_configured(compression: bool) -> None:
+    """The client offers permessage-deflate (websockets does by default); the daemon takes it only
+    with ``ws_compression`` (off by default: deflating every small frame costs latency)."""
+    from websockets.sync.client import connect
+
+    settings = ServerSettings(log_level="warning", ws_compression=compression)
+    assert ServerSettings().ws_compression is False
+    with serve_in_thread(_ws_app(), settings) as srv, connect(srv.ws_url.replace("/v1/ws", "/ws")) as ws:
+        offered = ws.request.headers.get("Sec-WebSocket-Extensions", "")
+        taken = ws.response.headers.get("Sec-WebSocket-Extensions", "")
+        ws.send("ping")
+        assert ws.recv() == "ping"
+    assert "permessage-deflate" in offered
+    assert ("permessage-deflate" in taken) is compression

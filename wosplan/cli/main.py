@@ -50,6 +50,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="where the realtime physics runs: process (default on POSIX: pybullet in a child "
         "process, off the daemon's GIL) or thread (in the daemon; always so in lockstep or with --gui)",
     )
+    p.add_argument(
+        "--ws-compression",
+        action="store_true",
+        default=None,
+        help="offer permessage-deflate on the WebSocket (default off: on loopback or a LAN it adds "
+        "latency to every frame)",
+    )
     p.set_defaults(func=_serve)
 
 
@@ -72,6 +79,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_waypoints": args.max_waypoints,
             "rt_priority": args.rt_priority,
             "physics": args.physics,
+            "ws_compression": args.ws_compression,
         }.items()
         if v is not None
     }

@@ -21,6 +21,9 @@ class ServerSettings(BaseSettings):
     threads (physics one below; Linux, needs CAP_SYS_NICE; refused → normal priority and a warning).
     physics: where the realtime physics runs: ``process`` (default on POSIX: pybullet in a child
     process, off the daemon's GIL) or ``thread`` (in the daemon; lockstep and the GUI always).
+    ws_compression: offer permessage-deflate on the WebSocket (env ``WOSPLAN_WS_COMPRESSION``;
+    default off: on loopback or a LAN, compressing and inflating every small frame costs more
+    latency than it saves, NOTES.md).
     """
 
     model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
@@ -35,3 +38,4 @@ class ServerSettings(BaseSettings):
     gui: bool = False
     rt_priority: int | None = Field(None, ge=1, le=99)
     physics: Literal["process", "thread"] | None = None
+    ws_compression: bool = False

@@ -120,6 +120,7 @@ def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
         lifespan="on",
         ws_max_size=ws_max_size_for(settings.max_body_bytes),
         ws_ping_interval=20.0,
+        ws_per_message_deflate=settings.ws_compression,
         timeout_graceful_shutdown=5,
         log_config=None,
     )
