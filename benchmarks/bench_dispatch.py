@@ -25,8 +25,8 @@ import time
 
 import numpy as np
 
+from wosplan.bench.floor import bare_loop
 from wosplan.config.loader import load_cell
-from wosplan.dispatch.clock import RealtimeClock
 from wosplan.dispatch.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
 from wosplan.dispatch.testing import quintic_from_state
 from wosplan.errors import RobotFaultError
@@ -56,21 +56,6 @@ def planning_load(rt: SimRuntime, stop: threading.Event, counters: dict[str, int
                         counters["late_offers"] += 1
                 except RobotFaultError:
                     counters["faults"] += 1
-
-
-def bare_loop_baseline(hz: float, seconds: float = 2.0) -> dict:
-    """Lateness of a bare sleep-then-spin loop (one thread, no wosplan, no load): what the machine
-    allows right now. On a busy machine this alone misses the targets."""
-    clock = RealtimeClock()
-    k = int(clock.now() * hz) + 1
-    late = []
-    for _ in range(int(seconds * hz)):
-        clock.sleep_until(k / hz)
-        late.append(clock.now() - k / hz)
-        k += 1
-    ms = np.array(late) * 1e3
-    return {"control_hz": hz, "lateness_p50_ms": float(np.percentile(ms, 50)),
-            "lateness_p99_ms": float(np.percentile(ms, 99)), "lateness_max_ms": float(ms.max())}
 
 
 def run_rate(
@@ -164,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON only")
     args = ap.parse_args(argv)
     si = args.switch_interval or None
-    baseline = [bare_loop_baseline(hz) for hz in args.rates]
+    # the machine's floor: the same wait and missed-tick rule with nothing else (wosplan.bench.floor)
+    baseline = [bare_loop(hz, seconds=2.0) for hz in args.rates]
     prios = [None, args.compare_rt] if args.compare_rt is not None else [args.rt_priority]
     results = [
         run_rate(hz, args.seconds, not args.no_load, si, rt_priority=prio)
@@ -181,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     for b in baseline:
         print(f"bare sleep+spin loop at {b['control_hz']:.0f} Hz (machine baseline): p50 "
               f"{b['lateness_p50_ms']:.3f} ms, p99 {b['lateness_p99_ms']:.3f} ms, "
-              f"max {b['lateness_max_ms']:.3f} ms")
+              f"max {b['lateness_max_ms']:.3f} ms, missed {b['missed_ticks']}")
     for res in results:
         w = res["worst"]
         sched = "normal scheduling" if res["rt_priority"] is None else f"SCHED_FIFO {res['rt_priority']}"

@@ -40,6 +40,12 @@ def _resources(res: dict[str, Any], robots: set[str], subprocess: bool) -> None:
         assert d["ticks"] > 0 and d["missed_ticks"] >= 0
         for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms"):
             assert d[key] is None or d[key] >= 0, key
+    floor = res["floor"]  # the bare loop run beside the scenario, in its own process
+    if not subprocess:
+        assert floor is None  # in-process is for machines that cannot spawn: no floor
+        return
+    assert floor is not None and floor["control_hz"] == e2e.FLOOR_HZ
+    assert floor["ticks"] > 0 and floor["missed_ticks"] >= 0 and floor["lateness_max_ms"] >= 0
 
 
 def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str]) -> None:
@@ -71,6 +77,7 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
             assert f["lag_ms"] is not None and f["lag_ms"] >= 0, key
     assert r["targets"]["http_over_ws_p50"] > 0
     assert set(r["targets"]["three_robots_no_missed_tick"]["measured"]) == robots
+    assert r["targets"]["three_robots_no_missed_tick"]["floor_missed"] >= 0
 
 
 def test_bench_e2e_inprocess_json_and_text() -> None:

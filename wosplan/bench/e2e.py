@@ -33,7 +33,10 @@ are bucket interpolations of the lateness histogram; max is exact when the scena
 daemon's running max, else the upper bound of the highest bucket hit - always so over ``/metrics``,
 which has no max); CPU time / wall time (1.0 = one core) of the daemon process (``/proc/<pid>/stat``),
 of its physics process (its child in real time, ``physics_cpu_fraction``) and of the client process
-separately (in-process: of the one process) with its busiest threads; the load average.
+separately (in-process: of the one process) with its busiest threads; the load average; and the
+machine's floor over the same window (``floor``): lateness and missed ticks of a bare loop at the
+dispatchers' rate in a process of its own (:mod:`wosplan.bench.floor`), so a missed tick the machine
+causes is told from one wosplan causes.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ from typing import Any
 
 import numpy as np
 
+from wosplan.bench.floor import FloorProbe
 from wosplan.bench.stats import format_summary, summarize, summary_header
 from wosplan.errors import WosplanError
 
@@ -65,6 +69,8 @@ __all__ = ["TARGETS", "add_parser", "format_text", "public", "run", "run_cli"]
 
 #: Issue 6's goals for the 5-waypoint fr3 teleop request [ms].
 TARGETS = {"teleop_ws_p50_ms": 1.5, "teleop_ws_p99_ms": 5.0, "teleop_http_p50_ms": 3.0}
+#: [Hz] rate of the machine-floor loop run beside every scenario (the default cell's dispatchers).
+FLOOR_HZ = 100.0
 #: Teleop buffer: waypoints and spacing [s]; rate [Hz].
 TELEOP_N, TELEOP_D, TELEOP_HZ = 5, 0.04, 25.0
 #: Operator path of the streaming scenario (as tests/server/test_streaming.py) [rad], [rad/s].
@@ -262,6 +268,9 @@ class _Meter:
         self.children0 = _children_cpu(s.pid if s.pid is not None else os.getpid())
         self.cpu0 = time.process_time()
         self.wall0 = time.perf_counter()
+        # the machine's floor in the same window: a bare loop at the dispatchers' rate in a process
+        # of its own (none in-process, which is for machines that cannot spawn)
+        self.floor = FloorProbe(FLOOR_HZ) if s.pid is not None else None
 
     def finish(self) -> dict[str, Any]:
         wall = time.perf_counter() - self.wall0
@@ -292,6 +301,7 @@ class _Meter:
             out["cpu_threads"] = busiest
         out["loadavg"] = list(os.getloadavg())
         out["dispatch"] = dispatch
+        out["floor"] = self.floor.finish() if self.floor is not None else None
         return out
 
 
@@ -791,6 +801,9 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
     if three:
         missed = {rid: d["missed_ticks"] for rid, d in three["resources"]["dispatch"].items()}
         out["three_robots_no_missed_tick"] = {"goal": 0, "measured": missed, "met": not any(missed.values())}
+        floor = three["resources"].get("floor")
+        if floor:  # what a bare loop missed in the same window: the part the machine causes
+            out["three_robots_no_missed_tick"]["floor_missed"] = floor["missed_ticks"]
     return out
 
 
@@ -840,7 +853,15 @@ def _res_line(res: dict[str, Any]) -> str:
             f"cpu {res['cpu_fraction']:.2f} core (threads: {top}; + physics process "
             f"{res.get('physics_cpu_fraction', 0.0):.2f})"
         )
-    return f"    {cpu}; load {res['loadavg'][0]:.2f}\n    dispatch {disp}"
+    text = f"    {cpu}; load {res['loadavg'][0]:.2f}\n    dispatch {disp}"
+    fl = res.get("floor")
+    if fl and fl["ticks"]:
+        text += (
+            f"\n    machine floor (a bare {fl['control_hz']:g} Hz loop in its own process, same window): "
+            f"late p50 {fl['lateness_p50_ms']:.3f} p99 {fl['lateness_p99_ms']:.3f} max "
+            f"{fl['lateness_max_ms']:.3f} ms, missed {fl['missed_ticks']}/{fl['ticks']}"
+        )
+    return text
 
 
 def format_text(r: dict[str, Any]) -> str:
@@ -888,9 +909,10 @@ def format_text(r: dict[str, Any]) -> str:
     lines.append("[targets, issue 6]")
     for k, v in r["targets"].items():
         if isinstance(v, dict):
-            lines.append(
-                f"  {k}: goal {v['goal']}, measured {v['measured']}, {'met' if v['met'] else 'MISSED'}"
-            )
+            line = f"  {k}: goal {v['goal']}, measured {v['measured']}, {'met' if v['met'] else 'MISSED'}"
+            if "floor_missed" in v:
+                line += f" (a bare loop in its own process missed {v['floor_missed']} in the same window)"
+            lines.append(line)
         else:
             lines.append(f"  {k}: {v:.2f}")
     lines.append(
