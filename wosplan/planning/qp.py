@@ -21,6 +21,11 @@ Inequalities are sampled at the control-rate ticks ``t_j = j / f_c`` after the p
 acceleration are also bounded between the ticks, by the Bernstein coefficients of each piece
 between consecutive ticks and segment breaks (convex hull; see ``QPStructure._hull_pieces``). Sample
 rows of order r are scaled by ``D_min^r``.
+
+The equality-only optimum comes from the KKT system of the rows and the cost (``_Core``, shared by
+structures with the same duration ratios), or, for a structure's first use with the exact cost and
+L >= 5, from the closed-form clamped quintic spline (:mod:`wosplan.planning.spline`); the core,
+like the sample rows, is then built only if something needs it (QP work, a second use).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg
 
 from wosplan.errors import SolverError
+from wosplan.planning.spline import SPLINE_MAX_SPREAD, clamped_quintic_spline
 
 __all__ = ["CostKind", "QPStructure", "hull_bounds"]
 
@@ -233,6 +239,8 @@ _SAMPLE_ATTRS = frozenset(
      "_S_dense")
 )
 """QPStructure attributes that :meth:`QPStructure._build_samples` sets (built on first access)."""
+_CORE_ATTRS = frozenset(("_core", "A_eq", "H"))
+"""QPStructure attributes of its equality/cost core (:func:`_core_for`, built on first access)."""
 
 #: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
 #: A_eq, H and the solution map are invariant under a uniform scaling of all durations, so a
@@ -421,10 +429,13 @@ class QPStructure:
         self.total = float(D.sum())
         self.d_ref = float(D.min())
         self.dense = N <= DENSE_MAX_SEGMENTS
-        # the sample rows are built on first use (__getattr__): a request whose equality optimum
-        # passes the whole-segment hull test (hull_within) never needs them
-        self._core = core = _core_for(self)
-        self.A_eq, self.H = core.A, core.H
+        # the sample rows and the core are built on first use (__getattr__): a request whose
+        # equality optimum is the closed-form spline and passes the whole-segment hull test
+        # (hull_within) needs neither
+        self._spline = (
+            cost == "exact" and degree >= 5 and self.dense and self.total > 0
+            and float(D.max()) <= SPLINE_MAX_SPREAD * self.d_ref
+        )
         self._wp_rows = slice(3, 3 + N)  # the waypoint rows, then every third junction row
         self._jp_rows = slice(3 + N, 3 + N + 3 * (N - 1), 3)
         self._osqp = None
@@ -437,9 +448,14 @@ class QPStructure:
     def __getattr__(self, name: str):
         """Build the sample rows on the first access of one of their attributes (only called when
         an attribute is missing, so it costs nothing once they exist)."""
-        if name in _SAMPLE_ATTRS and "durations" in self.__dict__:
-            self._build_samples()
-            return self.__dict__[name]
+        if "durations" in self.__dict__:
+            if name in _SAMPLE_ATTRS:
+                self._build_samples()
+                return self.__dict__[name]
+            if name in _CORE_ATTRS:
+                core = self.__dict__["_core"] = _core_for(self)
+                self.A_eq, self.H = core.A, core.H
+                return self.__dict__[name]
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # -- equalities -------------------------------------------------------------------------------
@@ -755,9 +771,17 @@ class QPStructure:
             self._core.solution_map  # noqa: B018 - built and cached on access
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
-        """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof)."""
-        M = self._core._M
-        return M @ b if M is not None else self._core.solve(b)
+        """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof).
+
+        Before the structure has a core (new durations), the closed-form clamped quintic spline
+        where it applies (:mod:`~wosplan.planning.spline`: exact cost, L >= 5, spread within
+        SPLINE_MAX_SPREAD); else the core's explicit map or its factorisation."""
+        if self._spline and "_core" not in self.__dict__:
+            X = clamped_quintic_spline(self.durations, b, self.n_coef)
+            if X is not None:
+                return X
+        core = self._core
+        return core._M @ b if core._M is not None else core.solve(b)
 
     def nbytes(self) -> int:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for
