@@ -95,6 +95,19 @@ def test_trajectory_eval_bench_output_parses() -> None:
     assert r["n"] == 2000 and 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
 
 
+def test_cold_bench_output_parses() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks/bench_cold.py"), "--samples", "4", "--json"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    r = json.loads(proc.stdout)
+    assert r["robot"] == "fr3" and set(r["p50_ms"]) == {"0", "1", "5", "20", "40"}
+    assert r["ratio_to_warm"]["0"] == 1.0
+    for row in r["p50_ms"].values():
+        assert all(row[k] > 0 for k in ("validate", "ik", "plan"))
+        assert row["total"] == sum(row[k] for k in ("validate", "ik", "plan"))
+
+
 def test_stats_summary_and_histogram() -> None:
     s = summarize([1.0, 2.0, 3.0, 4.0, 100.0])
     assert s["min_ms"] == 1.0 and s["max_ms"] == 100.0 and s["p50_ms"] == 3.0

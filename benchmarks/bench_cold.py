@@ -1,0 +1,111 @@
+"""Warm against cold: the same request work back-to-back and after the thread has slept.
+
+A teleop request arrives after 20-40 ms of idle (25-50 Hz), and on a shared VM the first
+~100 µs of work after an idle gap can run many times slower than the same work back-to-back
+(caches, TLBs and branch predictors refilled after the vCPU halted or another tenant ran). This
+bench times real request steps - the schema validation of a 5-waypoint ``rt-move-cartesian``
+body, the IK of its 5 poses from the previous solution, and ``Planner.solve`` with new durations -
+back-to-back (warm), then after sleeps of 1, 5, 20 and 40 ms, in one process with nothing else
+running. The ratio to warm is what the machine adds to every streamed request, before wosplan's
+own costs. Usage: ``python benchmarks/bench_cold.py [--robot fr3] [--samples 200] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from wosplan.bench.qp import _robot_config
+from wosplan.kinematics import IKSolver, RobotModel
+from wosplan.planning import Planner, limit_blas_threads
+from wosplan.server.schemas import MoveCartesianBody, parse
+
+SLEEPS_MS = (0.0, 1.0, 5.0, 20.0, 40.0)
+
+
+def _requests(robot_id: str, n: int):
+    """n teleop-like requests: a body, its poses, and planner inputs with new durations each."""
+    robot = _robot_config(robot_id)
+    model = RobotModel(robot)
+    R0, p0 = model.fk_rp(robot.home)
+    rpy = [float(v) for v in pin.rpy.matrixToRpy(R0)]
+    rng = np.random.default_rng(1)
+    out = []
+    for k in range(n):
+        t = 0.04 * k
+        w = [0.8 * (t + 0.04 * j) for j in range(5)]
+        poses = [p0 + np.array([0.0, 0.05 * math.sin(a), 0.05 * (math.cos(a) - 1.0)]) for a in w]
+        body = {
+            "waypoints": [{"pose": [*map(float, p), *rpy], "duration": 0.04} for p in poses],
+            "on_infeasible": "tail",
+        }
+        out.append((body, [(R0, p) for p in poses], 0.04 * rng.uniform(0.8, 1.2, 5)))
+    return robot, model, out
+
+
+def run(robot_id: str = "fr3", samples: int = 200) -> dict:
+    limit_blas_threads()
+    robot, model, reqs = _requests(robot_id, samples)
+    ik = IKSolver(model)
+    planner = Planner(robot.limits, degree=robot.degree, control_hz=robot.control_hz)
+    init = np.zeros((3, robot.dof))
+    init[0] = robot.home
+    rows = {}
+    for sleep_ms in SLEEPS_MS:
+        steps: dict[str, list[float]] = {"validate": [], "ik": [], "plan": []}
+        seed = np.asarray(robot.home, dtype=float)
+        ik.clear_cache()
+        for body, targets, D in reqs:
+            if sleep_ms:
+                time.sleep(sleep_ms / 1e3)
+            t0 = time.perf_counter()
+            parse(MoveCartesianBody, body)
+            t1 = time.perf_counter()
+            W = ik.solve_path(targets, seed)
+            t2 = time.perf_counter()
+            init[0] = seed  # from rest at the previous request's first waypoint
+            planner.solve(init, W, D * (1 + 1e-9 * sleep_ms), policy="tail")
+            t3 = time.perf_counter()
+            steps["validate"].append(t1 - t0)
+            steps["ik"].append(t2 - t1)
+            steps["plan"].append(t3 - t2)
+            seed = W[0]
+        rows[sleep_ms] = {k: float(np.median(v) * 1e3) for k, v in steps.items()}
+        rows[sleep_ms]["total"] = sum(rows[sleep_ms].values())
+    warm = rows[0.0]["total"]
+    return {
+        "robot": robot_id,
+        "samples": samples,
+        "p50_ms": {f"{k:g}": v for k, v in rows.items()},
+        "ratio_to_warm": {f"{k:g}": v["total"] / warm for k, v in rows.items()},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", default="fr3")
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    r = run(args.robot, args.samples)
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    print(f"{r['robot']}, {r['samples']} requests per row, p50 per step [ms] (one process, nothing else)")
+    print(f"  {'idle before':>12} {'validate':>9} {'ik':>8} {'plan':>8} {'total':>8} {'x warm':>7}")
+    for k, v in r["p50_ms"].items():
+        label = "none (warm)" if k == "0" else f"{k} ms"
+        print(
+            f"  {label:>12} {v['validate']:9.3f} {v['ik']:8.3f} {v['plan']:8.3f} {v['total']:8.3f} "
+            f"{r['ratio_to_warm'][k]:7.2f}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
