@@ -6,8 +6,9 @@ A teleop request arrives after 20-40 ms of idle (25-50 Hz), and on a shared VM t
 bench times real request steps - the schema validation of a 5-waypoint ``rt-move-cartesian``
 body, the IK of its 5 poses from the previous solution, and ``Planner.solve`` with new durations -
 back-to-back (warm), then after sleeps of 1, 5, 20 and 40 ms, in one process with nothing else
-running. The ratio to warm is what the machine adds to every streamed request, before wosplan's
-own costs. Usage: ``python benchmarks/bench_cold.py [--robot fr3] [--samples 200] [--json]``.
+running (after a warm-up pass; new durations in every pass). Figures are medians per step and of
+the per-request total; the ratio of the total to warm is what idling costs every streamed request
+on this machine. Usage: ``python benchmarks/bench_cold.py [--robot fr3] [--samples 200] [--json]``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from wosplan.bench.qp import _robot_config
+from wosplan.config import load_cell
 from wosplan.kinematics import IKSolver, RobotModel
 from wosplan.planning import Planner, limit_blas_threads
 from wosplan.server.schemas import MoveCartesianBody, parse
@@ -30,7 +31,10 @@ SLEEPS_MS = (0.0, 1.0, 5.0, 20.0, 40.0)
 
 def _requests(robot_id: str, n: int):
     """n teleop-like requests: a body, its poses, and planner inputs with new durations each."""
-    robot = _robot_config(robot_id)
+    robots = {r.id: r for r in load_cell().robots}
+    if robot_id not in robots:
+        raise SystemExit(f"no robot {robot_id!r} in the default cell (known: {', '.join(robots)})")
+    robot = robots[robot_id]
     model = RobotModel(robot)
     R0, p0 = model.fk_rp(robot.home)
     rpy = [float(v) for v in pin.rpy.matrixToRpy(R0)]
@@ -56,27 +60,28 @@ def run(robot_id: str = "fr3", samples: int = 200) -> dict:
     init = np.zeros((3, robot.dof))
     init[0] = robot.home
     rows = {}
-    for sleep_ms in SLEEPS_MS:
-        steps: dict[str, list[float]] = {"validate": [], "ik": [], "plan": []}
+    rng = np.random.default_rng(2)
+    for sleep_ms in (None, *SLEEPS_MS):  # None: a warm-up pass (caches, first structures), not kept
+        steps: dict[str, list[float]] = {"validate": [], "ik": [], "plan": [], "total": []}
         seed = np.asarray(robot.home, dtype=float)
         ik.clear_cache()
         for body, targets, D in reqs:
             if sleep_ms:
                 time.sleep(sleep_ms / 1e3)
+            Dk = D * (1.0 + 1e-6 * rng.uniform(size=D.size))  # new durations in every pass
+            init[0] = seed  # from rest at the previous request's first waypoint
             t0 = time.perf_counter()
             parse(MoveCartesianBody, body)
             t1 = time.perf_counter()
             W = ik.solve_path(targets, seed)
             t2 = time.perf_counter()
-            init[0] = seed  # from rest at the previous request's first waypoint
-            planner.solve(init, W, D * (1 + 1e-9 * sleep_ms), policy="tail")
+            planner.solve(init, W, Dk, policy="tail")
             t3 = time.perf_counter()
-            steps["validate"].append(t1 - t0)
-            steps["ik"].append(t2 - t1)
-            steps["plan"].append(t3 - t2)
+            for key, dt in (("validate", t1 - t0), ("ik", t2 - t1), ("plan", t3 - t2), ("total", t3 - t0)):
+                steps[key].append(dt)
             seed = W[0]
-        rows[sleep_ms] = {k: float(np.median(v) * 1e3) for k, v in steps.items()}
-        rows[sleep_ms]["total"] = sum(rows[sleep_ms].values())
+        if sleep_ms is not None:
+            rows[sleep_ms] = {k: float(np.median(v) * 1e3) for k, v in steps.items()}
     warm = rows[0.0]["total"]
     return {
         "robot": robot_id,

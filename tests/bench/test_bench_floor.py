@@ -10,6 +10,7 @@ import time
 import pytest
 
 from wosplan.bench.floor import READY, FloorProbe, bare_loop
+from wosplan.errors import ValidationError
 
 
 class _StallingClock:
@@ -45,29 +46,32 @@ def test_no_stall_no_missed_tick() -> None:
 
 @pytest.mark.parametrize("hz", [0.0, -5.0, float("nan"), float("inf")])
 def test_bad_rate_is_refused(hz: float) -> None:
-    with pytest.raises(ValueError, match="hz"):
+    with pytest.raises(ValidationError, match="hz"):
         bare_loop(hz, seconds=0.1)
 
 
 def test_it_needs_an_end() -> None:
-    with pytest.raises(ValueError, match="seconds or a stop"):
+    with pytest.raises(ValidationError, match="seconds or a stop"):
         bare_loop(100.0)
 
 
 def test_real_clock_keeps_the_rate() -> None:
+    t0 = time.perf_counter()
     r = bare_loop(100.0, seconds=0.3)
-    assert 25 <= r["ticks"] + r["missed_ticks"] <= 31
+    elapsed = time.perf_counter() - t0
+    # every deadline up to the end is kept or counted missed (a stalled last wake adds skipped ones)
+    assert 25 <= r["ticks"] + r["missed_ticks"] <= elapsed * 100.0 + 2
     assert r["lateness_p50_ms"] >= 0.0
 
 
 def test_probe_runs_in_its_own_process_until_finished() -> None:
     probe = FloorProbe(100.0)
-    pid = probe._proc.pid
-    assert pid is not None and probe._proc.poll() is None  # running
+    proc = probe._proc
+    assert proc is not None and proc.poll() is None  # running
     time.sleep(0.1)  # the constructor returned once the loop runs: it has ticks at once
     r = probe.finish()
     assert r is not None and r["control_hz"] == 100.0 and r["ticks"] > 0
-    assert probe._proc.returncode == 0
+    assert proc.returncode == 0
 
 
 def test_module_cli_prints_one_json_line() -> None:
@@ -97,3 +101,12 @@ def test_a_probe_that_cannot_start_answers_none(monkeypatch) -> None:
 
     monkeypatch.setattr(floor.subprocess, "Popen", refuse)
     assert FloorProbe(100.0).finish() is None
+
+
+def test_close_stops_the_child_without_figures() -> None:
+    probe = FloorProbe(100.0)
+    proc = probe._proc
+    assert proc is not None and proc.poll() is None
+    probe.close()
+    assert proc.poll() is not None and probe.finish() is None
+    probe.close()  # idempotent

@@ -105,7 +105,8 @@ def test_cold_bench_output_parses() -> None:
     assert r["ratio_to_warm"]["0"] == 1.0
     for row in r["p50_ms"].values():
         assert all(row[k] > 0 for k in ("validate", "ik", "plan"))
-        assert row["total"] == sum(row[k] for k in ("validate", "ik", "plan"))
+        # the median of per-request totals is at least each step's median (totals dominate steps)
+        assert row["total"] >= max(row[k] for k in ("validate", "ik", "plan"))
 
 
 def test_stats_summary_and_histogram() -> None:

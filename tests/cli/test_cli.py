@@ -121,4 +121,7 @@ def test_serve_flags_reach_the_settings(monkeypatch):
     monkeypatch.delenv("WOSPLAN_WS_COMPRESSION", raising=False)
     assert main(["serve", "--port", "1"]) == 0
     assert main(["serve", "--port", "1", "--ws-compression"]) == 0
-    assert [s.ws_compression for s in seen] == [False, True]
+    monkeypatch.setenv("WOSPLAN_WS_COMPRESSION", "1")
+    assert main(["serve", "--port", "1"]) == 0
+    assert main(["serve", "--port", "1", "--no-ws-compression"]) == 0  # the flag wins
+    assert [s.ws_compression for s in seen] == [False, True, True, False]

@@ -80,11 +80,11 @@ def test_one_segment_from_rest_is_the_minimum_jerk_quintic() -> None:
 def test_structure_uses_it_for_new_durations_without_building_a_core() -> None:
     rng = np.random.default_rng(5)
     st, b, _ = _problem(rng, 5, 1.4)
-    X = st.equality_optimum(b)
+    X = st.rhs_optimum(b)
     assert "_core" not in st.__dict__  # neither the KKT matrix nor its factorisation was built
     np.testing.assert_allclose(X, st._core.solve(b), atol=1e-10)
     assert "_core" in st.__dict__
-    np.testing.assert_allclose(st.equality_optimum(b), X, atol=1e-10)  # now from the core
+    np.testing.assert_allclose(st.rhs_optimum(b), X, atol=1e-10)  # now from the core
 
 
 @pytest.mark.parametrize(
@@ -97,7 +97,7 @@ def test_structure_keeps_the_kkt_path_where_the_closed_form_does_not_apply(degre
     D[0], D[1] = 0.05, 0.05 * spread
     st = QPStructure(D, degree, FC, cost=cost)
     b = st.rhs(rng.normal(size=3), rng.normal(size=3), rng.normal(size=3), rng.normal(size=(6, 3)))
-    X = st.equality_optimum(b)
+    X = st.rhs_optimum(b)
     assert "_core" in st.__dict__
     assert np.abs(st.A_eq @ X - b).max() <= 1e-9 * (1 + np.abs(b).max())
 
@@ -113,6 +113,16 @@ def test_a_singular_knot_system_falls_back_to_the_kkt_path(monkeypatch) -> None:
 
     monkeypatch.setattr(spline.scipy.linalg.lapack, "dgesv", singular)
     assert clamped_quintic_spline(st.durations, b, 6) is None
-    X = st.equality_optimum(b)
+    X = st.rhs_optimum(b)
     assert np.isfinite(X).all() and "_core" in st.__dict__
     assert np.abs(st.A_eq @ X - b).max() <= 1e-9 * (1 + np.abs(b).max())
+
+
+def test_a_general_right_hand_side_takes_the_kkt_path() -> None:
+    """equality_optimum answers A_eq x = b for any b (the QP's projections), which the spline,
+    reading b in rhs()'s layout, could not: it never takes the closed form."""
+    rng = np.random.default_rng(21)
+    st, b, _ = _problem(rng, 5, 1.3)
+    g = b + rng.normal(size=b.shape)  # junction and terminal rows no longer as rhs() builds them
+    X = st.equality_optimum(g)
+    assert np.abs(st.A_eq @ X - g).max() <= 1e-9 * (1 + np.abs(g).max())

@@ -262,15 +262,16 @@ class _Meter:
 
     def __init__(self, s: _Served) -> None:
         self.s = s
+        # the machine's floor in the same window: a bare loop at the dispatchers' rate in a process
+        # of its own (none in-process, which is for machines that cannot spawn); started first, so
+        # that its start-up is outside the window
+        self.floor = FloorProbe(FLOOR_HZ) if s.pid is not None else None
         self.before = s.dispatch_metrics()
         self.threads0 = _thread_cpu()
         self.daemon0 = _proc_cpu(s.pid) if s.pid is not None else math.nan
         self.children0 = _children_cpu(s.pid if s.pid is not None else os.getpid())
         self.cpu0 = time.process_time()
         self.wall0 = time.perf_counter()
-        # the machine's floor in the same window: a bare loop at the dispatchers' rate in a process
-        # of its own (none in-process, which is for machines that cannot spawn)
-        self.floor = FloorProbe(FLOOR_HZ) if s.pid is not None else None
 
     def finish(self) -> dict[str, Any]:
         wall = time.perf_counter() - self.wall0
@@ -303,6 +304,11 @@ class _Meter:
         out["dispatch"] = dispatch
         out["floor"] = self.floor.finish() if self.floor is not None else None
         return out
+
+    def close(self) -> None:
+        """Stop the floor probe without figures (the scenario failed)."""
+        if self.floor is not None:
+            self.floor.close()
 
 
 def _proc_cpu(pid: int) -> float:
@@ -766,7 +772,11 @@ def run(
                 continue
             _rest(s, robots)
             meter = _Meter(s)
-            figs = fn(s)
+            try:
+                figs = fn(s)
+            except BaseException:
+                meter.close()
+                raise
             figs["resources"] = meter.finish()
             result[name] = figs
     result["loadavg_end"] = list(os.getloadavg())

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, Clock, RealtimeClock
+from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, RealtimeClock
 from wosplan.dispatch.dispatcher import DISPATCH_SPIN_CEILING
+from wosplan.errors import ValidationError
 
 __all__ = ["READY", "FloorProbe", "bare_loop"]
 
@@ -37,7 +38,7 @@ def bare_loop(
     hz: float,
     seconds: float | None = None,
     stop: threading.Event | None = None,
-    clock: Clock | None = None,
+    clock: RealtimeClock | None = None,
 ) -> dict[str, Any]:
     """Run a bare loop at ``hz`` [Hz] for ``seconds`` [s] (or until ``stop`` is set), on ``clock``
     (default: a new :class:`~wosplan.dispatch.clock.RealtimeClock`).
@@ -47,9 +48,9 @@ def bare_loop(
     ticks ``lateness_p50_ms`` / ``lateness_p99_ms`` / ``lateness_max_ms`` [ms].
     """
     if not (hz > 0 and math.isfinite(hz)):
-        raise ValueError(f"hz must be a positive number, got {hz}")
+        raise ValidationError(f"hz must be a positive number [Hz], got {hz}", field="hz", value=hz)
     if seconds is None and stop is None:
-        raise ValueError("give seconds or a stop event")
+        raise ValidationError("give seconds or a stop event", field="seconds")
     if clock is None:
         clock = RealtimeClock()
     period = 1.0 / hz
@@ -60,7 +61,7 @@ def bare_loop(
     missed = 0
     while clock.now() < end and not (stop is not None and stop.is_set()):
         deadline = k / hz
-        clock.sleep_until(deadline, spin)  # type: ignore[call-arg]
+        clock.sleep_until(deadline, spin)
         t = clock.now()
         d = t - deadline
         if d >= period:  # the dispatcher's rule: skip to the latest due deadline
@@ -84,8 +85,10 @@ def bare_loop(
 class FloorProbe:
     """:func:`bare_loop` in a child process, from construction until :meth:`finish`.
 
-    hz: the loop's rate [Hz] (the dispatchers'). The child stops when its standard input closes, so
-    it never outlives the benchmark.
+    hz: the loop's rate [Hz] (the dispatchers'). The constructor returns once the child's loop
+    runs (or failed to start: then :meth:`finish` answers None). The child stops when its standard
+    input closes, so it never outlives the benchmark; :meth:`close` stops it early. Its spin adds a
+    little load of its own (up to 0.5 ms per period, as a dispatcher's).
     """
 
     def __init__(self, hz: float = 100.0, start_timeout: float = 20.0) -> None:
@@ -104,9 +107,10 @@ class FloorProbe:
         # wait until the loop runs, so that the figures cover the whole window that follows
         ready = threading.Event()
         first: list[str] = []
+        stdout = self._proc.stdout
 
         def read_first() -> None:
-            first.append(self._proc.stdout.readline())  # type: ignore[union-attr]
+            first.append(stdout.readline() if stdout is not None else "")
             ready.set()
 
         threading.Thread(target=read_first, name="floor-ready", daemon=True).start()
@@ -115,17 +119,25 @@ class FloorProbe:
             self._proc.communicate()
             self._proc = None
 
+    def close(self) -> None:
+        """Stop the child without figures (a scenario failed); idempotent."""
+        proc, self._proc = self._proc, None
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
     def finish(self, timeout: float = 10.0) -> dict[str, Any] | None:
         """Stop the loop; its figures, or None if the child did not run (not the bench's failure)."""
-        if self._proc is None:
+        proc, self._proc = self._proc, None
+        if proc is None:
             return None
         try:
-            out, _ = self._proc.communicate(input="", timeout=timeout)
+            out, _ = proc.communicate(input="", timeout=timeout)
         except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.communicate()
+            proc.kill()
+            proc.communicate()
             return None
-        if self._proc.returncode != 0:
+        if proc.returncode != 0:
             return None
         try:
             return json.loads(out.strip().splitlines()[-1])

@@ -52,10 +52,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--ws-compression",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
-        help="offer permessage-deflate on the WebSocket (default off: on loopback or a LAN it adds "
-        "latency to every frame)",
+        help="take permessage-deflate on the WebSocket (default off, env WOSPLAN_WS_COMPRESSION: on "
+        "loopback or a LAN it adds latency to every frame)",
     )
     p.set_defaults(func=_serve)
 

@@ -294,7 +294,8 @@ class IKSolver:
         for j in self._wrap_idx:
             lo, hi, qj = self._q_min_l[j], self._q_max_l[j], float(q[j])
             # the whole-turn shift nearest the seed, then a turn back inside if that left the range
-            c = qj + _TWO_PI * round((float(seed[j]) - qj) / _TWO_PI)
+            # (a tie of two equally near turns goes to the lower one, as a search from below would)
+            c = qj + _TWO_PI * math.ceil((float(seed[j]) - qj) / _TWO_PI - 0.5)
             if c > hi:
                 c -= _TWO_PI * math.ceil((c - hi) / _TWO_PI)
             elif c < lo:

@@ -455,7 +455,7 @@ class Planner:
             vals, tables, X = Y[:rows], Y[rows : rows + n_tab], Y[rows + n_tab :]
         else:
             tables = None
-            X = st.equality_optimum(b)
+            X = st.rhs_optimum(b)
             # new durations: a whole-segment hull test first, which needs no sample rows at all
             if not st.hull_within(X, *self._hull_bounds):
                 vals = st.sample_values(X)

@@ -23,9 +23,10 @@ between consecutive ticks and segment breaks (convex hull; see ``QPStructure._hu
 rows of order r are scaled by ``D_min^r``.
 
 The equality-only optimum comes from the KKT system of the rows and the cost (``_Core``, shared by
-structures with the same duration ratios), or, for a structure's first use with the exact cost and
-L >= 5, from the closed-form clamped quintic spline (:mod:`wosplan.planning.spline`); the core,
-like the sample rows, is then built only if something needs it (QP work, a second use).
+structures with the same duration ratios), or, while a structure has no core and the cost is exact
+with L >= 5, from the closed-form clamped quintic spline (:mod:`wosplan.planning.spline`). The
+core, like the sample rows, is built only when something needs it (QP work, the fast maps of a
+second use), so a new-durations request that passes the hull test builds neither.
 """
 
 from __future__ import annotations
@@ -446,8 +447,9 @@ class QPStructure:
         self._bounds_cache: dict[tuple[int, float], tuple] = {}
 
     def __getattr__(self, name: str):
-        """Build the sample rows on the first access of one of their attributes (only called when
-        an attribute is missing, so it costs nothing once they exist)."""
+        """Build the sample rows, or the equality/cost core (``_core``, ``A_eq``, ``H``), on the first
+        access of one of their attributes (only called when an attribute is missing, so it costs
+        nothing once they exist)."""
         if "durations" in self.__dict__:
             if name in _SAMPLE_ATTRS:
                 self._build_samples()
@@ -771,17 +773,23 @@ class QPStructure:
             self._core.solution_map  # noqa: B018 - built and cached on access
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
-        """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof).
+        """The minimum-cost coefficients with ``A_eq x = b`` for any right-hand sides ``b`` (m, k),
+        shape (n, k): the core's explicit map or its factorisation (the QP's projections)."""
+        core = self._core
+        return core._M @ b if core._M is not None else core.solve(b)
 
-        Before the structure has a core (new durations), the closed-form clamped quintic spline
+    def rhs_optimum(self, b: np.ndarray) -> np.ndarray:
+        """The minimum-jerk coefficients of every joint under the equalities only, shape (n, dof),
+        for ``b`` as :meth:`rhs` builds it (a request's start state and waypoints).
+
+        While the structure has no core (new durations), the closed-form clamped quintic spline
         where it applies (:mod:`~wosplan.planning.spline`: exact cost, L >= 5, spread within
-        SPLINE_MAX_SPREAD); else the core's explicit map or its factorisation."""
+        SPLINE_MAX_SPREAD), which reads ``b`` in that layout; else :meth:`equality_optimum`."""
         if self._spline and "_core" not in self.__dict__:
             X = clamped_quintic_spline(self.durations, b, self.n_coef)
             if X is not None:
                 return X
-        core = self._core
-        return core._M @ b if core._M is not None else core.solve(b)
+        return self.equality_optimum(b)
 
     def nbytes(self) -> int:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for

@@ -12,7 +12,7 @@ qd and qdd at the N - 1 interior knots; jerk and snap continuity there give a bl
 system of 2(N - 1) equations, whatever the number of joints (they share it: one solve, one column
 per joint). Against the (4N + 2)-row KKT system of the general path (``qp._Core``) this builds and
 factorises an 8 x 8 matrix for N = 5 instead of a 52 x 52 one, and needs no cost matrix: the path
-of a request whose durations are new (``QPStructure.equality_optimum``, docs/NOTES.md).
+of a request whose durations are new (``QPStructure.rhs_optimum``; docs/NOTES.md).
 
 Scaling: unknowns are ``τ qd`` and ``τ² qdd`` with ``τ`` the shortest duration, and the equations
 are multiplied by ``τ³`` (jerk) and ``τ⁴`` (snap), so entries are polynomials in ``τ / D_k <= 1``.
@@ -29,7 +29,8 @@ import scipy.linalg.lapack
 __all__ = ["SPLINE_MAX_SPREAD", "clamped_quintic_spline"]
 
 #: Largest ratio of the longest to the shortest duration the closed form is used for (beyond, the
-#: KKT path with its equilibration and refinement is used: entries here scale like (τ/D)^4).
+#: KKT path with its equilibration and refinement is used: the knot matrix's entries scale like
+#: (τ/D)^1..3 and the right-hand sides like (τ/D)^3..4, so long segments' rows get small).
 SPLINE_MAX_SPREAD = 8.0
 
 # Quintic Hermite on s in [0, 1]: coefficients of s^0..s^5 from (p0, V0, A0, p1, V1, A1), where V and
