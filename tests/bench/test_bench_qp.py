@@ -51,6 +51,15 @@ def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_
     assert r["cache_misses"] == 1
     nd = r["new_durations"]
     assert nd["plan"]["n"] == 5 and nd["cache_misses"] == 5 + WARMUP  # the warm-up requests too
+    # the targets' figure: the requests where no limit bound (a subset of all of them)
+    assert 0 <= nd["unbound"] <= 5
+    if nd["unbound"]:
+        assert nd["plan_unbound"]["n"] == nd["unbound"]
+        assert nd["plan"]["min_ms"] <= nd["plan_unbound"]["min_ms"]
+        assert nd["plan_unbound"]["max_ms"] <= nd["plan"]["max_ms"]
+        t = next(t for t in r["targets"] if t["name"] == "new durations, no limit binds, p50")
+        assert t["measured_ms"] == nd["plan_unbound"]["p50_ms"]
+        assert f"{nd['unbound']} of 5 requests" in t["note"]
     # every target is reported against this run's figure, with whether it was met
     names = {t["name"] for t in r["targets"]}
     assert {"durations seen before, p50", "new durations, no limit binds, p99", "limits bind, p99"} <= names

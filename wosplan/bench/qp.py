@@ -23,7 +23,9 @@ ours (interleaved, its fresh OSQP set-ups evict our caches between requests and 
 
 New durations: the same stream again with each duration ``1/rate`` times a seeded uniform factor
 in ``[0.8, 1.2]``, new in every request, as a timestamped stream's durations are: every request
-builds its QP structure (issue 3's "including building the problem, when no limit binds").
+builds its QP structure (issue 3's "including building the problem, when no limit binds"; the
+targets are computed over the requests where no limit bound: nothing applied, every joint on the
+fast path; the table shows all of them).
 The report ends with issue 3's speed targets against this run's figures.
 
 With ruckig installed, one rest-to-rest target per sample is timed with ruckig and with
@@ -179,6 +181,7 @@ def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> d
     init[0] = robot.home
     traj = None
     rows: dict[str, list[float]] = {k: [] for k in ("ik", "plan", "qp", "request", "baseline")}
+    unbound: list[bool] = []  # per timed request: no limit bound (nothing applied, every joint fast)
     paths: dict[str, int] = {}
     applied: dict[str, int] = {}
     base_status: dict[str, int] = {}
@@ -207,6 +210,7 @@ def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> d
         rows["request"].append((t2 - t0) * 1e3)
         rows["qp"].append(sol.timing["solve_ms"])
         paths[sol.path] = paths.get(sol.path, 0) + 1
+        unbound.append(sol.applied == "none" and sol.path == "fast")
         applied[sol.applied] = applied.get(sol.applied, 0) + 1
         ours_err.append(sol.waypoint_error)
         recorded.append((state, W, sol.durations))
@@ -216,6 +220,7 @@ def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> d
         "degree": degree,
         "control_hz": robot.control_hz,
         "rows": rows,
+        "unbound": unbound,
         "path_counts": paths,
         "applied_counts": applied,
         "cache_misses": planner.cache_misses,
@@ -464,9 +469,14 @@ def _new_durations(cfg: QPBenchConfig) -> dict[str, Any]:
     "p50 <= 0.15 ms, p99 <= 0.5 ms ... including building the problem, when no limit binds"."""
     s = _stream(cfg, jitter=NEW_DURATIONS_JITTER, baseline=False)
     rows = s["rows"]
+    # the issue's target is for requests where no limit binds: those whose policy applied nothing
+    # and whose joints all took the fast path (a stream's stop segment sometimes needs the tail)
+    free = [t for t, ok in zip(rows["plan"], s["unbound"], strict=True) if ok]
     return {
         "jitter": NEW_DURATIONS_JITTER,
         "plan": summarize(rows["plan"]),
+        "plan_unbound": summarize(free) if free else None,
+        "unbound": len(free),
         "qp": summarize(rows["qp"]),
         "path_counts": s["path_counts"],
         "applied_counts": s["applied_counts"],
@@ -485,8 +495,11 @@ def _targets(r: dict[str, Any]) -> list[dict[str, Any]]:
 
     add("durations seen before, p50", 0.05, r["plan"]["p50_ms"], "the stream above (one set of durations)")
     nd = r["new_durations"]
-    add("new durations, no limit binds, p50", 0.15, nd["plan"]["p50_ms"], "the new-durations stream")
-    add("new durations, no limit binds, p99", 0.5, nd["plan"]["p99_ms"], "the new-durations stream")
+    free = nd["plan_unbound"]
+    total = nd["plan"]["n"]
+    note = f"the new-durations stream: the {nd['unbound']} of {total} requests where no limit bound"
+    add("new durations, no limit binds, p50", 0.15, None if free is None else free["p50_ms"], note)
+    add("new durations, no limit binds, p99", 0.5, None if free is None else free["p99_ms"], note)
     bd = r["binding"]
     add("limits bind, p99", 5.0, None if bd is None else bd["active-set"]["p99_ms"], "binding limits, ours")
     add("limits bind, p99 of per-request medians", 5.0,
@@ -542,7 +555,7 @@ def format_text(r: dict[str, Any]) -> str:
         format_summary("plan (Planner.solve)", nd["plan"]),
         format_summary("QP alone (solve_ms)", nd["qp"]),
         f"paths {nd['path_counts']}, policy applied {nd['applied_counts']}, structures built "
-        f"{nd['cache_misses']}",
+        f"{nd['cache_misses']}; the targets below use the {nd['unbound']} requests where no limit bound",
     ]
     bd = r["binding"]
     if bd is not None:
