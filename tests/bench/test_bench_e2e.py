@@ -76,6 +76,10 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
         if f["refused"] < f["requests"]:  # something was planned: the follower lag was measured
             assert f["lag_ms"] is not None and f["lag_ms"] >= 0, key
     assert r["targets"]["http_over_ws_p50"] > 0
+    mc = r["machine_cold"]  # the request's own steps, warm and after an idle gap, before the daemon
+    assert mc["robot"] == "fr3" and mc["samples"] == 20 and mc["idle_ms"] == e2e.COLD_IDLE_MS
+    assert mc["warm_ms"] > 0 and mc["cold_ms"] > 0 and mc["ratio"] == mc["cold_ms"] / mc["warm_ms"]
+    assert r["targets"]["teleop_ws_p50_ms"]["cold_steps_ms"] == mc["cold_ms"]
     assert set(r["targets"]["three_robots_no_missed_tick"]["measured"]) == robots
     assert r["targets"]["three_robots_no_missed_tick"]["floor_missed"] >= 0
 
@@ -85,6 +89,7 @@ def test_bench_e2e_inprocess_json_and_text() -> None:
     r = e2e.run(0.3, quick=True, scenarios=("teleop_ws",), daemon="inprocess")
     text = e2e.format_text(r)
     assert "[teleop_ws]" in text and "targets" in text and "load average" in text and "in-process" in text
+    assert "cold penalty" in text and "after the idle gap" in text
     j = json.loads(json.dumps(e2e.public(r)))
     assert j["daemon"] == "inprocess" and "three_robots" not in j
     _positive(j["teleop_ws"]["latency"], "teleop_ws")

@@ -118,6 +118,19 @@ def test_cold_bench_output_parses() -> None:
         assert row["total"] >= max(row[k] for k in ("validate", "ik", "plan"))
 
 
+def test_cold_probe_needs_its_warm_row_first() -> None:
+    from wosplan.bench import cold
+    from wosplan.errors import UnknownRobotError, ValidationError
+
+    with pytest.raises(ValidationError, match="start with 0"):
+        cold.run("fr3", 2, sleeps_ms=(40.0,))
+    with pytest.raises(UnknownRobotError, match="nope"):
+        cold.run("nope", 2)
+    r = cold.run("ur5", 3, sleeps_ms=(0.0, 5.0))
+    assert set(r["p50_ms"]) == {"0", "5"} and r["ratio_to_warm"]["0"] == 1.0
+    assert "none (warm)" in cold.format_text(r) and "5 ms" in cold.format_text(r)
+
+
 def test_stats_summary_and_histogram() -> None:
     s = summarize([1.0, 2.0, 3.0, 4.0, 100.0])
     assert s["min_ms"] == 1.0 and s["max_ms"] == 100.0 and s["p50_ms"] == 3.0

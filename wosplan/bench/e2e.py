@@ -36,7 +36,9 @@ of its physics process (its child in real time, ``physics_cpu_fraction``) and of
 separately (in-process: of the one process) with its busiest threads; the load average; and the
 machine's floor over the same window (``floor``): lateness and missed ticks of a bare loop at the
 dispatchers' rate in a process of its own (:mod:`wosplan.bench.floor`), so a missed tick the machine
-causes is told from one wosplan causes.
+causes is told from one wosplan causes. Before the daemon starts, the machine's cold penalty
+(``machine_cold``, :mod:`wosplan.bench.cold`): FR3's request steps (validation, IK, plan) timed
+back-to-back and after 40 ms of idle, printed beside the WebSocket latency target.
 """
 
 from __future__ import annotations
@@ -71,6 +73,8 @@ __all__ = ["TARGETS", "add_parser", "format_text", "public", "run", "run_cli"]
 TARGETS = {"teleop_ws_p50_ms": 1.5, "teleop_ws_p99_ms": 5.0, "teleop_http_p50_ms": 3.0}
 #: [Hz] rate of the machine-floor loop run beside every scenario (the default cell's dispatchers).
 FLOOR_HZ = 100.0
+#: Requests and idle gap [ms] of the cold-penalty probe run before the daemon starts.
+COLD_SAMPLES, COLD_IDLE_MS = 60, 40.0
 #: Teleop buffer: waypoints and spacing [s]; rate [Hz].
 TELEOP_N, TELEOP_D, TELEOP_HZ = 5, 0.04, 25.0
 #: Operator path of the streaming scenario (as tests/server/test_streaming.py) [rad], [rad/s].
@@ -758,6 +762,9 @@ def run(
         },
         "loadavg_start": list(os.getloadavg()),
     }
+    # the machine's cold penalty, before the daemon starts: the request's own steps back-to-back
+    # and after the idle gap a 25 Hz stream leaves (wosplan.bench.cold)
+    result["machine_cold"] = _cold_probe(20 if quick else COLD_SAMPLES)
     with _serve(clock, daemon) as s:
         ids = [r["id"] for r in _ok(s, "GET", "/v1/robots")["robots"]]
         missing = [r for r in robots if r not in ids]
@@ -784,6 +791,28 @@ def run(
     return result
 
 
+def _cold_probe(samples: int) -> dict[str, Any] | None:
+    """FR3's request steps warm and after COLD_IDLE_MS of idle (None without an fr3 in the cell)."""
+    from wosplan.bench import cold
+    from wosplan.errors import UnknownRobotError
+
+    try:
+        r = cold.run("fr3", samples, sleeps_ms=(0.0, COLD_IDLE_MS))
+    except UnknownRobotError:
+        return None
+    rows = r["p50_ms"]
+    idle = f"{COLD_IDLE_MS:g}"
+    return {
+        "robot": "fr3",
+        "samples": samples,
+        "idle_ms": COLD_IDLE_MS,
+        "warm_ms": rows["0"]["total"],
+        "cold_ms": rows[idle]["total"],
+        "ratio": r["ratio_to_warm"][idle],
+        "steps_ms": rows,
+    }
+
+
 def _targets(r: dict[str, Any]) -> dict[str, Any]:
     """Issue 6's goals against what was measured (``None`` when the scenario did not run)."""
     out: dict[str, Any] = {}
@@ -794,6 +823,10 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
             "measured": ws["p50_ms"],
             "met": ws["p50_ms"] <= TARGETS["teleop_ws_p50_ms"],
         }
+        mc = r.get("machine_cold")
+        if mc:  # what the request's own steps cost on this machine after a stream's idle gap
+            out["teleop_ws_p50_ms"]["cold_steps_ms"] = mc["cold_ms"]
+            out["teleop_ws_p50_ms"]["warm_steps_ms"] = mc["warm_ms"]
         out["teleop_ws_p99_ms"] = {
             "goal": TARGETS["teleop_ws_p99_ms"],
             "measured": ws["p99_ms"],
@@ -887,6 +920,14 @@ def format_text(r: dict[str, Any]) -> str:
         f"{' '.join(f'{x:.2f}' for x in r['loadavg_start'])}",
         summary_header(width=30),
     ]
+    mc = r.get("machine_cold")
+    if mc:
+        lines.insert(
+            2,
+            f"machine's cold penalty (wosplan.bench.cold, before the daemon started): fr3's validation, IK "
+            f"and plan p50 {mc['warm_ms']:.3f} ms back-to-back, {mc['cold_ms']:.3f} ms after "
+            f"{mc['idle_ms']:g} ms idle ({mc['ratio']:.1f}x)",
+        )
     for name in ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"):
         if name not in r:
             continue
@@ -922,6 +963,11 @@ def format_text(r: dict[str, Any]) -> str:
             line = f"  {k}: goal {v['goal']}, measured {v['measured']}, {'met' if v['met'] else 'MISSED'}"
             if "floor_missed" in v:
                 line += f" (a bare loop in its own process missed {v['floor_missed']} in the same window)"
+            if "cold_steps_ms" in v:
+                line += (
+                    f" (validation, IK and plan alone: {v['warm_steps_ms']:.2f} ms warm, "
+                    f"{v['cold_steps_ms']:.2f} ms after the idle gap)"
+                )
             lines.append(line)
         else:
             lines.append(f"  {k}: {v:.2f}")
