@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pinocchio as pin
 import pytest
 from conftest import random_reachable
 
@@ -50,60 +49,6 @@ def test_line_of_100_poses_has_no_branch_jump(model, solver):
     for (R, p), q in zip(targets, Q, strict=True):
         R2, p2 = model.fk_rp(q)
         assert np.linalg.norm(p2 - p) <= POS_TOL and rotation_angle(R.T @ R2) <= ROT_TOL
-
-
-def _line(model: RobotModel, n: int, length: float):
-    R0, p0 = model.fk_rp(model.config.home)
-    direction = np.array([0.0, 1.0, -0.5]) / np.linalg.norm([0.0, 1.0, -0.5])
-    return [(R0, p0 + s * direction) for s in np.linspace(0.0, length, n)]
-
-
-def test_a_smooth_path_is_seeded_ahead_and_solved_the_same(model, monkeypatch):
-    """From the third pose on, solve_path seeds with the last solution moved on by the last step:
-    fewer DLS iterations on a 2 mm stream, the same solutions (on the 7-joint arm too: the guess
-    carries only the task-space part of the step, so the null space does not drift)."""
-    import wosplan.kinematics.ik as ikmod
-
-    targets = _line(model, 100, 0.2)
-    ahead = IKSolver(model)
-    Q = ahead.solve_path(targets, model.config.home)
-    monkeypatch.setattr(ikmod, "EXTRAPOLATE_MAX_STEP", -1.0)  # never: seed with the last solution
-    plain = IKSolver(model)
-    Q0 = plain.solve_path(targets, model.config.home)
-    assert ahead.iterations < 0.9 * plain.iterations, (ahead.iterations, plain.iterations)
-    assert np.abs(Q - Q0).max() < 1e-4
-    for (R, p), q in zip(targets, Q, strict=True):
-        R2, p2 = model.fk_rp(q)
-        assert np.linalg.norm(p2 - p) <= POS_TOL and rotation_angle(R.T @ R2) <= ROT_TOL
-
-
-def test_large_steps_are_not_extrapolated(model):
-    """A sparse path (5 cm apart, then back): each pose is seeded with the last solution."""
-    targets = _line(model, 5, 0.2)
-    targets = targets + targets[-2::-1]
-    solver = IKSolver(model)
-    prev, before = model.config.home, None
-    for i, (R, p) in enumerate(targets):
-        if before is not None:
-            assert np.array_equal(solver._predicted_seed(prev, before), prev)
-        q = solver.solve(R, p, prev, index=i)
-        before, prev = prev, q
-
-
-def test_the_redundant_guess_has_no_null_space_part(models):
-    m = models["fr3"]
-    solver = IKSolver(m)
-    rng = np.random.default_rng(4)
-    q = m.config.home + rng.normal(0, 0.2, m.dof)
-    d = rng.normal(0, 0.01, m.dof)  # a small step with a null-space part
-    guess = solver._predicted_seed(q, q - d)
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    J = pin.computeFrameJacobian(m.model, m.model.createData(), q, m.ee_frame_id, lwa)
-    step = guess - q
-    np.testing.assert_allclose(J @ step, J @ d, atol=1e-9)  # the same task-space motion
-    null = np.eye(m.dof) - np.linalg.pinv(J) @ J
-    assert np.abs(null @ step).max() < 1e-9  # and none in the null space
-    assert np.abs(null @ d).max() > 1e-4  # which the raw step had
 
 
 def test_branch_jump_is_an_error(models):

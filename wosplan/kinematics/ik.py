@@ -30,10 +30,6 @@ _TWO_PI = 2.0 * math.pi
 _MAX_STEP = 0.5  # largest joint change per iteration [rad]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE6 = np.eye(6)
-#: [rad] :meth:`IKSolver.solve_path` seeds a pose with the last solution moved on by the step between
-#: the last two (a second-order guess: one DLS step fewer on a smooth stream) while that step is at
-#: most this on every joint; larger steps (sparse offline paths, reversals) seed with the last one.
-EXTRAPOLATE_MAX_STEP = 0.05
 
 
 def _dls_step(J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None) -> np.ndarray:
@@ -68,7 +64,6 @@ class IKSolver:
 
     Attributes:
         cache_hits / cache_misses: counters of :meth:`solve` calls answered from / not from the cache.
-        iterations: DLS iterations run, every solve together (each evaluates the pose error once).
     """
 
     def __init__(self, model: RobotModel) -> None:
@@ -95,7 +90,6 @@ class IKSolver:
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.cache_hits = 0
         self.cache_misses = 0
-        self.iterations = 0
 
     # -- public ---------------------------------------------------------------------------------
     def solve(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, *, index: int = 0) -> np.ndarray:
@@ -146,9 +140,7 @@ class IKSolver:
         out = np.empty((len(targets), self.dof))
         limit = self.settings.max_branch_jump
         for i, (R, p) in enumerate(targets):
-            # from the third pose on, the path's own last two solutions predict the next one
-            guess = prev if i < 2 else self._predicted_seed(prev, out[i - 2])
-            q = self.solve(R, p, guess, index=i)
+            q = self.solve(R, p, prev, index=i)
             diff = np.abs(q - prev)
             j = int(np.argmax(diff))
             if diff[j] > limit:
@@ -171,20 +163,6 @@ class IKSolver:
     def clear_cache(self) -> None:
         """Forget every cached pose."""
         self._cache.clear()
-
-    def _predicted_seed(self, prev: np.ndarray, before: np.ndarray) -> np.ndarray:
-        """``prev`` moved on by the step from ``before`` (joint positions [rad]), or ``prev`` when
-        that step is above EXTRAPOLATE_MAX_STEP. On a redundant arm only the step's task-space part
-        (its minimum-norm joint motion ``J⁺ J d`` at ``prev``) is carried on: a null-space part would
-        be repeated pose after pose and drift the elbow."""
-        d = prev - before
-        if float(np.abs(d).max()) > EXTRAPOLATE_MAX_STEP:
-            return prev
-        if self._redundant:
-            pin.computeJointJacobians(self._model, self._data, prev)
-            J = pin.getFrameJacobian(self._model, self._data, self._fid, _LWA)
-            d = _dls_step(J, J @ d, 1e-12, None)
-        return prev + d
 
     # -- internals ------------------------------------------------------------------------------
     def _vector(self, x: np.ndarray, name: str, index: int | None) -> np.ndarray:
@@ -273,7 +251,6 @@ class IKSolver:
         k_null = s.nullspace_gain if self._redundant else 0.0
         best_p = best_r = math.inf
         for _ in range(s.max_iters):
-            self.iterations += 1
             # joint Jacobians and placements in one pass (the frame Jacobian is then a lookup)
             pin.computeJointJacobians(model, data, q)
             oMf = pin.updateFramePlacement(model, data, fid)
