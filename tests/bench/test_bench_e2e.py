@@ -140,3 +140,14 @@ def test_bench_tail_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
         assert 0 < x["peak_acc"] <= x["a_max"] * (1 + 1e-6)
     # a faster stream needs a longer stop
     assert r["rows"][-1]["tail_extension_s"] > r["rows"][0]["tail_extension_s"]
+
+
+def test_a_cold_probe_that_cannot_run_does_not_stop_the_bench(monkeypatch: pytest.MonkeyPatch) -> None:
+    from wosplan.bench import cold
+    from wosplan.errors import WosplanError
+
+    def fail(*a: Any, **k: Any) -> None:
+        raise WosplanError("no fr3 here")
+
+    monkeypatch.setattr(cold, "run", fail)
+    assert e2e._cold_probe(3) is None

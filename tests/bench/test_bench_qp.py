@@ -126,6 +126,10 @@ def test_cold_probe_needs_its_warm_row_first() -> None:
         cold.run("fr3", 2, sleeps_ms=(40.0,))
     with pytest.raises(UnknownRobotError, match="nope"):
         cold.run("nope", 2)
+    with pytest.raises(ValidationError, match="increase strictly"):
+        cold.run("fr3", 2, sleeps_ms=(0.0, 5.0, 5.0))
+    with pytest.raises(ValidationError, match="samples"):
+        cold.run("fr3", 0)
     r = cold.run("ur5", 3, sleeps_ms=(0.0, 5.0))
     assert set(r["p50_ms"]) == {"0", "5"} and r["ratio_to_warm"]["0"] == 1.0
     assert "none (warm)" in cold.format_text(r) and "5 ms" in cold.format_text(r)

@@ -16,6 +16,7 @@ prints it beside its latency targets.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import time
@@ -63,6 +64,10 @@ def run(robot_id: str = "fr3", samples: int = 200, sleeps_ms: tuple[float, ...] 
     """Time the steps ``samples`` times per idle gap in ``sleeps_ms`` [ms] (0 first: the warm row)."""
     if not sleeps_ms or sleeps_ms[0] != 0.0:
         raise ValidationError("sleeps_ms must start with 0 (the warm row)", field="sleeps_ms")
+    if any(not (b > a and math.isfinite(b)) for a, b in itertools.pairwise(sleeps_ms)):
+        raise ValidationError(f"sleeps_ms must increase strictly, got {list(sleeps_ms)}", field="sleeps_ms")
+    if samples < 1:
+        raise ValidationError(f"samples must be at least 1, got {samples}", field="samples", value=samples)
     limit_blas_threads()
     robot, model, reqs = _requests(robot_id, samples)
     ik = IKSolver(model)

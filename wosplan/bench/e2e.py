@@ -764,7 +764,8 @@ def run(
     }
     # the machine's cold penalty, before the daemon starts: the request's own steps back-to-back
     # and after the idle gap a 25 Hz stream leaves (wosplan.bench.cold)
-    result["machine_cold"] = _cold_probe(20 if quick else COLD_SAMPLES)
+    wants_ws = scenarios is None or "teleop_ws" in scenarios
+    result["machine_cold"] = _cold_probe(20 if quick else COLD_SAMPLES) if wants_ws else None
     with _serve(clock, daemon) as s:
         ids = [r["id"] for r in _ok(s, "GET", "/v1/robots")["robots"]]
         missing = [r for r in robots if r not in ids]
@@ -794,11 +795,11 @@ def run(
 def _cold_probe(samples: int) -> dict[str, Any] | None:
     """FR3's request steps warm and after COLD_IDLE_MS of idle (None without an fr3 in the cell)."""
     from wosplan.bench import cold
-    from wosplan.errors import UnknownRobotError
 
     try:
         r = cold.run("fr3", samples, sleeps_ms=(0.0, COLD_IDLE_MS))
-    except UnknownRobotError:
+    except WosplanError as exc:  # a probe that cannot run is no reason to stop the bench
+        logging.getLogger("wosplan.bench").warning("cold-penalty probe skipped: %s", exc)
         return None
     rows = r["p50_ms"]
     idle = f"{COLD_IDLE_MS:g}"
