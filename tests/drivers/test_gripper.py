@@ -369,8 +369,10 @@ def test_realtime_gripper_commands_cause_no_missed_arm_ticks(default_cell, cell_
                 for action in ("open", "close"):  # from closed: 2 × 0.2 s
                     assert g.command(action, timeout=5.0)["action"] == action
                 elapsed = rt.clock.now() - t0
-                # at least the travel time; more when a loaded machine makes physics drop steps
-                assert 0.38 <= elapsed < 1.5
+                # about the travel time: more when a loaded machine makes physics drop steps, and up
+                # to a few ticks less when the physics catches up after a stall (its steps then run
+                # faster than the wall clock; seen once: 0.362 s for 0.4 s of travel)
+                assert 0.3 <= elapsed < 1.5
                 idle += m1 - m0
                 busy += d.metrics()["missed_ticks"] - m1
             assert busy <= 20 + 2 * idle, (busy, idle)  # 20 = 25 % of the 80 ticks under commands

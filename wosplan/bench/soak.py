@@ -571,6 +571,11 @@ def _health_ms(client: httpx.Client) -> float:
     return (time.perf_counter() - s) * 1e3
 
 
+def _frame_header(length: int) -> bytes:
+    """The header of a masked client text frame announcing ``length`` payload bytes (RFC 6455 5.2)."""
+    return bytes((0x81, 0x80 | 127)) + length.to_bytes(8, "big") + os.urandom(4)
+
+
 def ws_abuse(
     url: str, *, token: str | None = None, burst: int = 1000, connections: int = 200, big: int = 2**20
 ) -> dict[str, Any]:
@@ -618,10 +623,12 @@ def ws_abuse(
                 out["invalid_utf8_close"] = None
             except Exception:
                 out["invalid_utf8_close"] = ws.close_code
-        # a frame over the protocol cap: closed with 1009
+        # a frame over the protocol cap: closed with 1009 when its header arrives. Only the header
+        # is sent: a client still sending the payload when the server closes gets its connection
+        # reset (1006) before it can read the close frame (a TCP race, not the server's answer).
         with connect(ws_url, open_timeout=10, max_size=None) as ws:
             try:
-                ws.send("y" * (4 * 1_000_000 + 65536 + 1024))
+                ws.socket.sendall(_frame_header(4 * 1_000_000 + 65536 + 1024))
                 ws.recv(timeout=10)
                 out["oversize_close"] = None
             except Exception:
