@@ -222,6 +222,27 @@ def test_realtime_spin_never_exceeds_its_ceiling():
         assert d.stop(1.0)
 
 
+def test_catch_up_skips_to_the_latest_due_deadline():
+    """The shared rule (dispatcher and machine-floor loop): under a period late runs the deadline;
+    a period or more skips to the latest due one and counts the skipped ticks."""
+    from wosplan.dispatch.dispatcher import catch_up
+
+    hz, period = 100.0, 0.01
+    assert catch_up(0.5004, 50, hz, period) == (50, pytest.approx(0.0004), 0)
+    k, late, skip = catch_up(0.5352, 50, hz, period)  # 35.2 ms late: deadlines 50..52 passed
+    assert (k, skip) == (53, 3) and late == pytest.approx(0.0052)
+    k, late, skip = catch_up(0.51, 50, hz, period)  # exactly a period late
+    assert (k, skip) == (51, 1) and late == pytest.approx(0.0, abs=1e-12)
+
+
+def test_realtime_spin_is_capped_by_clock_ceiling_and_half_period():
+    from wosplan.dispatch.dispatcher import DISPATCH_SPIN_CEILING, realtime_spin
+
+    assert realtime_spin(RealtimeClock(), 0.01).high == DISPATCH_SPIN_CEILING
+    assert realtime_spin(RealtimeClock(spin_margin=0.0002), 0.01).high == 0.0002
+    assert realtime_spin(RealtimeClock(), 0.0006).high == 0.0003  # half of a 0.6 ms period
+
+
 def test_realtime_slow_driver_counts_missed_ticks():
     class Slow(FakeDriver):
         def write(self, q_ref, qd_ref, qdd_ref):

@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, RealtimeClock
-from wosplan.dispatch.dispatcher import DISPATCH_SPIN_CEILING
+from wosplan.dispatch.clock import RealtimeClock
+from wosplan.dispatch.dispatcher import catch_up, realtime_spin
 from wosplan.errors import ValidationError
 
 __all__ = ["READY", "FloorProbe", "bare_loop"]
@@ -54,21 +54,15 @@ def bare_loop(
     if clock is None:
         clock = RealtimeClock()
     period = 1.0 / hz
-    spin = AdaptiveSpin(high=min(DEFAULT_SPIN_MARGIN, DISPATCH_SPIN_CEILING, 0.5 * period))
+    spin = realtime_spin(clock, period)
     k = math.ceil(clock.now() * hz) + 1
     end = math.inf if seconds is None else clock.now() + seconds
     late: list[float] = []
     missed = 0
     while clock.now() < end and not (stop is not None and stop.is_set()):
-        deadline = k / hz
-        clock.sleep_until(deadline, spin)
-        t = clock.now()
-        d = t - deadline
-        if d >= period:  # the dispatcher's rule: skip to the latest due deadline
-            skip = int(d * hz)
-            missed += skip
-            k += skip
-            d = t - k / hz
+        clock.sleep_until(k / hz, spin)
+        k, d, skip = catch_up(clock.now(), k, hz, period)
+        missed += skip
         late.append(d)
         k += 1
     ms = np.array(late) * 1e3

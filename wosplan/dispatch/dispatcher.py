@@ -42,6 +42,27 @@ __all__ = ["Dispatcher"]
 DISPATCH_SPIN_CEILING = 0.0005
 
 
+def realtime_spin(clock: Clock, period: float) -> AdaptiveSpin:
+    """The adaptive spin a real-time dispatcher waits with at ``period`` [s]: up to the clock's margin,
+    :data:`DISPATCH_SPIN_CEILING` and half a period (also the machine-floor loop's, bench/floor.py)."""
+    ceiling = min(getattr(clock, "spin_margin", DEFAULT_SPIN_MARGIN), DISPATCH_SPIN_CEILING)
+    return AdaptiveSpin(high=min(ceiling, 0.5 * period))
+
+
+def catch_up(t: float, k: int, hz: float, period: float) -> tuple[int, float, int]:
+    """The tick to run when woken at ``t`` [s] for deadline ``k / hz``: ``(k, lateness [s], skipped)``.
+
+    A wake-up a period or more late skips to the latest due deadline, and the skipped deadlines
+    count as missed ticks (the dispatcher's rule, shared with the machine-floor loop).
+    """
+    late = t - k / hz
+    if late < period:
+        return k, late, 0
+    skip = int(late * hz)
+    k += skip
+    return k, t - k / hz, skip
+
+
 class Dispatcher:
     """Fixed-rate reference dispatcher of one robot.
 
@@ -268,8 +289,7 @@ class Dispatcher:
         if self.spin_margin is not None:
             margin: float | AdaptiveSpin = self.spin_margin
         else:
-            ceiling = min(getattr(clock, "spin_margin", DEFAULT_SPIN_MARGIN), DISPATCH_SPIN_CEILING)
-            margin = AdaptiveSpin(high=min(ceiling, 0.5 * period))
+            margin = realtime_spin(clock, period)
         self.spin = margin  # the margin in use (an AdaptiveSpin adapts it), for inspection
         hist = self.lateness
         k = math.ceil(clock.now() * f)
@@ -278,13 +298,8 @@ class Dispatcher:
             if not clock.sleep_until(deadline, margin, stop):  # type: ignore[call-arg]
                 break
             t = clock.now()
-            late = t - deadline
-            if late >= period:  # more than a period late: skip to the latest due deadline
-                skip = int(late * f)
-                self.missed_ticks += skip
-                k += skip
-                deadline = k / f
-                late = t - deadline
+            k, late, skip = catch_up(t, k, f, period)
+            self.missed_ticks += skip
             hist.observe(late)
             self.tick(t, k)
             k += 1
