@@ -24,8 +24,8 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from wosplan.config import load_cell
-from wosplan.errors import UnknownRobotError, ValidationError
+from wosplan.bench.qp import _robot_config
+from wosplan.errors import ValidationError
 from wosplan.kinematics import IKSolver, RobotModel
 from wosplan.planning import Planner, limit_blas_threads
 from wosplan.server.schemas import MoveCartesianBody, parse
@@ -38,11 +38,7 @@ SLEEPS_MS = (0.0, 1.0, 5.0, 20.0, 40.0)
 
 def _requests(robot_id: str, n: int):
     """n teleop-like requests: a body, its poses, and planner inputs with new durations each."""
-    robots = {r.id: r for r in load_cell().robots}
-    if robot_id not in robots:
-        known = ", ".join(robots)
-        raise UnknownRobotError(f"no robot {robot_id!r} in the default cell (known: {known})", robot=robot_id)
-    robot = robots[robot_id]
+    robot = _robot_config(robot_id)  # UnknownRobotError naming the known ones
     model = RobotModel(robot)
     R0, p0 = model.fk_rp(robot.home)
     rpy = [float(v) for v in pin.rpy.matrixToRpy(R0)]

@@ -310,7 +310,7 @@ class _Meter:
         return out
 
     def close(self) -> None:
-        """Stop the floor probe without figures (the scenario failed)."""
+        """Stop the floor probe without figures (the scenario failed); a no-op after :meth:`finish`."""
         if self.floor is not None:
             self.floor.close()
 
@@ -782,10 +782,9 @@ def run(
             meter = _Meter(s)
             try:
                 figs = fn(s)
-            except BaseException:
-                meter.close()
-                raise
-            figs["resources"] = meter.finish()
+                figs["resources"] = meter.finish()
+            finally:
+                meter.close()  # after finish() a no-op; stops the floor probe if the scenario failed
             result[name] = figs
     result["loadavg_end"] = list(os.getloadavg())
     result["targets"] = _targets(result)
@@ -793,7 +792,8 @@ def run(
 
 
 def _cold_probe(samples: int) -> dict[str, Any] | None:
-    """FR3's request steps warm and after COLD_IDLE_MS of idle (None without an fr3 in the cell)."""
+    """FR3's request steps warm and after COLD_IDLE_MS of idle (None, with a warning, if the probe
+    cannot run)."""
     from wosplan.bench import cold
 
     try:
