@@ -41,11 +41,14 @@ def test_bench_qp_json_has_every_figure(capsys: pytest.CaptureFixture[str], tmp_
     assert set(r["path_counts"]) <= {"fast", "qp", "mixed"}
     bd = r["binding"]
     assert bd["samples"] == 3
-    for block in ("active-set", "osqp", "refused"):
+    for block in ("active-set", "osqp", "refused", "median of runs"):
         assert bd[block]["n"] == 3 and bd[block]["p50_ms"] > 0, block
     # the cases are built so that a limit binds and the QP is feasible; 5 % faster it is not
     assert bd["active-set"]["found"] == 3 and bd["osqp"]["found"] == 3 and bd["refused"]["refused"] == 3
+    assert bd["default"] == "osqp"
+    # each solver settled the binding joints itself (a joint OSQP gave up on would say active-set)
     assert bd["active-set"]["joint_paths"].get("active-set", 0) >= 3
+    assert bd["osqp"]["joint_paths"].get("osqp", 0) >= 3
     assert r["waypoint_error_max"] >= 0 and r["baseline_waypoint_error_max"] > 0
     # the fixed-duration stream builds one structure; the new-durations stream one per request
     assert r["cache_misses"] == 1
@@ -80,7 +83,7 @@ def test_bench_qp_text_and_script(capsys: pytest.CaptureFixture[str]) -> None:
                          "--robot", "fr3"]) == 0
     out = capsys.readouterr().out
     assert "fr3 (7 joints)" in out and "paper baseline" in out and "ruckig: not" in out
-    assert "binding limits: 2 requests" in out and "active-set (ours)" in out
+    assert "binding limits: 2 requests" in out and "osqp (default)" in out and "active-set" in out
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks/bench_qp.py"), "--samples", "3", "--ruckig-samples", "0",
          "--binding-samples", "0", "--json"],

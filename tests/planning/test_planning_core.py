@@ -156,7 +156,7 @@ def test_mixed_durations_with_a_binding_limit_keep_equalities_exact(
     planner = Planner(lim, degree=L, control_hz=FC)
     sol = planner.solve(init, W, D)
     assert sol.found, sol.error
-    assert "active-set" in sol.joint_paths
+    assert "osqp" in sol.joint_paths  # the default solver settled the binding joint
     res = condition_residuals(sol.trajectory, init, W)
     assert max(res.values()) <= 1e-9, res
     assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
@@ -200,7 +200,7 @@ def test_jerk_limit_holds_at_the_samples_when_configured() -> None:
     lim = make_limits(2, v=5.0, a=50.0, j=j_max)
     sol = Planner(lim, degree=6, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("active-set", "fast")
+    assert sol.joint_paths == ("osqp", "fast")
     exc = limit_excess(sol.trajectory, lim, FC)
     assert exc["jerk"] <= 1e-6, exc
     res = condition_residuals(sol.trajectory, init, W)
@@ -220,7 +220,7 @@ def test_position_limit_binds_on_an_overshooting_path() -> None:
     assert ref.evaluate(x, ref.ticks).max() > 1.0 + 5e-3  # the unconstrained optimum overshoots
     sol = Planner(lim, degree=5, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("active-set",)
+    assert sol.joint_paths == ("osqp",)
     exc = limit_excess(sol.trajectory, lim, FC)
     assert exc["position"] <= 1e-6, exc
     res = condition_residuals(sol.trajectory, init, W)

@@ -49,8 +49,9 @@ def test_qp_matches_an_independent_slsqp_reference_when_a_limit_binds(
     sol = planner.solve(init, W[:, None], D)
     assert sol.found, sol.error
     assert sol.path == "qp"
-    # the active-set solver always settles it; with OSQP first, it finishes what OSQP did not polish
-    assert sol.joint_paths == ("active-set",) if solver == "active-set" else sol.joint_paths[0] != "fast"
+    # each solver settles these itself (with OSQP first, the active set would finish what OSQP
+    # did not, and the path would say so)
+    assert sol.joint_paths == (solver,)
     assert sol.osqp_iters > 0
     t = np.concatenate([ref.ticks, np.linspace(0.0, D.sum(), 301)[:-1]])
     got = sol.trajectory.sample(t)
@@ -117,26 +118,29 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
     st = planner.structure(D)
     b = st.rhs(init[0], init[1], init[2], W)
     lo, hi, *_ = st.bounds(lim, init[0], init[1], init[2])
-    n = st.n
+    vals = st.sample_values(X_fast)
     for j in range(6):
-        # the planner's OSQP step (with exact equality projection), cold-started from zero
-        xj, solver, iters, ok = planner._qp_joint(st, b[:, j], lo[:, j], hi[:, j], np.zeros(n), np.zeros(0))
-        assert ok and iters > 0 and solver == "osqp"
-        np.testing.assert_allclose(xj, X_fast[:, j], rtol=0, atol=1e-6)
-        # and the structure's raw OSQP problem, before any projection
+        # OSQP on the full problem, cold-started from zero: its raw answer, then the planner's
+        # exact equality projection of it
         prob = st.osqp_solver()
         prob.update(l=np.concatenate((b[:, j], lo[:, j])), u=np.concatenate((b[:, j], hi[:, j])))
-        prob.warm_start(x=np.zeros(n))
+        prob.warm_start(x=np.zeros(st.n))
         res = prob.solve(raise_error=False)
         assert res.info.status == "solved", res.info.status
+        assert res.info.iter > 0
         np.testing.assert_allclose(res.x, X_fast[:, j], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(planner._project(st, b[:, j], res.x), X_fast[:, j], rtol=0, atol=1e-6)
+        # the default OSQP path (reduced, screened) finds nothing to add and keeps the optimum
+        scr = st.screened_osqp().solve(vals[:, j], lo[:, j], hi[:, j])
+        assert scr.status == "solved" and scr.rounds == 0 and scr.iterations == 0
+        assert not scr.y.any()
 
 
 def test_a_position_bound_problem_too_large_for_the_dense_sample_matrix_is_solved_exactly() -> None:
     """Regression (review of the second session): with the between-ticks rows, 16 segments of
-    0.3-0.6 s exceed the dense sample-matrix cap; the active-set solver must still get its reduced
-    rows (built block by block), or OSQP alone stalls at the touched position limit and the
-    request is refused."""
+    0.3-0.6 s exceed the dense sample-matrix cap; the reduced solvers must still get their reduced
+    rows (built block by block), or OSQP on the full problem stalls at the touched position limit
+    and the request is refused."""
     from wosplan.planning import qp
 
     N = 16
@@ -149,6 +153,6 @@ def test_a_position_bound_problem_too_large_for_the_dense_sample_matrix_is_solve
     assert st._sample_vals.shape[0] * st.n > qp.DENSE_MAX_SAMPLE_ENTRIES
     sol = planner.solve(np.zeros((3, 1)), W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("active-set",)
+    assert sol.joint_paths == ("osqp",)
     assert max(limit_excess(sol.trajectory, lim, FC).values()) <= 1e-6
     assert max(condition_residuals(sol.trajectory, np.zeros((3, 1)), W).values()) <= 1e-6

@@ -36,10 +36,10 @@ Binding limits (``--binding-samples``; 0 skips): seeded random requests from a r
 to a uniform duration scale between the smallest one the QP can meet and the one the equality
 optimum needs. So a limit binds on at least one joint and the QP is feasible: the case issue 3's
 "when limits bind: p99 <= 5 ms" is about. Every request has new durations (a cold structure), as a
-fresh request does. Timed: ``Planner.solve(policy="reject")`` with ``qp_solver="active-set"``
-(ours, the default) and with ``qp_solver="osqp"`` (OSQP first, the paper's solver) in the same
-run, and the same requests 5 % faster than the QP can meet (refused, with the ``min_scale`` search
-the ``reject`` answer carries).
+fresh request does. Timed: ``Planner.solve(policy="reject")`` with ``qp_solver="osqp"`` (the
+default: OSQP on the reduced QP over a working set of rows) and with ``qp_solver="active-set"``
+(the exact dual active set first) in the same run, and the same requests 5 % faster than the QP
+can meet (refused, with the ``min_scale`` search the ``reject`` answer carries; default solver).
 """
 
 from __future__ import annotations
@@ -332,7 +332,8 @@ def _binding_cases(cfg: QPBenchConfig, robot, degree: int) -> list[tuple[np.ndar
     from wosplan.planning.planner import Planner
 
     lim, dof = robot.limits, robot.dof
-    planner = Planner(lim, degree=degree, control_hz=robot.control_hz)
+    # the exact active set finds each case's shortest feasible durations, whatever the default
+    planner = Planner(lim, degree=degree, control_hz=robot.control_hz, qp_solver="active-set")
     rng = np.random.default_rng(cfg.seed + 1)
     timing = {"build_ms": 0.0, "solve_ms": 0.0}
     cases = []
@@ -358,10 +359,11 @@ def _binding_cases(cfg: QPBenchConfig, robot, degree: int) -> list[tuple[np.ndar
 
 
 def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | None:
-    """Binding-limit requests: active-set (ours) against OSQP first, and refusals (docstring)."""
+    """Binding-limit requests: the default solver (OSQP) against the active set, and refusals
+    (module docstring)."""
     if cfg.binding_samples == 0:
         return None
-    from wosplan.planning.planner import Planner
+    from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner
 
     robot = _robot_config(robot_id)
     cases = _binding_cases(cfg, robot, degree)
@@ -369,7 +371,7 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
         return None
     out: dict[str, Any] = {"samples": len(cases)}
 
-    def timed(scale: float = 1.0, qp_solver: str = "active-set", refused: bool = False):
+    def timed(scale: float = 1.0, qp_solver: str = DEFAULT_QP_SOLVER, refused: bool = False):
         """Each case solved once by a fresh planner (``refused``: 5 % faster than feasible):
         (times [ms], solutions)."""
         planner = Planner(robot.limits, degree=degree, control_hz=robot.control_hz, qp_solver=qp_solver)
@@ -385,15 +387,16 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
     # structures; only the shared duration-ratio cores are warm): a request's median of the three
     # runs is its deterministic cost, which a hiccup of a shared VM does not reach
     runs = [timed(1.0 + 1e-9 * rep)[0] for rep in range(1, BINDING_REPEATS)]
-    for solver in ("active-set", "osqp"):
+    out["default"] = DEFAULT_QP_SOLVER
+    for solver in ("osqp", "active-set"):
         times, sols = timed(qp_solver=solver)
         used: dict[str, int] = {}
         for sol in sols:
             for p in sol.joint_paths:
                 used[p] = used.get(p, 0) + 1
         out[solver] = {**summarize(times), "found": sum(s.found for s in sols), "joint_paths": used}
-        if solver == "active-set":
-            out["active-set median of runs"] = summarize(np.median(np.array([times, *runs]), axis=0).tolist())
+        if solver == DEFAULT_QP_SOLVER:
+            out["median of runs"] = summarize(np.median(np.array([times, *runs]), axis=0).tolist())
     times, sols = timed(refused=True)
     out["refused"] = {**summarize(times), "refused": sum(not s.found for s in sols)}
     out["osqp_over_active_set_p50"] = out["osqp"]["p50_ms"] / out["active-set"]["p50_ms"]
@@ -457,7 +460,7 @@ def run(cfg: QPBenchConfig) -> dict[str, Any]:
     return result
 
 
-#: times each binding request is planned by the active set (a fresh planner each time)
+#: times each binding request is planned by the default solver (a fresh planner each time)
 BINDING_REPEATS = 3
 
 #: jitter of the new-durations stream: each duration 1/rate x U(1 - j, 1 + j)
@@ -501,9 +504,10 @@ def _targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     add("new durations, no limit binds, p50", 0.15, None if free is None else free["p50_ms"], note)
     add("new durations, no limit binds, p99", 0.5, None if free is None else free["p99_ms"], note)
     bd = r["binding"]
-    add("limits bind, p99", 5.0, None if bd is None else bd["active-set"]["p99_ms"], "binding limits, ours")
+    add("limits bind, p99", 5.0, None if bd is None else bd[bd["default"]]["p99_ms"],
+        "binding limits, the default solver")
     add("limits bind, p99 of per-request medians", 5.0,
-        None if bd is None else bd["active-set median of runs"]["p99_ms"],
+        None if bd is None else bd["median of runs"]["p99_ms"],
         f"each binding request timed {BINDING_REPEATS} times")
     add("paper's Fig. 4 setup on a desktop, p50", 0.5, r["plan"]["p50_ms"], "this machine, not a desktop")
     return out
@@ -564,14 +568,15 @@ def format_text(r: dict[str, Any]) -> str:
             f"binding limits: {bd['samples']} requests with new durations, a limit binding on at least "
             "one joint (Planner.solve, reject):",
             summary_header(),
-            format_summary("active-set (ours)", bd["active-set"]),
-            format_summary(f"  median of {BINDING_REPEATS} runs", bd["active-set median of runs"]),
-            format_summary("OSQP first", bd["osqp"]),
+            format_summary("osqp (default)" if bd["default"] == "osqp" else "osqp", bd["osqp"]),
+            format_summary(f"  median of {BINDING_REPEATS} runs", bd["median of runs"]),
+            format_summary("active-set" + (" (default)" if bd["default"] == "active-set" else ""),
+                           bd["active-set"]),
             format_summary("refused (5 % too fast)", bd["refused"]),
-            f"found: active-set {bd['active-set']['found']}, OSQP first {bd['osqp']['found']}; "
-            f"refused {bd['refused']['refused']}; OSQP first / active-set at p50: "
-            f"{bd['osqp_over_active_set_p50']:.1f}x; joint answers by solver: active-set "
-            f"{bd['active-set']['joint_paths']}, OSQP first {bd['osqp']['joint_paths']}",
+            f"found: osqp {bd['osqp']['found']}, active-set {bd['active-set']['found']}; "
+            f"refused {bd['refused']['refused']}; osqp / active-set at p50: "
+            f"{bd['osqp_over_active_set_p50']:.2f}x; joint answers by solver: osqp "
+            f"{bd['osqp']['joint_paths']}, active-set {bd['active-set']['joint_paths']}",
         ]
     lines += ["", "targets (issue 3):"]
     for t in r["targets"]:
@@ -631,7 +636,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
     p.add_argument("--ruckig-samples", type=int, default=1000,
                    help="rest-to-rest targets timed against ruckig (0 skips; default 1000)")
     p.add_argument("--binding-samples", type=int, default=100,
-                   help="binding-limit requests, active-set vs OSQP first (0 skips; default 100)")
+                   help="binding-limit requests, OSQP (default solver) vs active set (0 skips; default 100)")
     p.add_argument("--seed", type=int, default=0, help="RNG seed")
     p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     p.add_argument("--plot", metavar="FILE.png", help="write a histogram PNG like Fig. 4")

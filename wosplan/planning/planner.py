@@ -26,6 +26,8 @@ __all__ = ["InfeasiblePolicy", "Planner", "QPSolver", "Solution"]
 
 InfeasiblePolicy = Literal["reject", "stretch", "tail"]
 QPSolver = Literal["active-set", "osqp"]
+#: What solves a binding joint unless the planner is told otherwise (issue 3: OSQP).
+DEFAULT_QP_SOLVER: QPSolver = "osqp"
 _POLICIES = ("reject", "stretch", "tail")
 
 #: Relative slack on the sampled limits, and absolute floor (scaled units).
@@ -36,6 +38,9 @@ MAX_SCALE = 64.0
 REFINE_ITER_BUDGET = 8_000
 #: Step cap of the dual active-set solver in quick looks (policy search trials, robust = 0).
 QUICK_ACTIVE_SET_STEPS = 60
+#: OSQP iterations per solve in a policy search's quick look (screened OSQP; the request's own
+#: attempt gets the pool's 4000).
+QUICK_OSQP_ITERS = 500
 #: What one step of the dual active-set solver is charged against search budgets, in OSQP iterations.
 ACTIVE_SET_STEP_COST = 10
 #: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
@@ -106,9 +111,11 @@ class Planner:
     between_ticks: also keep velocity and acceleration within their limits between the control
     ticks (convex-hull rows, default), not only at them as the paper does; a realtime tick that
     runs late samples between the ticks.
-    qp_solver: what solves a joint whose equality optimum breaks a limit: ``active-set`` (default;
-    exact, a few unknowns after eliminating the equalities) or ``osqp`` (OSQP first, the paper's
-    choice; the active-set solver finishes what OSQP does not polish). See :meth:`_qp_joint`.
+    qp_solver: what solves a joint whose equality optimum breaks a limit: ``osqp`` (default, as the
+    paper and issue 3 ask: OSQP on the QP with its equalities eliminated, over a working set of
+    sample rows, :mod:`wosplan.planning.screened`; the exact active-set solver finishes what OSQP
+    does not settle) or ``active-set`` (the exact dual active-set solver first, which is a little
+    faster, :mod:`wosplan.planning.active_set`). See :meth:`_qp_joint`.
 
     Not thread-safe: use one planner per planning thread (the daemon plans each robot's requests
     one at a time).
@@ -125,7 +132,7 @@ class Planner:
         cache_size: int = 256,
         cache_bytes: int = 48 * 2**20,
         between_ticks: bool = True,
-        qp_solver: QPSolver = "active-set",
+        qp_solver: QPSolver = DEFAULT_QP_SOLVER,
     ) -> None:
         if not isinstance(degree, int | np.integer) or degree < 4:
             raise ValidationError(
@@ -508,17 +515,21 @@ class Planner:
 
         x0, vals0: the joint's equality-only optimum and its sample values.
 
-        * ``qp_solver="active-set"`` (default): the dual active-set solver
+        * ``qp_solver="osqp"`` (default): OSQP on the reduced QP (the equalities eliminated, a few
+          unknowns) over a working set of sample rows grown until no row is violated
+          (:mod:`wosplan.planning.screened`). Its answer is checked for optimality (KKT) and
+          feasibility on every row, so it is exact; an OSQP infeasibility certificate on the
+          working set proves the whole QP infeasible. What OSQP does not settle (iteration cap, a
+          polish that failed), the exact active-set solver finishes (reported as ``active-set``).
+        * ``qp_solver="active-set"``: the dual active-set solver
           (:mod:`wosplan.planning.active_set`) settles the QP from the equality optimum, optimum or
-          proof of infeasibility, in the null space of the equalities (a few unknowns). OSQP runs
-          when the problem is too large for that dense form or the solver hits its step cap.
-        * ``qp_solver="osqp"``: OSQP first; an answer it polished within the limits is the exact
-          optimum on its active set. Otherwise (iteration cap, no polish) the active-set solver
-          finishes.
+          proof of infeasibility, in the same reduced form.
 
-        The robust OSQP set-up (fixed rho) is the last resort when ``robust >= 1``. Every answer
-        ends with an exact equality projection. Returns ``(x, solver, effort in OSQP iterations,
-        within limits)``.
+        Either way, OSQP on the full problem (set up once per structure) solves what has no reduced
+        form (too large for it) or what neither settled; its robust set-up (fixed rho) is the last
+        resort when ``robust >= 1``. With ``robust == 0`` (a policy search's quick look) a joint
+        that neither reduced solver settles counts as infeasible. Every answer ends with an exact
+        equality projection. Returns ``(x, solver, effort in OSQP iterations, within limits)``.
         """
         st.prepare_qp()
         lower = np.concatenate((b, lo))
@@ -566,10 +577,29 @@ class Planner:
             x = self._project(st, b, x0 + rq.Z @ res.y)
             return x if _within(st.sample_values(x), lo, hi) else None
 
+        def run_screened() -> np.ndarray | None:
+            """OSQP's exact optimum over a working set of rows, or None; raises _InfeasibleError on
+            OSQP's certificate."""
+            nonlocal iters
+            # OSQP problems: this thread's pool; a quick look gets a short leash
+            res = st.screened_osqp().solve(vals0, lo, hi, max_iter=None if robust else QUICK_OSQP_ITERS)
+            iters += res.iterations
+            if res.status == "infeasible":
+                raise _InfeasibleError
+            if res.status != "solved":
+                return None
+            x = self._project(st, b, x0 + st.reduced().Z @ res.y)
+            return x if _within(st.sample_values(x), lo, hi) else None
+
         solver = self.qp_solver
+        reduced = st.reduced() is not None
         try:
-            if solver == "active-set" and st.reduced() is not None:
-                x = run_active_set()
+            if reduced:
+                if solver == "osqp":
+                    x = run_screened()
+                    if x is not None:
+                        return x, "osqp", iters, True
+                x = run_active_set()  # first, or what OSQP did not settle
                 if x is not None:
                     return x, "active-set", iters, True
                 if robust == 0:
@@ -580,7 +610,7 @@ class Planner:
                 if got[1]:
                     return got[0], "osqp", iters, True
                 feasible.append(got[0])
-            if self.qp_solver == "osqp":
+            if self.qp_solver == "osqp" and not reduced:
                 x = run_active_set()
                 if x is not None:
                     return x, "active-set", iters, True

@@ -442,6 +442,7 @@ class QPStructure:
         self._osqp = None
         self._osqp_robust = None
         self._reduced = None
+        self._screened = None
         self._fast_maps: tuple[np.ndarray, int, int] | None = None
         self._uses = 0
         self._bounds_cache: dict[tuple[int, float], tuple] = {}
@@ -830,6 +831,21 @@ class QPStructure:
         return self._reduced or None
 
     # -- OSQP ------------------------------------------------------------------------------------
+    def screened_osqp(self, pool=None):
+        """OSQP on the reduced QP over a working set of rows
+        (:class:`~wosplan.planning.screened.ScreenedOSQP`), made once per structure and shared by
+        its joints; its OSQP problems come from ``pool`` (an
+        :class:`~wosplan.planning.screened.OSQPPool`; the solving thread's own if None). Requires
+        :meth:`reduced` (raises :class:`SolverError` without it)."""
+        if self._screened is None:
+            from wosplan.planning.screened import ScreenedOSQP
+
+            rq = self.reduced()
+            if rq is None:
+                raise SolverError("this structure has no reduced form for the screened OSQP solver")
+            self._screened = ScreenedOSQP(rq, pool)
+        return self._screened
+
     def osqp_solver(self, robust: bool = False):
         """The OSQP problem of this structure, set up (and factorised) once, reused for all joints.
 
@@ -845,7 +861,7 @@ class QPStructure:
             P = sp.triu(sp.csc_matrix(self.H), format="csc")  # works for dense and sparse H
             A = sp.vstack([sp.csr_matrix(self.A_eq), self.sample_matrix_sparse()], format="csc")
             m = A.shape[0]
-            prob = osqp.OSQP()
+            prob = osqp.OSQP(algebra="builtin")  # naming it skips a failed import per set-up
             extra = (
                 dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-5, eps_rel=1e-5)
                 if robust

@@ -1,0 +1,182 @@
+"""OSQP on the reduced QP over a working set of rows (the default QP path): against the exact dual
+active set on random projections and on real structures, its optimality check, its independence
+from what the pooled OSQP problems solved before, and the planner's fallback when it gives up."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from conftest import FC, make_limits
+
+from wosplan.planning import screened
+from wosplan.planning.active_set import ReducedQP, dual_active_set
+from wosplan.planning.planner import Planner
+from wosplan.planning.screened import OSQPPool, ScreenedOSQP, ScreenedResult, _kkt_holds, thread_pool
+
+
+def _plain(G: np.ndarray) -> ReducedQP:
+    norms = np.linalg.norm(G, axis=1)
+    return ReducedQP(np.eye(G.shape[1]), G / norms[:, None], norms)
+
+
+def _random_problem(rng: np.random.Generator, feasible: bool):
+    p, rows = int(rng.integers(1, 10)), int(rng.integers(20, 400))
+    G = rng.normal(size=(rows, p))
+    lo, hi = -np.abs(rng.normal(size=rows)) - 0.3, np.abs(rng.normal(size=rows)) + 0.3
+    if feasible:  # y_f meets every row; the optimum is elsewhere
+        c = rng.uniform(lo, hi) - G @ rng.normal(size=p)
+    else:
+        c = rng.normal(size=rows) * 2.0
+    return _plain(G), c, lo, hi
+
+
+def test_random_projections_agree_with_the_exact_active_set(rng: np.random.Generator) -> None:
+    settled = verdicts = 0
+    pool = OSQPPool()
+    for k in range(120):
+        rq, c, lo, hi = _random_problem(rng, feasible=k % 3 != 0)
+        ref = dual_active_set(rq, c, lo, hi)
+        assert ref.status in ("solved", "infeasible")
+        got = ScreenedOSQP(rq, pool).solve(c, lo, hi)
+        if got.status == "max_iter":
+            continue  # the planner's exact finish takes over (tested below)
+        assert got.status == ref.status, k
+        if got.status == "solved":
+            settled += 1
+            np.testing.assert_allclose(got.y, ref.y, rtol=0, atol=1e-8)
+            v = c + rq.G @ got.y * rq.norms
+            assert (v <= hi + 1e-8).all() and (v >= lo - 1e-8).all()
+            assert 0 < got.working <= 48 and got.working < rq.G.shape[0]  # a subset of the rows
+        else:
+            verdicts += 1
+    assert settled >= 60 and verdicts >= 20, (settled, verdicts)
+
+
+LIM = make_limits(1, v=1.2, a=6.0)
+
+
+def _binding_joints(n: int, rng: np.random.Generator, *, feasible: bool = True):
+    """Joints of real requests whose equality optimum breaks a limit, as (structure, sample
+    values, lo, hi, waypoints, durations): the durations between the shortest the QP can meet and
+    the shortest the equality optimum can (``feasible``), or 20 % below the QP's (mostly
+    infeasible: the ``stretch`` scale can be a few % above the least, under its effort budget)."""
+    search = Planner(LIM, degree=5, control_hz=FC, qp_solver="active-set")
+    timing = {"build_ms": 0.0, "solve_ms": 0.0}
+    zero = np.zeros(1)
+    out = []
+    while len(out) < n:
+        N = int(rng.integers(2, 6))
+        D0 = rng.uniform(0.3, 0.7, N)
+        W = np.cumsum(rng.uniform(-0.6, 0.6, N))[:, None]
+        a_fast, _, _ = search._search_scale(
+            D0, zero, zero, zero, W, timing, refine=False, osqp_fallback=False
+        )
+        sol = search.solve(np.zeros((3, 1)), W, D0, policy="stretch")
+        if a_fast is None or not sol.found or a_fast < sol.scale * 1.01:
+            continue
+        D = D0 * (rng.uniform(sol.scale * 1.002, a_fast) if feasible else sol.scale / 1.2)
+        st = search.structure(D)
+        vals = st.sample_values(st.rhs_optimum(st.rhs(zero, zero, zero, W)))[:, 0]
+        lo, hi, *_ = st.bounds(LIM, zero, zero, zero)
+        out.append((st, vals, lo[:, 0], hi[:, 0], W, D))
+    return out
+
+
+def test_real_binding_joints_match_the_active_set_and_use_few_rows(rng: np.random.Generator) -> None:
+    statuses: dict[str, int] = {}
+    cases = _binding_joints(25, rng) + _binding_joints(10, rng, feasible=False)
+    for st, vals, lo, hi, _, _ in cases:
+        rq = st.reduced()
+        ref = dual_active_set(rq, vals, lo, hi)
+        expected = ref.status
+        got = st.screened_osqp().solve(vals, lo, hi)
+        statuses[got.status] = statuses.get(got.status, 0) + 1
+        if got.status == "max_iter":
+            continue
+        assert got.status == expected
+        if expected == "solved":
+            # the same optimum, in coefficients
+            np.testing.assert_allclose(rq.Z @ got.y, rq.Z @ ref.y, rtol=0, atol=1e-8)
+            assert got.working <= 48 < rq.G.shape[0]
+    assert statuses.get("solved", 0) >= 22 and statuses.get("infeasible", 0) >= 8, statuses
+
+
+def test_the_answer_does_not_depend_on_what_the_pool_solved_before(rng: np.random.Generator) -> None:
+    """The pooled OSQP problems keep state (rho, settings) between solves: each solve restarts it,
+    so the same problem gives the same answer and the same iteration count after any other."""
+    jobs = _binding_joints(6, rng)
+    pool = OSQPPool()
+
+    def run(i: int) -> ScreenedResult:
+        st, vals, lo, hi, _, _ = jobs[i]
+        return ScreenedOSQP(st.reduced(), pool).solve(vals, lo, hi)
+
+    first = run(0)
+    for i in range(1, len(jobs)):
+        run(i)
+    again = run(0)
+    assert again.status == first.status and again.iterations == first.iterations
+    np.testing.assert_array_equal(again.y, first.y)
+    assert len(pool._problems) <= 4 * len(jobs)  # one set-up per shape, not per solve
+
+
+def test_each_thread_has_its_own_pool() -> None:
+    pools = []
+    t = threading.Thread(target=lambda: pools.append(thread_pool()))
+    t.start()
+    t.join()
+    assert thread_pool() is thread_pool()
+    assert pools[0] is not thread_pool()
+
+
+def test_a_full_working_set_gives_up_and_the_planner_finishes_exactly(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    st, vals, lo, hi, W, D = next(
+        j for j in _binding_joints(10, rng) if len(dual_active_set(j[0].reduced(), *j[1:4]).active) >= 2
+    )
+    # two rows must hold at the optimum: a working set of one cannot settle it
+    assert ScreenedOSQP(st.reduced(), capacity=1).solve(vals, lo, hi).status == "max_iter"
+    init = np.zeros((3, 1))
+    by_osqp = Planner(LIM, degree=5, control_hz=FC).solve(init, W, D)
+    assert by_osqp.found and by_osqp.joint_paths == ("osqp",)
+    # OSQP gives up on every joint: the exact active set settles it, and the path says so
+    monkeypatch.setattr(
+        ScreenedOSQP, "solve", lambda self, *a, **k: ScreenedResult(np.zeros(self.p), "max_iter", 7, 1, 1)
+    )
+    sol = Planner(LIM, degree=5, control_hz=FC).solve(init, W, D)
+    assert sol.found, sol.error
+    assert sol.joint_paths == ("active-set",)
+    assert sol.osqp_iters >= 7
+    np.testing.assert_allclose(sol.trajectory.coeffs, by_osqp.trajectory.coeffs, rtol=0, atol=1e-9)
+
+
+def test_kkt_check_refuses_a_wrong_sign_a_loose_bound_and_a_non_stationary_point() -> None:
+    A = np.array([[1.0, 0.0], [0.0, 1.0]])
+    lower, upper = np.array([-np.inf, 1.0]), np.array([-1.0, np.inf])  # y0 <= -1, y1 >= 1
+    y, mu = np.array([-1.0, 1.0]), np.array([1.0, -1.0])  # y + A'mu = 0, both rows at their bound
+    assert _kkt_holds(A, lower, upper, y, mu)
+    assert not _kkt_holds(A, lower, upper, y, -mu)  # signs say the other bounds hold
+    assert not _kkt_holds(A, lower, upper, np.array([-1.5, 1.0]), np.array([1.5, -1.0]))  # off bound
+    assert not _kkt_holds(A, lower, upper, y, mu * 0.5)  # not stationary
+
+
+def test_pool_refuses_bad_tolerances() -> None:
+    for eps in ((), (0.0,), (1e-4, 2.0)):
+        with pytest.raises(ValueError, match="eps"):
+            OSQPPool(eps=eps)
+
+
+def test_the_default_planner_solves_a_binding_joint_with_osqp() -> None:
+    """Issue 3: OSQP solves the QP when a limit binds (the default), exactly."""
+    lim = make_limits(1, v=1.7, a=10.0)
+    sol = Planner(lim, degree=5, control_hz=FC).solve(
+        np.zeros((3, 1)), np.array([[0.5], [1.0]]), np.array([0.5, 0.5])
+    )
+    assert sol.found, sol.error
+    assert sol.path == "qp" and sol.joint_paths == ("osqp",)
+    assert sol.osqp_iters > 0
+    assert sol.waypoint_error <= 1e-9
+    assert screened.__all__ == ["OSQPPool", "ScreenedOSQP", "ScreenedResult", "thread_pool"]
