@@ -125,3 +125,21 @@ def test_serve_flags_reach_the_settings(monkeypatch):
     assert main(["serve", "--port", "1"]) == 0
     assert main(["serve", "--port", "1", "--no-ws-compression"]) == 0  # the flag wins
     assert [s.ws_compression for s in seen] == [False, True, True, False]
+
+
+def test_serve_qp_solver_flag_and_env_reach_the_settings(monkeypatch):
+    """--qp-solver (flag over env, osqp by default) arrives in the settings; a bad name is refused."""
+    import wosplan.server.run as run
+
+    seen = []
+    monkeypatch.setattr(run, "serve", lambda settings, *args, **kw: seen.append(settings))
+    monkeypatch.delenv("WOSPLAN_QP_SOLVER", raising=False)
+    assert main(["serve", "--port", "1"]) == 0
+    assert main(["serve", "--port", "1", "--qp-solver", "active-set"]) == 0
+    monkeypatch.setenv("WOSPLAN_QP_SOLVER", "active-set")
+    assert main(["serve", "--port", "1"]) == 0
+    assert main(["serve", "--port", "1", "--qp-solver", "osqp"]) == 0
+    assert [s.qp_solver for s in seen] == ["osqp", "active-set", "active-set", "osqp"]
+    monkeypatch.setenv("WOSPLAN_QP_SOLVER", "simplex")
+    assert main(["serve", "--port", "1"]) != 0
+    assert len(seen) == 4

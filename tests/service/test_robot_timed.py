@@ -44,3 +44,34 @@ def test_a_failing_drop_trial_keeps_the_first_stretched_plan(cell, monkeypatch):
     assert r.solution.applied == "stretch"
     assert r.extra["dropped_waypoints"] == 0
     np.testing.assert_allclose(r.joint_waypoints, [q1, q2])
+
+
+def test_the_qp_solver_option_reaches_every_robots_planner_and_both_settle_a_binding_move():
+    """ServiceLimits.qp_solver (``wosplan serve --qp-solver``) picks the planner's QP solver; a move
+    that breaks a velocity limit at its requested duration is planned by it, on every robot."""
+    from wosplan.service.robot import ServiceLimits
+
+    for solver in ("osqp", "active-set"):
+        c = CellService(load_cell(), clock_mode="lockstep", limits=ServiceLimits(qp_solver=solver))
+        try:
+            c.start(paused=True)
+            for robot in c.robots.values():
+                assert robot.planner.qp_solver == solver
+            fr3 = c.robot("fr3")
+            home = fr3.config.home
+            init = np.zeros((3, fr3.config.dof))
+            init[0] = home + np.array([0.074, 0.166, 0.068, 0.25, -0.276, 0.017, -0.024])
+            # a request of `wosplan bench qp`'s binding set: joint 2's equality optimum breaks a
+            # limit at these durations, and the QP meets it
+            W = home + np.array(
+                [
+                    [-0.451, 0.336, 0.491, 0.362, -0.564, 0.425, -0.013],
+                    [-0.438, 0.639, 0.068, 0.745, -0.344, 0.77, -0.383],
+                    [-0.075, 0.269, -0.434, 1.172, 0.089, 1.221, -0.417],
+                ]
+            )
+            sol = fr3.planner.solve(init, W, np.array([0.515, 0.337, 0.762]), policy="reject")
+            assert sol.found, sol.error
+            assert sol.joint_paths[2] == solver and set(sol.joint_paths) == {"fast", solver}
+        finally:
+            c.stop()

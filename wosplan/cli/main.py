@@ -57,6 +57,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="take permessage-deflate on the WebSocket (default off, env WOSPLAN_WS_COMPRESSION: on "
         "loopback or a LAN it adds latency to every frame)",
     )
+    p.add_argument(
+        "--qp-solver",
+        choices=("osqp", "active-set"),
+        help="what solves a joint whose plan would break a limit: osqp (default, env "
+        "WOSPLAN_QP_SOLVER) or active-set (exact too, a little faster on binding requests)",
+    )
     p.set_defaults(func=_serve)
 
 
@@ -80,6 +86,7 @@ def _serve(args: argparse.Namespace) -> int:
             "rt_priority": args.rt_priority,
             "physics": args.physics,
             "ws_compression": args.ws_compression,
+            "qp_solver": args.qp_solver,
         }.items()
         if v is not None
     }

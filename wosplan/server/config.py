@@ -24,6 +24,8 @@ class ServerSettings(BaseSettings):
     ws_compression: offer permessage-deflate on the WebSocket (env ``WOSPLAN_WS_COMPRESSION``;
     default off: on loopback or a LAN, compressing and inflating every small frame costs more
     latency than it saves, NOTES.md).
+    qp_solver: what solves a joint whose plan would break a limit (env ``WOSPLAN_QP_SOLVER``):
+    ``osqp`` (default) or ``active-set`` (exact too, and a little faster on binding requests).
     """
 
     model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
@@ -39,3 +41,4 @@ class ServerSettings(BaseSettings):
     rt_priority: int | None = Field(None, ge=1, le=99)
     physics: Literal["process", "thread"] | None = None
     ws_compression: bool = False
+    qp_solver: Literal["osqp", "active-set"] = "osqp"

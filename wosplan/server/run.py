@@ -198,7 +198,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
         cell_cfg,
         clock_mode=settings.clock,
         gui=settings.gui,
-        limits=ServiceLimits(max_waypoints=settings.max_waypoints),
+        limits=ServiceLimits(max_waypoints=settings.max_waypoints, qp_solver=settings.qp_solver),
         rt_priority=settings.rt_priority,
         physics=settings.physics,
     )

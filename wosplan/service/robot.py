@@ -34,7 +34,7 @@ from wosplan.errors import (
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
-from wosplan.planning.planner import Planner, Solution
+from wosplan.planning.planner import Planner, QPSolver, Solution
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -49,16 +49,19 @@ _TIME_BUCKETS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2,
 
 @dataclass(frozen=True)
 class ServiceLimits:
-    """Caps on what one request may ask.
+    """Caps on what one request may ask, and how it is planned.
 
     max_waypoints: waypoints per request. max_duration: largest single duration [s].
     max_total_duration: largest total motion time [s]. motions_kept: finished motion records kept.
+    qp_solver: what solves a joint whose plan would break a limit (:class:`Planner`): ``osqp``
+    (default) or ``active-set``.
     """
 
     max_waypoints: int = 10_000
     max_duration: float = 3600.0
     max_total_duration: float = 24 * 3600.0
     motions_kept: int = 1000
+    qp_solver: QPSolver = "osqp"
 
 
 @dataclass
@@ -160,6 +163,7 @@ class RobotService:
             degree=config.degree,
             control_hz=config.control_hz,
             max_waypoints=self.limits.max_waypoints,
+            qp_solver=self.limits.qp_solver,
         )
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
         self._ids = itertools.count(1)
