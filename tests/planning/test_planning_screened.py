@@ -104,22 +104,25 @@ def test_real_binding_joints_match_the_active_set_and_use_few_rows(rng: np.rando
 
 
 def test_the_answer_does_not_depend_on_what_the_pool_solved_before(rng: np.random.Generator) -> None:
-    """The pooled OSQP problems keep state (rho, settings) between solves: each solve restarts it,
-    so the same problem gives the same answer and the same iteration count after any other."""
-    jobs = _binding_joints(6, rng)
-    pool = OSQPPool()
-
-    def run(i: int) -> ScreenedResult:
-        st, vals, lo, hi, _, _ = jobs[i]
-        return ScreenedOSQP(st.reduced(), pool).solve(vals, lo, hi)
-
-    first = run(0)
-    for i in range(1, len(jobs)):
-        run(i)
-    again = run(0)
-    assert again.status == first.status and again.iterations == first.iterations
-    np.testing.assert_array_equal(again.y, first.y)
-    assert len(pool._problems) <= 4 * len(jobs)  # one set-up per shape, not per solve
+    """The pooled OSQP problems keep state (rho, scaling, settings) between solves. Each problem,
+    solved after many others of the same shape, gives bitwise the answer and the iteration count it
+    gives in a fresh pool (regression: the bounds used to be scaled with the previous problem's
+    equilibration, and rho used to carry over)."""
+    jobs = [_random_problem(rng, feasible=True) for _ in range(40)]
+    jobs = [j for j in jobs if j[0].G.shape[1] == jobs[0][0].G.shape[1]] or jobs[:1]
+    for _ in range(60):  # more of the same number of unknowns, so the shared problems get reused
+        rq, c, lo, hi = _random_problem(rng, feasible=True)
+        if rq.G.shape[1] == jobs[0][0].G.shape[1]:
+            jobs.append((rq, c, lo, hi))
+    assert len(jobs) >= 8
+    fresh = [ScreenedOSQP(rq, OSQPPool()).solve(c, lo, hi) for rq, c, lo, hi in jobs]
+    shared = OSQPPool()
+    for order in (range(len(jobs)), reversed(range(len(jobs)))):
+        for i in order:
+            rq, c, lo, hi = jobs[i]
+            got = ScreenedOSQP(rq, shared).solve(c, lo, hi)
+            assert got.status == fresh[i].status and got.iterations == fresh[i].iterations, i
+            assert np.array_equal(got.y, fresh[i].y), i
 
 
 def test_each_thread_has_its_own_pool() -> None:
@@ -179,4 +182,66 @@ def test_the_default_planner_solves_a_binding_joint_with_osqp() -> None:
     assert sol.path == "qp" and sol.joint_paths == ("osqp",)
     assert sol.osqp_iters > 0
     assert sol.waypoint_error <= 1e-9
+
+
+def test_stretch_and_min_scale_do_not_depend_on_the_solver(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The policy searches settle their trials with the exact active set whatever ``qp_solver`` is
+    (a review found OSQP's iterations eating the refinement's budget: stretch 5.14 instead of
+    4.28); the plan a search found is then solved again by the configured solver, OSQP."""
+    calls = []
+    real = ScreenedOSQP.solve
+    monkeypatch.setattr(ScreenedOSQP, "solve", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    resolved = 0
+    for _st, _vals, _lo, _hi, W, D in _binding_joints(6, rng):
+        for fast in (D / 1.3, D / 2.0):  # too fast: stretch must slow it down, reject names a scale
+            by = {s: Planner(LIM, degree=5, control_hz=FC, qp_solver=s) for s in ("osqp", "active-set")}
+            del calls[:]
+            st = {s: p.solve(np.zeros((3, 1)), W, fast, policy="stretch") for s, p in by.items()}
+            n_stretch = len(calls)
+            rj = {s: p.solve(np.zeros((3, 1)), W, fast, policy="reject") for s, p in by.items()}
+            assert st["osqp"].found == st["active-set"].found
+            assert st["osqp"].scale == st["active-set"].scale
+            assert rj["osqp"].error.min_scale == rj["active-set"].error.min_scale
+            if st["osqp"].found and st["osqp"].path != "fast":
+                resolved += 1
+                assert n_stretch >= 2  # the request's own attempt, and the plan at the scale found
+                np.testing.assert_allclose(
+                    st["osqp"].trajectory.coeffs, st["active-set"].trajectory.coeffs, rtol=0, atol=1e-8
+                )
+    assert resolved >= 3
+
+
+def test_osqp_on_the_full_problem_solves_what_both_reduced_solvers_give_up_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from wosplan.planning import planner as planner_mod
+    from wosplan.planning.active_set import ActiveSetResult
+
+    lim = make_limits(1, v=1.7, a=10.0)
+    init, W, D = np.zeros((3, 1)), np.array([[0.5], [1.0]]), np.array([0.5, 0.5])
+    exact = Planner(lim, degree=5, control_hz=FC).solve(init, W, D)
+    monkeypatch.setattr(
+        ScreenedOSQP, "solve", lambda self, *a, **k: ScreenedResult(np.zeros(self.p), "max_iter", 3, 1, 1)
+    )
+    monkeypatch.setattr(
+        planner_mod, "dual_active_set", lambda rq, *a, **k: ActiveSetResult(np.zeros(0), "max_iter", 5, ())
+    )
+    sol = Planner(lim, degree=5, control_hz=FC).solve(init, W, D)
+    assert sol.found, sol.error
+    assert sol.joint_paths == ("osqp",) and sol.osqp_iters > 3 + 5 * planner_mod.ACTIVE_SET_STEP_COST
+    np.testing.assert_allclose(sol.trajectory.coeffs, exact.trajectory.coeffs, rtol=0, atol=1e-5)
+    assert sol.waypoint_error <= 1e-9  # the equality projection after OSQP
+
+
+def test_mismatched_rows_are_a_typed_error(rng: np.random.Generator) -> None:
+    from wosplan.errors import SolverError
+
+    rq, _, lo, hi = _random_problem(rng, feasible=True)
+    with pytest.raises(SolverError, match="shape"):
+        ScreenedOSQP(rq).solve(np.zeros(0), lo, hi)
+
+
+def test_the_module_exports() -> None:
     assert screened.__all__ == ["OSQPPool", "ScreenedOSQP", "ScreenedResult", "thread_pool"]

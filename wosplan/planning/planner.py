@@ -38,9 +38,11 @@ MAX_SCALE = 64.0
 REFINE_ITER_BUDGET = 8_000
 #: Step cap of the dual active-set solver in quick looks (policy search trials, robust = 0).
 QUICK_ACTIVE_SET_STEPS = 60
-#: OSQP iterations per solve in a policy search's quick look (screened OSQP; the request's own
-#: attempt gets the pool's 4000).
-QUICK_OSQP_ITERS = 500
+#: What settles binding joints in the policy searches' trials, whatever ``qp_solver`` is: the
+#: exact active set proves infeasibility outright and is charged per step against the searches'
+#: budgets, so the scale a search finds does not depend on the solver. A plan a search found is
+#: solved again by ``qp_solver`` at the durations found (:meth:`Planner.solve`).
+SEARCH_SOLVER: QPSolver = "active-set"
 #: What one step of the dual active-set solver is charged against search budgets, in OSQP iterations.
 ACTIVE_SET_STEP_COST = 10
 #: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
@@ -359,7 +361,7 @@ class Planner:
         # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a
         # limit in its last (stop) segment, and proving that with OSQP first would cost more than the
         # whole tail search (see _search_tail).
-        att = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
+        att = first = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
         used, applied, scale, tail = D, "none", 1.0, 0.0
         if not att.ok and policy == "tail":
             used, att, applied, scale, tail, n = self._tail_policy(D, q0, qd0, qdd0, W, timing, att)
@@ -381,6 +383,13 @@ class Planner:
             else:
                 err.message += f"; no duration scale up to {MAX_SCALE:g} works"
             err.args = (err.message,)
+        searched = att is not first and SEARCH_SOLVER in att.joint_paths
+        if att.ok and searched and self.qp_solver != SEARCH_SOLVER:
+            # a search found these durations with the exact active set: the plan is solved by the
+            # configured solver there (the same QP; the search's answer stays if that fails)
+            again = self._attempt(used, q0, qd0, qdd0, W, timing)
+            if again.ok:
+                att = again
         timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         paths = tuple(att.joint_paths)
         n_fast = paths.count("fast")
@@ -436,14 +445,17 @@ class Planner:
         locate: bool = True,
         use_osqp: bool = True,
         robust: int | None = None,
+        solver: QPSolver | None = None,
     ) -> _Attempt:
-        """Solve at fixed durations: fast path for every joint, OSQP for joints that break a limit.
+        """Solve at fixed durations: fast path for every joint, the QP for joints that break a limit.
 
         locate: describe the failure (joint, segment, limit); without it, the first failing joint
         ends the attempt (feasibility trials of the policy searches). use_osqp: False makes the
         attempt fast-path only (a limit broken by the equality optimum fails the attempt).
         robust: effort per joint after OSQP and the exact active-set finish: 0 nothing more, 1 the
         robust OSQP set-up with a short cap, 2 with a long one (default: 2 with ``locate``, else 0).
+        solver: what settles a binding joint first (default ``qp_solver``; the searches pass
+        :data:`SEARCH_SOLVER`).
         """
         if robust is None:
             robust = 2 if locate else 0
@@ -487,7 +499,8 @@ class Planner:
         for j in bad_joints:
             if use_osqp:
                 xj, paths[j], it, ok = self._qp_joint(
-                    st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j], robust=robust
+                    st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j], robust=robust,
+                    solver=solver or self.qp_solver,
                 )
                 iters += it
             else:
@@ -509,19 +522,20 @@ class Planner:
         return _Attempt(error is None, X, paths, error, iters, tables)
 
     def _qp_joint(
-        self, st: QPStructure, b, lo, hi, x0, vals0, *, robust: int = 2
+        self, st: QPStructure, b, lo, hi, x0, vals0, *, robust: int = 2, solver: QPSolver | None = None
     ) -> tuple[np.ndarray, str, int, bool]:
         """Solve one joint's QP exactly.
 
-        x0, vals0: the joint's equality-only optimum and its sample values.
+        x0, vals0: the joint's equality-only optimum and its sample values. solver: what goes first
+        (default ``qp_solver``).
 
-        * ``qp_solver="osqp"`` (default): OSQP on the reduced QP (the equalities eliminated, a few
+        * ``osqp`` (the default ``qp_solver``): OSQP on the reduced QP (the equalities eliminated, a few
           unknowns) over a working set of sample rows grown until no row is violated
           (:mod:`wosplan.planning.screened`). Its answer is checked for optimality (KKT) and
           feasibility on every row, so it is exact; an OSQP infeasibility certificate on the
-          working set proves the whole QP infeasible. What OSQP does not settle (iteration cap, a
-          polish that failed), the exact active-set solver finishes (reported as ``active-set``).
-        * ``qp_solver="active-set"``: the dual active-set solver
+          working set proves the whole QP infeasible; the exact active-set solver confirms that
+          verdict and finishes what OSQP does not settle (reported as ``active-set``).
+        * ``active-set``: the dual active-set solver
           (:mod:`wosplan.planning.active_set`) settles the QP from the equality optimum, optimum or
           proof of infeasibility, in the same reduced form.
 
@@ -578,20 +592,18 @@ class Planner:
             return x if _within(st.sample_values(x), lo, hi) else None
 
         def run_screened() -> np.ndarray | None:
-            """OSQP's exact optimum over a working set of rows, or None; raises _InfeasibleError on
-            OSQP's certificate."""
+            """OSQP's exact optimum over a working set of rows, or None."""
             nonlocal iters
-            # OSQP problems: this thread's pool; a quick look gets a short leash
-            res = st.screened_osqp().solve(vals0, lo, hi, max_iter=None if robust else QUICK_OSQP_ITERS)
+            res = st.screened_osqp().solve(vals0, lo, hi)  # OSQP problems: this thread's pool
             iters += res.iterations
-            if res.status == "infeasible":
-                raise _InfeasibleError
             if res.status != "solved":
+                # not settled, or OSQP's infeasibility certificate for the working set, which holds
+                # only to its tolerance: the exact active set settles or proves it
                 return None
             x = self._project(st, b, x0 + st.reduced().Z @ res.y)
             return x if _within(st.sample_values(x), lo, hi) else None
 
-        solver = self.qp_solver
+        solver = solver or self.qp_solver
         reduced = st.reduced() is not None
         try:
             if reduced:
@@ -610,10 +622,6 @@ class Planner:
                 if got[1]:
                     return got[0], "osqp", iters, True
                 feasible.append(got[0])
-            if self.qp_solver == "osqp" and not reduced:
-                x = run_active_set()
-                if x is not None:
-                    return x, "active-set", iters, True
             if robust >= 1:
                 got = run_osqp(True)
                 if got is not None:
@@ -673,7 +681,8 @@ class Planner:
                 while True:
                     n += 1
                     att = self._attempt(
-                        D * hi, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust
+                        D * hi, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust,
+                        solver=SEARCH_SOLVER,
                     )
                     if att.ok:
                         best = att
@@ -688,7 +697,8 @@ class Planner:
                 mid = math.sqrt(lo * hi)
                 n += 1
                 att = self._attempt(
-                    D * mid, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust
+                    D * mid, q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, robust=robust,
+                    solver=SEARCH_SOLVER,
                 )
                 spent += att.osqp_iters
                 if att.ok:
@@ -726,7 +736,7 @@ class Planner:
         n_total += n
         if att_k is not None:
             return self._tail_done(Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total)
-        att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)  # a quick QP look only
+        att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0, solver=SEARCH_SOLVER)  # a quick look
         if att.ok:
             return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
         alpha, att_s, n = self._search_scale_grid(D, q0, qd0, qdd0, W, timing)
@@ -816,7 +826,9 @@ class Planner:
             return Dk
 
         trials = _Trials(
-            lambda k: self._attempt(with_tail(k), q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp)
+            lambda k: self._attempt(
+                with_tail(k), q0, qd0, qdd0, W, timing, locate=False, use_osqp=use_osqp, solver=SEARCH_SOLVER
+            )
         )
         ok = trials.ok
         # a stop that needs far more than the streaming-stop bound will not be found by lengthening

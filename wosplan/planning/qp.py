@@ -835,7 +835,8 @@ class QPStructure:
         """OSQP on the reduced QP over a working set of rows
         (:class:`~wosplan.planning.screened.ScreenedOSQP`), made once per structure and shared by
         its joints; its OSQP problems come from ``pool`` (an
-        :class:`~wosplan.planning.screened.OSQPPool`; the solving thread's own if None). Requires
+        :class:`~wosplan.planning.screened.OSQPPool`, taken when the solver is first made; the
+        solving thread's own if None). Requires
         :meth:`reduced` (raises :class:`SolverError` without it)."""
         if self._screened is None:
             from wosplan.planning.screened import ScreenedOSQP

@@ -13,15 +13,18 @@ working set:
 3. solve the working-set QP with OSQP, polished; repeat from 2 at its answer until no row of the
    whole problem is violated.
 
-Dropping rows only relaxes a QP, so a polished answer of the working-set QP that meets every row is
-the exact optimum of the whole QP, and OSQP's certificate that the working set is infeasible proves
-the whole QP infeasible. Anything else (iteration cap, a polish that failed, the working set full)
-is reported as ``max_iter``, and the caller finishes with the exact active-set solver.
+Dropping rows only relaxes a QP, so an answer of the working-set QP that passes the optimality
+check (:func:`_kkt_holds`) and meets every row is the exact optimum of the whole QP. OSQP's
+certificate that the working set is infeasible shows the whole QP infeasible to OSQP's tolerance
+(the planner has the exact active set confirm it). Anything else (iteration cap, a polish that
+failed, the working set full) is reported as ``max_iter``, and the caller finishes with the exact
+active-set solver.
 
 One OSQP problem per shape (unknowns; 8, 16, 32 or ``capacity`` rows) is set up once, with a dense
 constraint matrix, and kept in an :class:`OSQPPool`. Each round rewrites its values and bounds
-(``update``), unused rows get infinite bounds, and every solve starts from the round's own warm
-start, so the answer does not depend on what the problem solved before. There is no set-up per
+(``update``, the matrix before the bounds), unused rows get infinite bounds, and every solve
+restarts rho and starts from the round's own warm start, so neither the answer nor its iteration
+count depends on what the problem solved before. There is no set-up per
 round, joint or request.
 """
 
@@ -70,7 +73,9 @@ class OSQPPool:
 
     A working-set problem's cost (``½ y'y``) depends only on the number of unknowns, and every solve
     rewrites its constraint values and bounds, so one set-up serves every structure, joint and
-    request of that shape. Not thread-safe: :func:`thread_pool` gives each thread its own.
+    request of that shape. Not thread-safe: :func:`thread_pool` gives each thread its own. Memory:
+    one problem per (unknowns, tier) used, never evicted (a review measured ~20 MB for degree 5
+    and every N from 2 to 48; a stream touches a few).
     eps: OSQP's absolute and relative tolerances, tried in turn: a round whose polished answer does
     not pass the optimality check (:func:`_kkt_holds`) goes on, warm, at the next one. max_iter:
     iterations per solve. rho: OSQP's step size at the start of every solve (adaptive after; 4 is
@@ -86,9 +91,7 @@ class OSQPPool:
         self.rho = float(rho)
         self._settings = dict(eps_abs=self.eps[0], eps_rel=self.eps[0], max_iter=max_iter)
         self._problems: dict[tuple[int, int], object] = {}
-        self.max_iter = int(max_iter)
-        # the (tolerance, iteration cap) each problem is set to
-        self._now: dict[tuple[int, int], tuple[float, int]] = {}
+        self._now: dict[tuple[int, int], float] = {}  # the tolerance each problem is set to
 
     def get(self, p: int, rows: int):
         """The problem with ``p`` unknowns and ``rows`` constraint rows, set up on first use (a
@@ -120,25 +123,20 @@ class OSQPPool:
             except Exception as exc:  # osqp raises its own ValueError/OSQPException types
                 raise SolverError(f"OSQP set-up failed: {exc}") from exc
             self._problems[(p, rows)] = prob
-            self._now[(p, rows)] = (self.eps[0], self.max_iter)
+            self._now[(p, rows)] = self.eps[0]
         return prob
 
-    def configure(self, p: int, rows: int, eps: float, max_iter: int, *, reset_rho: bool = False) -> None:
-        """Set the tolerance and iteration cap of the problem of that shape (made by :meth:`get`),
-        if they differ from what it has, and with ``reset_rho`` its step size back to :attr:`rho`
-        (one settings call either way)."""
+    def configure(self, p: int, rows: int, eps: float, *, reset_rho: bool = False) -> None:
+        """Set the tolerance of the problem of that shape (made by :meth:`get`) if it differs from
+        what it has, and with ``reset_rho`` its step size back to :attr:`rho` (one settings call)."""
         changed: dict[str, float] = {}
-        if self._now[(p, rows)] != (eps, max_iter):
-            changed.update(eps_abs=eps, eps_rel=eps, max_iter=max_iter)
-            self._now[(p, rows)] = (eps, max_iter)
+        if self._now[(p, rows)] != eps:
+            changed.update(eps_abs=eps, eps_rel=eps)
+            self._now[(p, rows)] = eps
         if reset_rho:
             changed["rho"] = self.rho
         if changed:
             self._problems[(p, rows)].update_settings(**changed)
-
-    def nbytes(self) -> int:
-        """Memory of the set-ups, approximately [bytes] (~40 per stored entry, as in qp.py)."""
-        return sum(40 * (k * p + p) for p, k in self._problems)
 
 
 def _kkt_holds(A: np.ndarray, lower: np.ndarray, upper: np.ndarray, y: np.ndarray, mu: np.ndarray) -> bool:
@@ -161,8 +159,8 @@ def _polish_on_active(
     """The exact optimum on the rows OSQP's iterate holds active, if it passes :func:`_kkt_holds`.
 
     A row is taken as active if its dual is non-zero or its value is within ``10 eps`` of a bound;
-    the step solves ``min ||y||²`` with those rows at their bounds (least squares, so a degenerate
-    set is fine) and reads the multipliers off the same system. Returns ``(y, mu)`` or None.
+    the step is the least-norm ``y`` with those rows at their bounds (least squares, so a
+    degenerate set is fine), its multipliers solve ``y = -Ga' mu``. Returns ``(y, mu)`` or None.
     """
     v = A @ y
     tol = 10.0 * eps * (1.0 + np.maximum(np.abs(lower), np.abs(upper)))
@@ -173,8 +171,8 @@ def _polish_on_active(
         return None
     Ga = A[act]
     target = np.where(at_up[act], upper[act], lower[act])
-    lam, *_ = np.linalg.lstsq(Ga @ Ga.T, target, rcond=None)  # y = Ga' lam, so mu = -lam
-    y_new = Ga.T @ lam
+    y_new = np.linalg.lstsq(Ga, target, rcond=None)[0]  # the least-norm y on those rows' bounds
+    lam = np.linalg.lstsq(Ga.T, y_new, rcond=None)[0]  # y = Ga' lam, so mu = -lam
     mu_new = np.zeros(A.shape[0])
     mu_new[act] = -lam
     if not (np.all(np.isfinite(y_new)) and _kkt_holds(A, lower, upper, y_new, mu_new)):
@@ -234,16 +232,21 @@ class ScreenedOSQP:
         hi: np.ndarray,
         *,
         tol: float = 1e-10,
-        max_iter: int | None = None,
     ) -> ScreenedResult:
         """Solve ``min ||y||²`` s.t. ``lo <= c + G y <= hi``.
 
         c, lo, hi: (rows,) the joint's sample values at the equality optimum and their bounds
         (scaled units, as for :func:`~wosplan.planning.active_set.dual_active_set`). tol: violation
-        accepted, relative to ``1 + |bound|``. max_iter: OSQP iterations per solve (the pool's if
-        None). Raises :class:`SolverError` if OSQP raises.
+        accepted, relative to ``1 + |bound|``. Raises :class:`SolverError` if OSQP raises or the
+        arrays do not match the reduced QP's rows.
         """
         G, norms = self.rq.G, self.rq.norms
+        rows = G.shape[0]
+        if not (c.shape == lo.shape == hi.shape == (rows,)):
+            raise SolverError(
+                f"screened OSQP: sample values and bounds must have shape ({rows},), got "
+                f"{c.shape}, {lo.shape}, {hi.shape}"
+            )
         p = self.p
         y = np.zeros(p)
         slack = tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
@@ -284,9 +287,11 @@ class ScreenedOSQP:
             warm[: duals.size] = duals[:K]
             pool = self.pool or thread_pool()
             prob = pool.get(p, K)
-            cap = pool.max_iter if max_iter is None else int(max_iter)
             try:
-                prob.update(Ax=A.ravel(order="F"), l=lk, u=uk)  # dense CSC data is column-major
+                # the matrix first, then the bounds: in one call the bounds are scaled with the
+                # previous matrix's equilibration, which leaves rounding from the problem solved before
+                prob.update(Ax=A.ravel(order="F"))  # dense CSC data is column-major
+                prob.update(l=lk, u=uk)
             except Exception as exc:  # osqp raises its own ValueError/OSQPException types
                 raise SolverError(f"OSQP failed: {exc}") from exc
             x, mu = y, warm
@@ -295,7 +300,7 @@ class ScreenedOSQP:
                 try:
                     # rho is the problem's state, left by whatever it solved last (another joint
                     # or request): restart it, so that this solve depends on its own rounds only
-                    pool.configure(p, K, eps, cap, reset_rho=prob is not last)
+                    pool.configure(p, K, eps, reset_rho=prob is not last)
                     last = prob
                     prob.warm_start(x=x, y=mu)
                     res = prob.solve(raise_error=False)
