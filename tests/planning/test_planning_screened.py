@@ -245,3 +245,18 @@ def test_mismatched_rows_are_a_typed_error(rng: np.random.Generator) -> None:
 
 def test_the_module_exports() -> None:
     assert screened.__all__ == ["OSQPPool", "ScreenedOSQP", "ScreenedResult", "thread_pool"]
+
+
+def test_one_solve_spends_at_most_its_budget_of_iterations(rng: np.random.Generator) -> None:
+    """Rounds of OSQP's full iteration cap once added up to ~100 ms on one joint: no round starts
+    beyond the pool's budget, and the planner's exact finish takes over."""
+    pool = OSQPPool(max_iter=25, budget=50)
+    capped = 0
+    for st, vals, lo, hi, _, _ in _binding_joints(10, rng):
+        got = ScreenedOSQP(st.reduced(), pool).solve(vals, lo, hi)
+        assert got.iterations <= pool.budget + len(pool.eps) * 25
+        capped += got.status == "max_iter"
+        free = ScreenedOSQP(st.reduced(), OSQPPool()).solve(vals, lo, hi)
+        if free.iterations > pool.budget + len(pool.eps) * 25:
+            assert got.status == "max_iter"  # what needs more, the tight pool gives up on
+    assert capped >= 1

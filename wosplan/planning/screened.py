@@ -78,17 +78,26 @@ class OSQPPool:
     and every N from 2 to 48; a stream touches a few).
     eps: OSQP's absolute and relative tolerances, tried in turn: a round whose polished answer does
     not pass the optimality check (:func:`_kkt_holds`) goes on, warm, at the next one. max_iter:
-    iterations per solve. rho: OSQP's step size at the start of every solve (adaptive after; 4 is
-    about where adaptive rho ends on bench qp's binding joints, and takes the fewest iterations).
+    iterations per OSQP solve. budget: iterations per :meth:`ScreenedOSQP.solve`, all rounds; no
+    round starts beyond it (so one joint costs at most ``budget + len(eps) * max_iter``, ~4 ms,
+    where rounds of 4000 iterations once added up to 100 ms), and the exact active set finishes.
+    rho: OSQP's step size at the start of every solve (adaptive after; 4 is about where adaptive
+    rho ends on bench qp's binding joints, and takes the fewest iterations).
     """
 
     def __init__(
-        self, *, eps: tuple[float, ...] = (1e-4, 1e-6), max_iter: int = 4000, rho: float = 4.0
+        self,
+        *,
+        eps: tuple[float, ...] = (1e-4, 1e-6),
+        max_iter: int = 1000,
+        budget: int = 3000,
+        rho: float = 4.0,
     ) -> None:
         if not eps or any(not (0.0 < e < 1.0) for e in eps):
             raise ValueError(f"eps must be a non-empty sequence of tolerances in (0, 1), got {eps!r}")
         self.eps = tuple(float(e) for e in eps)
         self.rho = float(rho)
+        self.budget = int(budget)
         self._settings = dict(eps_abs=self.eps[0], eps_rel=self.eps[0], max_iter=max_iter)
         self._problems: dict[tuple[int, int], object] = {}
         self._now: dict[tuple[int, int], float] = {}  # the tolerance each problem is set to
@@ -225,6 +234,10 @@ class ScreenedOSQP:
         self.parallel = parallel
         self.max_rounds = max_rounds
 
+    def pool_budget(self) -> int:
+        """OSQP iterations one solve may spend (its pool's budget)."""
+        return (self.pool or thread_pool()).budget
+
     def solve(
         self,
         c: np.ndarray,
@@ -269,8 +282,8 @@ class ScreenedOSQP:
             bad = np.nonzero(over > 0.0)[0]
             if bad.size == 0:
                 return ScreenedResult(y, "solved", iters, rnd, len(work))
-            if rnd == self.max_rounds:
-                break
+            if rnd == self.max_rounds or iters >= self.pool_budget():
+                break  # bounded effort: the exact active set finishes
             grown = self._grow(work, bad[np.argsort(-over[bad])])
             if grown is None or len(grown) > self.capacity:
                 break  # a row OSQP already held is still violated, or the set is full
