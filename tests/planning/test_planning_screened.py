@@ -260,3 +260,56 @@ def test_one_solve_spends_at_most_its_budget_of_iterations(rng: np.random.Genera
         if free.iterations > pool.budget + len(pool.eps) * 25:
             assert got.status == "max_iter"  # what needs more, the tight pool gives up on
     assert capped >= 1
+
+
+def test_the_tail_policy_solves_the_requests_own_qp_with_osqp_and_no_plan_twice(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under ``tail``, when the QP at the requested durations is the answer (a limit binds mid-
+    buffer), that QP is the configured solver's, and a plan is never solved a second time unless
+    a search's active-set trial found it (a review found the final attempt re-solved as well)."""
+    attempts = []
+    real = Planner._attempt
+    monkeypatch.setattr(Planner, "_attempt", lambda self, *a, **k: attempts.append(k) or real(self, *a, **k))
+    outcomes: dict[str, int] = {}
+    for _st, _vals, _lo, _hi, W, D in _binding_joints(12, rng):
+        del attempts[:]
+        sol = Planner(LIM, degree=5, control_hz=FC).solve(np.zeros((3, 1)), W, D, policy="tail")
+        assert sol.found, sol.error
+        key = f"{sol.applied}/{sol.path}"
+        outcomes[key] = outcomes.get(key, 0) + 1
+        if sol.applied == "none" and sol.path != "fast":
+            assert sol.joint_paths[0] in ("osqp", "active-set")
+            assert "resolve_ms" not in sol.timing  # the request's own QP: nothing to solve again
+        if "resolve_ms" in sol.timing:  # only after a search's active-set trial
+            assert attempts[-2].get("solver") == "active-set" and attempts[-1].get("solver") is None
+    assert outcomes.get("none/qp", 0) >= 3, outcomes
+
+
+def test_a_failing_re_solve_keeps_the_searchs_plan(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from wosplan.errors import SolverError
+
+    _st, _vals, _lo, _hi, W, D = _binding_joints(1, rng)[0]
+    fast = D / 1.3
+    ref = Planner(LIM, degree=5, control_hz=FC, qp_solver="active-set").solve(
+        np.zeros((3, 1)), W, fast, policy="stretch"
+    )
+    assert ref.found and ref.applied == "stretch"
+    calls = []
+    real = ScreenedOSQP.solve
+
+    def solve(self, *a, **k):
+        calls.append(1)
+        if len(calls) > 1:  # the request's own attempt runs; the re-solve breaks
+            raise SolverError("OSQP failed: injected")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ScreenedOSQP, "solve", solve)
+    sol = Planner(LIM, degree=5, control_hz=FC).solve(np.zeros((3, 1)), W, fast, policy="stretch")
+    assert sol.found and sol.scale == ref.scale
+    if ref.path != "fast":
+        assert len(calls) >= 2 and "resolve_ms" in sol.timing
+        assert sol.joint_paths == ref.joint_paths  # the search's active-set plan, kept
+        np.testing.assert_array_equal(sol.trajectory.coeffs, ref.trajectory.coeffs)

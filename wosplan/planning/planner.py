@@ -43,6 +43,8 @@ QUICK_ACTIVE_SET_STEPS = 60
 #: budgets, so the scale a search finds does not depend on the solver. A plan a search found is
 #: solved again by ``qp_solver`` at the durations found (:meth:`Planner.solve`).
 SEARCH_SOLVER: QPSolver = "active-set"
+#: OSQP iterations a quick look (robust = 0) may spend on one joint's screened OSQP solve.
+QUICK_OSQP_BUDGET = 500
 #: What one step of the dual active-set solver is charged against search budgets, in OSQP iterations.
 ACTIVE_SET_STEP_COST = 10
 #: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
@@ -100,6 +102,7 @@ class _Attempt:
     error: InfeasibleError | None
     osqp_iters: int = 0
     tables: np.ndarray | None = None
+    solver: str = "active-set"  # what settled the binding joints first (the attempt's ``solver``)
 
 
 class Planner:
@@ -361,7 +364,7 @@ class Planner:
         # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a
         # limit in its last (stop) segment, and proving that with OSQP first would cost more than the
         # whole tail search (see _search_tail).
-        att = first = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
+        att = self._attempt(D, q0, qd0, qdd0, W, timing, use_osqp=policy != "tail")
         used, applied, scale, tail = D, "none", 1.0, 0.0
         if not att.ok and policy == "tail":
             used, att, applied, scale, tail, n = self._tail_policy(D, q0, qd0, qdd0, W, timing, att)
@@ -383,12 +386,23 @@ class Planner:
             else:
                 err.message += f"; no duration scale up to {MAX_SCALE:g} works"
             err.args = (err.message,)
-        searched = att is not first and SEARCH_SOLVER in att.joint_paths
-        if att.ok and searched and self.qp_solver != SEARCH_SOLVER:
+        if (
+            att.ok
+            and att.solver == SEARCH_SOLVER != self.qp_solver
+            and any(p != "fast" for p in att.joint_paths)
+        ):
             # a search found these durations with the exact active set: the plan is solved by the
-            # configured solver there (the same QP; the search's answer stays if that fails)
-            again = self._attempt(used, q0, qd0, qdd0, W, timing)
-            if again.ok:
+            # configured solver there, with a quick look's budget (the same QP, at the boundary of
+            # feasibility where a stretch lands, and hard for OSQP there: the search's answer stays
+            # if it is not settled)
+            tr = time.perf_counter()
+            try:
+                again = self._attempt(used, q0, qd0, qdd0, W, timing, robust=0)
+            except SolverError:
+                again = None
+            timing["resolve_ms"] = (time.perf_counter() - tr) * 1e3
+            if again is not None and again.ok:
+                again.osqp_iters += att.osqp_iters
                 att = again
         timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         paths = tuple(att.joint_paths)
@@ -519,7 +533,7 @@ class Planner:
             self._account(key, st)
         if len(bad_joints):
             tables = None  # the QP changed some joints: the tables are rebuilt from X
-        return _Attempt(error is None, X, paths, error, iters, tables)
+        return _Attempt(error is None, X, paths, error, iters, tables, solver or self.qp_solver)
 
     def _qp_joint(
         self, st: QPStructure, b, lo, hi, x0, vals0, *, robust: int = 2, solver: QPSolver | None = None
@@ -532,9 +546,9 @@ class Planner:
         * ``osqp`` (the default ``qp_solver``): OSQP on the reduced QP (the equalities eliminated, a few
           unknowns) over a working set of sample rows grown until no row is violated
           (:mod:`wosplan.planning.screened`). Its answer is checked for optimality (KKT) and
-          feasibility on every row, so it is exact; an OSQP infeasibility certificate on the
-          working set proves the whole QP infeasible; the exact active-set solver confirms that
-          verdict and finishes what OSQP does not settle (reported as ``active-set``).
+          feasibility on every row, so it is exact. OSQP's infeasibility certificate for the
+          working set holds only to its tolerance, so the exact active-set solver confirms it; it
+          also finishes what OSQP does not settle (reported as ``active-set``).
         * ``active-set``: the dual active-set solver
           (:mod:`wosplan.planning.active_set`) settles the QP from the equality optimum, optimum or
           proof of infeasibility, in the same reduced form.
@@ -594,7 +608,8 @@ class Planner:
         def run_screened() -> np.ndarray | None:
             """OSQP's exact optimum over a working set of rows, or None."""
             nonlocal iters
-            res = st.screened_osqp().solve(vals0, lo, hi)  # OSQP problems: this thread's pool
+            # OSQP problems: this thread's pool; a quick look (robust 0) gets a short budget
+            res = st.screened_osqp().solve(vals0, lo, hi, budget=None if robust else QUICK_OSQP_BUDGET)
             iters += res.iterations
             if res.status != "solved":
                 # not settled, or OSQP's infeasibility certificate for the working set, which holds
@@ -668,9 +683,10 @@ class Planner:
         """Smallest uniform scale alpha >= 1 at which the limits hold.
 
         Phase 1 brackets and bisects (to 0.1 %) with fast-path-only trials, which cost one matrix
-        product each. Phase 2 (``refine``) bisects below that with OSQP trials, since a QP with active
-        limits can often do with a little less. Without a fast-path bracket (e.g. a position limit
-        that the unconstrained optimum overshoots at any scale), the whole search uses OSQP.
+        product each. Phase 2 (``refine``) bisects below that with QP trials (:data:`SEARCH_SOLVER`),
+        since a QP with active limits can often do with a little less. Without a fast-path bracket
+        (e.g. a position limit that the unconstrained optimum overshoots at any scale), the whole
+        search uses QP trials.
         Returns ``(alpha, attempt at alpha, trials)`` or ``(None, None, trials)``.
         """
         n = 0
@@ -711,7 +727,7 @@ class Planner:
         if alpha is None and osqp_fallback:
             alpha, best = bracket_and_bisect(1.0, 2.0, True, None)
         elif refine and alpha > 1.001:
-            # the refinement decides the reported min_scale: give OSQP every chance (robust set-up)
+            # the refinement decides the reported min_scale: full-effort QP trials
             alpha, best = bracket_and_bisect(1.0, alpha, True, best, robust=2)
         return alpha, best, n
 
@@ -736,7 +752,7 @@ class Planner:
         n_total += n
         if att_k is not None:
             return self._tail_done(Dk, att_k, "tail", 1.0, float(Dk[-1] - D[-1]), n_total)
-        att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0, solver=SEARCH_SOLVER)  # a quick look
+        att = self._attempt(D, q0, qd0, qdd0, W, timing, robust=0)  # a quick look, the request's QP
         if att.ok:
             return self._tail_done(D, att, "none", 1.0, 0.0, n_total)
         alpha, att_s, n = self._search_scale_grid(D, q0, qd0, qdd0, W, timing)

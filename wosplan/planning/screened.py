@@ -245,13 +245,15 @@ class ScreenedOSQP:
         hi: np.ndarray,
         *,
         tol: float = 1e-10,
+        budget: int | None = None,
     ) -> ScreenedResult:
         """Solve ``min ||y||²`` s.t. ``lo <= c + G y <= hi``.
 
         c, lo, hi: (rows,) the joint's sample values at the equality optimum and their bounds
         (scaled units, as for :func:`~wosplan.planning.active_set.dual_active_set`). tol: violation
-        accepted, relative to ``1 + |bound|``. Raises :class:`SolverError` if OSQP raises or the
-        arrays do not match the reduced QP's rows.
+        accepted, relative to ``1 + |bound|``. budget: OSQP iterations this solve may spend before
+        no further round starts (the pool's if None). Raises :class:`SolverError` if OSQP raises or
+        the arrays do not match the reduced QP's rows.
         """
         G, norms = self.rq.G, self.rq.norms
         rows = G.shape[0]
@@ -274,6 +276,7 @@ class ScreenedOSQP:
         tol_n[fixed] = np.inf
         work: list[int] = []
         iters = 0
+        cap = self.pool_budget() if budget is None else int(budget)
         duals = np.zeros(0)  # warm start: a row keeps its place in the set, so its dual carries over
         last = None  # the OSQP problem of the previous round
         for rnd in range(self.max_rounds + 1):
@@ -282,7 +285,7 @@ class ScreenedOSQP:
             bad = np.nonzero(over > 0.0)[0]
             if bad.size == 0:
                 return ScreenedResult(y, "solved", iters, rnd, len(work))
-            if rnd == self.max_rounds or iters >= self.pool_budget():
+            if rnd == self.max_rounds or iters >= cap:
                 break  # bounded effort: the exact active set finishes
             grown = self._grow(work, bad[np.argsort(-over[bad])])
             if grown is None or len(grown) > self.capacity:
