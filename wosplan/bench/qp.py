@@ -563,15 +563,18 @@ def format_text(r: dict[str, Any]) -> str:
     ]
     bd = r["binding"]
     if bd is not None:
+
+        def named(solver: str) -> str:
+            return f"{solver} (default)" if solver == bd["default"] else solver
+
         lines += [
             "",
             f"binding limits: {bd['samples']} requests with new durations, a limit binding on at least "
             "one joint (Planner.solve, reject):",
             summary_header(),
-            format_summary("osqp (default)" if bd["default"] == "osqp" else "osqp", bd["osqp"]),
+            format_summary(named("osqp"), bd["osqp"]),
             format_summary(f"  median of {BINDING_REPEATS} runs", bd["median of runs"]),
-            format_summary("active-set" + (" (default)" if bd["default"] == "active-set" else ""),
-                           bd["active-set"]),
+            format_summary(named("active-set"), bd["active-set"]),
             format_summary("refused (5 % too fast)", bd["refused"]),
             f"found: osqp {bd['osqp']['found']}, active-set {bd['active-set']['found']}; "
             f"refused {bd['refused']['refused']}; osqp / active-set at p50: "

@@ -60,6 +60,24 @@ class ReducedQP:
         scale = np.where(tiny, 1.0, norms)
         return cls(Z, G / scale[:, None], norms)
 
+    def normalised(
+        self, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The rows ``lo <= c + S Z y <= hi`` divided by their norms, as ``lo_n <= c_n + G y <= hi_n``:
+        ``(c_n, lo_n, hi_n, tol_n)``, with ``tol`` the violation accepted relative to
+        ``1 + |bound|`` (``tol_n`` infinite on the rows no ``y`` can move, which are checked here).
+        None when such a row breaks its bound: no ``y`` can mend it, the QP is infeasible."""
+        slack = tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+        fixed = self.norms == 0.0
+        if fixed.any() and (
+            (c[fixed] > hi[fixed] + slack[fixed]).any() or (c[fixed] < lo[fixed] - slack[fixed]).any()
+        ):
+            return None
+        safe = np.where(fixed, 1.0, self.norms)
+        c_n, lo_n, hi_n, tol_n = c / safe, lo / safe, hi / safe, slack / safe
+        tol_n[fixed] = np.inf  # already checked
+        return c_n, lo_n, hi_n, tol_n
+
 
 @dataclass
 class ActiveSetResult:
@@ -85,19 +103,13 @@ def dual_active_set(
     c, lo, hi: (rows,) sample values of x* and their bounds (scaled units). tol: relative violation
     accepted, in units of ``1 + |bound|``. Returns status ``solved``, ``infeasible`` or ``max_iter``.
     """
-    G, norms = rq.G, rq.norms
+    G = rq.G
     p = G.shape[1]
     y = np.zeros(p)
-    slack_tol = tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
-    fixed = norms == 0.0
-    if fixed.any() and (
-        (c[fixed] > hi[fixed] + slack_tol[fixed]).any() or (c[fixed] < lo[fixed] - slack_tol[fixed]).any()
-    ):
+    rows = rq.normalised(c, lo, hi, tol)  # lo_n <= c_n + G y <= hi_n (|G row| = 1)
+    if rows is None:
         return ActiveSetResult(y, "infeasible", 0, ())
-    safe = np.where(fixed, 1.0, norms)
-    # constraints in the normalised form lo_n <= c_n + G y <= hi_n (|G row| = 1)
-    c_n, lo_n, hi_n, tol_n = c / safe, lo / safe, hi / safe, slack_tol / safe
-    tol_n[fixed] = np.inf  # already checked
+    c_n, lo_n, hi_n, tol_n = rows
     act_rows: list[int] = []
     act_side: list[float] = []  # +1 upper bound held, -1 lower
     u = np.zeros(0)  # multipliers of the active constraints (>= 0)

@@ -102,7 +102,7 @@ class _Attempt:
     error: InfeasibleError | None
     osqp_iters: int = 0
     tables: np.ndarray | None = None
-    solver: str = "active-set"  # what settled the binding joints first (the attempt's ``solver``)
+    solver: QPSolver = "active-set"  # what settled the binding joints first (the attempt's ``solver``)
 
 
 class Planner:
@@ -473,6 +473,7 @@ class Planner:
         """
         if robust is None:
             robust = 2 if locate else 0
+        solver = solver or self.qp_solver
         tb = time.perf_counter()
         key = D.tobytes()
         st = self.structure(D, key)
@@ -513,8 +514,7 @@ class Planner:
         for j in bad_joints:
             if use_osqp:
                 xj, paths[j], it, ok = self._qp_joint(
-                    st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j], robust=robust,
-                    solver=solver or self.qp_solver,
+                    st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j], robust=robust, solver=solver
                 )
                 iters += it
             else:
@@ -533,7 +533,7 @@ class Planner:
             self._account(key, st)
         if len(bad_joints):
             tables = None  # the QP changed some joints: the tables are rebuilt from X
-        return _Attempt(error is None, X, paths, error, iters, tables, solver or self.qp_solver)
+        return _Attempt(error is None, X, paths, error, iters, tables, solver)
 
     def _qp_joint(
         self, st: QPStructure, b, lo, hi, x0, vals0, *, robust: int = 2, solver: QPSolver | None = None
@@ -602,7 +602,12 @@ class Planner:
                 raise _InfeasibleError
             if res.status != "solved":
                 return None
-            x = self._project(st, b, x0 + rq.Z @ res.y)
+            return from_reduced(res.y)
+
+        def from_reduced(y: np.ndarray) -> np.ndarray | None:
+            """The coefficients of reduced coordinates ``y``, projected onto the equalities, if
+            they are within the limits at every row."""
+            x = self._project(st, b, x0 + st.reduced().Z @ y)
             return x if _within(st.sample_values(x), lo, hi) else None
 
         def run_screened() -> np.ndarray | None:
@@ -615,8 +620,7 @@ class Planner:
                 # not settled, or OSQP's infeasibility certificate for the working set, which holds
                 # only to its tolerance: the exact active set settles or proves it
                 return None
-            x = self._project(st, b, x0 + st.reduced().Z @ res.y)
-            return x if _within(st.sample_values(x), lo, hi) else None
+            return from_reduced(res.y)
 
         solver = solver or self.qp_solver
         reduced = st.reduced() is not None

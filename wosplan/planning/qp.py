@@ -831,20 +831,19 @@ class QPStructure:
         return self._reduced or None
 
     # -- OSQP ------------------------------------------------------------------------------------
-    def screened_osqp(self, pool=None):
+    def screened_osqp(self):
         """OSQP on the reduced QP over a working set of rows
         (:class:`~wosplan.planning.screened.ScreenedOSQP`), made once per structure and shared by
-        its joints; its OSQP problems come from ``pool`` (an
-        :class:`~wosplan.planning.screened.OSQPPool`, taken when the solver is first made; the
-        solving thread's own if None). Requires
-        :meth:`reduced` (raises :class:`SolverError` without it)."""
+        its joints; its OSQP problems are the solving thread's
+        (:func:`~wosplan.planning.screened.thread_pool`). Requires :meth:`reduced` (raises
+        :class:`SolverError` without it)."""
         if self._screened is None:
             from wosplan.planning.screened import ScreenedOSQP
 
             rq = self.reduced()
             if rq is None:
                 raise SolverError("this structure has no reduced form for the screened OSQP solver")
-            self._screened = ScreenedOSQP(rq, pool)
+            self._screened = ScreenedOSQP(rq)
         return self._screened
 
     def osqp_solver(self, robust: bool = False):

@@ -234,10 +234,6 @@ class ScreenedOSQP:
         self.parallel = parallel
         self.max_rounds = max_rounds
 
-    def pool_budget(self) -> int:
-        """OSQP iterations one solve may spend (its pool's budget)."""
-        return (self.pool or thread_pool()).budget
-
     def solve(
         self,
         c: np.ndarray,
@@ -255,7 +251,7 @@ class ScreenedOSQP:
         no further round starts (the pool's if None). Raises :class:`SolverError` if OSQP raises or
         the arrays do not match the reduced QP's rows.
         """
-        G, norms = self.rq.G, self.rq.norms
+        G = self.rq.G
         rows = G.shape[0]
         if not (c.shape == lo.shape == hi.shape == (rows,)):
             raise SolverError(
@@ -264,19 +260,15 @@ class ScreenedOSQP:
             )
         p = self.p
         y = np.zeros(p)
-        slack = tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
-        fixed = norms == 0.0  # rows no y can move: settled before any QP
-        if fixed.any() and (
-            (c[fixed] > hi[fixed] + slack[fixed]).any() or (c[fixed] < lo[fixed] - slack[fixed]).any()
-        ):
+        normed = self.rq.normalised(c, lo, hi, tol)  # rows no y can move are settled here
+        if normed is None:
             return ScreenedResult(y, "infeasible", 0, 0, 0)
-        safe = np.where(fixed, 1.0, norms)
-        # normalised rows (|G row| = 1): lower <= G y <= upper
-        lower, upper, tol_n = (lo - c) / safe, (hi - c) / safe, slack / safe
-        tol_n[fixed] = np.inf
+        c_n, lo_n, hi_n, tol_n = normed
+        lower, upper = lo_n - c_n, hi_n - c_n  # lower <= G y <= upper (|G row| = 1)
+        pool = self.pool or thread_pool()
         work: list[int] = []
         iters = 0
-        cap = self.pool_budget() if budget is None else int(budget)
+        cap = pool.budget if budget is None else int(budget)
         duals = np.zeros(0)  # warm start: a row keeps its place in the set, so its dual carries over
         last = None  # the OSQP problem of the previous round
         for rnd in range(self.max_rounds + 1):
@@ -301,7 +293,6 @@ class ScreenedOSQP:
             lk[:k], uk[:k] = lower[work], upper[work]
             warm = np.zeros(K)
             warm[: duals.size] = duals[:K]
-            pool = self.pool or thread_pool()
             prob = pool.get(p, K)
             try:
                 # the matrix first, then the bounds: in one call the bounds are scaled with the

@@ -34,7 +34,7 @@ from wosplan.errors import (
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
-from wosplan.planning.planner import Planner, QPSolver, Solution
+from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -61,7 +61,7 @@ class ServiceLimits:
     max_duration: float = 3600.0
     max_total_duration: float = 24 * 3600.0
     motions_kept: int = 1000
-    qp_solver: QPSolver = "osqp"
+    qp_solver: QPSolver = DEFAULT_QP_SOLVER
 
 
 @dataclass
