@@ -63,7 +63,30 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="what solves a joint whose plan would break a limit: osqp (default, env "
         "WOSPLAN_QP_SOLVER) or active-set (exact too, a little faster on binding requests)",
     )
+    _add_mqtt_flags(p)
     p.set_defaults(func=_serve)
+
+
+#: ``serve`` flags of the MQTT bridge, each the setting of the same name (env ``WOSPLAN_<NAME>``).
+_MQTT_FLAGS = (
+    ("mqtt", "URL", "connect to an MQTT broker, mqtt://HOST[:PORT] or mqtts:// (env WOSPLAN_MQTT)"),
+    ("mqtt_name", "NAME", "this daemon's topic level (default: the host name)"),
+    ("mqtt_username", "USER", "broker username"),
+    ("mqtt_password", "PASS", "broker password (prefer env WOSPLAN_MQTT_PASSWORD: flags show in ps)"),
+    ("mqtt_ca_file", "FILE", "CA certificate(s) to verify the broker (TLS; default: the system's)"),
+    ("mqtt_cert_file", "FILE", "client certificate (TLS)"),
+    ("mqtt_key_file", "FILE", "client certificate's key (TLS)"),
+    ("mqtt_prefix", "P", "first topic level(s) (default wos)"),
+    ("mqtt_state_hz", "HZ", "rate of each robot's state topic (default 10)"),
+)
+
+
+def _add_mqtt_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("MQTT bridge", "the /v1/ws envelope over a broker (docs/api.md, MQTT)")
+    for name, metavar, help_text in _MQTT_FLAGS:
+        kind = float if name == "mqtt_state_hz" else str
+        g.add_argument("--" + name.replace("_", "-"), dest=name, metavar=metavar, type=kind, help=help_text)
+    g.add_argument("--mqtt-tls", action="store_true", default=None, help="connect with TLS (as mqtts://)")
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -90,6 +113,9 @@ def _serve(args: argparse.Namespace) -> int:
         }.items()
         if v is not None
     }
+    for name in (*(f[0] for f in _MQTT_FLAGS), "mqtt_tls"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
     try:
         settings = ServerSettings(**overrides)
     except SettingsError as exc:

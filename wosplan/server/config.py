@@ -26,6 +26,11 @@ class ServerSettings(BaseSettings):
     latency than it saves, NOTES.md).
     qp_solver: what solves a joint whose plan would break a limit (env ``WOSPLAN_QP_SOLVER``):
     ``osqp`` (default) or ``active-set`` (exact too, and a little faster on binding requests).
+    mqtt: broker URL ``mqtt://HOST[:PORT]`` or ``mqtts://`` (TLS) for the MQTT bridge (env
+    ``WOSPLAN_MQTT``; none: no bridge); mqtt_name: this daemon's topic level (default the host
+    name); mqtt_username / mqtt_password: broker credentials; mqtt_tls, mqtt_ca_file,
+    mqtt_cert_file, mqtt_key_file: TLS; mqtt_prefix: the first topic level (default ``wos``);
+    mqtt_state_hz: the rate of each robot's ``state`` topic [Hz] (docs/design/mqtt.md).
     """
 
     model_config = SettingsConfigDict(env_prefix="WOSPLAN_", extra="ignore")
@@ -42,3 +47,13 @@ class ServerSettings(BaseSettings):
     physics: Literal["process", "thread"] | None = None
     ws_compression: bool = False
     qp_solver: Literal["osqp", "active-set"] = "osqp"
+    mqtt: str | None = None
+    mqtt_name: str | None = None
+    mqtt_username: str | None = None
+    mqtt_password: str | None = None
+    mqtt_tls: bool = False
+    mqtt_ca_file: str | None = None
+    mqtt_cert_file: str | None = None
+    mqtt_key_file: str | None = None
+    mqtt_prefix: str = "wos"
+    mqtt_state_hz: float = Field(10.0, gt=0, le=500)

@@ -16,15 +16,20 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import uvicorn
 
 from wosplan.server.config import ServerSettings
 
+if TYPE_CHECKING:
+    from wosplan.server.mqtt import BrokerOptions, MqttBridge
+
 __all__ = [
     "BackgroundServer",
     "ServeRefusedError",
     "check_bind",
+    "check_mqtt",
     "configure_logging",
     "is_loopback",
     "serve",
@@ -62,6 +67,48 @@ def check_bind(settings: ServerSettings) -> None:
             "move the robots. Set --token TOKEN (or WOSPLAN_TOKEN) or listen on loopback "
             "(--host 127.0.0.1)."
         )
+
+
+def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
+    """The MQTT bridge's options (None without ``--mqtt``). Refuses (:class:`ServeRefusedError`) a
+    bad URL or name, a missing paho-mqtt, and a broker off loopback without credentials or TLS."""
+    if not settings.mqtt:
+        return None
+    try:
+        from wosplan.server.mqtt import broker_options
+    except ImportError as exc:
+        if not (exc.name or "").startswith("paho"):
+            raise
+        raise ServeRefusedError("--mqtt needs paho-mqtt 2: pip install 'wosplan[mqtt]'") from None
+    from wosplan.errors import WosplanError
+
+    try:
+        options = broker_options(settings)
+    except WosplanError as exc:
+        raise ServeRefusedError(str(exc)) from exc
+    if not options.tls and not (options.username and options.password) and not is_loopback(options.host):
+        raise ServeRefusedError(
+            f"refusing to connect to the MQTT broker {options.url} without credentials or TLS: anyone "
+            "on the way could read the states and move the robots. Set --mqtt-username and "
+            "WOSPLAN_MQTT_PASSWORD, or use mqtts:// (--mqtt-tls), or a broker on loopback."
+        )
+    return options
+
+
+def connect_mqtt(settings: ServerSettings, options: BrokerOptions | None) -> MqttBridge | None:
+    """The connected MQTT bridge for ``options`` (None without); refused when the broker is
+    unreachable or refuses the credentials (:class:`ServeRefusedError` with the broker's reason)."""
+    if options is None:
+        return None
+    from wosplan.errors import WosplanError
+    from wosplan.server.mqtt import MqttBridge
+
+    bridge = MqttBridge(options, max_body_bytes=settings.max_body_bytes)
+    try:
+        bridge.connect()
+    except WosplanError as exc:
+        raise ServeRefusedError(str(exc)) from exc
+    return bridge
 
 
 def check_physics(settings: ServerSettings) -> None:
@@ -185,6 +232,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     """Run the daemon until interrupted. Raises :class:`ServeRefusedError` before building anything when
     the configuration is unsafe or invalid."""
     check_bind(settings)
+    mqtt_options = check_mqtt(settings)
     check_physics(settings)
     configure_logging(settings.log_level)
     from wosplan.config import load_cell
@@ -192,16 +240,22 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     from wosplan.service.cell import CellService
     from wosplan.service.robot import ServiceLimits
 
-    cell_cfg = load_cell(cell_path)
     before = set(threading.enumerate())
-    cell = CellService(
-        cell_cfg,
-        clock_mode=settings.clock,
-        gui=settings.gui,
-        limits=ServiceLimits(max_waypoints=settings.max_waypoints, qp_solver=settings.qp_solver),
-        rt_priority=settings.rt_priority,
-        physics=settings.physics,
-    )
+    bridge = connect_mqtt(settings, mqtt_options)  # before the cell: a refusal costs nothing
+    try:
+        cell_cfg = load_cell(cell_path)
+        cell = CellService(
+            cell_cfg,
+            clock_mode=settings.clock,
+            gui=settings.gui,
+            limits=ServiceLimits(max_waypoints=settings.max_waypoints, qp_solver=settings.qp_solver),
+            rt_priority=settings.rt_priority,
+            physics=settings.physics,
+        )
+    except BaseException:
+        if bridge is not None:
+            bridge.close()
+        raise
     try:
         app = create_app(
             cell,
@@ -210,11 +264,17 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             owns_cell=True,
             start_paused=settings.clock == "lockstep",
         )
+        if bridge is not None:
+            from wosplan.server.mqtt import install
+
+            install(app, bridge)
         server = uvicorn.Server(uvicorn_config(app, settings))
         with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
             server.run()
     finally:
         cell.stop()  # idempotent: a no-op when the lifespan already stopped it
+        if bridge is not None:
+            bridge.close()  # idempotent: a no-op when the lifespan already stopped it
     stray = [t for t in threading.enumerate() if t not in before and t.is_alive()]
     if stray:
         log.warning("threads left after shutdown: %s", ", ".join(t.name for t in stray))

@@ -31,25 +31,20 @@ from collections import deque
 from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
-import orjson
 from fastapi import FastAPI
 from starlette.responses import Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
 from wosplan.server.auth import unauthorized, websocket_authorized
+from wosplan.server.envelope import BODIES as _BODIES
+from wosplan.server.envelope import dumps as _dumps
+from wosplan.server.envelope import err_frame as _err
+from wosplan.server.envelope import load_object
+from wosplan.server.envelope import ok_frame as _ok
 from wosplan.server.errors import error_body
 from wosplan.server.metrics import ServerCounters
-from wosplan.server.schemas import (
-    WS_TYPES,
-    EmptyBody,
-    GripperBody,
-    MoveCartesianBody,
-    MoveJointBody,
-    SubscribeBody,
-    UnsubscribeBody,
-    parse,
-)
+from wosplan.server.schemas import WS_TYPES, parse
 
 if TYPE_CHECKING:
     from wosplan.server.app import Daemon
@@ -64,29 +59,6 @@ MAX_IN_FLIGHT = 64
 MOTION_QUEUE = 1024
 
 _ENVELOPE_KEYS = frozenset(("id", "robot_id", "type", "payload"))
-_BODIES = {
-    "rt-move-cartesian": MoveCartesianBody,
-    "rt-move-joint": MoveJointBody,
-    "gripper": GripperBody,
-    "stop": EmptyBody,
-    "get-state": EmptyBody,
-    "subscribe": SubscribeBody,
-    "unsubscribe": UnsubscribeBody,
-}
-
-
-def _dumps(obj: Any) -> bytes:
-    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
-
-
-def _ok(rid: Any, result: Any) -> bytes:
-    if isinstance(result, bytes):  # an already serialised result (state)
-        return b'{"id":' + _dumps(rid) + b',"ok":true,"result":' + result + b"}"
-    return _dumps({"id": rid, "ok": True, "result": result})
-
-
-def _err(rid: Any, exc: WosplanError) -> bytes:
-    return b'{"id":' + _dumps(rid) + b',"ok":false,' + error_body(exc)[1:]
 
 
 class Outbox:
@@ -251,20 +223,7 @@ class Connection:
         robot_id: str | None = None
         kind = "invalid"
         try:
-            try:
-                req = orjson.loads(text)
-            except orjson.JSONDecodeError as exc:
-                raise ValidationError(
-                    f'the frame is not valid JSON ({exc}); send {{"id", "robot_id", "type", "payload"}} '
-                    "as one JSON object (NaN and Infinity are not JSON)",
-                    field="frame",
-                ) from None
-            if not isinstance(req, dict):
-                raise ValidationError(
-                    f'the frame must be a JSON object {{"id", "robot_id", "type", "payload"}}, got '
-                    f"{type(req).__name__}",
-                    field="frame",
-                )
+            req = load_object(text, "frame", '{"id", "robot_id", "type", "payload"}')
             rid = req.get("id")
             extra = set(req) - _ENVELOPE_KEYS
             if extra:
