@@ -20,7 +20,7 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> None:  # type: ignore
     from wosplan.bench import qp
 
     qp.add_parser(subparsers)
-    for name in ("wosplan.bench.e2e", "wosplan.bench.tail", "wosplan.bench.soak"):
+    for name in ("wosplan.bench.e2e", "wosplan.bench.tail", "wosplan.bench.soak", "wosplan.bench.mqtt"):
         try:
             mod = importlib.import_module(name)
         except ImportError as exc:

@@ -207,6 +207,13 @@ class _Recent:
         return entry
 
 
+def _no_delay(client: Any, userdata: Any, sock: Any) -> None:
+    """No Nagle on the broker connection: a small reply must not wait for the ACK of the last one
+    (with delayed ACKs that costs up to 40 ms a message)."""
+    with contextlib.suppress(OSError, AttributeError):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
 class _DroppedError(Exception):
     """A message with nowhere to send its error: logged (rate-limited) and dropped."""
 
@@ -263,6 +270,7 @@ class MqttBridge:
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
+        client.on_socket_open = _no_delay
         return client
 
     def _connect_properties(self) -> Properties:
