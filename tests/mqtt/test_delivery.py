@@ -4,6 +4,7 @@ error on their reply topic, or are dropped, and change nothing."""
 from __future__ import annotations
 
 import numpy as np
+import orjson
 from mqtt_util import Client, joint_move, wait_until
 
 
@@ -131,3 +132,19 @@ def test_malformed_messages_get_the_contracts_errors_and_change_nothing(cella, c
     # the other daemon saw nothing of it
     assert client.request("cellb", "lite6", "get-state")["ok"]
     assert cellb.bridge.dropped == 0
+
+
+def test_a_retained_request_never_runs_when_a_daemon_subscribes(broker, client, tmp_path):
+    from mqtt_util import running_daemon
+
+    move = {"id": "old", "type": "stop", "reply_to": client.reply_to}
+    info = client.c.publish("wos/cellr2/fr3/request", orjson.dumps(move), qos=1, retain=True)
+    info.wait_for_publish(30)
+    try:
+        with running_daemon(tmp_path, "cellr2", ["fr3"], broker) as d:
+            # a later request on the same topic is answered, so the retained one would have come first
+            assert client.request("cellr2", "fr3", "get-state")["result"]["motion"] is None
+            assert not client.seen(lambda m: m.topic == client.reply_to and m.json().get("id") == "old")
+            assert d.state("fr3")["motion"] is None
+    finally:
+        client.c.publish("wos/cellr2/fr3/request", b"", qos=1, retain=True).wait_for_publish(30)

@@ -43,6 +43,7 @@ import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion, MQTTErrorCode
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
+from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from wosplan.errors import ConfigError, PayloadTooLargeError, ValidationError, WosplanError
 from wosplan.server.envelope import BODIES, MOTION_TYPES, dumps, err_frame, load_object, ok_frame
@@ -359,7 +360,9 @@ class MqttBridge:
         if daemon is None:
             return
         with self._announce_lock:
-            self.client.subscribe(self._request_sub, qos=1)
+            # retained requests are stale by definition: the broker is asked not to send them
+            options = SubscribeOptions(qos=1, retainHandling=SubscribeOptions.RETAIN_DO_NOT_SEND)
+            self.client.subscribe(self._request_sub, options=options)
             self.client.publish(self._info_topic, self._info(daemon), qos=1, retain=True)
             self.client.publish(self._online_topic, _ONLINE, qos=1, retain=True)
 
@@ -379,6 +382,11 @@ class MqttBridge:
     def _on_message(self, client: Any, userdata: Any, msg: paho.MQTTMessage) -> None:
         loop = self.loop
         if loop is None or self._stopping:
+            return
+        if msg.retain:  # a request kept by the broker from some time ago: never run it
+            stale = ValidationError("a retained request is stale; publish requests without retain")
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._drop, msg.topic, stale)
             return
         props = getattr(msg, "properties", None)
         response = getattr(props, "ResponseTopic", None)
