@@ -49,6 +49,28 @@ def mosquitto_path() -> str:
     return path
 
 
+def make_certs(folder: Path) -> tuple[Path, Path, Path]:
+    """A throw-away CA and a server certificate for 127.0.0.1 signed by it (openssl CLI)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    folder.mkdir(parents=True, exist_ok=True)
+    ca, ca_key = folder / "ca.crt", folder / "ca.key"
+    crt, key, csr = folder / "server.crt", folder / "server.key", folder / "server.csr"
+    ext = folder / "san.ext"
+    ext.write_text("subjectAltName=IP:127.0.0.1\n")
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    for cmd in (
+        ["req", "-x509", *ec, "-keyout", ca_key, "-out", ca, "-days", "2", "-subj", "/CN=wosplan test CA"],
+        ["req", *ec, "-keyout", key, "-out", csr, "-subj", "/CN=127.0.0.1"],
+        ["x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial", "-out", crt],
+    ):
+        extra = ["-days", "2", "-extfile", str(ext)] if cmd[0] == "x509" else []
+        subprocess.run(["openssl", *map(str, cmd), *extra], check=True, capture_output=True)
+    for p in (key, ca_key):
+        p.chmod(0o644)  # mosquitto may read it as another user
+    return ca, crt, key
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -69,7 +91,14 @@ def wait_until(cond: Callable[[], Any], what: str, timeout: float = WAIT) -> Any
 class Broker:
     """mosquitto with its own config in ``folder``, on a free 127.0.0.1 port; stopped by its pid."""
 
-    def __init__(self, folder: Path, *, users: dict[str, str] | None = None, acl: str | None = None) -> None:
+    def __init__(
+        self,
+        folder: Path,
+        *,
+        users: dict[str, str] | None = None,
+        acl: str | None = None,
+        tls: tuple[Path, Path, Path] | None = None,
+    ) -> None:
         self.exe = mosquitto_path()
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
@@ -83,6 +112,9 @@ class Broker:
             "log_type warning",
             "log_type notice",
         ]
+        self.tls = tls is not None
+        if tls is not None:  # (CA, server certificate, server key)
+            lines += [f"cafile {tls[0]}", f"certfile {tls[1]}", f"keyfile {tls[2]}"]
         if users:
             pwfile = folder / "passwd"
             for i, (user, password) in enumerate(users.items()):
@@ -101,7 +133,7 @@ class Broker:
 
     @property
     def url(self) -> str:
-        return f"mqtt://127.0.0.1:{self.port}"
+        return f"{'mqtts' if self.tls else 'mqtt'}://127.0.0.1:{self.port}"
 
     def start(self) -> None:
         log = open(self.folder / f"mosquitto-{self.starts}.log", "wb")  # noqa: SIM115 - kept by the process
@@ -161,7 +193,13 @@ class Client:
     """A paho MQTT 5 test client that records every message; re-subscribes on every connect."""
 
     def __init__(
-        self, broker: Broker, *, username: str | None = None, password: str | None = None, name: str = "op"
+        self,
+        broker: Broker,
+        *,
+        username: str | None = None,
+        password: str | None = None,
+        name: str = "op",
+        tls_ca: str | None = None,
     ) -> None:
         self.name = f"{name}-{uuid.uuid4().hex[:6]}"
         self.reply_to = f"test/reply/{self.name}"
@@ -173,6 +211,8 @@ class Client:
         self.c = paho.Client(CallbackAPIVersion.VERSION2, client_id=self.name, protocol=paho.MQTTv5)
         if username:
             self.c.username_pw_set(username, password)
+        if tls_ca is not None:
+            self.c.tls_set(ca_certs=tls_ca)
         self.c.reconnect_delay_set(0.1, 1)
         self.c.on_connect = self._on_connect
         self.c.on_message = self._on_message

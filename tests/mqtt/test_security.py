@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from mqtt_util import Client, running_broker, running_daemon
+from mqtt_util import Client, make_certs, running_broker, running_daemon
 
 from wosplan.server.config import ServerSettings
 from wosplan.server.run import ServeRefusedError, check_mqtt, connect_mqtt
@@ -135,3 +135,21 @@ def _ack(client, mid):
         got = client.acks.get(timeout=30)
         if got[0] == mid:
             return got[1]
+
+
+def test_tls_verifies_the_broker_and_carries_the_bridge(tmp_path):
+    ca, crt, key = make_certs(tmp_path / "certs")
+    with running_broker(tmp_path / "broker", tls=(ca, crt, key)) as broker:
+        assert broker.url.startswith("mqtts://")
+        # the system's CAs do not know this broker's: refused at start, naming the reason
+        plain = ServerSettings(mqtt=broker.url, mqtt_name="cellt")
+        with pytest.raises(ServeRefusedError, match=r"(?i)certificate verify failed"):
+            connect_mqtt(plain, check_mqtt(plain))
+        with running_daemon(tmp_path / "cell", "cellt", ["ur5"], broker, mqtt_ca_file=str(ca)) as d:
+            assert d.bridge.options.tls and d.bridge.connected.is_set()
+            # a client verifying the same CA is served through the TLS listener
+            listener = Client(broker, tls_ca=str(ca))
+            try:
+                assert listener.request("cellt", "ur5", "get-state")["ok"]
+            finally:
+                listener.close()
