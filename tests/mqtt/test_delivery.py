@@ -121,8 +121,10 @@ def test_malformed_messages_get_the_contracts_errors_and_change_nothing(cella, c
     client.publish(topic, {"id": "d1", "type": "stop"})
     client.publish(topic, {"id": "d2", "type": "stop", "reply_to": "test/#"})
     client.publish(topic, {"id": "d3", "type": "stop", "reply_to": "wos/cellb/lite6/request"})
-    wait_until(lambda: cella.bridge.dropped >= dropped + 4, "four drops")
-    assert not client.seen(lambda m: m.topic == rt and m.json().get("id") in ("d1", "d2", "d3"))
+    client.publish(topic, {"id": "d4", "type": "stop", "reply_to": "wos/cellb/info"})
+    client.publish(topic, {"id": "d5", "type": "stop", "reply_to": "wos/cella/fr3/state"})
+    wait_until(lambda: cella.bridge.dropped >= dropped + 6, "six drops")
+    assert not client.seen(lambda m: m.topic == rt and m.json().get("id") in ("d1", "d2", "d3", "d4", "d5"))
 
     # the bridge still serves and the arm kept its motion: it finishes where it was sent
     assert client.request("cella", "fr3", "get-state")["result"]["motion"] == {"id": mid, "status": "active"}

@@ -469,14 +469,20 @@ class MqttBridge:
 
     # -- requests (event loop) -------------------------------------------------------------------------
     def _reply_topic(self, topic: Any) -> str | None:
-        """``topic`` when a reply may be published there (a topic name, not a wildcard filter, and
-        not a request topic: an answer must never be read as a request), else None."""
+        """``topic`` when a reply may be published there, else None: a topic name (not a wildcard
+        filter) and none of any daemon's own topics (an answer must never be read as a request,
+        a state or the info)."""
         if not isinstance(topic, str) or not topic or len(topic) > 1024:
             return None
         if "+" in topic or "#" in topic or "\x00" in topic:
             return None
-        if topic.startswith(f"{self.options.prefix}/") and topic.endswith("/request"):
-            return None
+        prefix = self.options.prefix + "/"
+        if topic.startswith(prefix):
+            rest = topic[len(prefix) :].split("/")
+            if (len(rest) == 2 and rest[1] in ("info", "online")) or (
+                len(rest) == 3 and rest[2] in ("request", "state", "motion")
+            ):
+                return None
         return topic
 
     def _drop(self, topic: str, exc: WosplanError) -> None:
@@ -508,7 +514,7 @@ class MqttBridge:
                     raise _DroppedError(
                         ValidationError(
                             "the request has no usable reply topic: give reply_to (a topic name without "
-                            "wildcards, not a request topic) or an MQTT 5 response topic",
+                            "wildcards, not a daemon's own topic) or an MQTT 5 response topic",
                             field="reply_to",
                         )
                     )
