@@ -68,3 +68,14 @@ def test_a_robot_without_gripper_answers_no_gripper(cella, cellb, client):
 def test_get_state_answers_with_the_state(cella, client):
     rep = client.request("cella", "fr3", "get-state")
     assert rep["ok"] and {"q", "q_ref", "pose"} <= set(rep["result"])
+
+
+def test_planning_errors_reach_the_requester_with_their_details(cella, client):
+    q = cella.state("fr3")["q_ref"]
+    fast = {"waypoints": [{"q": [v + 1.0 for v in q], "duration": 0.05}], "on_infeasible": "reject"}
+    err = client.request("cella", "fr3", "rt-move-joint", fast)["error"]
+    assert err["code"] == "infeasible" and {"joint", "limit", "min_scale"} <= set(err["details"])
+    far = {"waypoints": [{"pose": [5.0, 0.0, 0.5, 3.14159, 0.0, 0.0], "duration": 1.0}]}
+    err = client.request("cella", "fr3", "rt-move-cartesian", far)["error"]
+    assert err["code"] == "out_of_workspace", err
+    assert cella.state("fr3")["q_ref"] == q  # nothing moved
