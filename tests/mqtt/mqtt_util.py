@@ -359,6 +359,9 @@ def running_daemon(
     finally:
         cell.stop()
         bridge.close()
+        mine = f"paho-mqtt-client-wosplan-{name}-"
+        left = [t.name for t in threading.enumerate() if t.name.startswith(mine)]
+        assert not left, f"the bridge's network thread is still running: {left}"
 
 
 def joint_move(q: list[float], delta: float, duration: float = 0.5) -> dict[str, Any]:
