@@ -34,7 +34,9 @@ def test_it_serves_on_a_free_loopback_port_and_stops_its_thread() -> None:
 
 
 def test_a_server_that_dies_during_start_up_is_a_clear_error() -> None:
-    with pytest.raises(ServeRefusedError, match="start-up"), serve_in_thread(
+    """uvicorn's sys.exit(3) on a failed start-up stays in its thread (no unhandled thread
+    exception) and becomes the error, with the exit code."""
+    with pytest.raises(ServeRefusedError, match=r"start-up \(exit code 3\)"), serve_in_thread(
         _app(fail=True), ServerSettings(log_level="critical")
     ):
         pass

@@ -12,6 +12,7 @@ import time
 from server_util import running_server
 from websockets.sync.client import connect
 
+from wosplan.bench.soak import _raw_close, metrics_snapshot, parse_metrics
 from wosplan.server.ws import Outbox
 
 
@@ -106,6 +107,47 @@ def test_replies_of_one_robot_keep_arrival_order(server):
         starts = [r["result"]["start_time"] for r in replies if "motion_id" in r["result"]]
         assert starts == sorted(starts)
         server.advance(0.5)
+
+
+def _ws_requests(server, robot: str) -> float:
+    return sum(
+        v
+        for name, labels, v in parse_metrics(server.get("/metrics").text)
+        if name == "wosplan_requests_total" and labels["robot"] == robot and labels["transport"] == "ws"
+    )
+
+
+def test_requests_in_flight_when_the_client_drops_are_each_counted(server):
+    """The requests a client started still run on their robot when it drops its TCP connection
+    without a close; each one's outcome is counted and logged (its reply has no one to go to), and
+    the connection is then cleaned up."""
+    n0 = _ws_requests(server, "ur5")
+    q = server.state("ur5")["q_ref"]
+    sent = 0
+    with connect(server.ws_url) as ws:
+        for k in range(24):
+            if k % 4 == 3:
+                frame = {"id": k, "robot_id": "ur5", "type": "get-state"}
+            else:
+                frame = {
+                    "id": k,
+                    "robot_id": "ur5",
+                    "type": "rt-move-joint",
+                    "payload": {"waypoints": [{"q": [v + 1e-4 * k for v in q], "duration": 0.3}]},
+                }
+            ws.send(json.dumps(frame))
+            sent += 1
+        _raw_close(ws)
+    deadline = time.monotonic() + 10
+    while _ws_requests(server, "ur5") - n0 < sent and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _ws_requests(server, "ur5") - n0 == sent
+    while metrics_snapshot(server.get("/metrics").text)["_daemon"]["ws_connections"] and (
+        time.monotonic() < deadline
+    ):
+        time.sleep(0.05)
+    assert metrics_snapshot(server.get("/metrics").text)["_daemon"]["ws_connections"] == 0
+    server.advance(0.5)
 
 
 def test_outbox_is_bounded_and_coalesces_state():

@@ -211,13 +211,26 @@ def serve_in_thread(
     port = int(sock.getsockname()[1])
     loopback = settings.model_copy(update={"host": "127.0.0.1", "port": port})
     server = uvicorn.Server(uvicorn_config(app, loopback))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name=thread_name, daemon=True)
+    exit_code: list[object] = []
+
+    def run() -> None:
+        # uvicorn ends a failed start-up (the app's lifespan raised, the socket is unusable) with
+        # sys.exit(3); in a thread that would be an unhandled exception. Keep the code for the error.
+        try:
+            server.run(sockets=[sock])
+        except SystemExit as exc:
+            exit_code.append(exc.code)
+
+    thread = threading.Thread(target=run, name=thread_name, daemon=True)
     thread.start()
     try:
         deadline = time.monotonic() + start_timeout
         while not server.started:
             if not thread.is_alive():
-                raise ServeRefusedError("uvicorn died during start-up")
+                code = f" (exit code {exit_code[0]})" if exit_code else ""
+                raise ServeRefusedError(
+                    f"uvicorn died during start-up{code}; its log (level error) has the cause"
+                )
             if time.monotonic() > deadline:
                 raise ServeRefusedError(f"uvicorn did not start within {start_timeout:g} s")
             time.sleep(0.01)

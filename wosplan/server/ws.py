@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import time
 from collections import deque
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
@@ -57,6 +58,8 @@ log = logging.getLogger("wosplan.server.ws")
 MAX_IN_FLIGHT = 64
 #: Motion events queued per connection before the oldest are dropped.
 MOTION_QUEUE = 1024
+#: Seconds a closed connection waits for the outcomes of the requests it had started.
+DRAIN_S = 5.0
 
 _ENVELOPE_KEYS = frozenset(("id", "robot_id", "type", "payload"))
 
@@ -143,9 +146,18 @@ class Connection:
             await self._receive_loop()
         finally:
             self.daemon.motion_listeners.discard(self._on_motion)
-            for task in [*self.pushers.values(), *self.tasks, writer]:
+            for task in [*self.pushers.values(), writer]:
                 task.cancel()
-            await asyncio.gather(*self.pushers.values(), *self.tasks, writer, return_exceptions=True)
+            try:
+                # The requests already started run on their robot's thread whether or not anyone
+                # reads the reply; wait for them so each outcome is counted and logged, and cancel
+                # whatever is left after DRAIN_S (a robot thread stuck in a driver).
+                if self.tasks:
+                    await asyncio.wait(list(self.tasks), timeout=DRAIN_S)
+            finally:
+                for task in self.tasks:
+                    task.cancel()
+                await asyncio.gather(*self.pushers.values(), *self.tasks, writer, return_exceptions=True)
 
     async def _writer(self) -> None:
         send = self.ws.send
@@ -274,7 +286,7 @@ class Connection:
                 work = self._topic(kind, body, [svc.id])
         except WosplanError as exc:
             work = exc
-        self._enqueue(lane, self._complete(rid, svc, kind, t0, work))
+        self._enqueue(lane, functools.partial(self._complete, rid, svc, kind, t0, work), work)
 
     def _finish_now(
         self,
@@ -291,19 +303,29 @@ class Connection:
             async def later() -> None:
                 self._reply_now(rid, robot_id, kind, t0, exc, result)
 
-            self._enqueue(robot_id, later())  # type: ignore[arg-type]
+            self._enqueue(robot_id, later)  # type: ignore[arg-type]
             return
         self._reply_now(rid, robot_id, kind, t0, exc, result)
         self.in_flight.release()
 
-    def _enqueue(self, lane: str, coro: Coroutine[Any, Any, None]) -> None:
+    def _enqueue(self, lane: str, step: Callable[[], Coroutine[Any, Any, None]], work: Any = None) -> None:
+        """Run ``step()`` after the lane's previous request (releases the in-flight slot).
+
+        The coroutine is made only when its turn comes: a lane cancelled while waiting (its
+        connection closed) leaves no coroutine that is never awaited. ``work`` (the robot
+        operation's future) is cancelled with it, so its outcome is not left unretrieved.
+        """
         prev = self.lanes.get(lane)
 
         async def ordered() -> None:
             try:
                 if prev is not None and not prev.done():
                     await asyncio.wait((prev,))
-                await coro
+                await step()
+            except asyncio.CancelledError:
+                if isinstance(work, asyncio.Future):
+                    work.cancel()
+                raise
             finally:
                 self.in_flight.release()
 
