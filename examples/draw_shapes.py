@@ -37,13 +37,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _extras  # noqa: F401  (exits 2 naming the extra to install when matplotlib or httpx is missing)
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _client import Check, ClientFK, WosplanClient, add_common_args, finish, session
 
 NAME = "draw_shapes"

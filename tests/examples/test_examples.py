@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -87,3 +88,28 @@ def test_teleop(tmp_path, capsys):
     assert res["ts_delay_ms"] == pytest.approx(200.0, abs=15.0)  # the client's own 0.2 s offset
     names = {p.name for p in pngs(tmp_path)}
     assert names == {"teleop_joint.png", "teleop_paths.png", "teleop_ts_joint.png", "teleop_ts_paths.png"}
+
+
+# Runs the example as `python examples/NAME.py --help` would, with MODULE unimportable (None in
+# sys.modules makes `import MODULE` raise ModuleNotFoundError, as after `pip install -e .`).
+_WITHOUT = (
+    "import runpy, sys; sys.modules[sys.argv[1]] = None; path = sys.argv[2]; "
+    "sys.argv = [path, '--help']; runpy.run_path(path, run_name='__main__')"
+)
+
+
+@pytest.mark.parametrize(
+    ("name", "module"),
+    [("draw_shapes", "matplotlib"), ("dynamic_grasp", "matplotlib"), ("teleop", "matplotlib"),
+     ("teleop", "httpx")],
+)
+def test_an_example_without_its_extra_names_it_and_exits_2(name: str, module: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", _WITHOUT, module, str(EXAMPLES / f"{name}.py")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert f"{name}.py needs {module}" in out.stderr and 'pip install -e ".[examples]"' in out.stderr
+    assert "Traceback" not in out.stderr and not out.stdout  # no usage text: it stopped first
