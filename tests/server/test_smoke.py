@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 
 def test_healthz_robots_state_move(server):
     assert server.ok("GET", "/healthz") == {"status": "ok"}
@@ -25,3 +27,21 @@ def test_healthz_robots_state_move(server):
     st2 = server.state("fr3")
     assert abs(st2["pose"][1] - target[1]) < 1e-3
     assert st2["motion"] == {"id": ans["motion_id"], "status": "succeeded"}
+
+
+def test_docs_pages_load_everything_from_the_daemon(server):
+    """/docs and /redoc work on a cell without internet: no URL in either page names another host,
+    and every script, style, icon and schema they load is served by the daemon itself."""
+    for page, engine in (("/docs", "SwaggerUIBundle("), ("/redoc", "<redoc ")):
+        r = server.get(page)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        html = r.text
+        assert engine in html
+        external = [u for u in re.findall(r"(?:https?:)?//[^\s\"'<>]+", html) if not u.startswith(server.url)]
+        assert not external, (page, external)
+        loads = re.findall(r"""(?:src|href|spec-url)=["']([^"']+)["']""", html)
+        loads += re.findall(r"""\burl: ?["']([^"']+)["']""", html)
+        assert len(loads) >= 3, (page, loads)  # script, favicon and the schema at least
+        for url in loads:
+            a = server.get(url)
+            assert a.status_code == 200 and a.content, (page, url, a.status_code)

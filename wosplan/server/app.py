@@ -27,6 +27,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from wosplan.errors import NoGripperError, ValidationError, WosplanError
 from wosplan.server.auth import AuthMiddleware
+from wosplan.server.docs import install_docs
 from wosplan.server.errors import (
     JSON_TYPE,
     BodyLimitMiddleware,
@@ -358,7 +359,10 @@ def create_app(
         description="The wire contract v1 (shared/API.md) plus the extensions documented in docs/api.md. "
         "The WebSocket /v1/ws is described in docs/api.md. Units: m, rad, s.",
         lifespan=lifespan,
+        docs_url=None,  # FastAPI's pages load from a CDN; install_docs serves them offline
+        redoc_url=None,
     )
+    install_docs(app)
     app.state.daemon = daemon
     install_handlers(app)
     # middleware: last added is outermost → CatchAll → AccessLog → Auth → BodyLimit → app
