@@ -63,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from wosplan._requires import require
 from wosplan.bench.floor import FloorProbe
 from wosplan.bench.stats import format_summary, summarize, summary_header
 from wosplan.errors import WosplanError
@@ -1023,6 +1024,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
 
 def run_cli(args: argparse.Namespace) -> int:
     """Entry point of ``wosplan bench e2e``; returns the exit code."""
+    for module in ("httpx", "pybullet"):  # the clients; the daemon it starts (either way)
+        require(module, "wosplan bench e2e")
     try:
         r = run(
             args.seconds,

@@ -43,6 +43,7 @@ import httpx
 import numpy as np
 from websockets.sync.client import ClientConnection, connect
 
+from wosplan._requires import require
 from wosplan.config import load_cell
 
 __all__ = [
@@ -861,6 +862,7 @@ def run(args: argparse.Namespace, prog: str, argv: Sequence[str] | None = None) 
         if args.url:
             url, pid = args.url.rstrip("/"), args.pid
         else:
+            require("pybullet", prog)  # for the daemon it starts
             url, pid = stack.enter_context(spawned_daemon(args.token))
         fig: dict[str, Any] = {
             "command": f"{prog} " + " ".join(argv if argv is not None else sys.argv[1:]),

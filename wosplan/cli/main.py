@@ -7,6 +7,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from wosplan._requires import MissingDependencyError, require
+
 __all__ = ["build_parser", "main"]
 
 
@@ -90,6 +92,7 @@ def _add_mqtt_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    require("pybullet", "wosplan serve")  # first: the server's modules import it
     from pydantic import ValidationError as SettingsError
 
     from wosplan.server.config import ServerSettings
@@ -195,7 +198,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
-    return int(func(args) or 0)
+    try:
+        return int(func(args) or 0)
+    except MissingDependencyError as exc:
+        print(exc, file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
