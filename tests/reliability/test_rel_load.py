@@ -1,5 +1,6 @@
 """Load on a realtime daemon: 3 robots each streamed teleoperation at 50 Hz from its own WebSocket
-client, a state subscriber at 100 Hz and an HTTP poller, for ``WOSPLAN_LOAD_SECONDS`` (30 s in CI).
+client, a state subscriber at 100 Hz and an HTTP poller, for ``WOSPLAN_LOAD_SECONDS`` (15 s in CI;
+``wosplan bench soak`` runs the long ones).
 
 The clients are ``python -m wosplan.bench.soak --url ...`` in a child process (their own GIL, as
 real clients); the daemon is this process's uvicorn server. Every request gets a reply, the missed
@@ -15,7 +16,7 @@ import sys
 
 from wosplan.bench.soak import LIMIT_TOL, POS_TOL, rss_bytes
 
-SECONDS = float(os.environ.get("WOSPLAN_LOAD_SECONDS", "30"))
+SECONDS = float(os.environ.get("WOSPLAN_LOAD_SECONDS", "15"))
 #: Missed dispatcher ticks accepted, as a share of the ticks due. On this shared 2-core machine
 #: an idle daemon already misses ~1 % (load average ~3 from other jobs) and ~5-9 % under this load;
 #: a dedicated machine should use 0.02 (WOSPLAN_MISSED_TICK_BUDGET=0.02).

@@ -648,14 +648,16 @@ def _go_home(s: _Served, robot: str = "fr3", duration: float = 2.0) -> np.ndarra
 
     home = load_cell().robot(robot).home
     body = {"waypoints": [{"q": home.tolist(), "duration": duration}], "on_infeasible": "stretch"}
-    _ok(s, "POST", f"/v1/robots/{robot}/rt-move-joint", body)
-    time.sleep(duration + 0.3)
+    ans = _ok(s, "POST", f"/v1/robots/{robot}/rt-move-joint", body)
+    time.sleep(float(ans["duration"]) + 0.3)  # as planned: `stretch` may have lengthened it
     return home
 
 
-def _streaming_case(s: _Served, seconds: float, rate: float, policy: str, timestamps: bool) -> dict[str, Any]:
+def _streaming_case(
+    s: _Served, seconds: float, rate: float, policy: str, timestamps: bool, home_s: float = 2.0
+) -> dict[str, Any]:
     _rest(s)
-    home = _go_home(s)
+    home = _go_home(s, duration=home_s)
     # map perf_counter to the robot clock once (realtime: both are monotonic wall clocks)
     a = time.perf_counter()
     robot_t = _ok(s, "GET", "/v1/clock")["time"]
@@ -718,7 +720,8 @@ def _streaming(s: _Served, seconds: float, quick: bool) -> dict[str, Any]:
     for rate in (25.0, 50.0):
         for policy, ts in (("tail", False), ("reject", False), ("tail", True)):
             key = f"{rate:g}hz_{policy}{'_timestamped' if ts else ''}"
-            out[key] = _streaming_case(s, seconds, rate, policy, ts)
+            # --quick: the way home as fast as the limits allow (stretch), not a leisurely 2 s
+            out[key] = _streaming_case(s, seconds, rate, policy, ts, home_s=0.3 if quick else 2.0)
     return out
 
 
