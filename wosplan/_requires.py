@@ -21,6 +21,7 @@ PACKAGES: dict[str, tuple[str, str]] = {
         "docs/embedded.md)",
     ),
     "httpx": ("the benchmarks' HTTP client", 'pip install -e ".[bench]"'),
+    "paho": ("the MQTT client of bench mqtt", 'pip install -e ".[mqtt]"'),
 }
 
 
