@@ -20,6 +20,8 @@ from server_util import MAX_WAYPOINTS, Served, running_server
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from wosplan.cli.main import main
+
 TOKEN = "reliability-token-0123456789"
 WRONG = (
     {},
@@ -131,11 +133,20 @@ def test_caps_hold_behind_the_token(secured):
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "::", "192.0.2.1"])
-def test_serve_refuses_a_non_loopback_address_without_a_token(host):
+def test_serve_refuses_a_non_loopback_address_without_a_token(host, capsys, monkeypatch):
+    monkeypatch.delenv("WOSPLAN_TOKEN", raising=False)
+    assert main(["serve", "--host", host, "--port", "1"]) == 2
+    assert "token" in capsys.readouterr().err
+    monkeypatch.setenv("WOSPLAN_HOST", host)  # the environment variable is held to the same rule
+    assert main(["serve", "--port", "1"]) == 2
+    assert "token" in capsys.readouterr().err
+
+
+def test_the_refusal_comes_from_the_real_command_before_the_cell_is_built():
     env = {k: v for k, v in os.environ.items() if k != "WOSPLAN_TOKEN"}
     t0 = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "wosplan.cli.main", "serve", "--host", host, "--port", "1"],
+        [sys.executable, "-m", "wosplan.cli.main", "serve", "--host", "0.0.0.0", "--port", "1"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -145,12 +156,3 @@ def test_serve_refuses_a_non_loopback_address_without_a_token(host):
     assert "token" in proc.stderr
     assert "serving robots" not in proc.stderr  # refused before building the cell
     assert time.monotonic() - t0 < 30
-    env["WOSPLAN_HOST"] = host  # the environment variable is held to the same rule
-    proc = subprocess.run(
-        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", "1"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
-    )
-    assert proc.returncode == 2 and "token" in proc.stderr
