@@ -212,9 +212,9 @@ def test_the_structure_cache_stays_within_its_byte_budget(rng: np.random.Generat
         D = rng.uniform(0.1, 1.0, 5)
         W = np.cumsum(rng.uniform(-0.3, 0.3, (5, 6)), axis=0)
         planner.solve(init, W, D, policy="stretch")
-        assert planner.cached_bytes <= budget or len(planner._cache) == 1
-    assert planner.cached_bytes == sum(st.nbytes() for st in planner._cache.values())
-    assert planner.cache_misses > len(planner._cache)  # something was evicted
+        assert planner.structures.nbytes <= budget or len(planner.structures) == 1
+    assert planner.structures.nbytes == sum(st.nbytes() for st in planner.structures.values())
+    assert planner.cache_misses > len(planner.structures)  # something was evicted
 
 
 def test_the_shared_core_cache_is_bounded_by_bytes(rng: np.random.Generator, monkeypatch) -> None:
@@ -222,15 +222,15 @@ def test_the_shared_core_cache_is_bounded_by_bytes(rng: np.random.Generator, mon
     evicted by their own byte budget, which the structure caches do not count."""
     from wosplan.planning import qp
 
-    monkeypatch.setattr(qp, "_CORE_CACHE_BYTES", 1 * 2**20)
+    monkeypatch.setattr(qp.CORES, "budget", 1 * 2**20)
     lim = make_limits(2, v=2.0, a=10.0)
     planner = Planner(lim, control_hz=FC)
     for _ in range(40):
         D = rng.uniform(0.1, 0.5, 30)  # new ratios every time: a new core each
         planner.solve(np.zeros((3, 2)), np.cumsum(rng.uniform(-0.05, 0.05, (30, 2)), axis=0), D)
-    assert qp.core_cache_bytes() <= 1 * 2**20 or len(qp._CORE_CACHE) == 1
-    assert qp.core_cache_bytes() == sum(qp._CORE_SIZES.values())  # the running total is exact
-    assert len(qp._CORE_CACHE) < 40  # some were evicted: each of these cores is ~0.6 MB
+    assert qp.CORES.nbytes <= 1 * 2**20 or len(qp.CORES) == 1
+    assert qp.CORES.nbytes == sum(qp.CORES.sizes())  # the running total is exact
+    assert len(qp.CORES) < 40  # some were evicted: each of these cores is ~0.6 MB
 
 
 @pytest.mark.parametrize("n", [3, 100])  # the few-segment (Python) and the many-segment (numpy) paths

@@ -230,7 +230,7 @@ def test_position_limit_binds_on_an_overshooting_path() -> None:
 # -- equality-only solution map: lazy, and the same on a structure's first and later uses ---------
 def test_the_lazy_solution_map_equals_the_factorised_solve(rng: np.random.Generator) -> None:
     st = QPStructure(np.array([0.05, 0.3, 0.02, 1.5, 0.1]), 5, FC)
-    core = st._core
+    core = st.core
     b = rng.normal(size=(st.m_eq, 6))
     x_solve = core.solve(b)
     tol = 1e-11 * (1 + np.abs(x_solve).max())
@@ -350,8 +350,8 @@ def test_a_request_passing_the_hull_test_builds_no_sample_rows() -> None:
     sol = planner.plan(np.zeros((3, 6)), W, D)
     st = planner.structure(D)
     assert sol.path == "fast"
-    assert "_sample_vals" not in st.__dict__  # proven within limits without the rows
+    assert not st.has_rows  # proven within limits without the rows
     excess = limit_excess(sol.trajectory, limits, FC)
     assert max(excess.values()) <= 0.0
     # the rows are still there on demand (the QP path, policy searches)
-    assert st.sample_values(planner.structure(D)._core.solve(st.rhs(*np.zeros((3, 6)), W))).shape[0] > 0
+    assert st.sample_values(planner.structure(D).core.solve(st.rhs(*np.zeros((3, 6)), W))).shape[0] > 0

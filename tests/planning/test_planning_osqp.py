@@ -52,7 +52,7 @@ def test_qp_matches_an_independent_slsqp_reference_when_a_limit_binds(
     # each solver settles these itself (with OSQP first, the active set would finish what OSQP
     # did not, and the path would say so)
     assert sol.joint_paths == (solver,)
-    assert sol.osqp_iters > 0
+    assert sol.qp_effort > 0
     t = np.concatenate([ref.ticks, np.linspace(0.0, D.sum(), 301)[:-1]])
     got = sol.trajectory.sample(t)
     np.testing.assert_allclose(got[:, 0, 0], ref.evaluate(x_ref, t), rtol=0, atol=1e-6)
@@ -122,14 +122,14 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
     for j in range(6):
         # OSQP on the full problem, cold-started from zero: its raw answer, then the planner's
         # exact equality projection of it
-        prob = st.osqp_solver()
+        prob = st.full_osqp()
         prob.update(l=np.concatenate((b[:, j], lo[:, j])), u=np.concatenate((b[:, j], hi[:, j])))
         prob.warm_start(x=np.zeros(st.n))
         res = prob.solve(raise_error=False)
         assert res.info.status == "solved", res.info.status
         assert res.info.iter > 0
         np.testing.assert_allclose(res.x, X_fast[:, j], rtol=0, atol=1e-5)
-        np.testing.assert_allclose(planner._project(st, b[:, j], res.x), X_fast[:, j], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(st.project(b[:, j], res.x), X_fast[:, j], rtol=0, atol=1e-6)
         # the default OSQP path (reduced, screened) finds nothing to add and keeps the optimum
         scr = st.screened_osqp().solve(vals[:, j], lo[:, j], hi[:, j])
         assert scr.status == "solved" and scr.rounds == 0 and scr.iterations == 0
@@ -150,7 +150,7 @@ def test_a_position_bound_problem_too_large_for_the_dense_sample_matrix_is_solve
     planner = Planner(lim, degree=5, control_hz=FC)
     st = planner.structure(D)
     assert st.dense_samples() is None  # the case: no dense sample matrix
-    assert st._sample_vals.shape[0] * st.n > qp.DENSE_MAX_SAMPLE_ENTRIES
+    assert st.rows.values.shape[0] * st.n > qp.DENSE_MAX_SAMPLE_ENTRIES
     sol = planner.solve(np.zeros((3, 1)), W, D)
     assert sol.found, sol.error
     assert sol.joint_paths == ("osqp",)

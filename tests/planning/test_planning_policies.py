@@ -14,6 +14,7 @@ from planning_reference import (
 
 from wosplan.errors import InfeasibleError, PlanningError
 from wosplan.planning.planner import Planner
+from wosplan.planning.policies import FAST_LOOK
 
 
 def _velocity_breach() -> tuple[Planner, np.ndarray, np.ndarray, np.ndarray]:
@@ -151,12 +152,11 @@ def test_tail_falls_back_to_the_smallest_stretch_on_its_one_percent_grid_whateve
     assert k >= 1 and sol.scale == pytest.approx(1.01**k, rel=1e-12)
     np.testing.assert_allclose(sol.durations, D * sol.scale, rtol=1e-12)
     assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-6
-    timing = {"build_ms": 0.0, "solve_ms": 0.0}
-    below = planner._attempt(D * 1.01 ** (k - 1), init[0], init[1], init[2], W, timing, use_osqp=False)
+    below = planner.attempt(init, W, D * 1.01 ** (k - 1), FAST_LOOK)
     assert not below.ok  # the grid point below does not work (in the fast-path sense the grid uses)
     # a planner whose last stretch was much larger (its search starts there) answers the same
     other, *_ = _catch_up_request(0.6)
     assert other.solve(init, W * 6.0, D, policy="tail").applied == "stretch"
-    assert other._last_stretch_k > k + 20  # its grid search starts far from this request's answer
+    assert other.tail.last_stretch_k > k + 20  # its grid search starts far from this request's answer
     again = other.solve(init, W, D, policy="tail")
     assert again.applied == "stretch" and again.scale == sol.scale

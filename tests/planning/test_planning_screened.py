@@ -63,16 +63,13 @@ def _binding_joints(n: int, rng: np.random.Generator, *, feasible: bool = True):
     the shortest the equality optimum can (``feasible``), or 20 % below the QP's (mostly
     infeasible: the ``stretch`` scale can be a few % above the least, under its effort budget)."""
     search = Planner(LIM, degree=5, control_hz=FC, qp_solver="active-set")
-    timing = {"build_ms": 0.0, "solve_ms": 0.0}
     zero = np.zeros(1)
     out = []
     while len(out) < n:
         N = int(rng.integers(2, 6))
         D0 = rng.uniform(0.3, 0.7, N)
         W = np.cumsum(rng.uniform(-0.6, 0.6, N))[:, None]
-        a_fast, _, _ = search._search_scale(
-            D0, zero, zero, zero, W, timing, refine=False, osqp_fallback=False
-        )
+        a_fast = search.fast_min_scale(np.zeros((3, 1)), W, D0)
         sol = search.solve(np.zeros((3, 1)), W, D0, policy="stretch")
         if a_fast is None or not sol.found or a_fast < sol.scale * 1.01:
             continue
@@ -152,7 +149,7 @@ def test_a_full_working_set_gives_up_and_the_planner_finishes_exactly(
     sol = Planner(LIM, degree=5, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
     assert sol.joint_paths == ("active-set",)
-    assert sol.osqp_iters >= 7
+    assert sol.qp_effort >= 7
     np.testing.assert_allclose(sol.trajectory.coeffs, by_osqp.trajectory.coeffs, rtol=0, atol=1e-9)
 
 
@@ -180,7 +177,7 @@ def test_the_default_planner_solves_a_binding_joint_with_osqp() -> None:
     )
     assert sol.found, sol.error
     assert sol.path == "qp" and sol.joint_paths == ("osqp",)
-    assert sol.osqp_iters > 0
+    assert sol.qp_effort > 0
     assert sol.waypoint_error <= 1e-9
 
 
@@ -216,7 +213,7 @@ def test_stretch_and_min_scale_do_not_depend_on_the_solver(
 def test_osqp_on_the_full_problem_solves_what_both_reduced_solvers_give_up_on(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from wosplan.planning import planner as planner_mod
+    from wosplan.planning import solvers as solvers_mod
     from wosplan.planning.active_set import ActiveSetResult
 
     lim = make_limits(1, v=1.7, a=10.0)
@@ -226,11 +223,11 @@ def test_osqp_on_the_full_problem_solves_what_both_reduced_solvers_give_up_on(
         ScreenedOSQP, "solve", lambda self, *a, **k: ScreenedResult(np.zeros(self.p), "max_iter", 3, 1, 1)
     )
     monkeypatch.setattr(
-        planner_mod, "dual_active_set", lambda rq, *a, **k: ActiveSetResult(np.zeros(0), "max_iter", 5, ())
+        solvers_mod, "dual_active_set", lambda rq, *a, **k: ActiveSetResult(np.zeros(0), "max_iter", 5, ())
     )
     sol = Planner(lim, degree=5, control_hz=FC).solve(init, W, D)
     assert sol.found, sol.error
-    assert sol.joint_paths == ("osqp",) and sol.osqp_iters > 3 + 5 * planner_mod.ACTIVE_SET_STEP_COST
+    assert sol.joint_paths == ("osqp",) and sol.qp_effort > 3 + 5 * solvers_mod.ACTIVE_SET_STEP_COST
     np.testing.assert_allclose(sol.trajectory.coeffs, exact.trajectory.coeffs, rtol=0, atol=1e-5)
     assert sol.waypoint_error <= 1e-9  # the equality projection after OSQP
 
@@ -270,7 +267,7 @@ def test_the_tail_policy_solves_the_requests_own_qp_with_osqp_and_no_plan_twice(
     a search's active-set trial found it (a review found the final attempt re-solved as well)."""
     attempts = []
     real = Planner._attempt
-    monkeypatch.setattr(Planner, "_attempt", lambda self, *a, **k: attempts.append(k) or real(self, *a, **k))
+    monkeypatch.setattr(Planner, "_attempt", lambda self, *a: attempts.append(a[-1]) or real(self, *a))
     outcomes: dict[str, int] = {}
     for _st, _vals, _lo, _hi, W, D in _binding_joints(12, rng):
         del attempts[:]
@@ -282,7 +279,7 @@ def test_the_tail_policy_solves_the_requests_own_qp_with_osqp_and_no_plan_twice(
             assert sol.joint_paths[0] in ("osqp", "active-set")
             assert "resolve_ms" not in sol.timing  # the request's own QP: nothing to solve again
         if "resolve_ms" in sol.timing:  # only after a search's active-set trial
-            assert attempts[-2].get("solver") == "active-set" and attempts[-1].get("solver") is None
+            assert attempts[-2].search and not attempts[-1].search
     assert outcomes.get("none/qp", 0) >= 3, outcomes
 
 
@@ -313,3 +310,21 @@ def test_a_failing_re_solve_keeps_the_searchs_plan(
         assert len(calls) >= 2 and "resolve_ms" in sol.timing
         assert sol.joint_paths == ref.joint_paths  # the search's active-set plan, kept
         np.testing.assert_array_equal(sol.trajectory.coeffs, ref.trajectory.coeffs)
+
+
+def test_the_pool_is_bounded_by_bytes_and_a_re_made_problem_answers_the_same(
+    rng: np.random.Generator,
+) -> None:
+    """The per-thread pool evicts its least recently used OSQP problems beyond its byte budget; a
+    problem made again gives the answer the first one gave (each solve restarts its state)."""
+    jobs = [_random_problem(rng, feasible=True) for _ in range(30)]
+    roomy = OSQPPool()
+    first = [ScreenedOSQP(rq, roomy).solve(c, lo, hi) for rq, c, lo, hi in jobs]
+    tight = OSQPPool(nbytes=40_000)  # a couple of problems
+    for _ in range(2):
+        for (rq, c, lo, hi), ref in zip(jobs, first, strict=True):
+            got = ScreenedOSQP(rq, tight).solve(c, lo, hi)
+            assert got.status == ref.status and got.iterations == ref.iterations
+            assert np.array_equal(got.y, ref.y)
+            assert tight._problems.nbytes <= 40_000 or len(tight._problems) == 1
+    assert len(tight._problems) < len(roomy._problems)

@@ -40,7 +40,7 @@ def test_it_is_the_kkt_optimum(degree: int) -> None:
         N = int(rng.integers(1, 40))
         spread = float(rng.choice([1.0, 1.5, 2.0, SPLINE_MAX_SPREAD]))
         st, b, _ = _problem(rng, N, spread, degree)
-        X_kkt = st._core.solve(b)
+        X_kkt = st.core.solve(b)
         X = clamped_quintic_spline(st.durations, b, degree + 1)
         assert X is not None and X.shape == X_kkt.shape
         assert np.abs(X - X_kkt).max() <= 1e-9 * (1.0 + np.abs(X_kkt).max())
@@ -81,9 +81,9 @@ def test_structure_uses_it_for_new_durations_without_building_a_core() -> None:
     rng = np.random.default_rng(5)
     st, b, _ = _problem(rng, 5, 1.4)
     X = st.rhs_optimum(b)
-    assert "_core" not in st.__dict__  # neither the KKT matrix nor its factorisation was built
-    np.testing.assert_allclose(X, st._core.solve(b), atol=1e-10)
-    assert "_core" in st.__dict__
+    assert not st.has_core  # neither the KKT matrix nor its factorisation was built
+    np.testing.assert_allclose(X, st.core.solve(b), atol=1e-10)
+    assert st.has_core
     np.testing.assert_allclose(st.rhs_optimum(b), X, atol=1e-10)  # now from the core
 
 
@@ -98,7 +98,7 @@ def test_structure_keeps_the_kkt_path_where_the_closed_form_does_not_apply(degre
     st = QPStructure(D, degree, FC, cost=cost)
     b = st.rhs(rng.normal(size=3), rng.normal(size=3), rng.normal(size=3), rng.normal(size=(6, 3)))
     X = st.rhs_optimum(b)
-    assert "_core" in st.__dict__
+    assert st.has_core
     assert np.abs(st.A_eq @ X - b).max() <= 1e-9 * (1 + np.abs(b).max())
 
 
@@ -114,7 +114,7 @@ def test_a_singular_knot_system_falls_back_to_the_kkt_path(monkeypatch) -> None:
     monkeypatch.setattr(spline.scipy.linalg.lapack, "dgesv", singular)
     assert clamped_quintic_spline(st.durations, b, 6) is None
     X = st.rhs_optimum(b)
-    assert np.isfinite(X).all() and "_core" in st.__dict__
+    assert np.isfinite(X).all() and st.has_core
     assert np.abs(st.A_eq @ X - b).max() <= 1e-9 * (1 + np.abs(b).max())
 
 

@@ -335,7 +335,6 @@ def _binding_cases(cfg: QPBenchConfig, robot, degree: int) -> list[tuple[np.ndar
     # the exact active set finds each case's shortest feasible durations, whatever the default
     planner = Planner(lim, degree=degree, control_hz=robot.control_hz, qp_solver="active-set")
     rng = np.random.default_rng(cfg.seed + 1)
-    timing = {"build_ms": 0.0, "solve_ms": 0.0}
     cases = []
     for _ in range(50 * cfg.binding_samples):
         if len(cases) == cfg.binding_samples:
@@ -348,9 +347,7 @@ def _binding_cases(cfg: QPBenchConfig, robot, degree: int) -> list[tuple[np.ndar
         init = np.zeros((3, dof))
         init[0] = q0
         # the scale the equality optimum needs (fast-path trials) and the one the QP needs
-        a_fast, _, _ = planner._search_scale(
-            D, q0, init[1], init[2], W, timing, refine=False, osqp_fallback=False
-        )
+        a_fast = planner.fast_min_scale(init, W, D)
         sol = planner.solve(init, W, D, policy="stretch")
         if a_fast is None or not sol.found or a_fast < sol.scale * 1.01:
             continue

@@ -5,8 +5,9 @@ was found; :class:`Trajectory` evaluates the result at any time.
 """
 
 from wosplan.planning.blas import limit_blas_threads
+from wosplan.planning.inputs import InfeasiblePolicy
 from wosplan.planning.limits import JointLimits
-from wosplan.planning.planner import InfeasiblePolicy, Planner, Solution
+from wosplan.planning.planner import Planner, Solution
 from wosplan.planning.qp import QPStructure
 from wosplan.planning.trajectory import Trajectory
 

@@ -13,7 +13,7 @@ unconstrained optimum ``y = 0``, add the most violated constraint, take the step
 multipliers non-negative (dropping a constraint when one would turn negative), repeat. Every
 step raises the dual objective, so it ends in finitely many steps, either at the exact optimum or
 with a proof of infeasibility (a violated constraint that no step can satisfy). The planner uses it
-after OSQP when OSQP's own answer is not polished (see ``Planner._qp_joint``).
+after OSQP when OSQP does not settle a joint (:mod:`wosplan.planning.solvers`).
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ Equality rows (4N + 2 of them; the paper's "N + 5" undercounts):
 * 2 terminal rows: qd and qdd of the last segment at s = 1 are zero.
 
 A time derivative of order r carries ``1 / D^r``. Every row of order r is multiplied by a local
-``D^r`` (the shorter duration at a junction), so all rows are O(1) whatever the durations: the
-equilibration of ``../shared/NOTES.md``. The jerk cost block of segment k is ``H0 / D_k^5`` (exact
+``D^r`` (the shorter duration at a junction), so all rows are O(1) whatever the durations (an
+equilibration by construction). The jerk cost block of segment k is ``H0 / D_k^5`` (exact
 integral) and the whole cost is divided by its largest entry.
 
 Inequalities are sampled at the control-rate ticks ``t_j = j / f_c`` after the plan's start
@@ -31,10 +31,8 @@ second use), so a new-durations request that passes the hull test builds neither
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from math import factorial
 from typing import Literal
 
@@ -45,6 +43,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg
 
 from wosplan.errors import SolverError
+from wosplan.planning.cache import ByteLRU
 from wosplan.planning.spline import SPLINE_MAX_SPREAD, clamped_quintic_spline
 
 __all__ = ["CostKind", "QPStructure", "hull_bounds"]
@@ -132,36 +131,30 @@ def _equality_pattern(N: int, C: int) -> tuple[np.ndarray, ...]:
     ``(D_min / D_seg)^r``. Read-only arrays."""
     at0 = [_deriv_factors(C, r, np.array([0.0]))[0] for r in range(3)]
     at1 = [_deriv_factors(C, r, np.array([1.0]))[0] for r in range(3)]
-    rows: list[int] = []
-    segs: list[int] = []
-    vals: list[np.ndarray] = []
-    junction: list[int] = []
-    order: list[int] = []
-
-    def put(row: int, seg: int, v: np.ndarray, k: int = -1, r: int = 0) -> None:
-        rows.append(row)
-        segs.append(seg)
-        vals.append(v)
-        junction.append(k)
-        order.append(r)
-
+    # (row, segment, values, junction or -1, order r of a junction row) of every block
+    put: list[tuple[int, int, np.ndarray, int, int]] = []
     row = 0
     for r in range(3):  # initial state: RHS q0, qd0*D0, qdd0*D0^2
-        put(row, 0, at0[r])
+        put.append((row, 0, at0[r], -1, 0))
         row += 1
     for k in range(N):  # waypoints
-        put(row, k, at1[0])
+        put.append((row, k, at1[0], -1, 0))
         row += 1
     for k in range(N - 1):  # junctions: next segment starts at the waypoint; qd, qdd continuous
-        put(row, k + 1, at0[0])
+        put.append((row, k + 1, at0[0], -1, 0))
         row += 1
         for r in (1, 2):
-            put(row, k, at1[r], k, r)
-            put(row, k + 1, -at0[r], k, r)
+            put.append((row, k, at1[r], k, r))
+            put.append((row, k + 1, -at0[r], k, r))
             row += 1
     for r in (1, 2):  # terminal rest
-        put(row, N - 1, at1[r])
+        put.append((row, N - 1, at1[r], -1, 0))
         row += 1
+    rows = [e[0] for e in put]
+    segs = [e[1] for e in put]
+    vals = [e[2] for e in put]
+    junction = [e[3] for e in put]
+    order = [e[4] for e in put]
     if row != 4 * N + 2:  # construction invariant
         raise RuntimeError(f"built {row} equality rows, expected {4 * N + 2}")
     out = (
@@ -235,24 +228,11 @@ def hull_bounds(limits, n_coef: int, with_jerk: bool) -> tuple[np.ndarray, np.nd
     return lo, hi
 
 
-_SAMPLE_ATTRS = frozenset(
-    ("samples", "n_samples", "_sample_vals", "row_order", "_sample_seg", "row_time", "_order_runs",
-     "_S_dense")
-)
-"""QPStructure attributes that :meth:`QPStructure._build_samples` sets (built on first access)."""
-_CORE_ATTRS = frozenset(("_core", "A_eq", "H"))
-"""QPStructure attributes of its equality/cost core (:func:`_core_for`, built on first access)."""
-
-#: Equality/cost cores by duration *ratios*. With the local row scaling and the normalised cost,
-#: A_eq, H and the solution map are invariant under a uniform scaling of all durations, so a
-#: stream whose durations change only in scale (or stay equal) reuses one factorisation.
-_CORE_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
-_CORE_CACHE_SIZE = 512
-#: Memory the shared cores may hold, all planners together [bytes].
-_CORE_CACHE_BYTES = 64 * 2**20
-_CORE_SIZES: dict[tuple, int] = {}
-_CORE_TOTAL = 0  # sum of _CORE_SIZES, kept as the cache changes
-_CORE_LOCK = threading.Lock()
+#: Equality/cost cores by duration *ratios*, shared by every planner of the process. With the
+#: local row scaling and the normalised cost, A_eq, H and the solution map are invariant under a
+#: uniform scaling of all durations, so a stream whose durations change only in scale (or stay
+#: equal) reuses one factorisation.
+CORES: ByteLRU[_Core] = ByteLRU(64 * 2**20, locked=True)
 
 
 def _array_bytes(a: object) -> int:
@@ -268,12 +248,6 @@ def _array_bytes(a: object) -> int:
     return 0
 
 
-def core_cache_bytes() -> int:
-    """Memory held by the shared equality/cost cores [bytes]."""
-    with _CORE_LOCK:
-        return _CORE_TOTAL
-
-
 def _core_for(st: QPStructure) -> _Core:
     """The :class:`_Core` of a structure, shared between structures with the same ratios."""
     D = st.durations
@@ -281,24 +255,10 @@ def _core_for(st: QPStructure) -> _Core:
         key = (st.degree, "exact", np.round(D / D.min(), 12).tobytes())
     else:  # the sampled cost depends on where the samples fall: no sharing across scales
         key = (st.degree, "sampled", st.control_hz, D.tobytes())
-    with _CORE_LOCK:
-        core = _CORE_CACHE.get(key)
-        if core is not None:
-            _CORE_CACHE.move_to_end(key)
-            return core
-    core = _Core(st._build_equalities(), st._build_cost(), st.dense, float(D.max() / D.min()))
-    size = core.nbytes()
-    with _CORE_LOCK:
-        global _CORE_TOTAL
-        if key not in _CORE_CACHE:
-            _CORE_CACHE[key] = core
-            _CORE_SIZES[key] = size
-            _CORE_TOTAL += size
-        while len(_CORE_CACHE) > 1 and (
-            len(_CORE_CACHE) > _CORE_CACHE_SIZE or _CORE_TOTAL > _CORE_CACHE_BYTES
-        ):
-            old, _ = _CORE_CACHE.popitem(last=False)
-            _CORE_TOTAL -= _CORE_SIZES.pop(old, 0)
+    core = CORES.get(key)
+    if core is None:
+        core = _Core(st._build_equalities(), st._build_cost(), st.dense, float(D.max() / D.min()))
+        core = CORES.put(key, core, core.nbytes())
     return core
 
 
@@ -397,6 +357,20 @@ class SampleLayout:
     s: np.ndarray  # local normalised time, shape (J,)
 
 
+@dataclass(frozen=True)
+class SampleRows:
+    """The inequality rows of a structure (:attr:`QPStructure.rows`): per row its L + 1 values
+    on its segment's coefficients, its derivative order, segment and time [s] since the plan's
+    start, and the runs of equal order ``(order of each run, its length)``; ``layout``: the ticks."""
+
+    values: np.ndarray
+    order: np.ndarray
+    segment: np.ndarray
+    time: np.ndarray
+    order_runs: tuple[np.ndarray, np.ndarray]
+    layout: SampleLayout
+
+
 class QPStructure:
     """Matrices of the per-joint QP for one set of durations, built once and reused.
 
@@ -430,7 +404,7 @@ class QPStructure:
         self.total = float(D.sum())
         self.d_ref = float(D.min())
         self.dense = N <= DENSE_MAX_SEGMENTS
-        # the sample rows and the core are built on first use (__getattr__): a request whose
+        # the sample rows and the core are built on first use (cached properties): a request whose
         # equality optimum is the closed-form spline and passes the whole-segment hull test
         # (hull_within) needs neither
         self._spline = (
@@ -439,27 +413,39 @@ class QPStructure:
         )
         self._wp_rows = slice(3, 3 + N)  # the waypoint rows, then every third junction row
         self._jp_rows = slice(3 + N, 3 + N + 3 * (N - 1), 3)
-        self._osqp = None
-        self._osqp_robust = None
+        self._osqp: dict[bool, object] = {False: None, True: None}  # full_osqp by fixed_rho
         self._reduced = None
         self._screened = None
         self._fast_maps: tuple[np.ndarray, int, int] | None = None
         self._uses = 0
         self._bounds_cache: dict[tuple[int, float], tuple] = {}
+        self._S_dense: np.ndarray | bool | None = None  # built on first use when small
 
-    def __getattr__(self, name: str):
-        """Build the sample rows, or the equality/cost core (``_core``, ``A_eq``, ``H``), on the first
-        access of one of their attributes (only called when an attribute is missing, so it costs
-        nothing once they exist)."""
-        if "durations" in self.__dict__:
-            if name in _SAMPLE_ATTRS:
-                self._build_samples()
-                return self.__dict__[name]
-            if name in _CORE_ATTRS:
-                core = self.__dict__["_core"] = _core_for(self)
-                self.A_eq, self.H = core.A, core.H
-                return self.__dict__[name]
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+    @cached_property
+    def core(self) -> _Core:
+        """The equality rows, the cost and their equality-only solution (shared between structures
+        of the same duration ratios, :data:`CORES`), built on first use."""
+        return _core_for(self)
+
+    @property
+    def A_eq(self):  # noqa: N802 - the math's name
+        """The 4N + 2 scaled equality rows (dense, or sparse CSR for large N)."""
+        return self.core.A
+
+    @property
+    def H(self):  # noqa: N802 - the math's name
+        """The normalised jerk cost (dense, or sparse CSC for large N)."""
+        return self.core.H
+
+    @property
+    def has_core(self) -> bool:
+        """Whether the core has been built (:attr:`core`)."""
+        return "core" in self.__dict__
+
+    @property
+    def has_rows(self) -> bool:
+        """Whether the sample rows have been built (:attr:`rows`)."""
+        return "rows" in self.__dict__
 
     # -- equalities -------------------------------------------------------------------------------
     def _build_equalities(self):
@@ -489,7 +475,7 @@ class QPStructure:
         if self.cost == "exact":
             blocks = H0[None, :, :] / D[:, None, None] ** 5
         elif self.cost == "sampled":
-            layout = self.samples
+            layout = self.rows.layout
             bounds = np.searchsorted(layout.segment, np.arange(N + 1))
             blocks = np.empty((N, C, C))
             for k in range(N):
@@ -535,16 +521,15 @@ class QPStructure:
         s = np.clip((t - breaks[seg]) / self.durations[seg], 0.0, 1.0)
         return SampleLayout(t, seg, s)
 
-    def _build_samples(self) -> None:
+    @cached_property
+    def rows(self) -> SampleRows:
         """The inequality rows: q, qd, qdd (and jerk) at the ticks, then the hull rows
         (:meth:`_hull_pieces`); values, order, segment and time of every row. One evaluation of
         the derivative rows serves both (this runs once per new set of durations)."""
         layout = self._sample_layout()
-        self.samples = layout
         C, D = self.n_coef, self.durations
         J = layout.times.size
         orders = (0, 1, 2, 3) if self.with_jerk else (0, 1, 2)
-        self.n_samples = J
         # Position samples that fall on a waypoint are fixed by an equality row (and waypoints are
         # validated within the position limits): a duplicate bound there makes the QP degenerate
         # when the waypoint sits on a limit, so those rows are left out.
@@ -585,14 +570,13 @@ class QPStructure:
                 order.append(np.repeat(np.array([1, 2]), int(free.sum())))
                 segs += [seg_p[free]] * 2
                 times += [a[free]] * 2
-        self._sample_vals = np.concatenate(vals)
-        self.row_order = np.concatenate(order)
-        self._sample_seg = np.concatenate(segs)
-        self.row_time = np.concatenate(times)
+        order = np.concatenate(order)
         # runs of equal order (the rows come in a few blocks): (order of each run, its length)
-        starts = np.flatnonzero(np.concatenate(([True], np.diff(self.row_order) != 0)))
-        self._order_runs = (self.row_order[starts], np.diff(np.append(starts, self.row_order.size)))
-        self._S_dense: np.ndarray | bool | None = None  # built on first use when small
+        starts = np.flatnonzero(np.concatenate(([True], np.diff(order) != 0)))
+        runs = (order[starts], np.diff(np.append(starts, order.size)))
+        return SampleRows(
+            np.concatenate(vals), order, np.concatenate(segs), np.concatenate(times), runs, layout
+        )
 
     def _hull_pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Where the rows that keep velocity and acceleration within their limits *between* the
@@ -633,10 +617,8 @@ class QPStructure:
         Bernstein coefficient of a piece of it (the tick and hull rows), is a convex combination of
         those, so True proves that all sample rows hold; False only means "check the rows" (the
         test is sufficient, not necessary). Needs no sample rows: ~4 array operations."""
-        B, order = _bernstein_map(self.n_coef, self.with_jerk)
-        inv = self.__dict__.get("_inv_dpow")
-        if inv is None:  # 1 / D_k^r per segment and row: d^r/dt^r = D^-r d^r/ds^r
-            inv = self._inv_dpow = (1.0 / self.durations[None, :] ** order[:, None])[:, :, None]
+        B, _ = _bernstein_map(self.n_coef, self.with_jerk)
+        inv = self._inv_dpow
         N, C = self.n_seg, self.n_coef
         dof = X.shape[1] if X.ndim == 2 else 1
         # one 2-D product: columns (segment, joint)
@@ -644,16 +626,22 @@ class QPStructure:
         Y *= inv
         return bool((hi[:, None, :] >= Y).all() and (lo[:, None, :] <= Y).all())
 
+    @cached_property
+    def _inv_dpow(self) -> np.ndarray:
+        """1 / D_k^r per hull-test row order r and segment k: d^r/dt^r = D^-r d^r/ds^r."""
+        _, order = _bernstein_map(self.n_coef, self.with_jerk)
+        return (1.0 / self.durations[None, :] ** order[:, None])[:, :, None]
+
     def dense_samples(self) -> np.ndarray | None:
         """The sample rows as a dense (rows, n) matrix, built on first use; None when too large."""
         if self._S_dense is None:
-            rows, C = self._sample_vals.shape
+            rows, C = self.rows.values.shape
             if self.n_seg == 1:  # one segment: the rows are the matrix
-                self._S_dense = self._sample_vals
+                self._S_dense = self.rows.values
             elif rows * self.n <= DENSE_MAX_SAMPLE_ENTRIES:
                 S = np.zeros((rows, self.n))
-                cols = self._sample_seg[:, None] * C + np.arange(C)[None, :]
-                S[np.arange(rows)[:, None], cols] = self._sample_vals
+                cols = self.rows.segment[:, None] * C + np.arange(C)[None, :]
+                S[np.arange(rows)[:, None], cols] = self.rows.values
                 self._S_dense = S
             else:
                 self._S_dense = False
@@ -670,15 +658,15 @@ class QPStructure:
             return S @ X
         flat = X.ndim == 1
         Xr = X.reshape(self.n_seg, self.n_coef, -1)
-        out = np.einsum("rc,rcd->rd", self._sample_vals, Xr[self._sample_seg])
+        out = np.einsum("rc,rcd->rd", self.rows.values, Xr[self.rows.segment])
         return out[:, 0] if flat else out
 
     def sample_matrix_sparse(self) -> sp.csr_matrix:
         """The sample rows as a sparse matrix (for OSQP and large problems)."""
-        vals = self._sample_vals
+        vals = self.rows.values
         C = self.n_coef
         rows = np.repeat(np.arange(vals.shape[0]), C)
-        cols = (self._sample_seg[:, None] * C + np.arange(C)[None, :]).reshape(-1)
+        cols = (self.rows.segment[:, None] * C + np.arange(C)[None, :]).reshape(-1)
         return sp.csr_matrix((vals.reshape(-1), (rows, cols)), shape=(vals.shape[0], self.n))
 
     def bounds(
@@ -733,7 +721,7 @@ class QPStructure:
         # per order first, then one repeat per array over the rows' runs of equal order
         small_lo, small_hi = np.stack(lo_parts), np.stack(hi_parts)
         slack = slack_rtol * (1.0 + np.abs(small_hi))
-        seq, counts = self._order_runs
+        seq, counts = self.rows.order_runs
         parts = (small_lo, small_hi, small_lo - slack, small_hi + slack)
         lo, hi, lo_t, hi_t = (np.repeat(x[seq], counts, axis=0) for x in parts)
         return lo, hi, lo_t, hi_t
@@ -741,9 +729,9 @@ class QPStructure:
     def unscale_row(self, row: int) -> tuple[str, int, float, float]:
         """(limit name, segment, time [s] since the plan's start, factor to physical units) of a
         sample row (for a row between ticks, the time of the piece's start)."""
-        order = int(self.row_order[row])
+        order = int(self.rows.order[row])
         name = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}[order]
-        return name, int(self._sample_seg[row]), float(self.row_time[row]), 1.0 / self.d_ref**order
+        return name, int(self.rows.segment[row]), float(self.rows.time[row]), 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
     def fast_maps(self) -> tuple[np.ndarray, int, int] | None:
@@ -760,10 +748,10 @@ class QPStructure:
                 return None
             from wosplan.planning.trajectory import table_map
 
-            M = self._core.solution_map
+            M = self.core.solution_map
             T = table_map(self.durations, self.n_coef)
             self._fast_maps = (np.vstack((S @ M, T @ M, M)), S.shape[0], T.shape[0])
-            if S is not self._sample_vals:
+            if S is not self.rows.values:
                 self._S_dense = None  # the largest array; rebuilt on demand (QP checks only)
         return self._fast_maps
 
@@ -771,12 +759,12 @@ class QPStructure:
         """Before QP work on this structure: build the explicit solution map (dense; once per
         duration ratios, shared), so that the QP's many equality projections are products."""
         if self.dense:
-            self._core.solution_map  # noqa: B018 - built and cached on access
+            self.core.solution_map  # noqa: B018 - built and cached on access
 
     def equality_optimum(self, b: np.ndarray) -> np.ndarray:
         """The minimum-cost coefficients with ``A_eq x = b`` for any right-hand sides ``b`` (m, k),
         shape (n, k): the core's explicit map or its factorisation (the QP's projections)."""
-        core = self._core
+        core = self.core
         return core._M @ b if core._M is not None else core.solve(b)
 
     def rhs_optimum(self, b: np.ndarray) -> np.ndarray:
@@ -786,7 +774,7 @@ class QPStructure:
         While the structure has no core (new durations), the closed-form clamped quintic spline
         where it applies (:mod:`~wosplan.planning.spline`: exact cost, L >= 5, spread within
         SPLINE_MAX_SPREAD), which reads ``b`` in that layout; else :meth:`equality_optimum`."""
-        if self._spline and "_core" not in self.__dict__:
+        if self._spline and not self.has_core:
             X = clamped_quintic_spline(self.durations, b, self.n_coef)
             if X is not None:
                 return X
@@ -796,13 +784,12 @@ class QPStructure:
         """Memory held by this structure's own arrays and OSQP set-ups [bytes] (approximate for
         OSQP: its matrices and factorisation, ~40 bytes per stored entry). The core (equality rows,
         cost, solution map) is shared between structures of the same duration ratios and bounded
-        by its own cache (:func:`core_cache_bytes`), so it is not counted here."""
+        by its own cache (:data:`CORES`), so it is not counted here."""
         total = 0
-        built = self.__dict__
-        if "_sample_vals" in built:  # (not building them here)
-            for v in (self._sample_vals, self.row_order, self._sample_seg, self.row_time):
+        if self.has_rows:  # (not building them here)
+            for v in (self.rows.values, self.rows.order, self.rows.segment, self.rows.time):
                 total += v.nbytes
-            if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self._sample_vals:
+            if isinstance(self._S_dense, np.ndarray) and self._S_dense is not self.rows.values:
                 total += self._S_dense.nbytes
         if self._fast_maps is not None:
             total += self._fast_maps[0].nbytes
@@ -810,9 +797,9 @@ class QPStructure:
             total += self._reduced.G.nbytes + self._reduced.Z.nbytes
         for hit in self._bounds_cache.values():
             total += sum(a.nbytes for a in hit[1:])
-        for prob in (self._osqp, self._osqp_robust):
+        for prob in self._osqp.values():
             if prob is not None:
-                total += 40 * (self._sample_vals.size + self.m_eq * self.n_coef + self.n * self.n_coef)
+                total += 40 * (self.rows.values.size + self.m_eq * self.n_coef + self.n * self.n_coef)
         return total
 
     def reduced(self):
@@ -822,13 +809,20 @@ class QPStructure:
         None when the equalities are sparse (large N) or the reduced rows would be too large."""
         if self._reduced is None:
             p = self.n - self.m_eq
-            if not self.dense or self._sample_vals.shape[0] * max(p, 1) > DENSE_MAX_REDUCED_ENTRIES:
+            if not self.dense or self.rows.values.shape[0] * max(p, 1) > DENSE_MAX_REDUCED_ENTRIES:
                 self._reduced = False
             else:
                 from wosplan.planning.active_set import ReducedQP
 
                 self._reduced = ReducedQP.build(self.A_eq, self.H, self.sample_values)
         return self._reduced or None
+
+    def project(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Exact equality projection of one joint's coefficients ``x`` (n,) onto ``A_eq x = b``:
+        the smallest-jerk correction that restores every equality row."""
+        x = x.reshape(-1, 1)
+        # the smallest-jerk change y with A_eq y = residual is the equality optimum of the residual
+        return (x + self.equality_optimum(b.reshape(-1, 1) - self.A_eq @ x))[:, 0]
 
     # -- OSQP ------------------------------------------------------------------------------------
     def screened_osqp(self):
@@ -846,15 +840,16 @@ class QPStructure:
             self._screened = ScreenedOSQP(rq)
         return self._screened
 
-    def osqp_solver(self, robust: bool = False):
-        """The OSQP problem of this structure, set up (and factorised) once, reused for all joints.
+    def full_osqp(self, fixed_rho: bool = False):
+        """OSQP on this structure's whole QP (all unknowns, every equality and sample row), set up
+        and factorised once per setting, shared by its joints (:class:`~wosplan.planning.solvers.
+        FullOSQP`, for what has no reduced form).
 
-        robust=False: adaptive rho, short iteration cap (fast on most problems). robust=True: fixed
-        rho = 1 (the problems are normalised), which converges where adaptive rho stalls, e.g. a
+        fixed_rho=False: adaptive rho, 4000 iterations. fixed_rho=True: rho = 1 (the problems are
+        normalised) and 10000 iterations, which converges where adaptive rho stalls, e.g. a
         position limit touched near a waypoint. Both polish, so loose termination is exact enough.
         """
-        attr = "_osqp_robust" if robust else "_osqp"
-        prob = getattr(self, attr, None)
+        prob = self._osqp[fixed_rho]
         if prob is None:
             import osqp
 
@@ -864,7 +859,7 @@ class QPStructure:
             prob = osqp.OSQP(algebra="builtin")  # naming it skips a failed import per set-up
             extra = (
                 dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-5, eps_rel=1e-5)
-                if robust
+                if fixed_rho
                 else dict(max_iter=4000, eps_abs=1e-5, eps_rel=1e-5)
             )
             prob.setup(
@@ -881,5 +876,5 @@ class QPStructure:
                 warm_starting=True,
                 **extra,
             )
-            setattr(self, attr, prob)
+            self._osqp[fixed_rho] = prob
         return prob

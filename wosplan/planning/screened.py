@@ -21,7 +21,8 @@ failed, the working set full) is reported as ``max_iter``, and the caller finish
 active-set solver.
 
 One OSQP problem per shape (unknowns; 8, 16, 32 or ``capacity`` rows) is set up once, with a dense
-constraint matrix, and kept in an :class:`OSQPPool`. Each round rewrites its values and bounds
+constraint matrix, and kept in an :class:`OSQPPool` (least recently used first out, bounded by
+bytes: :mod:`wosplan.planning.cache`). Each round rewrites its values and bounds
 (``update``, the matrix before the bounds), unused rows get infinite bounds, and every solve
 restarts rho and starts from the round's own warm start, so neither the answer nor its iteration
 count depends on what the problem solved before. There is no set-up per
@@ -39,6 +40,7 @@ import scipy.sparse as sp
 
 from wosplan.errors import SolverError
 from wosplan.planning.active_set import ReducedQP
+from wosplan.planning.cache import ByteLRU
 
 __all__ = ["OSQPPool", "ScreenedOSQP", "ScreenedResult", "thread_pool"]
 
@@ -47,6 +49,9 @@ ScreenedStatus = Literal["solved", "infeasible", "max_iter"]
 #: Working-set sizes the pool sets problems up for, below the capacity (an OSQP iteration costs
 #: about 0.3 µs at 8 rows and 0.9 µs at 48 on the 2-core VM).
 _TIERS = (8, 16, 32)
+
+#: Memory one thread's pool may hold [bytes]: every shape of degree 5 and N = 2 .. 48 takes ~20 MB.
+POOL_BYTES = 32 * 2**20
 
 #: OSQP's ``status_polish`` when the polish succeeded.
 _POLISH_OK = 1
@@ -74,15 +79,16 @@ class OSQPPool:
     A working-set problem's cost (``½ y'y``) depends only on the number of unknowns, and every solve
     rewrites its constraint values and bounds, so one set-up serves every structure, joint and
     request of that shape. Not thread-safe: :func:`thread_pool` gives each thread its own. Memory:
-    one problem per (unknowns, tier) used, never evicted (a review measured ~20 MB for degree 5
-    and every N from 2 to 48; a stream touches a few).
+    one problem per (unknowns, tier) used, estimated as a dense KKT factor (16 (p + rows)² bytes),
+    the least recently used evicted beyond ``nbytes`` (a stream touches a few shapes).
     eps: OSQP's absolute and relative tolerances, tried in turn: a round whose polished answer does
     not pass the optimality check (:func:`_kkt_holds`) goes on, warm, at the next one. max_iter:
     iterations per OSQP solve. budget: iterations per :meth:`ScreenedOSQP.solve`, all rounds; no
     round starts beyond it (so one joint costs at most ``budget + len(eps) * max_iter``, ~4 ms,
     where rounds of 4000 iterations once added up to 100 ms), and the exact active set finishes.
     rho: OSQP's step size at the start of every solve (adaptive after; 4 is about where adaptive
-    rho ends on bench qp's binding joints, and takes the fewest iterations).
+    rho ends on bench qp's binding joints, and takes the fewest iterations). nbytes: the pool's
+    memory budget [bytes].
     """
 
     def __init__(
@@ -92,6 +98,7 @@ class OSQPPool:
         max_iter: int = 1000,
         budget: int = 3000,
         rho: float = 4.0,
+        nbytes: int = POOL_BYTES,
     ) -> None:
         if not eps or any(not (0.0 < e < 1.0) for e in eps):
             raise ValueError(f"eps must be a non-empty sequence of tolerances in (0, 1), got {eps!r}")
@@ -99,7 +106,7 @@ class OSQPPool:
         self.rho = float(rho)
         self.budget = int(budget)
         self._settings = dict(eps_abs=self.eps[0], eps_rel=self.eps[0], max_iter=max_iter)
-        self._problems: dict[tuple[int, int], object] = {}
+        self._problems: ByteLRU[object] = ByteLRU(nbytes)
         self._now: dict[tuple[int, int], float] = {}  # the tolerance each problem is set to
 
     def get(self, p: int, rows: int):
@@ -131,7 +138,7 @@ class OSQPPool:
                 )
             except Exception as exc:  # osqp raises its own ValueError/OSQPException types
                 raise SolverError(f"OSQP set-up failed: {exc}") from exc
-            self._problems[(p, rows)] = prob
+            self._problems.put((p, rows), prob, 16 * (p + rows) ** 2)
             self._now[(p, rows)] = self.eps[0]
         return prob
 
@@ -145,7 +152,7 @@ class OSQPPool:
         if reset_rho:
             changed["rho"] = self.rho
         if changed:
-            self._problems[(p, rows)].update_settings(**changed)
+            self._problems.peek((p, rows)).update_settings(**changed)
 
 
 def _kkt_holds(A: np.ndarray, lower: np.ndarray, upper: np.ndarray, y: np.ndarray, mu: np.ndarray) -> bool:
