@@ -215,7 +215,7 @@ class Planner:
             out = policies.stretch(solve_at, D, first)
         else:
             out = policies.reject(solve_at, D, first)
-        self._resolve_search_plan(solve_at, out)
+        self._resolve_search_plan(solve_at, out, req.timing)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         return self._solution(req, D, policy, out, start_time)
 
@@ -235,7 +235,7 @@ class Planner:
         solve_at = partial(self._attempt, _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}))
         return policies.search_scale(solve_at, D, refine=False, qp_fallback=False)[0]
 
-    def _resolve_search_plan(self, solve_at, out: Outcome) -> None:
+    def _resolve_search_plan(self, solve_at: policies.SolveAt, out: Outcome, timing: dict) -> None:
         """The one rule between the searches and the configured solver: a plan that a search's QP
         trial settled (with the search solvers, :mod:`~wosplan.planning.policies`) is solved again
         at its durations by this planner's solvers, with a quick look's effort (the same QP, at the
@@ -244,7 +244,6 @@ class Planner:
         att = out.attempt
         if not (att.ok and att.searched and self.solvers != SEARCH_SOLVERS):
             return
-        timing = solve_at.args[0].timing
         tr = time.perf_counter()
         try:
             again = solve_at(out.durations, QUICK_LOOK)
