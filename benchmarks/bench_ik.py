@@ -15,13 +15,14 @@ import time
 
 import numpy as np
 
+from wosplan.bench._common import summarize
 from wosplan.config import load_cell
 from wosplan.kinematics import IKSolver, RobotModel
 
 
 def percentiles(times_s: list[float]) -> str:
-    t = np.asarray(times_s) * 1e3
-    return f"p50 {np.percentile(t, 50):.3f} ms  p99 {np.percentile(t, 99):.3f} ms  max {t.max():.3f} ms"
+    s = summarize(np.asarray(times_s) * 1e3)
+    return f"p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms  max {s['max_ms']:.3f} ms"
 
 
 def bench_robot(model: RobotModel, n: int, sigma: float, rng: np.random.Generator) -> None:

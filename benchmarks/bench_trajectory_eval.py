@@ -13,8 +13,7 @@ import time
 
 import numpy as np
 
-from wosplan.bench.qp import machine_info
-from wosplan.bench.stats import summarize
+from wosplan.bench._common import machine_info, summarize
 from wosplan.planning.limits import JointLimits
 from wosplan.planning.planner import Planner
 

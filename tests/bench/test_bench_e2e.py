@@ -106,7 +106,7 @@ def test_bench_e2e_daemon_flag() -> None:
 
 
 def test_metrics_parser_reads_the_dispatcher_figures() -> None:
-    from wosplan.bench.e2e import _lateness_delta, _parse_metrics
+    from wosplan.bench._common import dispatch_metrics, lateness_delta
     from wosplan.dispatch.metrics import LatencyHistogram
     from wosplan.server.metrics import ServerCounters, render
 
@@ -118,13 +118,13 @@ def test_metrics_parser_reads_the_dispatcher_figures() -> None:
         empty = LatencyHistogram().snapshot()
         return {"ik_time": empty, "plan_time": empty, "dispatcher": disp, "requests": {}, "errors": {}}
 
-    m0 = _parse_metrics(render([("fr3", snap([1e-4], 10, 1))], ServerCounters()))
-    m1 = _parse_metrics(render([("fr3", snap([1e-4, 3e-4, 3e-4, 0.5], 20, 3))], ServerCounters()))
+    m0 = dispatch_metrics(render([("fr3", snap([1e-4], 10, 1))], ServerCounters()))
+    m1 = dispatch_metrics(render([("fr3", snap([1e-4, 3e-4, 3e-4, 0.5], 20, 3))], ServerCounters()))
     assert set(m1) == {"fr3"} and m1["fr3"]["ticks"] == 20 and m1["fr3"]["missed_ticks"] == 3
     assert m1["fr3"]["lateness"]["counts"][-1] == 4 and math.isinf(m1["fr3"]["lateness"]["buckets"][-1])
     h = LatencyHistogram(tuple(b for b in m1["fr3"]["lateness"]["buckets"] if math.isfinite(b)))
     h.max = math.inf
-    d = _lateness_delta(m0["fr3"], m1["fr3"], h)
+    d = lateness_delta(m0["fr3"], m1["fr3"], h)
     assert d["ticks"] == 10 and d["missed_ticks"] == 2 and not d["lateness_max_exact"]
     assert 0 < d["lateness_p50_ms"] <= d["lateness_p99_ms"] <= d["lateness_max_ms"] == 1000.0
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from wosplan.bench._common import histogram_text, summarize
 from wosplan.bench.qp import WARMUP
-from wosplan.bench.stats import histogram_text, summarize
 from wosplan.cli.main import main as wosplan_main
 from wosplan.planning.baseline import PaperBaselinePlanner
 from wosplan.planning.limits import JointLimits

@@ -3,8 +3,9 @@
 ``wosplan.cli.main`` calls :func:`add_parsers` with the ``bench`` sub-parser set and then
 ``args.func(args)``; every parser sets ``func`` to a callable returning an int exit code.
 
-Hook for ``e2e``: a module ``wosplan.bench.e2e`` exposing ``add_parser(subparsers)`` (the same
-contract as :func:`wosplan.bench.qp.add_parser`) is registered automatically when it imports.
+A bench module ``wosplan.bench.<name>`` exposing ``add_parser(subparsers)`` (the contract of
+:func:`wosplan.bench.qp.add_parser`) joins by adding its name to :data:`MODULES`; one whose
+third-party dependency is missing is registered as a command that names the missing package.
 """
 
 from __future__ import annotations
@@ -14,15 +15,16 @@ import importlib
 
 from wosplan._requires import MissingDependencyError
 
-__all__ = ["add_parsers"]
+__all__ = ["MODULES", "add_parsers"]
+
+#: The bench modules registered as ``wosplan bench <name>``, in help order.
+MODULES: tuple[str, ...] = ("qp", "e2e", "tail", "soak", "mqtt", "echo", "report")
 
 
 def add_parsers(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Register ``qp`` and each of ``wosplan.bench.e2e``, ``.tail``, ``.soak`` that imports."""
-    from wosplan.bench import qp
-
-    qp.add_parser(subparsers)
-    for name in ("wosplan.bench.e2e", "wosplan.bench.tail", "wosplan.bench.soak", "wosplan.bench.mqtt"):
+    """Register ``add_parser`` of each module of :data:`MODULES`."""
+    for short in MODULES:
+        name = f"wosplan.bench.{short}"
         try:
             mod = importlib.import_module(name)
         except ImportError as exc:

@@ -24,7 +24,7 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from wosplan.bench.qp import _robot_config
+from wosplan.bench._common import robot_config
 from wosplan.errors import ValidationError
 from wosplan.kinematics import IKSolver, RobotModel
 from wosplan.planning import Planner, limit_blas_threads
@@ -38,7 +38,7 @@ SLEEPS_MS = (0.0, 1.0, 5.0, 20.0, 40.0)
 
 def _requests(robot_id: str, n: int):
     """n teleop-like requests: a body, its poses, and planner inputs with new durations each."""
-    robot = _robot_config(robot_id)  # UnknownRobotError naming the known ones
+    robot = robot_config(robot_id)  # UnknownRobotError naming the known ones
     model = RobotModel(robot)
     R0, p0 = model.fk_rp(robot.home)
     rpy = [float(v) for v in pin.rpy.matrixToRpy(R0)]

@@ -49,12 +49,7 @@ import json
 import logging
 import math
 import os
-import re
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -64,8 +59,21 @@ from typing import Any
 import numpy as np
 
 from wosplan._requires import require
+from wosplan.bench._common import (
+    child_pids,
+    dispatch_metrics,
+    format_summary,
+    lateness_delta,
+    machine_info,
+    paced,
+    proc_cpu,
+    spawn_daemon,
+    stat_fields,
+    strict_json,
+    summarize,
+    summary_header,
+)
 from wosplan.bench.floor import FloorProbe
-from wosplan.bench.stats import format_summary, summarize, summary_header
 from wosplan.errors import WosplanError
 
 __all__ = ["TARGETS", "add_parser", "format_text", "public", "run", "run_cli"]
@@ -103,58 +111,7 @@ class _Served:
         r = _request(self.http, "GET", "/metrics")
         if r.status_code != 200:
             raise WosplanError(f"GET /metrics: {r.status_code} {r.text[:300]}")
-        return _parse_metrics(r.text)
-
-
-_SAMPLE = re.compile(r"^(wosplan_[a-z_]+)\{([^}]*)\}\s+(\S+)$")
-_LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
-
-
-def _parse_metrics(text: str) -> dict[str, dict[str, Any]]:
-    """The dispatcher figures of every robot from the Prometheus text of ``/metrics``, in the shape of
-    ``Dispatcher.metrics()`` (``lateness_max`` is ``nan``: the exposition has no max)."""
-    out: dict[str, dict[str, Any]] = {}
-
-    def robot(rid: str) -> dict[str, Any]:
-        return out.setdefault(
-            rid,
-            {
-                "ticks": 0,
-                "missed_ticks": 0,
-                "lateness": {"buckets": [], "counts": []},
-                "lateness_max": math.nan,
-            },
-        )
-
-    buckets: dict[str, list[tuple[float, int]]] = {}
-    for line in text.splitlines():
-        m = _SAMPLE.match(line)
-        if m is None:
-            continue
-        name, labels, value = m.group(1), dict(_LABEL.findall(m.group(2))), float(m.group(3))
-        rid = labels.get("robot")
-        if not rid:
-            continue
-        if name == "wosplan_tick_lateness_seconds_bucket":
-            buckets.setdefault(rid, []).append((float(labels["le"]), int(value)))
-        elif name == "wosplan_dispatcher_ticks_total":
-            robot(rid)["ticks"] = int(value)
-        elif name == "wosplan_missed_ticks_total":
-            robot(rid)["missed_ticks"] = int(value)
-    for rid, rows in buckets.items():
-        rows.sort()
-        robot(rid)["lateness"] = {"buckets": [b for b, _ in rows], "counts": [c for _, c in rows]}
-    return out
-
-
-#: Environment variables of ``wosplan serve`` the benchmark must not inherit (it sets what it needs).
-_SCRUB_ENV = ("WOSPLAN_TOKEN", "WOSPLAN_CLOCK", "WOSPLAN_GUI", "WOSPLAN_HOST", "WOSPLAN_PORT")
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+        return dispatch_metrics(r.text)
 
 
 @contextlib.contextmanager
@@ -164,40 +121,8 @@ def _serve_subprocess(clock: str) -> Iterator[_Served]:
 
     if clock != "realtime":
         raise WosplanError("only --clock realtime is supported")
-    port = _free_port()
-    cmd = [sys.executable, "-m", "wosplan.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--log-level", "warning"]  # fmt: skip
-    env = {k: v for k, v in os.environ.items() if k not in _SCRUB_ENV}
-    url = f"http://127.0.0.1:{port}"
-    with tempfile.TemporaryFile(mode="w+b") as errlog:
-        proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog, env=env
-        )
-        http = httpx.Client(base_url=url, timeout=30)
-        try:
-            deadline = time.monotonic() + 30
-            while True:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    errlog.seek(0)
-                    tail = errlog.read().decode(errors="replace")[-1500:]
-                    state = f"exited with {proc.returncode}" if proc.returncode is not None else "timed out"
-                    raise WosplanError(f"the daemon did not start ({state}): {tail}")
-                try:
-                    if http.get("/healthz", timeout=1.0).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                time.sleep(0.05)
-            yield _Served(url, f"ws://127.0.0.1:{port}/v1/ws", http, "subprocess", pid=proc.pid)
-        finally:
-            http.close()
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(10)
+    with spawn_daemon() as d, httpx.Client(base_url=d.url, timeout=30) as http:
+        yield _Served(d.url, d.ws_url, http, "subprocess", pid=d.pid)
 
 
 @contextlib.contextmanager
@@ -273,7 +198,7 @@ class _Meter:
         self.floor = FloorProbe(FLOOR_HZ) if s.pid is not None else None
         self.before = s.dispatch_metrics()
         self.threads0 = _thread_cpu()
-        self.daemon0 = _proc_cpu(s.pid) if s.pid is not None else math.nan
+        self.daemon0 = proc_cpu(s.pid) if s.pid is not None else math.nan
         self.children0 = _children_cpu(s.pid if s.pid is not None else os.getpid())
         self.cpu0 = time.process_time()
         self.wall0 = time.perf_counter()
@@ -281,7 +206,7 @@ class _Meter:
     def finish(self) -> dict[str, Any]:
         wall = time.perf_counter() - self.wall0
         cpu = time.process_time() - self.cpu0
-        daemon = (_proc_cpu(self.s.pid) - self.daemon0) if self.s.pid is not None else math.nan
+        daemon = (proc_cpu(self.s.pid) - self.daemon0) if self.s.pid is not None else math.nan
         threads1 = _thread_cpu()
         after = self.s.dispatch_metrics()
         per_thread: dict[str, float] = {}
@@ -290,7 +215,7 @@ class _Meter:
             per_thread[name] = per_thread.get(name, 0.0) + (t1 - self.threads0.get(key, 0.0)) / wall
         busiest = {k: round(v, 4) for k, v in sorted(per_thread.items(), key=lambda kv: -kv[1])[:6]}
         dispatch = {
-            rid: _lateness_delta(self.before[rid], m1, _hist_of(self.s, rid, m1)) for rid, m1 in after.items()
+            rid: lateness_delta(self.before[rid], m1, _hist_of(self.s, rid)) for rid, m1 in after.items()
         }
         children1 = _children_cpu(self.s.pid if self.s.pid is not None else os.getpid())
         # the daemon's child processes: the physics process (SimRuntime physics="process")
@@ -316,95 +241,40 @@ class _Meter:
             self.floor.close()
 
 
-def _proc_cpu(pid: int) -> float:
-    """CPU seconds (utime + stime) of process ``pid`` from ``/proc/<pid>/stat``; ``nan`` if unreadable."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return math.nan
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _children_cpu(pid: int) -> dict[int, float]:
     """CPU seconds of every child process of ``pid`` (the physics process), by child pid."""
-    from wosplan.bench.soak import child_pids
-
-    return {c: _proc_cpu(c) for c in child_pids(pid)}
+    return {c: proc_cpu(c) for c in child_pids(pid)}
 
 
-def _hist_of(s: _Served, rid: str, m1: dict[str, Any]) -> Any:
-    """The histogram whose ``quantile`` interpolates ``m1``'s buckets: the dispatcher's own in-process;
-    over the wire one with the same bounds and ``max`` set to +inf (unknown: ``/metrics`` has none)."""
-    if s.cell is not None:
-        return s.cell.runtime.dispatchers[rid].lateness
-    from wosplan.dispatch.metrics import LatencyHistogram
-
-    h = LatencyHistogram(tuple(b for b in m1["lateness"]["buckets"] if math.isfinite(b)))
-    h.max = math.inf
-    return h
+def _hist_of(s: _Served, rid: str) -> Any:
+    """The dispatcher's own histogram in-process (it knows the max); None over the wire."""
+    return s.cell.runtime.dispatchers[rid].lateness if s.cell is not None else None
 
 
 def _thread_cpu() -> dict[tuple[int, str], float]:
     """CPU seconds (user + system) of every live thread of this process, keyed (native id, name)."""
     names = {t.native_id: t.name for t in threading.enumerate()}
-    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     out: dict[tuple[int, str], float] = {}
-    try:
-        tids = os.listdir("/proc/self/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as fh:
-                stat = fh.read()
-            with open(f"/proc/self/task/{tid}/comm", encoding="ascii") as fh:
-                comm = fh.read().strip()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        secs = (int(fields[11]) + int(fields[12])) / tick
-        name = names.get(int(tid), comm)
-        # one key per kind of thread (strip numeric suffixes such as "ThreadPoolExecutor-0_3")
-        out[(int(tid), name.rstrip("0123456789_-") or name)] = secs
+    with contextlib.suppress(OSError):
+        for tid in os.listdir("/proc/self/task"):
+            fields = stat_fields(f"self/task/{tid}")
+            if fields is None:
+                continue
+            name = names.get(int(tid)) or _comm(tid)  # native threads threading does not know
+            # one key per kind of thread (strip numeric suffixes such as "ThreadPoolExecutor-0_3")
+            out[(int(tid), name.rstrip("0123456789_-") or name)] = (int(fields[11]) + int(fields[12])) / _TICK
     return out
 
 
-def _lateness_delta(m0: dict[str, Any], m1: dict[str, Any], hist: Any) -> dict[str, Any]:
-    """Tick lateness p50 / p99 / max [ms] and missed ticks between two ``metrics()`` snapshots.
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
-    ``lateness_max_exact`` says whether max is the daemon's running max (it rose during the
-    scenario) or the upper bound of the highest bucket hit (always so over ``/metrics``, which has
-    no max; ``inf`` -> ``None`` in JSON when that bucket is ``+Inf``)."""
-    c0 = np.diff([0, *m0["lateness"]["counts"]])
-    c1 = np.diff([0, *m1["lateness"]["counts"]])
-    delta = [int(x) for x in np.maximum(c1 - c0, 0)]
-    bounds = m1["lateness"]["buckets"]
-    n = sum(delta)
-    exact = False
-    if n == 0:
-        p50 = p99 = mx = math.nan
-    else:
-        p50, p99 = hist.quantile(0.5, delta), hist.quantile(0.99, delta)
-        top = max(i for i, c in enumerate(delta) if c)
-        max0, max1 = m0["lateness_max"], m1["lateness_max"]
-        if math.isfinite(max1) and max1 > max0:
-            mx, exact = max1, True
-        elif math.isfinite(max1):
-            mx = min(bounds[top], max1)
-        else:
-            mx = bounds[top]
-        lo = bounds[top - 1] if top > 0 else 0.0
-        # a quantile in the +Inf bucket without a known max: report that bucket's lower bound
-        p50, p99 = (min(x, mx) if math.isfinite(x) else lo for x in (p50, p99))
-    return {
-        "ticks": int(m1["ticks"] - m0["ticks"]),
-        "missed_ticks": int(m1["missed_ticks"] - m0["missed_ticks"]),
-        "lateness_p50_ms": p50 * 1e3,
-        "lateness_p99_ms": p99 * 1e3,
-        "lateness_max_ms": mx * 1e3,
-        "lateness_max_exact": exact,
-    }
+
+def _comm(tid: str) -> str:
+    try:
+        with open(f"/proc/self/task/{tid}/comm", encoding="ascii") as fh:
+            return fh.read().strip()
+    except OSError:
+        return tid
 
 
 def _summ(values: list[float]) -> dict[str, float] | None:
@@ -429,25 +299,6 @@ def _reply_figures(
         "applied": applied,
         "errors": errors,
     }
-
-
-def _paced(rate: float, seconds: float) -> Iterator[tuple[int, float]]:
-    """``(k, t_k)`` for k < seconds * rate, sleeping until each perf_counter deadline t_k.
-
-    Bounded in time too: stops at 2 * seconds + 2 s of wall time even if replies fall behind (a
-    request whose slot has passed is sent at once, never skipped, so every slot is a sample).
-    """
-    t0 = time.perf_counter()
-    stop_at = t0 + 2.0 * seconds + 2.0
-    for k in range(max(1, round(seconds * rate))):
-        t_k = t0 + k / rate
-        now = time.perf_counter()
-        if now > stop_at:
-            return
-        wait = t_k - now
-        if wait > 0:
-            time.sleep(wait)
-        yield k, t_k
 
 
 def _rest(s: _Served, robots: tuple[str, ...] = ("fr3",), settle: float = 0.6) -> None:
@@ -538,7 +389,7 @@ def _offline(s: _Served, seconds: float) -> dict[str, Any]:
     client = _Client(s, "http")
 
     def payloads() -> Iterator[dict[str, Any]]:
-        for k, _ in _paced(2.5, seconds):
+        for k, _ in paced(2.5, seconds):
             yield {"waypoints": line if k % 2 == 0 else circle, "on_infeasible": "stretch"}
 
     out = {"line": None, "circle": None}
@@ -561,7 +412,7 @@ def _interruptible(s: _Served, seconds: float) -> dict[str, Any]:
     client = _Client(s, "http")
 
     def payloads() -> Iterator[dict[str, Any]]:
-        for k, _ in _paced(1.0, max(seconds, 2.0)):
+        for k, _ in paced(1.0, max(seconds, 2.0)):
             dy, dz = offsets[k % len(offsets)]
             pose = [home[0], home[1] + dy, home[2] + dz, *home[3:]]
             yield {"waypoints": [{"pose": pose, "duration": 1.5}], "on_infeasible": "stretch"}
@@ -571,7 +422,7 @@ def _interruptible(s: _Served, seconds: float) -> dict[str, Any]:
 
 def _teleop_payloads(home: list[float], rate: float, seconds: float) -> Iterator[dict[str, Any]]:
     t0 = time.perf_counter()
-    for _, t_k in _paced(rate, seconds):
+    for _, t_k in paced(rate, seconds):
         t = t_k - t0
         wps = [
             {"pose": _circle_target(home, t - TELEOP_D * j), "duration": TELEOP_D}
@@ -669,7 +520,7 @@ def _streaming_case(
     dropped = [0]
 
     def payloads() -> Iterator[dict[str, Any]]:
-        for _, t_k in _paced(rate, seconds):
+        for _, t_k in paced(rate, seconds):
             now = t_k + offset
             taus = now - D * np.arange(TELEOP_N - 1, -1, -1)
             if timestamps:
@@ -736,8 +587,6 @@ def run(
 ) -> dict[str, Any]:
     """Serve the daemon (``daemon``: ``subprocess``, a child ``wosplan serve``, or ``inprocess``, in
     this process) and run every scenario; one JSON-ready dict (each scenario a key)."""
-    from wosplan.bench.qp import machine_info
-
     if clock != "realtime":
         raise WosplanError("only --clock realtime is supported: latency and tick lateness need real time")
     if not (seconds > 0 and math.isfinite(seconds)):
@@ -858,17 +707,7 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 # -- output ----------------------------------------------------------------------------------------
 def public(r: dict[str, Any]) -> dict[str, Any]:
     """The result, with NaN replaced by None so it is strict JSON."""
-
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list | tuple):
-            return [clean(v) for v in x]
-        return x
-
-    return clean(r)  # type: ignore[no-any-return]
+    return strict_json(r)  # type: ignore[no-any-return]
 
 
 def _lat_line(name: str, figs: dict[str, Any]) -> list[str]:

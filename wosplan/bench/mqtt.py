@@ -44,7 +44,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from wosplan.bench.stats import format_summary, summarize, summary_header
+from wosplan.bench._common import format_summary, summarize, summary_header
 from wosplan.errors import WosplanError
 
 __all__ = ["add_parser", "run", "run_cli"]

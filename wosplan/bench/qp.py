@@ -46,8 +46,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -55,10 +53,17 @@ from typing import Any
 
 import numpy as np
 
-from wosplan.bench.stats import format_summary, histogram_text, summarize, summary_header
-from wosplan.errors import UnknownRobotError, ValidationError, WosplanError
+from wosplan.bench._common import (
+    format_summary,
+    histogram_text,
+    machine_info,
+    robot_config,
+    summarize,
+    summary_header,
+)
+from wosplan.errors import ValidationError, WosplanError
 
-__all__ = ["QPBenchConfig", "add_parser", "machine_info", "run", "run_cli"]
+__all__ = ["QPBenchConfig", "add_parser", "run", "run_cli"]
 
 #: Requests run before timing starts (structure cache, OSQP set-up, allocator warm-up).
 WARMUP = 20
@@ -101,54 +106,6 @@ class QPBenchConfig:
             raise ValidationError("--binding-samples must be >= 0", field="binding_samples")
 
 
-def machine_info() -> dict[str, Any]:
-    """Where the figures come from: CPU model, cores, Python and library versions."""
-    import osqp
-    import scipy
-
-    cpu = platform.processor() or platform.machine()
-    fields: dict[str, str] = {}
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                key, sep, value = line.partition(":")
-                if sep and key.strip().lower() not in fields:
-                    fields[key.strip().lower()] = value.strip()
-    except OSError:
-        pass
-    for key in ("model name", "hardware", "model"):  # x86, then ARM boards (Pi, Jetson)
-        if fields.get(key):
-            cpu = fields[key]
-            break
-    try:
-        from importlib.metadata import version
-
-        osqp_version = version("osqp")
-    except Exception:  # metadata missing in odd installs: fall back to the module
-        osqp_version = getattr(osqp, "__version__", "unknown")
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "osqp": osqp_version,
-    }
-
-
-def _robot_config(robot_id: str):
-    """The default cell's robot ``robot_id``; :class:`UnknownRobotError` naming the known ones."""
-    from wosplan.config import load_cell
-
-    cell = load_cell()
-    for r in cell.robots:
-        if r.id == robot_id:
-            return r
-    known = ", ".join(r.id for r in cell.robots)
-    raise UnknownRobotError(f"no robot {robot_id!r} in the default cell (known: {known})", robot=robot_id)
-
-
 def _target(t: float, p0: np.ndarray) -> np.ndarray:
     """Target position at time t [s]: circle in y-z around p0 plus an x wobble [m]."""
     w = 2.0 * np.pi / PERIOD
@@ -167,7 +124,7 @@ def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> d
     from wosplan.planning.baseline import PaperBaselinePlanner
     from wosplan.planning.planner import Planner
 
-    robot = _robot_config(cfg.robot)
+    robot = robot_config(cfg.robot)
     degree = cfg.degree if cfg.degree is not None else robot.degree
     model = RobotModel(robot)
     ik = IKSolver(model)
@@ -262,7 +219,7 @@ def _ruckig(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] | 
         return None
     from wosplan.planning.planner import Planner
 
-    robot = _robot_config(robot_id)
+    robot = robot_config(robot_id)
     lim = robot.limits
     dof = robot.dof
     j_max = lim.j_max if lim.j_max is not None else 50.0 * lim.a_max
@@ -360,9 +317,10 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
     (module docstring)."""
     if cfg.binding_samples == 0:
         return None
+    from wosplan.planning.baseline import PaperBaselinePlanner
     from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner
 
-    robot = _robot_config(robot_id)
+    robot = robot_config(robot_id)
     cases = _binding_cases(cfg, robot, degree)
     if not cases:
         return None
@@ -397,6 +355,15 @@ def _binding(cfg: QPBenchConfig, robot_id: str, degree: int) -> dict[str, Any] |
     times, sols = timed(refused=True)
     out["refused"] = {**summarize(times), "refused": sum(not s.found for s in sols)}
     out["osqp_over_active_set_p50"] = out["osqp"]["p50_ms"] / out["active-set"]["p50_ms"]
+    # the paper's method on the same requests, in a pass of its own (as for the stream)
+    base = PaperBaselinePlanner(robot.limits, degree=degree, control_hz=robot.control_hz)
+    times = []
+    for init, W, D, _ in cases:
+        t0 = time.perf_counter()
+        base.plan(init, W, D)
+        times.append((time.perf_counter() - t0) * 1e3)
+    out["baseline"] = summarize(times)
+    out["baseline_over_default_p50"] = out["baseline"]["p50_ms"] / out[DEFAULT_QP_SOLVER]["p50_ms"]
     return out
 
 
@@ -573,6 +540,7 @@ def format_text(r: dict[str, Any]) -> str:
             format_summary(f"  median of {BINDING_REPEATS} runs", bd["median of runs"]),
             format_summary(named("active-set"), bd["active-set"]),
             format_summary("refused (5 % too fast)", bd["refused"]),
+            format_summary("paper baseline", bd["baseline"]),
             f"found: osqp {bd['osqp']['found']}, active-set {bd['active-set']['found']}; "
             f"refused {bd['refused']['refused']}; osqp / active-set at p50: "
             f"{bd['osqp_over_active_set_p50']:.2f}x; joint answers by solver: osqp "

@@ -28,13 +28,11 @@ import json
 import math
 import os
 import platform
-import re
 import socket
-import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +42,14 @@ import numpy as np
 from websockets.sync.client import ClientConnection, connect
 
 from wosplan._requires import require
+from wosplan.bench._common import (
+    child_pids,
+    dispatch_metrics,
+    parse_metrics,
+    rss_bytes,
+    spawn_daemon,
+    summarize,
+)
 from wosplan.config import load_cell
 
 __all__ = [
@@ -54,8 +60,6 @@ __all__ = [
     "add_parser",
     "check_trace",
     "main",
-    "metrics_snapshot",
-    "parse_metrics",
     "render_report",
     "rss_bytes",
     "run_load",
@@ -76,101 +80,25 @@ POS_TOL = 1e-9
 
 
 # -- small utilities ----------------------------------------------------------------------------
-def rss_bytes(pid: int | str = "self") -> int:
-    """Resident set size of a process [bytes], from ``/proc/<pid>/status`` (0 when unavailable)."""
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return 0
-    m = re.search(r"^VmRSS:\s+(\d+)\s+kB", text, re.MULTILINE)
-    return int(m.group(1)) * 1024 if m else 0
+def _lat(values_s: Sequence[float]) -> dict[str, float]:
+    """p50 / p95 / p99 / max of latencies given in seconds, in milliseconds (``nan`` when empty)."""
+    return summarize(np.asarray(values_s, dtype=float) * 1e3, (50, 95, 99), allow_empty=True)
 
 
-def child_pids(pid: int) -> list[int]:
-    """The child processes of ``pid`` (the realtime daemon's physics process), by scanning ``/proc``."""
-    out = []
-    try:
-        entries = [e for e in os.listdir("/proc") if e.isdigit()]
-    except OSError:
-        return out
-    for entry in entries:
-        try:
-            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(entry))
-    return out
-
-
-def _pct(values: Sequence[float], q: float) -> float:
-    return float(np.percentile(values, q)) if len(values) else math.nan
-
-
-def _lat(values: Sequence[float]) -> dict[str, float]:
-    """p50 / p95 / p99 / max of latencies given in seconds, in milliseconds."""
-    return {
-        "n": len(values),
-        "p50_ms": _pct(values, 50) * 1e3,
-        "p95_ms": _pct(values, 95) * 1e3,
-        "p99_ms": _pct(values, 99) * 1e3,
-        "max_ms": (max(values) * 1e3) if values else math.nan,
-    }
-
-
-_SAMPLE = re.compile(r"^([a-zA-Z_:][a-zA-Z0-9_:]*)(\{[^}]*\})?\s+(\S+)$")
-_LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
-
-
-def parse_metrics(text: str) -> list[tuple[str, dict[str, str], float]]:
-    """Prometheus text → ``[(name, labels, value)]`` (comments skipped)."""
-    out = []
-    for line in text.splitlines():
-        if not line or line.startswith("#"):
-            continue
-        m = _SAMPLE.match(line.strip())
-        if m:
-            labels = dict(_LABEL.findall(m.group(2) or ""))
-            out.append((m.group(1), labels, float(m.group(3))))
-    return out
-
-
-def metrics_snapshot(text: str) -> dict[str, dict[str, Any]]:
-    """Per robot from ``/metrics``: ``ticks``, ``missed``, lateness ``buckets`` [(le, cumulative)],
-    ``faulted``; and ``"_daemon"``: ``ws_connections``."""
-    robots: dict[str, dict[str, Any]] = {}
-    daemon: dict[str, Any] = {"ws_connections": 0.0, "ws_connections_total": 0.0}
-    for name, labels, value in parse_metrics(text):
-        rid = labels.get("robot")
-        if name in ("wosplan_ws_connections", "wosplan_ws_connections_total"):
-            daemon[name.removeprefix("wosplan_")] = value
-        if rid is None:
-            continue
-        r = robots.setdefault(rid, {"ticks": 0.0, "missed": 0.0, "buckets": [], "faulted": 0.0})
-        if name == "wosplan_dispatcher_ticks_total":
-            r["ticks"] = value
-        elif name == "wosplan_missed_ticks_total":
-            r["missed"] = value
-        elif name == "wosplan_robot_faulted":
-            r["faulted"] = value
-        elif name == "wosplan_tick_lateness_seconds_bucket":
-            r["buckets"].append((float(labels["le"]), value))
-    return {**robots, "_daemon": daemon}
-
-
-def _lateness_quantile(
-    before: list[tuple[float, float]], after: list[tuple[float, float]], q: float
-) -> float:
+def _bucket_quantile(m0: dict[str, Any], m1: dict[str, Any], q: float) -> float:
     """Upper bucket bound [s] below which a share ``q`` of the ticks between two snapshots fell."""
-    prev = dict(before)
-    rows = sorted((le, n - prev.get(le, 0.0)) for le, n in after)
-    total = rows[-1][1] if rows else 0.0
+    prev = dict(zip(m0["lateness"]["buckets"], m0["lateness"]["counts"], strict=True))
+    rows = sorted((le, n - prev.get(le, 0)) for le, n in zip(*m1["lateness"].values(), strict=True))
+    total = rows[-1][1] if rows else 0
     if total <= 0:
         return math.nan
-    for le, n in rows:
-        if n >= q * total:
-            return le
-    return math.inf
+    return next((le for le, n in rows if n >= q * total), math.inf)
+
+
+def _ws_connections(client: httpx.Client) -> int:
+    """Open WebSocket connections, from ``/metrics``."""
+    samples = parse_metrics(client.get("/metrics").text)
+    return int(sum(v for name, _, v in samples if name == "wosplan_ws_connections"))
 
 
 # -- the limit check of a dispatched stream ------------------------------------------------------
@@ -457,7 +385,7 @@ def run_load(
             st = client.get(f"/v1/robots/{rid}/state").json()
             lim = cell.robot(rid).limits
             paths[rid] = joint_path(np.asarray(st["q_ref"]), lim.q_min, lim.q_max, amplitude, freq)
-        m0 = metrics_snapshot(client.get("/metrics").text)
+        m0 = dispatch_metrics(client.get("/metrics").text)
         rss0 = rss_bytes(pid) if pid is not None else 0
         watch = _TraceWatch(client, cell, robots)
         t_robot0 = client.get("/v1/robots/" + robots[0] + "/state").json()["time"]
@@ -503,7 +431,7 @@ def run_load(
         time.sleep(1.0)  # let the last plans run out to rest
         watch.fetch(min(60.0, seconds + 2.0) if not watch.figures else window, t_robot0)
         elapsed = time.monotonic() - start
-        m1 = metrics_snapshot(client.get("/metrics").text)
+        m1 = dispatch_metrics(client.get("/metrics").text)
         rss1 = rss_bytes(pid) if pid is not None else 0
         rss_children = sum(rss_bytes(c) for c in child_pids(int(pid))) if pid is not None else 0
         rest = {r: max(abs(v) for v in client.get(f"/v1/robots/{r}/state").json()["qd_ref"]) for r in robots}
@@ -513,13 +441,13 @@ def run_load(
     for rid in robots:
         a, b = m0[rid], m1[rid]
         ticks = b["ticks"] - a["ticks"]
-        missed = b["missed"] - a["missed"]
+        missed = b["missed_ticks"] - a["missed_ticks"]
         dispatch[rid] = {
             "ticks": int(ticks),
             "missed": int(missed),
             "missed_share": missed / max(ticks + missed, 1.0),
-            "lateness_p50_ms": _lateness_quantile(a["buckets"], b["buckets"], 0.5) * 1e3,
-            "lateness_p99_ms": _lateness_quantile(a["buckets"], b["buckets"], 0.99) * 1e3,
+            "lateness_p50_ms": _bucket_quantile(a, b, 0.5) * 1e3,
+            "lateness_p99_ms": _bucket_quantile(a, b, 0.99) * 1e3,
             "faulted": bool(b["faulted"]),
         }
     teleop_out = {
@@ -685,10 +613,10 @@ def ws_abuse(
         out["churn"] = {"connections": connections, "seconds": time.perf_counter() - s}
         time.sleep(0.5)
         deadline = time.monotonic() + 10
-        open_now = metrics_snapshot(client.get("/metrics").text)["_daemon"]["ws_connections"]
+        open_now = _ws_connections(client)
         while open_now > 0 and time.monotonic() < deadline:
             time.sleep(0.1)
-            open_now = metrics_snapshot(client.get("/metrics").text)["_daemon"]["ws_connections"]
+            open_now = _ws_connections(client)
         out["ws_connections_after"] = int(open_now)
     finally:
         done.set()
@@ -778,52 +706,6 @@ def write_report(path: str | Path, fig: dict[str, Any]) -> None:
     p.write_text(text[:i] + render_report(fig) + text[j + len(END) :])
 
 
-# -- the daemon as a child process ----------------------------------------------------------------
-@contextlib.contextmanager
-def spawned_daemon(token: str | None = None) -> Iterator[tuple[str, int]]:
-    """``wosplan serve`` (realtime) on a free loopback port; yields (url, pid), stops it on exit."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cmd = [
-        sys.executable,
-        "-m",
-        "wosplan.cli.main",
-        "serve",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--clock",
-        "realtime",
-        "--log-level",
-        "warning",
-    ]
-    if token:
-        cmd += ["--token", token]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"the daemon exited with {proc.returncode}: {proc.stderr.read()}")  # type: ignore[union-attr]
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            if time.monotonic() > deadline:
-                raise SystemExit("the daemon did not start within 60 s")
-            time.sleep(0.2)
-        yield url, proc.pid
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-
-
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=600.0, help="load duration [s] (default 600)")
     p.add_argument("--url", help="drive this daemon instead of starting one (http://127.0.0.1:PORT)")
@@ -863,7 +745,8 @@ def run(args: argparse.Namespace, prog: str, argv: Sequence[str] | None = None) 
             url, pid = args.url.rstrip("/"), args.pid
         else:
             require("pybullet", prog)  # for the daemon it starts
-            url, pid = stack.enter_context(spawned_daemon(args.token))
+            d = stack.enter_context(spawn_daemon(args.token))
+            url, pid = d.url, d.pid
         fig: dict[str, Any] = {
             "command": f"{prog} " + " ".join(argv if argv is not None else sys.argv[1:]),
             "host": platform.node() or "?",

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from wosplan.bench._common import robot_config
 from wosplan.errors import WosplanError
 
 __all__ = ["SPEEDS", "add_parser", "format_text", "run", "run_cli"]
@@ -39,15 +40,6 @@ SPEEDS: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0, 1.5, 2.0)
 N_WAYPOINTS, SPACING = 5, 0.04
 
 
-def _robot(robot_id: str) -> Any:
-    from wosplan.config import load_cell
-
-    for r in load_cell().robots:
-        if r.id == robot_id:
-            return r
-    raise WosplanError(f"no robot {robot_id!r} in the default cell")
-
-
 def run(speeds: tuple[float, ...] = SPEEDS, robot_id: str = "fr3", repeats: int = 5) -> dict[str, Any]:
     """Plan the ramp buffer at every speed; ``{"scenario", "rows": [...]}`` (JSON-ready).
 
@@ -55,7 +47,7 @@ def run(speeds: tuple[float, ...] = SPEEDS, robot_id: str = "fr3", repeats: int 
     """
     from wosplan.planning.planner import Planner
 
-    robot = _robot(robot_id)
+    robot = robot_config(robot_id)
     lim = robot.limits
     planner = Planner(lim, degree=robot.degree, control_hz=robot.control_hz)
     dof = robot.dof

@@ -1,0 +1,158 @@
+"""The bench modules' shared helpers, the echo floor and the report table.
+
+No timing assertions: figures are checked for shape and consistency, never for speed.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import wosplan.bench
+from wosplan.bench import _common, echo, qp, report
+from wosplan.bench.cli import MODULES
+from wosplan.errors import ValidationError
+
+BENCH = Path(wosplan.bench.__file__).parent
+
+
+def _private_uses(path: Path) -> list[str]:
+    """Private names of other ``wosplan.bench`` modules that ``path`` imports or reads."""
+    tree = ast.parse(path.read_text(), str(path))
+    modules: set[str] = set()  # local names bound to a bench module
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("wosplan.bench"):
+            for a in node.names:
+                if node.module == "wosplan.bench":
+                    modules.add(a.asname or a.name)
+                    if a.name.startswith("_") and a.name != "_common":
+                        found.append(f"{node.module}.{a.name}")
+                elif a.name.startswith("_"):
+                    found.append(f"{node.module}.{a.name}")
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("wosplan.bench."):
+                    modules.add(a.asname or a.name)
+    for node in ast.walk(tree):
+        private = isinstance(node, ast.Attribute) and node.attr.startswith("_") and node.attr[1:2] != "_"
+        if private and isinstance(node.value, ast.Name) and node.value.id in modules:
+            found.append(f"{node.value.id}.{node.attr}")
+    return found
+
+
+def test_no_bench_module_uses_another_ones_private_names() -> None:
+    files = sorted(BENCH.glob("*.py"))
+    assert len(files) >= 8
+    bad = {p.name: u for p in files if (u := _private_uses(p))}
+    assert bad == {}
+
+
+def test_the_checker_sees_a_private_import(tmp_path: Path) -> None:
+    p = tmp_path / "m.py"
+    p.write_text("from wosplan.bench.qp import _target\nfrom wosplan.bench import e2e\ne2e._Meter\n")
+    assert _private_uses(p) == ["wosplan.bench.qp._target", "e2e._Meter"]
+
+
+def test_every_registered_module_exists() -> None:
+    assert {f"{m}.py" for m in MODULES} <= {p.name for p in BENCH.glob("*.py")}
+
+
+def test_summary_of_an_empty_sample() -> None:
+    with pytest.raises(ValidationError, match="empty"):
+        _common.summarize([])
+    s = _common.summarize([], (50, 95), allow_empty=True)
+    assert s["n"] == 0 and set(s) == {"n", "min_ms", "p50_ms", "p95_ms", "max_ms", "mean_ms"}
+    assert all(math.isnan(v) for k, v in s.items() if k != "n")
+    with pytest.raises(ValidationError, match="finite"):
+        _common.summarize([1.0, math.inf])
+
+
+def test_strict_json_replaces_non_finite_floats() -> None:
+    assert _common.strict_json({"a": [1.0, math.nan], "b": (math.inf,), "c": "x"}) == {
+        "a": [1.0, None],
+        "b": [None],
+        "c": "x",
+    }
+
+
+def test_lateness_delta_from_metrics_text_builds_its_own_histogram() -> None:
+    from wosplan.dispatch.metrics import LatencyHistogram
+    from wosplan.server.metrics import ServerCounters, render
+
+    def text(values: list[float], ticks: int) -> str:
+        h = LatencyHistogram()
+        for v in values:
+            h.observe(v)
+        disp = {"lateness": h.snapshot(), "ticks": ticks, "missed_ticks": 0, "control_hz": 100.0}
+        empty = LatencyHistogram().snapshot()
+        snap = {"ik_time": empty, "plan_time": empty, "dispatcher": disp, "requests": {}, "errors": {}}
+        return render([("fr3", snap)], ServerCounters())
+
+    m0 = _common.dispatch_metrics(text([1e-4], 1))["fr3"]
+    m1 = _common.dispatch_metrics(text([1e-4, 3e-4, 4e-4], 3))["fr3"]
+    assert m1["faulted"] is False and math.isnan(m1["lateness_max"])
+    d = _common.lateness_delta(m0, m1)
+    # two ticks in the (2e-4, 5e-4] bucket: the upper bound is the best max /metrics can tell
+    assert d["ticks"] == 2 and d["lateness_max_ms"] == pytest.approx(0.5) and not d["lateness_max_exact"]
+    assert 0.2 < d["lateness_p50_ms"] <= d["lateness_p99_ms"] <= 0.5
+    names = {n for n, _, _ in _common.parse_metrics(text([], 0))}
+    assert "wosplan_ws_connections" in names  # an unlabelled sample is parsed too
+
+
+def test_proc_readers_see_this_process() -> None:
+    import os
+
+    assert _common.proc_cpu(os.getpid()) > 0 and _common.rss_bytes() > 0
+    assert math.isnan(_common.proc_cpu(2**22 + 12345))  # no such pid
+    assert isinstance(_common.child_pids(os.getpid()), list)
+
+
+def test_paced_sends_every_slot() -> None:
+    assert [k for k, _ in _common.paced(200.0, 0.05)] == list(range(10))
+
+
+def test_echo_floor_answers_over_both_transports() -> None:
+    r = echo.run(0.2, rate=50.0)
+    for key in ("ws", "http"):
+        assert r[key]["n"] == 10 and 0 < r[key]["p50_ms"] <= r[key]["max_ms"], key
+    assert "WebSocket round trip" in echo.format_text(r)
+
+
+def _e2e_like() -> dict[str, Any]:
+    lat = {"n": 5, "min_ms": 1.0, "p50_ms": 2.0, "p90_ms": 3.0, "p99_ms": 4.0, "max_ms": 5.0, "mean_ms": 2.5}
+    floor = {"control_hz": 100.0, "ticks": 98, "missed_ticks": 2, "lateness_p99_ms": 1.0}
+    disp = {"fr3": {"ticks": 96, "missed_ticks": 4, "lateness_p99_ms": 3.0}}
+    return {"teleop_ws": {"latency": lat, "resources": {"floor": floor, "dispatch": disp}}}
+
+
+def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
+    q = qp.public(qp.run(qp.QPBenchConfig(samples=3, ruckig_samples=0, binding_samples=2)))
+    ws = {"n": 5, "min_ms": 0.5, "p50_ms": 1.0, "p90_ms": 1.5, "p99_ms": 2.0, "max_ms": 2.0, "mean_ms": 1.0}
+    r = {
+        "date": "2026-01-01 00:00 UTC",
+        "command": "wosplan bench report --quick",
+        "machine": _common.machine_info(),
+        "loadavg_start": [0.5, 0.5, 0.5],
+        "qp": q,
+        "echo": {"ws": ws, "http": ws},
+        "e2e": _e2e_like(),
+    }
+    table = {row[0]: row for row in report.rows(r)}
+    plan = table["plan, ur5, 5 waypoints at 20 Hz, durations seen before, p50"]
+    assert plan[2] == "paper's method, same requests"
+    ratio = q["plan"]["p50_ms"] / q["baseline"]["p50_ms"]
+    assert plan[4] == (f"{ratio:.3g}×" if ratio >= 0.01 else f"1/{1 / ratio:.0f}")
+    bd = next(v for k, v in table.items() if k.startswith("plan, a limit binds") and k.endswith("p99"))
+    assert bd[2] == "paper's method, same requests" and bd[4] != "–"
+    assert table["fr3 teleop reply, WebSocket, 5 poses at 25 Hz, p99"][4] == "2×"  # 4 ms / 2 ms
+    assert table["fr3 tick lateness during teleop_ws, p99"][4] == "3×"
+    assert table["fr3 missed ticks during teleop_ws"][1:] == ("4 of 100", "bare 100 Hz loop, same window",
+                                                             "2 of 100", "2×")  # fmt: skip
+    text = report.render(r)
+    assert "2026-01-01 00:00 UTC" in text and r["machine"]["cpu"] in text and "osqp" in text
+    assert text.count("\n| ") == len(table) + 1  # the header and one line per figure
