@@ -1,6 +1,7 @@
 <?xml version="1.0"?>
 <!--
   UFACTORY Lite 6 for wosplan's simulator, written by hand (not a manufacturer file).
+  "FACTS.md B3", "FACTS B6" etc.: that section of docs/robots/FACTS.md (numbers with sources).
   Kinematics: joint origins of xarm_ros2 lite6 default kinematics (FACTS.md B3); all axes z.
   Limits: FACTS.md B4, xarm_ros2 "limited" ranges (J1, J4, J6 +-0.99*pi; J2 +-150 deg;
   J3 -3.5 deg .. 0.99*pi; J5 +-124 deg); velocity 3.14 rad/s (B5); effort 50/50/32/32/32/20 N m (B5).

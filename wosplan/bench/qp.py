@@ -186,7 +186,7 @@ def _stream(cfg: QPBenchConfig, jitter: float = 0.0, baseline: bool = True) -> d
     if not baseline:
         return out
     # a pass of its own: interleaved with ours, the baseline's fresh OSQP set-ups evict our caches
-    # and inflate our p50 ~2.5x, which no daemon request sees (NOTES.md)
+    # and inflate our p50 ~2.5x, which no daemon request sees (docs/history.md)
     base = PaperBaselinePlanner(robot.limits, degree=degree, control_hz=robot.control_hz)
     for state, W, D in recorded:
         t0 = time.perf_counter()

@@ -13,7 +13,7 @@ For each v the planner is asked with ``on_infeasible = tail`` (and, as a baselin
   requested last-waypoint time the arm comes to rest (the extra delay when the stream stops);
 * ``applied``: the policy actually applied (``none``, ``tail``, or ``stretch`` as the fallback);
 * ``estimate`` [s]: the closed form ``max(0, 3 v / a_max - D)`` (a stop within one segment of
-  length T from speed v needs a peak acceleration of about 3 v / T; NOTES.md);
+  length T from speed v needs a peak acceleration of about 3 v / T; docs/design/planner.md);
 * ``stretch_delay`` [s]: for comparison, how much later the arm would rest under ``stretch``
   (all five durations scaled), and whether ``reject`` refused the request;
 * ``peak_acc`` [rad/s^2]: the largest |qdd| of the tail plan (sampled at 1 kHz), within a_max.
