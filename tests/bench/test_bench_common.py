@@ -146,7 +146,7 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
     plan = table["plan, ur5, 5 waypoints at 20 Hz, durations seen before, p50"]
     assert plan[2] == "paper's method, same requests"
     ratio = q["plan"]["p50_ms"] / q["baseline"]["p50_ms"]
-    assert plan[4] == (f"{ratio:.3g}×" if ratio >= 0.01 else f"1/{1 / ratio:.0f}")
+    assert plan[4] == (f"{ratio:.3g}×" if ratio >= 0.1 else f"1/{1 / ratio:.0f}")
     bd = next(v for k, v in table.items() if k.startswith("plan, a limit binds") and k.endswith("p99"))
     assert bd[2] == "paper's method, same requests" and bd[4] != "–"
     assert table["fr3 teleop reply, WebSocket, 5 poses at 25 Hz, p99"][4] == "2×"  # 4 ms / 2 ms

@@ -71,7 +71,7 @@ def _ratio(a: float | None, b: float | None) -> str:
     if a is None or b is None or b <= 0:
         return "–"
     r = a / b
-    return f"{r:.3g}×" if r >= 0.01 else f"1/{b / a:.0f}" if a > 0 else "0"
+    return f"{r:.3g}×" if r >= 0.1 else f"1/{b / a:.0f}" if a > 0 else "0"
 
 
 def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
