@@ -1,6 +1,9 @@
-"""Benchmarks behind ``wosplan bench``: ``qp`` (the paper's Fig. 4 timing) and, when installed, ``e2e``.
+"""Benchmarks behind ``wosplan bench`` (the benchmark CLI, also for embedded boards).
 
-Timing never fails anything: these measure and report. See ``benchmarks/`` for the scripts.
+Sub-commands are the modules listed in :data:`wosplan.bench.cli.MODULES`; what they share
+(summaries, a spawned daemon, ``/metrics``, ``/proc``, the machine) is :mod:`wosplan.bench._common`.
+``wosplan bench report`` writes ``docs/benchmarks.md``. Timing never fails anything: these measure
+and report. ``benchmarks/`` holds the same as scripts.
 """
 
 __all__: list[str] = []

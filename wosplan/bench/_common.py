@@ -419,7 +419,7 @@ def rss_bytes(pid: int | str = "self") -> int:
 # -- scripts -----------------------------------------------------------------------------------------
 def script_main(add_parser: Callable[[Any], Any], name: str, argv: Sequence[str] | None = None) -> int:
     """Run one ``wosplan bench <name>`` sub-command as a script (``benchmarks/bench_<name>.py``)."""
-    parser = argparse.ArgumentParser(prog=f"bench_{name}.py")
+    parser = argparse.ArgumentParser(prog=Path(sys.argv[0]).name or f"bench_{name}.py")
     add_parser(parser.add_subparsers(dest="bench"))
     args = parser.parse_args([name, *(sys.argv[1:] if argv is None else argv)])
     return int(args.func(args))
