@@ -53,7 +53,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -281,24 +281,43 @@ def _summ(values: list[float]) -> dict[str, float] | None:
     return summarize(values) if values else None
 
 
-def _reply_figures(
-    lat_ms: list[float], results: list[dict[str, Any]], errors: dict[str, int]
-) -> dict[str, Any]:
-    """Latency summary, plan/ik time from the replies, applied-policy counts and error codes."""
-    plan = [r["timing"]["plan_ms"] for r in results]
-    ik = [r["timing"]["ik_ms"] for r in results if r["timing"].get("ik_ms", 0.0) > 0.0]
-    applied: dict[str, int] = {}
-    for r in results:
-        a = r.get("plan", {}).get("applied", "none")
-        applied[a] = applied.get(a, 0) + 1
-    return {
-        "requests": len(lat_ms),
-        "latency": _summ(lat_ms),
-        "plan": _summ(plan),
-        "ik": _summ(ik),
-        "applied": applied,
-        "errors": errors,
-    }
+def _count(counts: dict[str, int], key: str) -> None:
+    counts[key] = counts.get(key, 0) + 1
+
+
+@dataclass
+class _Replies:
+    """The replies of one stream of requests: latencies [ms], results, error codes and the limits
+    named by refusals."""
+
+    lat: list[float] = field(default_factory=list)
+    results: list[dict[str, Any]] = field(default_factory=list)
+    errors: dict[str, int] = field(default_factory=dict)
+    limits: dict[str, int] = field(default_factory=dict)
+
+    def add(self, ms: float, ok: bool, res: dict[str, Any]) -> None:
+        self.lat.append(ms)
+        if ok:
+            self.results.append(res)
+            return
+        _count(self.errors, res["code"])
+        if lim := res.get("details", {}).get("limit"):
+            _count(self.limits, lim)
+
+    def figures(self) -> dict[str, Any]:
+        """Latency summary, plan/ik time from the replies, applied-policy counts and error codes."""
+        applied: dict[str, int] = {}
+        for r in self.results:
+            _count(applied, r.get("plan", {}).get("applied", "none"))
+        timing = [r["timing"] for r in self.results]
+        return {
+            "requests": len(self.lat),
+            "latency": _summ(self.lat),
+            "plan": _summ([t["plan_ms"] for t in timing]),
+            "ik": _summ([t["ik_ms"] for t in timing if t.get("ik_ms", 0.0) > 0.0]),
+            "applied": applied,
+            "errors": self.errors,
+        }
 
 
 def _rest(s: _Served, robots: tuple[str, ...] = ("fr3",), settle: float = 0.6) -> None:
@@ -361,17 +380,10 @@ class _Client:
 
 def _collect(client: _Client, robot: str, kind: str, payloads: Iterator[dict[str, Any]]) -> dict[str, Any]:
     """Send every payload (the iterator paces them); the reply figures."""
-    lat: list[float] = []
-    results: list[dict[str, Any]] = []
-    errors: dict[str, int] = {}
+    replies = _Replies()
     for payload in payloads:
-        ms, ok, res = client.move(robot, kind, payload)
-        lat.append(ms)
-        if ok:
-            results.append(res)
-        else:
-            errors[res["code"]] = errors.get(res["code"], 0) + 1
-    return _reply_figures(lat, results, errors)
+        replies.add(*client.move(robot, kind, payload))
+    return replies.figures()
 
 
 # -- scenarios -------------------------------------------------------------------------------------
@@ -392,17 +404,10 @@ def _offline(s: _Served, seconds: float) -> dict[str, Any]:
         for k, _ in paced(2.5, seconds):
             yield {"waypoints": line if k % 2 == 0 else circle, "on_infeasible": "stretch"}
 
-    out = {"line": None, "circle": None}
-    lat = {"line": [], "circle": []}  # type: dict[str, list[Any]]
+    replies = {"line": _Replies(), "circle": _Replies()}
     for k, p in enumerate(payloads()):
-        ms, ok, res = client.move("fr3", "rt-move-cartesian", p)
-        lat["line" if k % 2 == 0 else "circle"].append((ms, ok, res))
-    for key, rows in lat.items():
-        errors: dict[str, int] = {}
-        for _, ok, res in rows:
-            if not ok:
-                errors[res["code"]] = errors.get(res["code"], 0) + 1
-        out[key] = _reply_figures([r[0] for r in rows], [r[2] for r in rows if r[1]], errors)
+        replies["line" if k % 2 == 0 else "circle"].add(*client.move("fr3", "rt-move-cartesian", p))
+    out = {key: r.figures() for key, r in replies.items()}
     return {"waypoints": {"line": 7, "circle": 18}, **out}
 
 
@@ -517,7 +522,6 @@ def _streaming_case(
     op = _operator(home, t0)
     D = 1.0 / rate
     client = _Client(s, "ws")
-    dropped = [0]
 
     def payloads() -> Iterator[dict[str, Any]]:
         for _, t_k in paced(rate, seconds):
@@ -529,32 +533,21 @@ def _streaming_case(
                 wps = [{"q": op(t).tolist(), "duration": D} for t in taus]
             yield {"waypoints": wps, "on_infeasible": policy}
 
-    lat: list[float] = []
-    results: list[dict[str, Any]] = []
-    errors: dict[str, int] = {}
-    limits: dict[str, int] = {}
+    replies = _Replies()
     try:
         for p in payloads():
-            ms, ok, res = client.move("fr3", "rt-move-joint", p)
-            lat.append(ms)
-            if ok:
-                results.append(res)
-                dropped[0] += int(res.get("dropped_waypoints", 0))
-            else:
-                errors[res["code"]] = errors.get(res["code"], 0) + 1
-                lim = res.get("details", {}).get("limit")
-                if lim:
-                    limits[lim] = limits.get(lim, 0) + 1
+            replies.add(*client.move("fr3", "rt-move-joint", p))
     finally:
         client.close()
     t_end = time.perf_counter() + offset
     time.sleep(0.05)
-    figs = _reply_figures(lat, results, errors)
+    results = replies.results
+    figs = replies.figures()
     ext = [r["plan"]["tail_extension"] for r in results if r.get("plan", {}).get("applied") == "tail"]
-    figs["refused"] = sum(errors.values())
-    figs["refused_limits"] = limits
+    figs["refused"] = sum(replies.errors.values())
+    figs["refused_limits"] = replies.limits
     figs["tail_extension_mean_s"] = float(np.mean(ext)) if ext else 0.0
-    figs["dropped_waypoints"] = dropped[0]
+    figs["dropped_waypoints"] = sum(int(r.get("dropped_waypoints", 0)) for r in results)
     lag = err = math.nan
     if results:
         data = _ok(s, "GET", f"/v1/robots/fr3/trace?last={seconds + 2.0:.3f}")
