@@ -44,20 +44,13 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from wosplan.bench._common import format_summary, summarize, summary_header
+from wosplan.bench._common import format_summary, free_port, spawn_daemon, summarize, summary_header
 from wosplan.errors import WosplanError
 
 __all__ = ["add_parser", "run", "run_cli"]
 
 #: Teleop stream (as ``bench e2e``'s): waypoints, spacing [s], rate [Hz].
 TELEOP_N, TELEOP_D, TELEOP_HZ = 5, 0.04, 25.0
-_SCRUB_ENV = ("WOSPLAN_TOKEN", "WOSPLAN_CLOCK", "WOSPLAN_GUI", "WOSPLAN_HOST", "WOSPLAN_PORT")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait(cond: Any, what: str, timeout: float = 30.0) -> Any:
@@ -76,7 +69,7 @@ def _own_broker() -> Iterator[str]:
     exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
     if not os.access(exe, os.X_OK):
         raise WosplanError("no --broker given and mosquitto is not installed (apt-get install mosquitto)")
-    port = _free_port()
+    port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         conf = os.path.join(tmp, "mosquitto.conf")
         with open(conf, "w") as f:
@@ -98,42 +91,6 @@ def _own_broker() -> Iterator[str]:
 def _listening(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-@contextlib.contextmanager
-def _daemon(broker: str, name: str, state_hz: float) -> Iterator[tuple[str, int]]:
-    """``wosplan serve --mqtt`` as a child process; yields ``(http_url, pid)``; SIGINT on exit."""
-    import httpx
-
-    port = _free_port()
-    cmd = [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--log-level", "warning",
-           "--mqtt", broker, "--mqtt-name", name, "--mqtt-state-hz", f"{state_hz:g}"]  # fmt: skip
-    env = {k: v for k, v in os.environ.items() if k not in _SCRUB_ENV}
-    url = f"http://127.0.0.1:{port}"
-    with tempfile.TemporaryFile(mode="w+b") as errlog:
-        proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog, env=env
-        )
-        try:
-
-            def up() -> bool:
-                if proc.poll() is not None:
-                    errlog.seek(0)
-                    raise WosplanError(f"the daemon exited: {errlog.read().decode(errors='replace')[-1500:]}")
-                with contextlib.suppress(httpx.TransportError):
-                    return httpx.get(url + "/healthz", timeout=1.0).status_code == 200
-                return False
-
-            _wait(up, "the daemon to start", 60.0)
-            yield url, proc.pid
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(10)
 
 
 class _Mqtt:
@@ -347,7 +304,8 @@ def run(
     name = f"bench{uuid.uuid4().hex[:6]}"
     with contextlib.ExitStack() as stack:
         url_broker = broker or stack.enter_context(_own_broker())
-        url, _pid = stack.enter_context(_daemon(url_broker, name, state_hz))
+        mqtt_args = ["--mqtt", url_broker, "--mqtt-name", name, "--mqtt-state-hz", f"{state_hz:g}"]
+        url = stack.enter_context(spawn_daemon(extra_args=mqtt_args)).url
         home = httpx.get(url + "/v1/robots/fr3/state", timeout=10).json()["pose"]
         parts = urlsplit(url_broker)
         public = f"{parts.scheme}://{parts.hostname}:{parts.port or ''}"  # no credentials in the output
