@@ -12,8 +12,15 @@ import time
 from server_util import running_server
 from websockets.sync.client import connect
 
-from wosplan.bench.soak import _raw_close, metrics_snapshot, parse_metrics
+from wosplan.bench._common import parse_metrics
+from wosplan.bench.soak import _raw_close
 from wosplan.server.ws import Outbox
+
+
+def _ws_connections(server) -> float:
+    """Open WebSocket connections, from ``/metrics``."""
+    samples = parse_metrics(server.get("/metrics").text)
+    return sum(v for name, _, v in samples if name == "wosplan_ws_connections")
 
 
 def _recv_until(ws, pred, timeout=10.0):
@@ -142,11 +149,9 @@ def test_requests_in_flight_when_the_client_drops_are_each_counted(server):
     while _ws_requests(server, "ur5") - n0 < sent and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _ws_requests(server, "ur5") - n0 == sent
-    while metrics_snapshot(server.get("/metrics").text)["_daemon"]["ws_connections"] and (
-        time.monotonic() < deadline
-    ):
+    while _ws_connections(server) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert metrics_snapshot(server.get("/metrics").text)["_daemon"]["ws_connections"] == 0
+    assert _ws_connections(server) == 0
     server.advance(0.5)
 
 
