@@ -49,6 +49,7 @@ from wosplan.server.schemas import (
     SimAnswer,
     TraceAnswer,
 )
+from wosplan.server.ui import install as install_dashboard
 from wosplan.service.cell import CellService
 from wosplan.service.robot import RobotService
 
@@ -520,6 +521,7 @@ def create_app(
 
     app.include_router(v1)
     ws_module.install(app, daemon)
+    install_dashboard(app, cell_service)  # GET / and /ui/: the live dashboard (wosplan.server.ui)
     _document_auth(app, token is not None)
     return app
 

@@ -1,0 +1,369 @@
+// The dashboard: talks to the daemon only through its public API (HTTP /v1, the WebSocket /v1/ws
+// and /metrics), with the token when the daemon has one. Rates are modest on purpose: one `state`
+// subscription for all robots at STATE_HZ, /metrics every METRICS_S, /trace only on demand.
+import { Scene, COLOURS } from './scene.js';
+import { History, Plots, WINDOW } from './plots.js';
+
+const params = new URLSearchParams(location.search);
+const STATE_HZ = Number(params.get('rate')) || 20; // [Hz] of wall time
+const METRICS_S = 2.0;
+const TOKEN_KEY = 'wosplan-token';
+const TERMINAL = new Set(['succeeded', 'cancelled', 'aborted']);
+
+const $ = sel => document.querySelector(sel);
+const el = (tag, attrs = {}, text = '') => {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (text) e.textContent = text;
+  return e;
+};
+
+const stats = { since: performance.now(), wsBytes: 0, wsFrames: 0, httpBytes: 0, httpRequests: 0 };
+let token = sessionStorage.getItem(TOKEN_KEY);
+let robots = [];           // /v1/robots entries
+const state = {};          // robot id -> latest state
+const history = {};        // robot id -> History
+const robotStatus = {};    // robot id -> {motion: {id, status}, fault, reason, events: []}
+const motionStatus = {};   // motion id -> status
+let lastMove = null;       // {robot, motion_id, status}
+let selected = null, joint = 0, plotDirty = false;
+let scene = null, plots = null, ws = null, sceneReady = false, started = false, lockstep = false;
+const pathJobs = {};       // robot id -> {running, next}
+
+class DaemonError extends Error {
+  constructor(status, err) {
+    super(err.message);
+    this.status = status; this.code = err.code; this.details = err.details || {};
+  }
+}
+
+function headers() { return token ? { Authorization: `Bearer ${token}` } : {}; }
+
+async function request(method, path, body, asText = false) {
+  const init = { method, headers: headers() };
+  if (body !== undefined) { init.headers['Content-Type'] = 'application/json'; init.body = JSON.stringify(body); }
+  let res;
+  try { res = await fetch(path, init); } catch (e) {
+    throw new DaemonError(0, { code: 'unreachable_daemon', message: `the daemon did not answer ${method} ${path} (${e.message})` });
+  }
+  const text = await res.text();
+  stats.httpBytes += text.length; stats.httpRequests++;
+  if (!res.ok) {
+    let err;
+    try { err = JSON.parse(text).error; } catch { err = null; }
+    throw new DaemonError(res.status, err || { code: `http_${res.status}`, message: text || res.statusText });
+  }
+  return asText ? text : JSON.parse(text);
+}
+
+// The daemon's error message, as it sent it.
+function showError(e) {
+  const box = $('#message');
+  box.textContent = e instanceof DaemonError ? `${e.code}: ${e.message}` : String(e.message || e);
+  box.hidden = false;
+}
+function clearError() { $('#message').hidden = true; $('#message').textContent = ''; }
+async function act(fn) {
+  try { const out = await fn(); clearError(); return out; } catch (e) { showError(e); return null; }
+}
+
+// -- start-up and the token ------------------------------------------------------------------------
+function askToken(e, tried) {
+  const form = $('#token-form');
+  $('#token-message').textContent = tried
+    ? `The daemon refused this token. It said: ${e.message}`
+    : `This daemon needs a token. It said: ${e.message}`;
+  form.hidden = false;
+  $('#main').hidden = true;
+  $('#connection').textContent = 'token needed';
+  $('#connection').className = 'pill bad';
+  $('#token-input').focus();
+}
+
+$('#token-form').addEventListener('submit', ev => {
+  ev.preventDefault();
+  token = $('#token-input').value.trim();
+  sessionStorage.setItem(TOKEN_KEY, token);
+  start(true);
+});
+
+async function start(tried = false) {
+  try {
+    robots = (await request('GET', '/v1/robots')).robots;
+  } catch (e) {
+    if (e.status === 401) { sessionStorage.removeItem(TOKEN_KEY); askToken(e, tried); return; }
+    showError(e);
+    return;
+  }
+  $('#token-form').hidden = true;
+  $('#main').hidden = false;
+  if (started) return;
+  started = true;
+  buildUi();
+  connect();
+  act(async () => {
+    const sim = await request('GET', '/v1/sim');
+    lockstep = sim.clock === 'lockstep';
+    $('#clock').textContent = `${sim.clock} clock`;
+    $('#advance-row').hidden = !lockstep;
+  });
+  pollMetrics();
+  setInterval(pollMetrics, METRICS_S * 1000);
+  setInterval(() => { if (plotDirty) drawPlots(); }, 200);
+  loadScene();
+  selectRobot(robots[0].id);
+}
+
+function buildUi() {
+  const list = $('#robots'), select = $('#robot-select');
+  robots.forEach((r, i) => {
+    history[r.id] = new History();
+    robotStatus[r.id] = { motion: null, fault: null, reason: null, events: [] };
+    const li = el('li', { 'data-robot': r.id, style: `--c: ${COLOURS[i % COLOURS.length]}` });
+    li.append(el('b', {}, r.id), ` ${r.model} · ${r.dof} joints · ${r.control_hz} Hz${r.gripper ? ' · ' + r.gripper : ''}`);
+    li.append(el('div', { class: 'motion' }, 'no motion yet'), el('div', { class: 'fault' }), el('div', { class: 'events' }));
+    list.append(li);
+    select.append(el('option', { value: r.id }, r.id));
+  });
+  select.addEventListener('change', () => selectRobot(select.value));
+  $('#joint-select').addEventListener('change', () => { joint = Number($('#joint-select').value); drawPlots(); });
+  for (const b of document.querySelectorAll('[data-jog]')) b.addEventListener('click', () => jog(b.dataset.jog));
+  $('#stop').addEventListener('click', () => act(async () => noteMove(await request('POST', `/v1/robots/${selected}/stop`))));
+  $('#gripper-open').addEventListener('click', () => gripper('open'));
+  $('#gripper-close').addEventListener('click', () => gripper('close'));
+  $('#advance').addEventListener('click', advance);
+  plots = new Plots({ q: $('#plot-q'), err: $('#plot-err'), qd: $('#plot-qd'), qdd: $('#plot-qdd') });
+}
+
+function selectRobot(id) {
+  selected = id;
+  $('#robot-select').value = id;
+  const r = robots.find(x => x.id === id);
+  const js = $('#joint-select');
+  js.replaceChildren(...r.joint_names.map((n, i) => el('option', { value: i }, `${i + 1}: ${n}`)));
+  joint = Math.min(joint, r.dof - 1);
+  js.value = joint;
+  $('#plot-robot').textContent = id;
+  drawPlots();
+  refreshTrace(id, WINDOW);
+}
+
+// -- WebSocket: state and motion topics --------------------------------------------------------------
+function connect() {
+  const q = token ? `?token=${encodeURIComponent(token)}` : '';
+  ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/v1/ws${q}`);
+  ws.onopen = () => {
+    $('#connection').textContent = 'live'; $('#connection').className = 'pill ok';
+    ws.send(JSON.stringify({ id: 'sub-state', type: 'subscribe', payload: { topic: 'state', rate_hz: STATE_HZ } }));
+    ws.send(JSON.stringify({ id: 'sub-motion', type: 'subscribe', payload: { topic: 'motion' } }));
+  };
+  ws.onmessage = ev => {
+    stats.wsBytes += ev.data.length; stats.wsFrames++;
+    const msg = JSON.parse(ev.data);
+    if (msg.topic === 'state') onState(msg.robot_id, msg.data);
+    else if (msg.topic === 'motion') onMotion(msg.robot_id, msg.data);
+    else if (msg.ok === false) showError(new DaemonError(0, msg.error));
+  };
+  ws.onclose = () => {
+    $('#connection').textContent = 'disconnected'; $('#connection').className = 'pill bad';
+    setTimeout(connect, 2000);
+  };
+}
+
+function onState(id, s) {
+  state[id] = s;
+  if (history[id] && history[id].push(s) && id === selected) plotDirty = true;
+  if (scene) {
+    scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+    if (s.motion && s.motion.status === 'active') scene.addTrailPoint(id, s.motion.id, s.pose);
+  }
+  const st = robotStatus[id];
+  if (st && s.motion && !motionStatus[s.motion.id]) setMotion(id, s.motion.id, s.motion.status);
+  if (st && s.fault !== st.fault) { st.fault = s.fault; renderStatus(id); }
+  const t = Math.max(...Object.values(state).map(x => x.time));
+  $('#sim-time').textContent = `t = ${t.toFixed(2)} s`;
+}
+
+function onMotion(id, ev) {
+  setMotion(id, ev.id, ev.status);
+  const st = robotStatus[id];
+  st.events.unshift(`${ev.id} ${ev.status}`);
+  st.events.length = Math.min(st.events.length, 5);
+  renderStatus(id);
+  if (ev.status === 'aborted') {
+    act(async () => { st.reason = (await request('GET', `/v1/robots/${id}/motions/${ev.id}`)).reason || null; renderStatus(id); });
+  }
+  if (TERMINAL.has(ev.status)) drawFinishedPath(id, ev.id);
+}
+
+function setMotion(id, mid, status) {
+  motionStatus[mid] = status;
+  const st = robotStatus[id];
+  if (st) { st.motion = { id: mid, status }; renderStatus(id); }
+  if (lastMove && lastMove.motion_id === mid) { lastMove.status = status; renderLastMove(); }
+}
+
+function renderStatus(id) {
+  const st = robotStatus[id], li = document.querySelector(`#robots li[data-robot="${id}"]`);
+  if (!li) return;
+  const m = li.querySelector('.motion');
+  if (st.motion) {
+    m.replaceChildren('motion ', el('span', { class: `status-${st.motion.status}` }, `${st.motion.id} ${st.motion.status}`));
+  }
+  const fault = st.fault ? `fault: ${typeof st.fault === 'string' ? st.fault : JSON.stringify(st.fault)}` : '';
+  li.querySelector('.fault').textContent = [fault, st.reason ? `last abort: ${st.reason}` : ''].filter(Boolean).join(' · ');
+  li.querySelector('.events').textContent = st.events.join(' · ');
+}
+
+function renderLastMove() {
+  $('#last-move').replaceChildren(lastMove
+    ? el('span', { class: `status-${lastMove.status}`, 'data-motion': lastMove.motion_id }, `${lastMove.motion_id} ${lastMove.status}`)
+    : '–');
+}
+
+function noteMove(ans) {
+  lastMove = { robot: selected, motion_id: ans.motion_id, status: motionStatus[ans.motion_id] || 'active' };
+  renderLastMove();
+  return ans;
+}
+
+// -- control panel ----------------------------------------------------------------------------------
+function jog(dir) {
+  return act(async () => {
+    const s = state[selected];
+    if (!s) throw new Error(`no state of ${selected} yet`);
+    const pose = s.pose.slice();
+    pose['xyz'.indexOf(dir[1])] += (dir[0] === '-' ? -1 : 1) * Number($('#jog-step').value);
+    const body = { waypoints: [{ pose, duration: Number($('#jog-duration').value) }] };
+    return noteMove(await request('POST', `/v1/robots/${selected}/rt-move-cartesian`, body));
+  });
+}
+
+function gripper(action) {
+  const id = selected;
+  $('#last-move').textContent = `gripper ${action}… (answers once the fingers stop)`;
+  return act(async () => {
+    const ans = await request('POST', `/v1/robots/${id}/gripper`, { action });
+    $('#last-move').textContent = `gripper ${ans.action}: width ${ans.width.toFixed(4)} m${ans.grasped ? ', grasped' : ''}`;
+  });
+}
+
+function advance() {
+  const seconds = Number($('#advance-seconds').value);
+  return act(async () => {
+    const ans = await request('POST', '/v1/sim/advance', { seconds });
+    $('#sim-time').textContent = `t = ${ans.time.toFixed(2)} s`;
+    await refreshTrace(selected, Math.min(seconds + 0.05, WINDOW));
+  });
+}
+
+// -- /trace: history for the plots and the path of finished motions --------------------------------
+async function refreshTrace(id, last) {
+  await act(async () => {
+    const tr = await request('GET', `/v1/robots/${id}/trace?last=${last}`);
+    if (history[id].merge(tr) && id === selected) drawPlots();
+  });
+}
+
+function drawPlots() {
+  plotDirty = false;
+  if (plots && selected) plots.draw(selected, joint, history[selected]);
+}
+
+// One job per robot at a time; a motion that finishes meanwhile replaces the queued one.
+function drawFinishedPath(id, mid) {
+  const job = pathJobs[id] || (pathJobs[id] = { running: false, next: null });
+  job.next = mid;
+  if (job.running) return;
+  job.running = true;
+  (async () => {
+    while (job.next) {
+      const m = job.next; job.next = null;
+      await act(async () => {
+        const info = await request('GET', `/v1/robots/${id}/motions/${m}`);
+        const now = state[id] ? state[id].time : info.start_time + info.duration;
+        const last = Math.min(60, Math.max(now - info.start_time, 0) + 0.05);
+        const tr = await request('GET', `/v1/robots/${id}/trace?last=${last}`);
+        const end = info.start_time + info.duration + 1e-9;
+        const rows = tr.q_ref.filter((_, i) => tr.t[i] >= info.start_time - 1e-9 && tr.t[i] <= end);
+        if (scene && sceneReady) scene.setPathFromJoints(id, m, rows);
+        if (history[id].merge(tr) && id === selected) plotDirty = true;
+      });
+    }
+    job.running = false;
+  })();
+}
+
+// -- 3D scene -------------------------------------------------------------------------------------
+async function loadScene() {
+  await act(async () => {
+    scene = new Scene($('#scene'));
+    const entries = (await request('GET', '/v1/ui/scene')).robots;
+    await Promise.all(entries.map((e, i) => scene.addRobot(e, headers(), COLOURS[i % COLOURS.length])));
+    for (const [id, s] of Object.entries(state)) scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+    sceneReady = true;
+    $('#scene-status').textContent = `${entries.length} robots · drag to orbit, wheel to zoom`;
+  });
+}
+
+// -- /metrics: dispatcher lateness and missed ticks ------------------------------------------------
+function parseMetrics(text) {
+  const out = {};
+  for (const line of text.split('\n')) {
+    const m = /^(\w+)\{([^}]*)\}\s+(\S+)$/.exec(line);
+    if (!m) continue;
+    const labels = Object.fromEntries([...m[2].matchAll(/(\w+)="((?:[^"\\]|\\.)*)"/g)].map(x => [x[1], x[2]]));
+    if (!labels.robot) continue;
+    const r = out[labels.robot] || (out[labels.robot] = { buckets: [] });
+    const v = Number(m[3]);
+    if (m[1] === 'wosplan_tick_lateness_seconds_bucket') r.buckets.push([labels.le === '+Inf' ? Infinity : Number(labels.le), v]);
+    else if (m[1] === 'wosplan_tick_lateness_seconds_sum') r.sum = v;
+    else if (m[1] === 'wosplan_tick_lateness_seconds_count') r.count = v;
+    else if (m[1] === 'wosplan_dispatcher_ticks_total') r.ticks = v;
+    else if (m[1] === 'wosplan_missed_ticks_total') r.missed = v;
+    else if (m[1] === 'wosplan_late_offers_total') r.lateOffers = v;
+  }
+  return out;
+}
+
+function p99Bound(r) { // the smallest bucket bound holding 99 % of the ticks (Prometheus buckets are cumulative)
+  const b = r.buckets.slice().sort((x, y) => x[0] - y[0]);
+  const total = r.count || (b.length ? b[b.length - 1][1] : 0);
+  if (!total) return null;
+  const hit = b.find(([, c]) => c >= 0.99 * total);
+  return hit ? hit[0] : null;
+}
+
+const ms = v => (v == null || !Number.isFinite(v) ? '–' : `${(v * 1e3).toFixed(3)} ms`);
+
+async function pollMetrics() {
+  if (document.hidden) return;
+  await act(async () => {
+    const m = parseMetrics(await request('GET', '/metrics', undefined, true));
+    const rows = robots.map(r => {
+      const x = m[r.id] || { buckets: [] };
+      const tr = el('tr', { 'data-robot': r.id });
+      tr.append(el('td', {}, r.id), el('td', {}, String(x.ticks ?? '–')), el('td', { class: 'missed' }, String(x.missed ?? '–')),
+        el('td', {}, String(x.lateOffers ?? '–')), el('td', {}, ms(x.count ? x.sum / x.count : null)), el('td', {}, ms(p99Bound(x))));
+      return tr;
+    });
+    $('#metrics tbody').replaceChildren(...rows);
+  });
+}
+
+// -- for tests and the curious: what the page holds ------------------------------------------------
+window.wosplanDashboard = {
+  get started() { return started; },
+  get sceneReady() { return sceneReady; },
+  robots: () => robots.map(r => r.id),
+  state: id => state[id] || null,
+  status: id => robotStatus[id] || null,
+  lastMove: () => lastMove,
+  plotData: () => (plots ? plots.data() : null),
+  selectRobot, selectJoint: j => { joint = j; $('#joint-select').value = j; drawPlots(); },
+  pathPoints: id => (scene ? scene.pathPoints(id) : []),
+  stats: () => ({ ...stats, seconds: (performance.now() - stats.since) / 1000 }),
+  stateRate: STATE_HZ,
+};
+
+start();

@@ -1,0 +1,89 @@
+// Tracking plots of one robot and one joint over the last WINDOW seconds of robot clock:
+// q_ref against measured q, the tracking error, qd_ref and qdd_ref. Rows come from /trace (one per
+// dispatcher tick) and from the state topic (live); a /trace answer replaces the live rows it covers.
+import uPlot from 'uplot';
+
+export const WINDOW = 10.0; // [s]
+
+// Per robot: rows {t, q_ref, q, qd_ref, qdd_ref} sorted by t, the last WINDOW seconds.
+export class History {
+  constructor() { this.rows = []; }
+
+  push(s) {
+    const last = this.rows[this.rows.length - 1];
+    if (last && s.time <= last.t + 1e-9) return false;
+    this.rows.push({ t: s.time, q_ref: s.q_ref, q: s.q, qd_ref: s.qd_ref, qdd_ref: s.qdd_ref });
+    this._trim();
+    return true;
+  }
+
+  merge(tr) {
+    const n = tr.t.length;
+    if (!n) return false;
+    const a = tr.t[0] - 1e-9, b = tr.t[n - 1] + 1e-9;
+    const kept = this.rows.filter(r => r.t < a || r.t > b);
+    const fresh = tr.t.map((t, i) => ({ t, q_ref: tr.q_ref[i], q: tr.q[i], qd_ref: tr.qd_ref[i], qdd_ref: tr.qdd_ref[i] }));
+    this.rows = kept.concat(fresh).sort((x, y) => x.t - y.t);
+    this._trim();
+    return true;
+  }
+
+  _trim() {
+    const n = this.rows.length;
+    if (!n) return;
+    const t0 = this.rows[n - 1].t - WINDOW;
+    let i = 0;
+    while (i < n && this.rows[i].t < t0) i++;
+    if (i) this.rows.splice(0, i);
+  }
+}
+
+function chart(el, title, series, unit, scale = 1) {
+  const colours = ['#2f6fde', '#e07b00'];
+  return new uPlot({
+    title, width: el.clientWidth || 420, height: 150,
+    scales: { x: { time: false } },
+    legend: { live: false },
+    cursor: { show: false },
+    axes: [{ label: 't [s]', size: 30 },
+      { label: unit, size: 55, values: (u, splits) => splits.map(v => +(v * scale).toPrecision(3)) }],
+    series: [{}, ...series.map((label, i) => ({ label, stroke: colours[i], width: 1.5, points: { show: false } }))],
+  }, [[], ...series.map(() => [])], el);
+}
+
+export class Plots {
+  constructor(els) {
+    this.q = chart(els.q, 'position', ['q_ref', 'q'], 'rad');
+    this.err = chart(els.err, 'tracking error q_ref − q', ['error'], 'mrad', 1e3); // data in rad
+    this.qd = chart(els.qd, 'velocity reference', ['qd_ref'], 'rad/s');
+    this.qdd = chart(els.qdd, 'acceleration reference', ['qdd_ref'], 'rad/s²');
+    this.charts = [this.q, this.err, this.qd, this.qdd];
+    this.robot = null;
+    this.joint = 0;
+    this.version = 0;
+    new ResizeObserver(() => {
+      for (const [c, el] of [[this.q, els.q], [this.err, els.err], [this.qd, els.qd], [this.qdd, els.qdd]]) {
+        c.setSize({ width: el.clientWidth || 420, height: 150 });
+      }
+    }).observe(els.q);
+  }
+
+  draw(robot, joint, history) {
+    const j = joint, rows = history.rows;
+    const t = rows.map(r => r.t);
+    this.q.setData([t, rows.map(r => r.q_ref[j]), rows.map(r => r.q[j])]);
+    this.err.setData([t, rows.map(r => r.q_ref[j] - r.q[j])]);
+    this.qd.setData([t, rows.map(r => r.qd_ref[j])]);
+    this.qdd.setData([t, rows.map(r => r.qdd_ref[j])]);
+    this.robot = robot; this.joint = j; this.version++;
+  }
+
+  // What is plotted, exactly as the charts hold it (for tests and for anyone curious).
+  data() {
+    return {
+      robot: this.robot, joint: this.joint, version: this.version,
+      t: Array.from(this.q.data[0]), q_ref: Array.from(this.q.data[1]), q: Array.from(this.q.data[2]),
+      error: Array.from(this.err.data[1]), qd_ref: Array.from(this.qd.data[1]), qdd_ref: Array.from(this.qdd.data[1]),
+    };
+  }
+}
