@@ -1,0 +1,176 @@
+"""The dashboard in a real browser against a real lockstep daemon (no token).
+
+The page is driven through its own controls (jog, advance) and checked against the daemon's API:
+the motion's status, ``/trace`` for the plotted values, and the IK target for the drawn TCP path.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import open_page
+from server_util import running_server
+
+ROBOTS = {"fr3", "lite6", "ur5"}
+READY = "window.wosplanDashboard && window.wosplanDashboard.sceneReady"
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    with running_server() as served:
+        yield served
+
+
+@pytest.fixture(scope="module")
+def page(daemon, browser):  # daemon first: it stops after the browser
+    pg, log = open_page(browser, daemon.url + "/")
+    pg.wait_for_function(READY, timeout=60_000)
+    pg.log = log
+    yield pg
+    pg.close()
+
+
+def jog_and_advance(page, daemon, robot: str, direction: str, step: float, duration: float) -> dict:
+    """Jog through the page's buttons, run the clock through the page; the daemon's motion record."""
+    page.select_option("#robot-select", robot)
+    page.fill("#jog-step", str(step))
+    page.fill("#jog-duration", str(duration))
+    before = page.evaluate("JSON.stringify(window.wosplanDashboard.lastMove())")
+    page.click(f'[data-jog="{direction}"]')
+    page.wait_for_function(
+        f"JSON.stringify(window.wosplanDashboard.lastMove()) !== {before!r} "
+        "&& window.wosplanDashboard.lastMove() !== null"
+    )
+    move = page.evaluate("window.wosplanDashboard.lastMove()")
+    assert move["robot"] == robot and page.locator("#message").is_hidden(), page.inner_text("#message")
+    page.fill("#advance-seconds", str(duration + 0.2))
+    page.click("#advance")
+    return move
+
+
+def test_page_loads_without_console_errors_and_lists_the_cell(page, daemon):
+    ids = set(page.locator("#robots li").evaluate_all("els => els.map(e => e.dataset.robot)"))
+    assert ids == ROBOTS == {r["id"] for r in daemon.ok("GET", "/v1/robots")["robots"]}
+    assert set(page.evaluate("window.wosplanDashboard.robots()")) == ROBOTS
+    page.wait_for_function("['fr3','lite6','ur5'].every(r => window.wosplanDashboard.state(r))")
+    assert page.inner_text("#connection") == "live"
+    assert "lockstep" in page.inner_text("#clock")
+    page.wait_for_selector("#metrics tbody tr[data-robot=ur5]")
+    assert page.log.errors == []
+
+
+def test_jog_through_the_page_succeeds_in_the_daemon_and_on_the_page(page, daemon):
+    move = jog_and_advance(page, daemon, "fr3", "+z", 0.05, 0.5)
+    mid = move["motion_id"]
+    page.wait_for_function("window.wosplanDashboard.lastMove().status === 'succeeded'")
+    rec = daemon.ok("GET", f"/v1/robots/fr3/motions/{mid}")
+    assert rec["status"] == "succeeded"
+    assert page.inner_text("#last-move") == f"{mid} succeeded"
+    page.wait_for_function(
+        "document.querySelector('#robots li[data-robot=fr3] .motion').textContent"
+        f".includes('{mid} succeeded')"
+    )
+    assert page.log.errors == []
+
+
+def test_plotted_reference_equals_trace_and_the_path_ends_at_the_target(page, daemon):
+    start_pose = daemon.state("lite6")["pose"]
+    move = jog_and_advance(page, daemon, "lite6", "-x", 0.04, 0.6)
+    page.wait_for_function("window.wosplanDashboard.lastMove().status === 'succeeded'")
+    rec = daemon.ok("GET", f"/v1/robots/lite6/motions/{move['motion_id']}")
+    tr = daemon.trace("lite6", last=10)
+    mid_t = rec["start_time"] + rec["duration"] / 2
+    k = int(np.argmin(np.abs(tr["t"] - mid_t)))
+    t_k = float(tr["t"][k])
+    for joint in (1, 2):
+        page.select_option("#joint-select", str(joint))
+        page.wait_for_function(
+            f"(d => d.robot === 'lite6' && d.joint === {joint} && d.t.some(t => Math.abs(t - {t_k}) < 1e-9))"
+            "(window.wosplanDashboard.plotData())"
+        )
+        data = page.evaluate("window.wosplanDashboard.plotData()")
+        i = int(np.argmin(np.abs(np.asarray(data["t"]) - t_k)))
+        assert abs(data["t"][i] - t_k) < 1e-9
+        assert abs(data["q_ref"][i] - tr["q_ref"][k, joint]) <= 1e-6
+        assert abs(data["q"][i] - tr["q"][k, joint]) <= 1e-6
+        assert abs(data["qd_ref"][i] - tr["qd_ref"][k, joint]) <= 1e-6
+        assert abs(data["qdd_ref"][i] - tr["qdd_ref"][k, joint]) <= 1e-6
+        assert abs(data["error"][i] - (tr["q_ref"][k, joint] - tr["q"][k, joint])) <= 1e-6
+        assert abs(tr["qd_ref"][k, joint]) > 1e-3  # mid-motion: the compared values are not all zero
+    # the drawn TCP path (the URDF's forward kinematics over the motion's q_ref, in the browser)
+    # ends where the move asked for: the start pose moved 4 cm along -x of the base frame
+    page.wait_for_function(
+        "window.wosplanDashboard.pathPoints('lite6').length > 10", timeout=20_000
+    )
+    pts = np.asarray(page.evaluate("window.wosplanDashboard.pathPoints('lite6')"))
+    target = np.asarray(start_pose[:3]) + np.array([-0.04, 0.0, 0.0])
+    assert np.linalg.norm(pts[-1] - target) < 2e-3, (pts[-1], target)
+    assert np.linalg.norm(pts[0] - np.asarray(start_pose[:3])) < 2e-3
+    assert page.log.errors == []
+
+
+def test_error_message_is_shown_as_the_daemon_sent_it(page, daemon):
+    page.select_option("#robot-select", "ur5")
+    page.fill("#jog-step", "0.2")  # 0.2 m is the step input's max; repeated, it leaves the workspace
+    page.fill("#jog-duration", "0.1")
+    page.click('[data-jog="+z"]')
+    page.wait_for_function("!document.querySelector('#message').hidden")
+    text = page.inner_text("#message")
+    code, _, message = text.partition(": ")
+    assert code in ("infeasible", "unreachable", "out_of_workspace"), text
+    assert len(message) > 20
+    # the same request over HTTP gives the same message, word for word
+    st = daemon.state("ur5")
+    pose = [*st["pose"]]
+    pose[2] += 0.2
+    r = daemon.post("/v1/robots/ur5/rt-move-cartesian", {"waypoints": [{"pose": pose, "duration": 0.1}]})
+    assert r.status_code >= 400 and r.json()["error"]["message"] == message
+    # the browser logs the refused request itself; nothing else went wrong
+    assert all("status of 422" in e for e in page.log.errors), page.log.errors
+    page.log.errors.clear()
+
+
+def test_screenshot_during_a_drawing_motion(page, daemon, tmp_path_factory):
+    """A square drawn by the FR3 and a circle by the Lite 6, pictured halfway through."""
+    waypoints = {}
+    for robot, shape in (("fr3", "square"), ("lite6", "circle")):
+        p0 = daemon.state(robot)["pose"]
+        if shape == "square":
+            corners = [(0, 0.2), (-0.15, 0.2), (-0.15, 0), (0, 0)]
+            pts = [(p0[0] + dx, p0[1] + dy, p0[2]) for dx, dy in corners]
+        else:
+            pts = [
+                (p0[0] + 0.08 * (math.cos(a) - 1), p0[1] + 0.08 * math.sin(a), p0[2])
+                for a in np.linspace(0, 2 * math.pi, 17)[1:]
+            ]
+        d = 4.0 / len(pts)  # both shapes take 4 s
+        waypoints[robot] = [{"pose": [*xyz, *p0[3:]], "duration": d} for xyz in pts]
+        daemon.ok("POST", f"/v1/robots/{robot}/rt-move-cartesian", {"waypoints": waypoints[robot]})
+    page.select_option("#robot-select", "fr3")
+    t_end = daemon.now() + 0.6 * 4.0
+    while daemon.now() < t_end:  # short steps so that the state topic samples the whole path
+        t = daemon.advance(0.08)
+        # the state's time is that of the last tick run, one period before the clock's
+        page.wait_for_function(
+            f"(window.wosplanDashboard.state('lite6') || {{time: 0}}).time >= {t - 0.0101}")
+    page.wait_for_function("window.wosplanDashboard.pathPoints('lite6').length > 20")
+    out = tmp_path_factory.mktemp("dashboard") / "dashboard.png"
+    page.screenshot(path=str(out))
+    print(f"\ndashboard screenshot: {out}")
+    assert out.stat().st_size > 20_000
+    copy_to = _readme_picture()
+    if copy_to is not None:
+        shutil.copyfile(out, copy_to)
+    assert page.log.errors == []
+
+
+def _readme_picture() -> Path | None:
+    """Set WOSPLAN_DASHBOARD_PNG=docs/img/dashboard.png to refresh the README's picture."""
+    import os
+
+    target = os.environ.get("WOSPLAN_DASHBOARD_PNG")
+    return Path(target) if target else None
