@@ -1,0 +1,154 @@
+"""What an open dashboard costs the daemon: bytes per second per page, daemon CPU with 0, 1, 5 pages.
+
+Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--rate HZ]``
+
+A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
+chromium pages (Playwright with ``/usr/bin/chromium``, as in tests/ui). For each page count the
+pages are opened and loaded (models included), then the daemon's CPU time (its process and its
+children) and the bytes every page received (WebSocket frames and HTTP bodies, as the page counts
+them in ``window.wosplanDashboard.stats()``) are measured over the same ``--seconds``. The floor is
+the daemon with no page open, measured in the same run; CPU is printed as a share of one core and
+as a ratio to that floor. Needs the test extra (playwright) and chromium.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import httpx
+
+from wosplan.bench.soak import child_pids, metrics_snapshot, spawned_daemon
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+
+
+def _stat_cpu(path: str) -> float:
+    try:
+        with open(path, encoding="ascii") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> tuple[float, float]:
+    """CPU [s] (utime + stime) of the daemon with its children (the physics process), and of its
+    main thread alone: the event loop, where serving pages costs."""
+    total = sum(_stat_cpu(f"/proc/{p}/stat") for p in (pid, *child_pids(pid)))
+    return total, _stat_cpu(f"/proc/{pid}/task/{pid}/stat")
+
+
+def dispatch_figures(url: str) -> dict[str, dict]:
+    return metrics_snapshot(httpx.get(url + "/metrics", timeout=10).text)
+
+
+def p99_lateness(before: dict, after: dict) -> float:
+    """Worst robot's bucket bound [s] holding 99 % of the ticks between two /metrics snapshots."""
+    worst = 0.0
+    for rid, a in after.items():
+        if not rid or rid.startswith("_") or rid not in before:  # "": requests without a robot
+            continue
+        prev = dict(before[rid]["buckets"])
+        rows = sorted((le, n - prev.get(le, 0.0)) for le, n in a["buckets"])
+        total = rows[-1][1] if rows else 0.0
+        if total > 0:
+            worst = max(worst, next((le for le, n in rows if n >= 0.99 * total), math.inf))
+    return worst
+
+
+def page_counts(pages: list[Any]) -> list[tuple[float, float, float, float]]:
+    """Per page: (WebSocket bytes, WebSocket frames, HTTP body bytes) received so far, and the page's
+    own clock [s] (reading five pages one after the other takes a while on a loaded machine)."""
+    js = "(s => [s.wsBytes, s.wsFrames, s.httpBytes, s.seconds])(window.wosplanDashboard.stats())"
+    return [tuple(float(v) for v in p.evaluate(js)) for p in pages]  # type: ignore[misc]
+
+
+def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, float]:
+    b0, m0 = page_counts(pages), dispatch_figures(url)
+    (c0, l0), t0 = cpu_seconds(pid), time.monotonic()
+    time.sleep(seconds)
+    (c1, l1), t1 = cpu_seconds(pid), time.monotonic()
+    b1, m1 = page_counts(pages), dispatch_figures(url)
+    dt = t1 - t0
+    n = max(len(pages), 1)
+
+    def rate(k: int) -> float:  # mean over the pages [1/s], each over its own interval
+        return sum((y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(b0, b1, strict=True)) / n
+
+    robots = [r for r in m1 if r and not r.startswith("_") and r in m0]
+    return {
+        "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt,
+        "ws_bytes": rate(0), "ws_frames": rate(1), "http_bytes": rate(2),
+        "ticks": sum(m1[r]["ticks"] - m0[r]["ticks"] for r in robots),
+        "missed": sum(m1[r]["missed"] - m0[r]["missed"] for r in robots),
+        "p99": p99_lateness(m0, m1),
+    }  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_dashboard.py", description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="measurement per page count [s]")
+    ap.add_argument("--pages", default="0,1,5", help="page counts, comma-separated (default 0,1,5)")
+    ap.add_argument("--rate", type=float, help="state topic rate of each page [Hz] (default: the page's own)")
+    args = ap.parse_args(argv)
+    counts = [int(c) for c in args.pages.split(",")]
+    from playwright.sync_api import sync_playwright
+
+    rows = []
+    with spawned_daemon() as (url, pid), sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            query = f"?rate={args.rate:g}" if args.rate else ""
+            pages: list[Any] = []
+            rate = None
+            for n in counts:
+                while len(pages) > n:
+                    pages.pop().close()
+                while len(pages) < n:
+                    p = browser.new_page(viewport={"width": 1280, "height": 800})
+                    p.goto(f"{url}/ui/{query}")
+                    p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady",
+                                        timeout=120_000)
+                    rate = p.evaluate("window.wosplanDashboard.stateRate")
+                    pages.append(p)
+                time.sleep(2.0)  # past the page loads (models, first /trace) before measuring
+                m = measure(url, pid, pages, args.seconds)
+                rows.append((n, m))
+                print(f"  {n} page(s): daemon CPU {100 * m['cpu']:.1f} % of a core, event loop "
+                      f"{100 * m['loop_cpu']:.1f} %", flush=True)  # fmt: skip
+        finally:
+            browser.close()
+    floor = next((m["cpu"] for n, m in rows if n == 0), None)
+    hz = rate or args.rate or "the page's default"
+    print(f"\ndashboard cost (realtime daemon, default cell, state topic at {hz} Hz per "
+          f"page, {args.seconds:g} s per row, load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores)")
+    loop_floor = next((m["loop_cpu"] for n, m in rows if n == 0), None)
+    print(f"{'pages':>5}  {'daemon CPU [% core]':>19}  {'vs 0':>5}  "
+          f"{'event loop [% core]':>19}  {'vs 0':>5}  "
+          f"{'ticks':>5}  {'missed':>6}  {'p99 late ≤':>10}  "
+          f"{'per page [kB/s]':>15}  {'WS frames/s':>11}  {'WS kB/s':>7}  {'HTTP kB/s':>9}")  # fmt: skip
+    for n, m in rows:
+        ratio = f"{m['cpu'] / floor:.2f}x" if floor else "-"
+        loop_ratio = f"{m['loop_cpu'] / loop_floor:.2f}x" if loop_floor else "-"
+        disp = f"{m['ticks']:>5.0f}  {m['missed']:>6.0f}  {1e3 * m['p99']:>7.2f} ms"
+        if n:
+            total = (m["ws_bytes"] + m["http_bytes"]) / 1e3
+            ws, http = m["ws_bytes"] / 1e3, m["http_bytes"] / 1e3
+            per = f"{total:>15.1f}  {m['ws_frames']:>11.1f}  {ws:>7.1f}  {http:>9.1f}"
+        else:
+            per = f"{'-':>15}"
+        print(f"{n:>5}  {100 * m['cpu']:>19.1f}  {ratio:>5}  {100 * m['loop_cpu']:>19.1f}  {loop_ratio:>5}  "
+              f"{disp}  {per}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
