@@ -8,7 +8,6 @@ gets a fresh temporary profile (user data dir) from Playwright. The daemons come
 
 from __future__ import annotations
 
-import shutil
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,16 +17,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "server"))
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-FLAGS = [
-    "--no-sandbox",  # the tests may run as root
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from ui_util import CHROMIUM, FLAGS
 
 
 @pytest.fixture(scope="module")
@@ -42,19 +32,3 @@ def browser() -> Iterator[Any]:
             yield b
         finally:
             b.close()
-
-
-class PageLog:
-    """Console errors and uncaught exceptions of one page."""
-
-    def __init__(self, page: Any) -> None:
-        self.errors: list[str] = []
-        page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
-        page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
-
-
-def open_page(browser: Any, url: str, width: int = 1400, height: int = 900) -> tuple[Any, PageLog]:
-    page = browser.new_page(viewport={"width": width, "height": height})
-    log = PageLog(page)
-    page.goto(url)
-    return page, log

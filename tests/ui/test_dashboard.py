@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import open_page
 from server_util import running_server
+from ui_util import open_page
 
 ROBOTS = {"fr3", "lite6", "ur5"}
 READY = "window.wosplanDashboard && window.wosplanDashboard.sceneReady"

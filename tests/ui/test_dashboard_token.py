@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import httpx
 import pytest
-from conftest import open_page
 from server_util import running_server
+from ui_util import open_page
 
 TOKEN = "dashboard-s3cret"
 READY = "window.wosplanDashboard && window.wosplanDashboard.sceneReady"

@@ -1,0 +1,33 @@
+"""Helpers of the browser tests: the chromium executable, its flags, pages with their console log."""
+
+from __future__ import annotations
+
+import shutil
+from typing import Any
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = [
+    "--no-sandbox",  # the tests may run as root
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+class PageLog:
+    """Console errors and uncaught exceptions of one page."""
+
+    def __init__(self, page: Any) -> None:
+        self.errors: list[str] = []
+        page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
+        page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
+
+
+def open_page(browser: Any, url: str, width: int = 1400, height: int = 900) -> tuple[Any, PageLog]:
+    page = browser.new_page(viewport={"width": width, "height": height})
+    log = PageLog(page)
+    page.goto(url)
+    return page, log
