@@ -22,7 +22,7 @@ from typing import Any
 
 import httpx
 
-from wosplan.bench.soak import child_pids, metrics_snapshot, spawned_daemon
+from wosplan.bench._common import child_pids, dispatch_metrics, spawn_daemon
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -46,18 +46,21 @@ def cpu_seconds(pid: int) -> tuple[float, float]:
 
 
 def dispatch_figures(url: str) -> dict[str, dict]:
-    return metrics_snapshot(httpx.get(url + "/metrics", timeout=10).text)
+    return dispatch_metrics(httpx.get(url + "/metrics", timeout=10).text)
 
 
 def p99_lateness(before: dict, after: dict) -> float:
     """Worst robot's bucket bound [s] holding 99 % of the ticks between two /metrics snapshots."""
     worst = 0.0
     for rid, a in after.items():
-        if not rid or rid.startswith("_") or rid not in before:  # "": requests without a robot
+        if rid not in before:
             continue
-        prev = dict(before[rid]["buckets"])
-        rows = sorted((le, n - prev.get(le, 0.0)) for le, n in a["buckets"])
-        total = rows[-1][1] if rows else 0.0
+        prev = dict(zip(before[rid]["lateness"]["buckets"], before[rid]["lateness"]["counts"], strict=True))
+        rows = sorted(
+            (le, n - prev.get(le, 0))
+            for le, n in zip(a["lateness"]["buckets"], a["lateness"]["counts"], strict=True)
+        )
+        total = rows[-1][1] if rows else 0
         if total > 0:
             worst = max(worst, next((le for le, n in rows if n >= 0.99 * total), math.inf))
     return worst
@@ -82,12 +85,12 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
     def rate(k: int) -> float:  # mean over the pages [1/s], each over its own interval
         return sum((y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(b0, b1, strict=True)) / n
 
-    robots = [r for r in m1 if r and not r.startswith("_") and r in m0]
+    robots = [r for r in m1 if r in m0]
     return {
         "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt,
         "ws_bytes": rate(0), "ws_frames": rate(1), "http_bytes": rate(2),
         "ticks": sum(m1[r]["ticks"] - m0[r]["ticks"] for r in robots),
-        "missed": sum(m1[r]["missed"] - m0[r]["missed"] for r in robots),
+        "missed": sum(m1[r]["missed_ticks"] - m0[r]["missed_ticks"] for r in robots),
         "p99": p99_lateness(m0, m1),
     }  # fmt: skip
 
@@ -102,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
     rows = []
-    with spawned_daemon() as (url, pid), sync_playwright() as pw:
+    with spawn_daemon() as daemon, sync_playwright() as pw:
+        url, pid = daemon.url, daemon.pid
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
         try:
             query = f"?rate={args.rate:g}" if args.rate else ""
