@@ -175,7 +175,14 @@ class Daemon:
         if kind == "rt-move-cartesian":
             self.check_count(svc, len(body.waypoints))
             args = body.service_args()
-            fn = functools.partial(_as_dict, svc.move_cartesian, args, body.on_infeasible, times=body.times())
+            fn = functools.partial(
+                _as_dict,
+                svc.move_cartesian,
+                args,
+                body.on_infeasible,
+                times=body.times(),
+                path=body.path_options(),
+            )
         elif kind == "rt-move-joint":
             self.check_count(svc, len(body.waypoints))
             args = body.service_args()

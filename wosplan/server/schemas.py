@@ -17,6 +17,12 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_val
 from pydantic import ValidationError as PydanticValidationError
 
 from wosplan.errors import ValidationError
+from wosplan.service.linear import (
+    DEFAULT_MAX_DEVIATION,
+    DEFAULT_MAX_ROTATION,
+    DEVIATION_RANGE,
+    ROTATION_RANGE,
+)
 
 __all__ = [
     "ACCEPTED",
@@ -28,6 +34,7 @@ __all__ = [
     "MoveAnswer",
     "MoveCartesianBody",
     "MoveJointBody",
+    "PathBody",
     "RobotState",
     "RobotsAnswer",
     "SimAnswer",
@@ -115,12 +122,32 @@ def _times_of(waypoints: list[Any]) -> list[float] | None:
     return [float(w.time) for w in waypoints]
 
 
+class PathBody(BaseModel):
+    """Extension: how the TCP moves between waypoints (``linear``: straight, within the bounds)."""
+
+    model_config = _STRICT
+    mode: Literal["joint", "linear"] = "joint"
+    max_deviation: Annotated[
+        float,
+        Field(ge=DEVIATION_RANGE[0], le=DEVIATION_RANGE[1], allow_inf_nan=False, description="metres"),
+    ] = DEFAULT_MAX_DEVIATION
+    max_rotation: Annotated[
+        float,
+        Field(ge=ROTATION_RANGE[0], le=ROTATION_RANGE[1], allow_inf_nan=False, description="radians"),
+    ] = DEFAULT_MAX_ROTATION
+
+
 class MoveCartesianBody(BaseModel):
     """Body of ``rt-move-cartesian``."""
 
     model_config = _STRICT
     waypoints: Annotated[list[CartesianWaypoint], Field(min_length=1)]
     on_infeasible: OnInfeasible = "reject"
+    path: PathBody | None = None
+
+    def path_options(self) -> dict[str, Any] | None:
+        """The ``path`` extension as :meth:`RobotService.move_cartesian` takes it (None: joint)."""
+        return None if self.path is None else self.path.model_dump()
 
     def service_args(self) -> list[tuple[Any, float]]:
         """``[(pose, duration)]`` in the form :meth:`RobotService.move_cartesian` takes."""
@@ -299,6 +326,10 @@ ACCEPTED: dict[str, str] = {
     "topic": "'state' or 'motion'",
     "rate_hz": f"a finite number, 0 < rate_hz <= {MAX_RATE_HZ:g} [Hz]",
     "last": "a finite number > 0 [s]",
+    "path": '{"mode": "joint" or "linear", "max_deviation": m, "max_rotation": rad}',
+    "mode": "'joint' (default) or 'linear'",
+    "max_deviation": f"a finite number in [{DEVIATION_RANGE[0]:g}, {DEVIATION_RANGE[1]:g}] [m]",
+    "max_rotation": f"a finite number in [{ROTATION_RANGE[0]:g}, {ROTATION_RANGE[1]:g}] [rad]",
 }
 
 
@@ -306,7 +337,8 @@ def _field_path(loc: tuple[Any, ...]) -> str:
     """``("body", "waypoints", 0, "pose", "list", 5)`` → ``waypoints[0].pose[5]`` (tags dropped)."""
     out = ""
     for part in loc:
-        if part in ("body", "query", "path", "list", "object", "function-after"):
+        # (no route has a path parameter that can fail, so "path" is the body's field)
+        if part in ("body", "query", "list", "object", "function-after"):
             continue
         if isinstance(part, int):
             out += f"[{part}]"

@@ -35,6 +35,7 @@ from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
+from wosplan.service.linear import LinearPaths, PathOptions
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -165,6 +166,7 @@ class RobotService:
             max_waypoints=self.limits.max_waypoints,
             qp_solver=self.limits.qp_solver,
         )
+        self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
         self._ids = itertools.count(1)
         self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
@@ -201,17 +203,20 @@ class RobotService:
         on_infeasible: str = "reject",
         *,
         times: Sequence[float] | None = None,
+        path: PathOptions | dict[str, Any] | None = None,
     ) -> MoveResult:
         """Move the end effector through ``(pose, duration [s])`` waypoints (poses in the base frame).
 
         times: the timestamp form (extension): robot-clock times [s] at which to reach each waypoint,
             instead of durations (which are then ignored). Waypoints whose time is not after the
             switch tick (a late request) are dropped; the first kept one absorbs the difference.
+        path: extension: :class:`~wosplan.service.linear.PathOptions` (or its dict); ``linear``
+            mode keeps the TCP within a bound of the straight segments (:mod:`wosplan.service.linear`).
 
         Raises ValidationError, UnreachableError / OutOfWorkspaceError / BranchJumpError,
         InfeasibleError, RobotFaultError. A raised error leaves the active motion untouched.
         """
-        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible, times)
+        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible, times, path)
 
     def move_joint(
         self,
@@ -308,17 +313,41 @@ class RobotService:
                 reason=fault,
             )
 
-    def _move_cartesian(self, waypoints, on_infeasible: str, times) -> MoveResult:
+    def _move_cartesian(self, waypoints, on_infeasible: str, times, path=None) -> MoveResult:
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         targets = [parse_pose(pose, i) for i, (pose, _) in enumerate(waypoints)]
+        options = PathOptions.parse(path)
         self._check_fault()
+        if options.mode == "linear":
+            return self._move_linear(targets, D, on_infeasible, options, timed=times is not None)
         t0 = time.perf_counter()
         seed = self.dispatcher.reference()[0]
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
         return self._plan_and_offer(W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None)
+
+    def _move_linear(
+        self, targets, D: np.ndarray, policy: str, options: PathOptions, *, timed: bool
+    ) -> MoveResult:
+        """Straight segments: the IK march runs here from the reference now and again at the
+        reserved tick only if the start there differs (the arm was moving); then plan and check."""
+        t0 = time.perf_counter()
+        ref = self.dispatcher.reference()[:3]
+        prep = self.linear.prepare(targets, ref, options)
+        ik_s = time.perf_counter() - t0
+        self.ik_time.observe(ik_s)
+
+        def plan(res: Reservation, kept: np.ndarray, Dp: np.ndarray):
+            nonlocal prep
+            mine = [targets[int(i)] for i in kept[:, 0]]
+            if len(mine) != len(targets) or not np.array_equal(res.state[:3], ref):
+                prep = self.linear.prepare(mine, res.state[:3], options)
+            return self.linear.plan(prep, res.state[:3], Dp, start_time=res.time, policy=policy)
+
+        index = np.arange(len(targets), dtype=float)[:, None]  # the waypoints a timed request keeps
+        return self._plan_and_offer(index, D, policy, "cartesian", ik_s * 1e3, timed=timed, plan=plan)
 
     def _move_joint(self, waypoints, on_infeasible: str, times) -> MoveResult:
         self._check_count(waypoints)
@@ -360,26 +389,39 @@ class RobotService:
 
     # -- the core: reserve a switch tick, plan from the reference there, offer ------------------
     def _plan_and_offer(
-        self, W: np.ndarray, D: np.ndarray, policy: str, kind: str, ik_ms: float, *, timed: bool = False
+        self,
+        W: np.ndarray,
+        D: np.ndarray,
+        policy: str,
+        kind: str,
+        ik_ms: float,
+        *,
+        timed: bool = False,
+        plan: Callable[..., tuple[np.ndarray, Solution, dict[str, Any]]] | None = None,
     ) -> MoveResult:
         """Reserve a switch tick, plan from the reference there, offer; retry if the tick passed.
 
         W: (N, dof) joint waypoints [rad]. D: durations [s], or with ``timed`` the waypoints'
         robot-clock times [s], turned into durations from the reserved tick.
+        plan: instead of the planner, ``plan(reservation, W, durations) -> (W, solution, path)``
+        (``linear`` mode; its ``path`` report joins the answer).
         """
         t_plan = 0.0
         lead = self._lead
         W_all = W
         dropped = 0
+        path_info = None
         for _attempt in range(6):
             res: Reservation = self.box.reserve(lead)
             if timed:
                 W, Dp, dropped = self._timed_durations(W_all, D, res.time)
             else:
-                Dp = D
+                W, Dp = W_all, D
             tp = time.perf_counter()
             try:
-                if timed and policy == "tail":
+                if plan is not None:
+                    W, sol, path_info = plan(res, W, Dp)
+                elif timed and policy == "tail":
                     W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
                     dropped += extra_drop
                 else:
@@ -410,6 +452,9 @@ class RobotService:
         self.plan_time.observe(t_plan)
         self._latest = motion_id
         self._emit(motion_id, "active")
+        extra: dict[str, Any] = {"dropped_waypoints": dropped} if timed else {}
+        if path_info is not None:
+            extra["path"] = path_info
         return MoveResult(
             motion_id=motion_id,
             start_time=res.time,
@@ -418,7 +463,7 @@ class RobotService:
             ik_ms=ik_ms,
             plan_ms=t_plan * 1e3,
             solution=sol,
-            extra={"dropped_waypoints": dropped} if timed else {},
+            extra=extra,
         )
 
     def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
