@@ -148,6 +148,11 @@ def test_a_line_is_planned_and_executed_within_the_bound_on_time_and_within_limi
     assert planned <= BOUND, f"{rid}: planned TCP {planned * 1e3:.3f} mm from the line"
     assert planned < joint_dev or joint_dev <= BOUND
     executed = _executed_deviation(model, tr, wps, start)
+    print(
+        f"\n{rid} n={n}: joint planned {joint_dev * 1e3:.3f} mm, tracking {tracking * 1e3:.3f} mm; linear "
+        f"planned {planned * 1e3:.4f} mm, executed {executed * 1e3:.3f} mm, "
+        f"{path['inserted_waypoints']} inserted"
+    )
     assert executed <= BOUND + tracking, (executed, tracking)
 
     # on time: at each waypoint's time the reference TCP is at its pose

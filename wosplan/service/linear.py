@@ -48,6 +48,7 @@ from wosplan.errors import (
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.planning.planner import Planner, Solution
+from wosplan.planning.policies import MAX_SCALE
 
 __all__ = [
     "DEFAULT_MAX_DEVIATION",
@@ -548,6 +549,7 @@ class LinearPaths:
             W = np.array([d["q"] for d in dense])
             times = np.array([d["t"] for d in dense])
             Dd = np.diff(np.concatenate(([0.0], times)))
+            self._check_speed(state[0], W, Dd, dense, policy)
             try:
                 sol = self.planner.plan(state, W, Dd, start_time=start_time, policy=policy)  # type: ignore[arg-type]
             except InfeasibleError as exc:
@@ -596,6 +598,39 @@ class LinearPaths:
         }
         sol = dataclasses.replace(sol, durations=D_used, requested_durations=D_req)
         return W[user], sol, report
+
+    def _check_speed(self, q0: np.ndarray, W: np.ndarray, D: np.ndarray, dense, policy: str) -> None:
+        """Refuse at once what no plan can do: between two consecutive poses a joint's mean velocity
+        is a lower bound of its peak, so a mean above ``v_max`` (above ``MAX_SCALE · v_max`` when
+        the policy may stretch) cannot be met. The planner's own search would only find that out
+        slowly on the many waypoints a line near a singularity brings."""
+        v_max = np.asarray(self.planner.limits.v_max, dtype=float)
+        mean = np.abs(np.diff(np.vstack((q0, W)), axis=0)) / D[:, None] / v_max
+        k, j = np.unravel_index(int(np.argmax(mean)), mean.shape)
+        need = float(mean[k, j])
+        allowed = 1.0 if policy == "reject" else MAX_SCALE
+        if need <= allowed:
+            return
+        seg = int(dense[k]["seg"])
+        name = self.planner.limits.joint_name(int(j))
+        raise InfeasibleError(
+            f"segment {seg}: {name} would have to move at {need * v_max[j]:.4g} rad/s on average between "
+            f"two poses of the straight segment, above its velocity limit {v_max[j]:.4g} rad/s "
+            + (
+                f"(durations at least {need:.3g}× as long would be needed)"
+                if policy == "reject"
+                else f"even with every duration {MAX_SCALE:g}× as long"
+            ),
+            joint=int(j),
+            joint_name=name,
+            segment=seg,
+            planned_segment=int(k),
+            limit="velocity",
+            value=need * float(v_max[j]),
+            bound=float(v_max[j]),
+            min_scale=None,
+            min_scale_lower_bound=need,
+        )
 
     def _check(
         self, sol, dense, segs, quats, at_rest: bool, start_time: float, opt: PathOptions
