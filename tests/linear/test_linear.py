@@ -315,3 +315,22 @@ def test_the_service_checks_path_options_too():
         with pytest.raises(ValidationError) as exc:
             PathOptions.parse(bad)
         assert exc.value.details["field"] == field
+
+
+@pytest.mark.parametrize("rid", ["fr3", "ur5"])
+def test_from_a_moving_start_the_bound_holds_from_the_first_waypoint_on(server, rid):
+    model = _model(server, rid)
+    home_pose = model.pose_list(np.asarray(server.cell.robot(rid).config.home, dtype=float))
+    _, wps = _line(home_pose, 7)
+    wps[0]["duration"] = 0.8  # the blend from the moving arm to the line's start
+    first = _start_motion(server, rid)
+    assert server.ok("GET", f"/v1/robots/{rid}/motions/{first['motion_id']}")["status"] == "active"
+    ans, tr = _run(server, rid, {"waypoints": wps, "path": {"mode": "linear"}})
+    path = ans["path"]
+    assert path["bounded_from"] == pytest.approx(ans["start_time"] + 0.8, abs=1e-9)
+    assert path["deviation"] <= BOUND
+    on_line = tr["t"] >= path["bounded_from"] - 1e-9
+    sub = {k: v[on_line] for k, v in tr.items()}
+    shifted = dict(ans, start_time=path["bounded_from"])
+    assert _planned_deviation(model, sub, shifted, wps[1:], wps[0]["pose"]) <= BOUND
+    _assert_limits(server, rid, tr)
