@@ -27,9 +27,9 @@ import numpy as np
 
 from wosplan.bench.floor import bare_loop
 from wosplan.config.loader import load_cell
-from wosplan.dispatch.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
 from wosplan.dispatch.testing import quintic_from_state
 from wosplan.errors import RobotFaultError
+from wosplan.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
 
 
 def planning_load(rt: SimRuntime, stop: threading.Event, counters: dict[str, int]) -> None:

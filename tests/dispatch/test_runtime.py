@@ -12,8 +12,8 @@ import pybullet as p
 import pytest
 
 from wosplan.config.loader import load_cell
-from wosplan.dispatch.runtime import SimRuntime
 from wosplan.dispatch.testing import min_jerk, quintic_from_state
+from wosplan.runtime import SimRuntime
 
 
 @pytest.fixture(scope="module")

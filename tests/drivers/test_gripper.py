@@ -14,10 +14,10 @@ import pybullet as p
 import pytest
 
 from wosplan.config.schema import CellConfig
-from wosplan.dispatch.runtime import SimRuntime
 from wosplan.drivers.gripper import STALL_TIME, SimGripper
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import DriverError, NoGripperError, ValidationError
+from wosplan.runtime import SimRuntime
 
 BOX = {"fr3": 0.04, "lite6": 0.03}
 """[m] cube edge per robot: the Franka Hand opens to 80 mm, the Lite 6 gripper to 40 mm."""

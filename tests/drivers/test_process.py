@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from wosplan.dispatch.clock import RealtimeClock
-from wosplan.dispatch.runtime import SimRuntime
 from wosplan.drivers.process import SimProcess, supported
 from wosplan.errors import ConfigError, DriverError, ValidationError
+from wosplan.runtime import SimRuntime
 
 pytestmark = pytest.mark.skipif(not supported(), reason="the physics process needs POSIX")
 

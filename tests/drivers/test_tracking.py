@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from wosplan.config.schema import PIDGains
-from wosplan.dispatch.runtime import SimRuntime
 from wosplan.dispatch.testing import circle_joint_waypoints, drawing_trajectory, line_joint_waypoints
 from wosplan.kinematics.model import RobotModel
+from wosplan.runtime import SimRuntime
 
 EE_BOUND = 0.002  # [m]
 

@@ -15,17 +15,16 @@ import math
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import numpy as np
 
+from wosplan.config.families import family_for_kind
 from wosplan.config.schema import (
     CellConfig,
     DriverConfig,
-    DriverKind,
     GripperConfig,
     IKConfig,
-    PIDGains,
     RobotConfig,
     UrdfSource,
     Workspace,
@@ -34,7 +33,7 @@ from wosplan.errors import ConfigError, ValidationError
 from wosplan.kinematics.urdf import resolve_urdf
 from wosplan.planning.limits import JointLimits
 
-__all__ = ["default_cell_path", "load_cell", "load_robot", "robots_dir"]
+__all__ = ["ConfigTable", "default_cell_path", "load_cell", "load_robot", "robots_dir"]
 
 _ROBOTS_PKG = "wosplan._configs.robots"
 _CELLS_PKG = "wosplan._configs.cells"
@@ -71,10 +70,11 @@ def _read_toml(path: Path, field: str) -> dict[str, Any]:
         raise ConfigError(f"{field}: {path} is not valid TOML: {exc}", field=field, file=str(path)) from exc
 
 
-class _Table:
+class ConfigTable:
     """A TOML table being validated: typed getters that name the field in every error.
 
     Every key must be read (or be known): :meth:`finish` rejects unknown keys, which catches typos.
+    A driver family validates its robots' ``[driver]`` table through one (``DriverFamily.driver_config``).
     """
 
     def __init__(self, data: Any, prefix: str, file: Path | None) -> None:
@@ -104,9 +104,9 @@ class _Table:
     def has(self, key: str) -> bool:
         return key in self.data
 
-    def table(self, key: str, required: bool = True) -> _Table | None:
+    def table(self, key: str, required: bool = True) -> ConfigTable | None:
         value = self._get(key, required)
-        return None if value is None else _Table(value, self.field(key), self.file)
+        return None if value is None else ConfigTable(value, self.field(key), self.file)
 
     def string(self, key: str, required: bool = True, choices: tuple[str, ...] | None = None) -> str | None:
         value = self._get(key, required)
@@ -117,6 +117,18 @@ class _Table:
         if choices is not None and value not in choices:
             raise self.error(self.field(key), f"expected one of {list(choices)}, got {value!r}")
         return value
+
+    def boolean(self, key: str, required: bool = True) -> bool | None:
+        value = self._get(key, required)
+        if value is None:
+            return None
+        if not isinstance(value, bool):
+            raise self.error(self.field(key), f"expected true or false, got {value!r}")
+        return value
+
+    def raw(self, key: str, required: bool = True) -> Any:
+        """The value as TOML gave it (marked as read); None when missing and not required."""
+        return self._get(key, required)
 
     def number(
         self, key: str, required: bool = True, *, positive: bool = False, integer: bool = False
@@ -173,7 +185,7 @@ class _Table:
 # -- robot files -------------------------------------------------------------------------------
 
 
-def _limits(t: _Table, names: tuple[str, ...]) -> JointLimits:
+def _limits(t: ConfigTable, names: tuple[str, ...]) -> JointLimits:
     n = len(names)
     per = f" (one per joint: {n})"
     q_min = t.vector("q_min", n, what=per + " [rad]")
@@ -197,33 +209,19 @@ def _limits(t: _Table, names: tuple[str, ...]) -> JointLimits:
         raise t.error(t.field(str(exc.details.get("field", ""))), exc.message) from exc
 
 
-def _driver(t: _Table, n: int) -> DriverConfig:
-    kind = t.string("kind", choices=get_args(DriverKind))
-    max_force = t.vector("max_force", n, required=False, what=" [N·m]", positive=True)
-    gains = None
-    g = t.table("gains", required=kind == "torque")
-    if kind == "torque" and g is None:  # pragma: no cover - required above
-        raise t.error(t.field("gains"), "the torque driver needs PID gains kp, kd, ki")
-    if g is not None:
-        gains = PIDGains(
-            kp=_nonneg(g, "kp", n, " [N·m/rad]"),
-            kd=_nonneg(g, "kd", n, " [N·m·s/rad]"),
-            ki=_nonneg(g, "ki", n, " [N·m/(rad·s)]"),
-        )
-        g.finish()
-    t.finish()
-    return DriverConfig(kind=kind, gains=gains, max_force=max_force)
+def _driver(t: ConfigTable, n: int) -> DriverConfig:
+    """The ``[driver]`` table: ``kind`` picks the family (:mod:`wosplan.config.families`), which
+    validates the rest."""
+    kind = t.string("kind")
+    try:
+        family = family_for_kind(kind)
+    except ConfigError as exc:
+        details = {k: v for k, v in exc.details.items() if k != "field"}
+        raise t.error(t.field("kind"), exc.message, **details) from exc
+    return family.driver_config(kind, t, n)
 
 
-def _nonneg(t: _Table, key: str, n: int, unit: str) -> np.ndarray:
-    v = t.vector(key, n, what=f" (one per joint: {n}){unit}")
-    if np.any(v < 0):
-        i = int(np.argmin(v))
-        raise t.error(f"{t.field(key)}[{i}]", f"expected gains >= 0, entry {i} is {v[i]}")
-    return v
-
-
-def _workspace(t: _Table) -> Workspace:
+def _workspace(t: ConfigTable) -> Workspace:
     lower = t.vector("lower", 3, what=" [m], base frame")
     upper = t.vector("upper", 3, what=" [m], base frame")
     t.finish()
@@ -234,7 +232,7 @@ def _workspace(t: _Table) -> Workspace:
     return Workspace(lower=lower, upper=upper)
 
 
-def _gripper(t: _Table) -> GripperConfig:
+def _gripper(t: ConfigTable) -> GripperConfig:
     kind = t.string("kind")
     names = t.strings("joint_names")
     fmin = t.number("finger_min")
@@ -250,7 +248,7 @@ def _gripper(t: _Table) -> GripperConfig:
     return GripperConfig(kind, names, float(fmin), float(fmax), float(speed), float(force), float(max_force))
 
 
-def _ik(t: _Table | None) -> IKConfig:
+def _ik(t: ConfigTable | None) -> IKConfig:
     d = IKConfig()
     if t is None:
         return d
@@ -274,7 +272,7 @@ def _ik(t: _Table | None) -> IKConfig:
     return out
 
 
-def _check_rate(t: _Table, hz: float, physics_dt: float) -> None:
+def _check_rate(t: ConfigTable, hz: float, physics_dt: float) -> None:
     steps = 1.0 / (hz * physics_dt)
     if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
         raise t.error(
@@ -306,8 +304,8 @@ def load_robot(
     """
     path = Path(path)
     data = _read_toml(path, f"{field_prefix}.{path.stem}")
-    rid = _Table(data, f"{field_prefix}.{path.stem}", path).string("id")
-    t = _Table(data, f"{field_prefix}.{rid}", path)
+    rid = ConfigTable(data, f"{field_prefix}.{path.stem}", path).string("id")
+    t = ConfigTable(data, f"{field_prefix}.{rid}", path)
     t.string("id")
     model = t.string("model")
     u = t.table("urdf")
@@ -398,7 +396,7 @@ def load_cell(path: Path | None = None) -> CellConfig:
         ConfigError: ``details.field`` names the bad field (``robots.fr3.limits.v_max``).
     """
     path = Path(path) if path is not None else default_cell_path()
-    t = _Table(_read_toml(path, "cell"), "", path)
+    t = ConfigTable(_read_toml(path, "cell"), "", path)
     physics_dt = float(t.number("physics_dt", required=False, positive=True) or _DEFAULT_PHYSICS_DT)
     if physics_dt > _DEFAULT_PHYSICS_DT:
         raise t.error("physics_dt", f"expected a step of 1 ms or finer, got {physics_dt} s")
@@ -409,7 +407,7 @@ def load_cell(path: Path | None = None) -> CellConfig:
         raise t.error("robots", "expected a non-empty array of [[robots]] tables with file and base_pose")
     robots: list[RobotConfig] = []
     for i, entry in enumerate(entries):
-        e = _Table(entry, f"robots[{i}]", path)
+        e = ConfigTable(entry, f"robots[{i}]", path)
         file = e.string("file")
         pose = e.vector("base_pose", 6, what=" [x, y, z, roll, pitch, yaw] (m, rad), world frame")
         e.finish()

@@ -7,15 +7,17 @@ Units: metres, radians, seconds.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from wosplan.planning.limits import JointLimits
 
 DriverKind = Literal["position", "velocity", "torque"]
+"""The pybullet family's kinds; other families add their own (:mod:`wosplan.config.families`)."""
 
 
 @dataclass(frozen=True)
@@ -47,15 +49,19 @@ class PIDGains:
 class DriverConfig:
     """How the robot is commanded.
 
-    kind: ``position`` (pybullet position control with velocity feedforward), ``velocity`` or
-        ``torque`` (motors disabled; wosplan closes the loop with PID + RNEA feedforward).
+    kind: the driver kind, which selects the driver family (:mod:`wosplan.config.families`). The
+        pybullet family's are ``position`` (position control with velocity feedforward),
+        ``velocity`` and ``torque`` (motors disabled; wosplan closes the loop with PID + RNEA
+        feedforward).
     gains: PID gains, required for ``torque``.
     max_force: per-joint force/torque cap of the simulated motors [N·m].
+    options: family-specific settings, as the family validated them (e.g. a real arm's ``host``).
     """
 
-    kind: DriverKind
+    kind: str
     gains: PIDGains | None = None
     max_force: np.ndarray | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

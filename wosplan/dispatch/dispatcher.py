@@ -24,11 +24,11 @@ import numpy as np
 
 from wosplan.dispatch.box import EventFn, TrajectoryBox, _Pending
 from wosplan.dispatch.clock import DEFAULT_SPIN_MARGIN, AdaptiveSpin, Clock
+from wosplan.dispatch.driver import Driver
 from wosplan.dispatch.metrics import LatencyHistogram
 from wosplan.dispatch.priority import apply_realtime_priority
 from wosplan.dispatch.threads import join_thread
 from wosplan.dispatch.trace import TraceBuffer
-from wosplan.drivers.base import Driver
 from wosplan.errors import DriverError, ValidationError
 from wosplan.planning.trajectory import Trajectory
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wosplan.drivers.base import Driver
+from wosplan.dispatch.driver import Driver
 
 __all__ = ["FakeDriver"]
 

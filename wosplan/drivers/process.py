@@ -48,7 +48,7 @@ import numpy as np
 
 from wosplan import errors as _errors
 from wosplan.config.schema import CellConfig, RobotConfig
-from wosplan.drivers.base import Driver
+from wosplan.dispatch.driver import Driver
 from wosplan.errors import DriverError, WosplanError
 
 __all__ = ["RemoteDriver", "RemoteGripper", "SimProcess"]

@@ -19,7 +19,7 @@ import numpy as np
 import pybullet as p
 
 from wosplan.config.schema import RobotConfig
-from wosplan.drivers.base import Driver
+from wosplan.dispatch.driver import Driver
 from wosplan.drivers.world import SimWorld
 from wosplan.errors import DriverError
 

@@ -5,7 +5,7 @@ robot of the cell at its base pose. The client is not thread-safe: every pybulle
 :attr:`SimWorld.lock`. Physics advances only by :meth:`SimWorld.step` (fixed step ``physics_dt``),
 which first runs the registered step hooks (drivers that act at the physics rate, e.g. the torque
 PID). In real time a physics thread ``wosplan-physics`` steps at ``1/physics_dt`` with absolute
-deadlines; in lockstep the :class:`~wosplan.dispatch.runner.LockstepRunner` steps it instead.
+deadlines; in lockstep the :class:`~wosplan.runtime.lockstep.LockstepRunner` steps it instead.
 
 example-robot-data URDFs name their meshes ``package://example-robot-data/robots/...``, which
 pybullet cannot resolve (it then loads links without collision shapes). Each URDF is therefore

@@ -113,8 +113,8 @@ def connect_mqtt(settings: ServerSettings, options: BrokerOptions | None) -> Mqt
 
 def check_physics(settings: ServerSettings) -> None:
     """Refuse ``physics=process`` where it cannot run (raises :class:`ServeRefusedError`)."""
-    from wosplan.dispatch.runtime import resolve_physics
     from wosplan.errors import ValidationError
+    from wosplan.runtime import resolve_physics
 
     try:
         resolve_physics(settings.physics, settings.clock, settings.gui)

@@ -1,4 +1,4 @@
-"""A served cell: the simulated runtime plus one :class:`RobotService` per robot."""
+"""A served cell: a runtime plus one :class:`RobotService` per robot."""
 
 from __future__ import annotations
 
@@ -7,11 +7,10 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 from wosplan.config.schema import CellConfig, RobotConfig
-from wosplan.dispatch.runtime import PhysicsMode, SimRuntime
-from wosplan.drivers.gripper import SimGripper
-from wosplan.drivers.process import RemoteGripper
+from wosplan.dispatch.driver import Gripper
 from wosplan.errors import UnknownRobotError
 from wosplan.planning.blas import limit_blas_threads
+from wosplan.runtime.cell import CellRuntime
 from wosplan.service.robot import RobotService, ServiceLimits
 
 __all__ = ["CellService"]
@@ -19,6 +18,10 @@ __all__ = ["CellService"]
 log = logging.getLogger("wosplan.service")
 
 MotionSink = Callable[[str, dict[str, Any]], None]
+RuntimeFactory = Callable[..., Any]
+"""``factory(cell, *, clock_mode, gui, on_event, trace_seconds, rt_priority, physics)`` -> a runtime
+with ``clock``, ``is_lockstep``, ``dispatchers``, ``boxes``, ``gripper(robot_id)``, ``start`` and
+``stop`` (:class:`wosplan.runtime.CellRuntime`)."""
 
 
 class CellService:
@@ -27,11 +30,13 @@ class CellService:
     Args:
         cell: the cell config. clock_mode: ``realtime`` or ``lockstep``. gui: pybullet GUI.
         limits: request caps, shared by all robots. trace_seconds: trace history [s].
-        rt_priority: opt-in SCHED_FIFO priority of the dispatchers. physics: where the realtime
-            physics runs (``process`` by default, or ``thread``; see SimRuntime).
+        rt_priority: opt-in SCHED_FIFO priority of the dispatchers. physics: where the pybullet
+            family's realtime physics runs (``process`` by default, or ``thread``; see CellRuntime).
+        runtime_factory: builds the runtime (default :class:`wosplan.runtime.CellRuntime`, whose
+            driver families come from the registry); the service never names a driver.
 
     Attributes:
-        runtime: the :class:`~wosplan.dispatch.runtime.SimRuntime`. robots: services by id.
+        runtime: the runtime (:class:`~wosplan.runtime.CellRuntime`). robots: services by id.
         on_motion: set by the server: ``fn(robot_id, {"id", "status"})`` on status changes.
     """
 
@@ -44,12 +49,13 @@ class CellService:
         limits: ServiceLimits | None = None,
         trace_seconds: float = 60.0,
         rt_priority: int | None = None,
-        physics: PhysicsMode | None = None,
+        physics: str | None = None,
+        runtime_factory: RuntimeFactory | None = None,
     ) -> None:
         self.cell = cell
         self.on_motion: MotionSink | None = None
         limit_blas_threads(1)  # small matrices: BLAS threads only fight the daemon's (planning/blas.py)
-        self.runtime = SimRuntime(
+        self.runtime = (runtime_factory or CellRuntime)(
             cell,
             clock_mode=clock_mode,
             gui=gui,
@@ -73,13 +79,11 @@ class CellService:
             self.runtime.stop()
             raise
 
-    def _make_gripper(self, cfg: RobotConfig) -> SimGripper | RemoteGripper | None:
-        """The robot's simulated gripper, or None for a robot without one."""
+    def _make_gripper(self, cfg: RobotConfig) -> Gripper | None:
+        """The robot's gripper from its driver family, or None for a robot without one."""
         if cfg.gripper is None:
             return None
-        if self.runtime.sim is not None:
-            return self.runtime.sim.grippers[cfg.id]
-        return SimGripper(self.runtime.world, cfg)
+        return self.runtime.gripper(cfg.id)
 
     # -- events ----------------------------------------------------------------------------------
     def _on_event(

@@ -2,9 +2,10 @@
 
 One thread, ``wosplan-lockstep``, owns the whole timeline: for each physics step ``i`` it runs the
 tick of every dispatcher whose control period ends on that step (``i % steps_per_tick == 0``), then
-the world's step hooks and one physics step, then advances the clock. There are no per-robot
-threads and no physics thread. A tick held by a planner's reservation blocks the runner (see
-:class:`~wosplan.dispatch.box.TrajectoryBox`), so planning time never shows in simulated time.
+one physics step of every driver group (a simulated world runs its step hooks and steps), then
+advances the clock. There are no per-robot threads and no physics thread. A tick held by a
+planner's reservation blocks the runner (see :class:`~wosplan.dispatch.box.TrajectoryBox`), so
+planning time never shows in simulated time.
 
 Pacing: free-running by default (as fast as the CPU allows); :meth:`LockstepRunner.pause`,
 :meth:`~LockstepRunner.resume`, :meth:`~LockstepRunner.advance` and :meth:`~LockstepRunner.run_until`
@@ -15,29 +16,61 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 from wosplan.dispatch.clock import LockstepClock
 from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.threads import join_thread
-from wosplan.drivers.world import SimWorld
 from wosplan.errors import DriverError, ValidationError
 
-__all__ = ["LockstepRunner"]
+__all__ = ["LockstepRunner", "chain_steps"]
+
+StepFn = Callable[[], None]
+
+
+def _no_physics() -> None:
+    pass
+
+
+def chain_steps(steps: Sequence[StepFn]) -> StepFn:
+    """One physics step of every group: the one step itself when there is one (no extra frame on
+    the runner's path), else each in turn, re-raising the last DriverError after all ran."""
+    steps = list(steps)
+    if not steps:
+        return _no_physics
+    if len(steps) == 1:
+        return steps[0]
+
+    def step_all() -> None:
+        failed: DriverError | None = None
+        for fn in steps:
+            try:
+                fn()
+            except DriverError as exc:
+                failed = exc
+        if failed is not None:
+            raise failed
+
+    return step_all
 
 
 class LockstepRunner:
-    """Steps ``world`` and ticks ``dispatchers`` on ``clock``'s simulated time.
+    """Ticks ``dispatchers`` and runs ``step`` (one physics step) on ``clock``'s simulated time.
+
+    Args:
+        step: called once per physics step after the ticks due on it (a world's ``step``, or
+            :func:`chain_steps` of several); None: no physics. dispatchers: on ``clock``.
+        clock: a :class:`~wosplan.dispatch.clock.LockstepClock`.
 
     Attributes:
         error: an unexpected exception that stopped the runner thread, if any.
         step_errors: physics steps that failed (simulator gone); time keeps advancing.
     """
 
-    def __init__(self, world: SimWorld, dispatchers: Iterable[Dispatcher], clock: LockstepClock) -> None:
+    def __init__(self, step: StepFn | None, dispatchers: Iterable[Dispatcher], clock: LockstepClock) -> None:
         if not clock.is_lockstep:
             raise ValidationError("LockstepRunner needs a LockstepClock", field="clock")
-        self.world = world
+        self.step = step if step is not None else _no_physics
         self.clock = clock
         self.dispatchers = list(dispatchers)
         for d in self.dispatchers:
@@ -139,7 +172,7 @@ class LockstepRunner:
 
     def _run(self) -> None:
         clock = self.clock
-        world = self.world
+        step = self.step
         schedule = self._schedule
         cond = self._cond
         try:
@@ -161,7 +194,7 @@ class LockstepRunner:
                     if i % n == 0 and not d.tick(t, i // n):
                         return  # interrupted while held: shutting down
                 try:
-                    world.step()
+                    step()
                 except DriverError:
                     self.step_errors += 1
                 clock.advance()
