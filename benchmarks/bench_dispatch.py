@@ -20,16 +20,20 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
 from wosplan.bench.floor import bare_loop
 from wosplan.config.loader import load_cell
-from wosplan.dispatch.testing import quintic_from_state
 from wosplan.errors import RobotFaultError
 from wosplan.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
+
+sys.path.append(str(Path(__file__).resolve().parents[1] / "tests"))  # the trajectory helper of the tests
+from support.trajectories import quintic_from_state
 
 
 def planning_load(rt: SimRuntime, stop: threading.Event, counters: dict[str, int]) -> None:

@@ -49,3 +49,16 @@ def test_import_is_lazy():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_one_error_tree():
+    """Every error class wosplan defines, the server's included, derives from WosplanError; none
+    carries an HTTP status (the server maps codes to statuses)."""
+    from wosplan import errors
+    from wosplan.server import app, run
+
+    classes = [getattr(errors, n) for n in errors.__all__]
+    classes += [app.ClockModeError, app.UnknownMotionError, run.ServeRefusedError]
+    for cls in classes:
+        assert issubclass(cls, wosplan.WosplanError), cls
+        assert not hasattr(cls, "http_status"), cls

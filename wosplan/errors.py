@@ -1,14 +1,17 @@
 """The wosplan exception tree.
 
 Every error raised by wosplan derives from :class:`WosplanError`. Each class carries a wire ``code``
-(the ``error.code`` of ``../shared/API.md``), a human message that says what was wrong and what
-would be accepted, and structured ``details`` (joint, value, bounds, waypoint index, ...)::
+(the ``error.code`` of the wire contract, docs/api.md), a human message that says what was wrong
+and what would be accepted, and structured ``details`` (joint, value, bounds, waypoint index,
+...)::
 
     WosplanError                      code
     ├── ValidationError               invalid_request   bad shapes, non-finite numbers, bad durations
     │   ├── ConfigError               invalid_request   a robot/cell config file is malformed
+    │   ├── ClockModeError            invalid_request   a lockstep-only call on a realtime daemon
     │   └── PayloadTooLargeError      payload_too_large body or frame over the size cap
     ├── UnknownRobotError             unknown_robot     no robot with that id in the cell
+    ├── UnknownMotionError            unknown_motion    no motion with that id (never issued, or forgotten)
     ├── KinematicsError               unreachable
     │   ├── UnreachableError          unreachable       IK did not converge (details.waypoint, residual)
     │   ├── BranchJumpError           unreachable       consecutive IK solutions jump too far
@@ -19,8 +22,10 @@ would be accepted, and structured ``details`` (joint, value, bounds, waypoint in
     ├── RobotFaultError               robot_fault       the robot's driver is faulted
     ├── NoGripperError                no_gripper        the robot has no gripper
     ├── UnauthorizedError             unauthorized      missing or wrong token
-    └── DriverError                   robot_fault       a driver failed (simulator gone, ...)
+    ├── DriverError                   robot_fault       a driver failed (simulator gone, ...)
+    └── ServeRefusedError             serve_refused     the daemon refuses to start as configured
 
+Which HTTP status each code answers with is the server's business (:mod:`wosplan.server.errors`).
 Errors of dependencies (OSQP, Pinocchio, pybullet) are re-raised as one of these, with the
 original chained as ``__cause__``.
 """
@@ -31,6 +36,7 @@ from typing import Any
 
 __all__ = [
     "BranchJumpError",
+    "ClockModeError",
     "ConfigError",
     "DriverError",
     "InfeasibleError",
@@ -40,8 +46,10 @@ __all__ = [
     "PayloadTooLargeError",
     "PlanningError",
     "RobotFaultError",
+    "ServeRefusedError",
     "SolverError",
     "UnauthorizedError",
+    "UnknownMotionError",
     "UnknownRobotError",
     "UnreachableError",
     "ValidationError",
@@ -74,7 +82,6 @@ class WosplanError(Exception):
     """
 
     code: str = "internal"
-    http_status: int = 500
 
     def __init__(self, message: str, **details: Any) -> None:
         super().__init__(message)
@@ -90,32 +97,38 @@ class ValidationError(WosplanError):
     """Input is malformed: wrong shape, non-finite number, non-positive duration, too many points."""
 
     code = "invalid_request"
-    http_status = 422
 
 
 class ConfigError(ValidationError):
     """A robot or cell configuration is malformed; ``details.field`` names the field."""
 
 
+class ClockModeError(ValidationError):
+    """A lockstep-only call (``/v1/sim/advance``, pause, resume) on a realtime daemon."""
+
+
 class PayloadTooLargeError(ValidationError):
     """A request body or WebSocket frame is larger than the configured cap."""
 
     code = "payload_too_large"
-    http_status = 413
 
 
 class UnknownRobotError(WosplanError):
     """No robot with that id is served by this daemon."""
 
     code = "unknown_robot"
-    http_status = 404
+
+
+class UnknownMotionError(WosplanError):
+    """No motion with that id: never issued, or forgotten (only the latest finished ones are kept)."""
+
+    code = "unknown_motion"
 
 
 class KinematicsError(WosplanError):
     """Base of inverse-kinematics failures."""
 
     code = "unreachable"
-    http_status = 422
 
 
 class UnreachableError(KinematicsError):
@@ -136,7 +149,6 @@ class PlanningError(WosplanError):
     """Base of trajectory-planning failures."""
 
     code = "infeasible"
-    http_status = 422
 
 
 class InfeasibleError(PlanningError):
@@ -181,32 +193,33 @@ class SolverError(PlanningError):
     """The QP solver failed for a numerical reason (not infeasibility)."""
 
     code = "solver_error"
-    http_status = 500
 
 
 class RobotFaultError(WosplanError):
     """The robot is faulted and accepts no motion until it is reset."""
 
     code = "robot_fault"
-    http_status = 409
 
 
 class NoGripperError(WosplanError):
     """The robot has no gripper configured."""
 
     code = "no_gripper"
-    http_status = 409
 
 
 class UnauthorizedError(WosplanError):
     """A token is configured and the request carried none or a wrong one."""
 
     code = "unauthorized"
-    http_status = 401
 
 
 class DriverError(WosplanError):
     """A driver failed to read or command its robot (for example the simulator disconnected)."""
 
     code = "robot_fault"
-    http_status = 409
+
+
+class ServeRefusedError(WosplanError):
+    """The daemon refuses to start as configured (for example: off-loopback without a token)."""
+
+    code = "serve_refused"

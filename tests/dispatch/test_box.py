@@ -6,10 +6,10 @@ import threading
 
 import numpy as np
 import pytest
+from support.trajectories import min_jerk, quintic_from_state
 
 from wosplan.dispatch.box import TrajectoryBox
 from wosplan.dispatch.clock import LockstepClock
-from wosplan.dispatch.testing import min_jerk, quintic_from_state
 from wosplan.errors import RobotFaultError, ValidationError
 
 DOF = 3

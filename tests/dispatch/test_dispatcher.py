@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 import pytest
+from support.fake_driver import FakeDriver
+from support.trajectories import min_jerk, quintic_from_state
 
 from wosplan.dispatch.box import TrajectoryBox
 from wosplan.dispatch.clock import LockstepClock, RealtimeClock
 from wosplan.dispatch.dispatcher import Dispatcher
-from wosplan.dispatch.testing import min_jerk, quintic_from_state
-from wosplan.drivers.fake import FakeDriver
 from wosplan.errors import RobotFaultError
 
 DOF = 3

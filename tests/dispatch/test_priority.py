@@ -9,12 +9,12 @@ import time
 
 import numpy as np
 import pytest
+from support.fake_driver import FakeDriver
 
 from wosplan.dispatch.box import TrajectoryBox
 from wosplan.dispatch.clock import RealtimeClock
 from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.priority import apply_realtime_priority
-from wosplan.drivers.fake import FakeDriver
 from wosplan.server.config import ServerSettings
 
 Q0 = np.zeros(2)

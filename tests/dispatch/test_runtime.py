@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pybullet as p
 import pytest
+from support.trajectories import min_jerk, quintic_from_state
 
 from wosplan.config.loader import load_cell
-from wosplan.dispatch.testing import min_jerk, quintic_from_state
 from wosplan.runtime import SimRuntime
 
 

@@ -11,9 +11,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from support.trajectories import circle_joint_waypoints, drawing_trajectory, line_joint_waypoints
 
 from wosplan.config.schema import PIDGains
-from wosplan.dispatch.testing import circle_joint_waypoints, drawing_trajectory, line_joint_waypoints
 from wosplan.kinematics.model import RobotModel
 from wosplan.runtime import SimRuntime
 

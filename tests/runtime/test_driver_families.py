@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from memory_driver import MemoryFamily, RealtimeOnlyFamily
+from support.memory_driver import MemoryFamily, RealtimeOnlyFamily
 
 from wosplan.config import load_cell, robots_dir
 from wosplan.errors import ConfigError
@@ -149,7 +149,7 @@ def test_a_family_registered_by_an_entry_point_plugs_in(tmp_path, monkeypatch):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: memplug\nVersion: 1.0\n")
     (dist / "entry_points.txt").write_text("[wosplan.driver_families]\nmemory-ep = memplug_family:Family\n")
     (tmp_path / "memplug_family.py").write_text(textwrap.dedent('''
-        from memory_driver import MemoryFamily
+        from support.memory_driver import MemoryFamily
 
         class Family(MemoryFamily):
             name = "memory-ep"

@@ -29,8 +29,8 @@ from wosplan.config.schema import (
     UrdfSource,
     Workspace,
 )
+from wosplan.config.urdf import resolve_urdf
 from wosplan.errors import ConfigError, ValidationError
-from wosplan.kinematics.urdf import resolve_urdf
 from wosplan.planning.limits import JointLimits
 
 __all__ = ["ConfigTable", "default_cell_path", "load_cell", "load_robot", "robots_dir"]

@@ -38,7 +38,7 @@ __all__ = ["Dispatcher"]
 #: overshoot, which on a loaded machine is milliseconds: with three dispatchers spinning up to 2 ms
 #: each per 10 ms tick, the daemon used 27 % of a core against 18 % without spinning, its teleop
 #: replies were ~0.5 ms slower (every ``sleep(0)`` is a GIL hand-off), and it missed no fewer
-#: ticks (docs/NOTES.md). On a quiet machine the margin settles near 0.15 ms, below this ceiling.
+#: ticks (docs/design/dispatch.md). On a quiet machine the margin settles near 0.15 ms, below this ceiling.
 DISPATCH_SPIN_CEILING = 0.0005
 
 

@@ -2,8 +2,9 @@
 
 pybullet's ``stepSimulation`` holds the GIL for ~0.1 ms a step and the drivers' physics-rate hooks
 are Python: at 1 kHz that is ~40 % of a core inside the daemon's interpreter, and every planning,
-IK and server thread queues for the GIL behind it (docs/NOTES.md: a WebSocket teleop reply took
-p50 5.0 / p99 166 ms with the physics thread in the daemon, 2.5 / 11 ms without it). So in real
+IK and server thread queues for the GIL behind it (docs/design/physics-process.md: a WebSocket
+teleop reply took p50 5.0 / p99 166 ms with the physics thread in the daemon, 2.5 / 11 ms
+without it). So in real
 time the daemon runs the world the way a real arm's controller runs, outside its process:
 :class:`SimProcess` starts a child that steps the same :class:`~wosplan.drivers.world.SimWorld`,
 drivers and grippers on the same robot clock, and the daemon sees each arm through a
@@ -22,7 +23,7 @@ drivers and grippers on the same robot clock, and the daemon sees each arm throu
 * The child ignores SIGINT (Ctrl-C reaches the daemon, which stops it) and exits when the pipe
   closes (the daemon died). If the child dies, every driver faults with that reason.
 
-The in-process physics thread stays available (``SimRuntime(physics="thread")``): lockstep needs
+The in-process physics thread stays available (``CellRuntime(physics="thread")``): lockstep needs
 it, and so does code that reaches into the pybullet world (the dynamic-grasp example).
 """
 

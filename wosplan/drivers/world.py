@@ -30,11 +30,11 @@ import pybullet as p
 import pybullet_data
 
 from wosplan.config.schema import CellConfig, RobotConfig
+from wosplan.config.urdf import package_share_dir
 from wosplan.dispatch.clock import Clock, RealtimeClock
 from wosplan.dispatch.threads import join_thread
 from wosplan.errors import ConfigError, DriverError
 from wosplan.kinematics.model import RobotModel
-from wosplan.kinematics.urdf import package_share_dir
 
 __all__ = ["SimWorld", "rewrite_urdf_meshes"]
 

@@ -8,9 +8,9 @@ import numpy as np
 import pinocchio as pin
 
 from wosplan.config.schema import RobotConfig
+from wosplan.config.urdf import resolve_urdf
 from wosplan.errors import ConfigError, ValidationError
 from wosplan.kinematics.poses import pose_to_list, rpy_to_matrix
-from wosplan.kinematics.urdf import resolve_urdf
 
 __all__ = ["RobotModel"]
 

@@ -11,22 +11,21 @@ the loop through ``loop.call_soon_threadsafe`` (motion events), never wait on it
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import functools
 import logging
 import time
 from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from typing import Any, ClassVar
 
-import orjson
 from fastapi import APIRouter, FastAPI, Query, Request
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from wosplan.errors import NoGripperError, ValidationError, WosplanError
+from wosplan.errors import ClockModeError, UnknownMotionError
+from wosplan.server import ws as ws_module
 from wosplan.server.auth import AuthMiddleware
+from wosplan.server.daemon import Daemon, dumps, json_response
 from wosplan.server.docs import install_docs
 from wosplan.server.errors import (
     JSON_TYPE,
@@ -35,7 +34,7 @@ from wosplan.server.errors import (
     ResponseTracker,
     install_handlers,
 )
-from wosplan.server.metrics import CONTENT_TYPE, ServerCounters, render
+from wosplan.server.metrics import CONTENT_TYPE, render
 from wosplan.server.schemas import (
     AdvanceBody,
     ErrorBody,
@@ -51,215 +50,16 @@ from wosplan.server.schemas import (
 )
 from wosplan.server.ui import install as install_dashboard
 from wosplan.service.cell import CellService
-from wosplan.service.robot import RobotService
 
 __all__ = ["ClockModeError", "Daemon", "UnknownMotionError", "create_app", "ws_max_size_for"]
 
 log = logging.getLogger("wosplan.server")
-access_log = logging.getLogger("wosplan.access")
-
-_ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
-
-
-def dumps(obj: Any) -> bytes:
-    """JSON bytes (numpy values serialised natively; NaN becomes null so the output is valid JSON)."""
-    return orjson.dumps(obj, option=_ORJSON_OPTS)
-
-
-def json_response(obj: Any, status: int = 200) -> Response:
-    """A JSON answer serialised once with orjson (no re-validation on the hot path)."""
-    return Response(dumps(obj), status_code=status, media_type=JSON_TYPE)
 
 
 def ws_max_size_for(max_body_bytes: int) -> int:
     """uvicorn's ``ws_max_size`` for a frame cap [bytes]: room above the cap so that an oversized
     frame reaches the app and gets a ``payload_too_large`` reply (frames above this close with 1009)."""
     return 4 * int(max_body_bytes) + 65536
-
-
-class ClockModeError(ValidationError):
-    """A lockstep-only route was called on a realtime daemon (409, code ``invalid_request``)."""
-
-    http_status = 409
-
-
-class UnknownMotionError(WosplanError):
-    """No motion with that id (never issued, or forgotten): 404 ``unknown_motion`` (extension)."""
-
-    code = "unknown_motion"
-    http_status = 404
-
-
-class Daemon:
-    """The server's state around one :class:`CellService` (shared by HTTP routes and WebSockets).
-
-    Attributes:
-        cell: the cell service. token: bearer token or None. max_body_bytes: body/frame cap [bytes].
-        counters: request and WebSocket counters. loop: the event loop (set in the lifespan).
-    """
-
-    def __init__(
-        self, cell: CellService, *, token: str | None, max_body_bytes: int, max_rate_hz: float
-    ) -> None:
-        self.cell = cell
-        self.token = token
-        self.max_body_bytes = int(max_body_bytes)
-        self.max_rate_hz = float(max_rate_hz)
-        self.counters = ServerCounters()
-        self.loop: asyncio.AbstractEventLoop | None = None
-        self.query_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wosplan-query")
-        self.sim_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wosplan-sim")
-        self._gripper_executors: dict[str, ThreadPoolExecutor] = {}
-        self.paused = False
-        self.motion_listeners: set[Callable[[str, bytes], None]] = set()
-        self._state_cache: dict[str, tuple[float, bytes]] = {}
-        self.closing = False
-        self.ws_connections: set[Any] = set()  # open WebSockets (closed at shutdown)
-
-    # -- motion events (from dispatcher / planner threads) --------------------------------------
-    def on_motion_threadsafe(self, robot_id: str, event: dict[str, Any]) -> None:
-        """``CellService.on_motion``: hand the event to the loop without waiting (never blocks)."""
-        loop = self.loop
-        if loop is None or self.closing:
-            return
-        with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
-            loop.call_soon_threadsafe(self._publish_motion, robot_id, dict(event))
-
-    def _publish_motion(self, robot_id: str, event: dict[str, Any]) -> None:
-        if not self.motion_listeners:
-            return
-        frame = dumps({"topic": "motion", "robot_id": robot_id, "data": event})
-        for listener in list(self.motion_listeners):
-            listener(robot_id, frame)
-
-    # -- state ------------------------------------------------------------------------------------
-    def state_json(self, svc: RobotService, max_age: float = 0.001) -> bytes:
-        """The robot's state as JSON, shared by every caller within ``max_age`` [s] of wall time."""
-        now = time.monotonic()
-        hit = self._state_cache.get(svc.id)
-        if hit is not None and now - hit[0] <= max_age:
-            return hit[1]
-        data = dumps(svc.state())
-        self._state_cache[svc.id] = (now, data)
-        return data
-
-    # -- operations shared by HTTP and WebSocket ------------------------------------------------
-    def check_count(self, svc: RobotService, n: int) -> None:
-        """Refuse more waypoints than the cap before any planning."""
-        cap = svc.limits.max_waypoints
-        if n > cap:
-            raise ValidationError(
-                f"{n} waypoints is more than the cap of {cap}; send at most {cap} per request",
-                field="waypoints",
-                count=n,
-                cap=cap,
-            )
-
-    def gripper_executor(self, robot_id: str) -> ThreadPoolExecutor:
-        """The robot's gripper thread (created on first use; never the arm's planning thread)."""
-        ex = self._gripper_executors.get(robot_id)
-        if ex is None:
-            ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-gripper-{robot_id}")
-            self._gripper_executors[robot_id] = ex
-        return ex
-
-    def submit(self, svc: RobotService, kind: str, body: Any) -> asyncio.Future[dict[str, Any]]:
-        """Start a robot operation now (arrival order) on its thread; the future is its wire dict.
-
-        ``kind``: ``rt-move-cartesian``, ``rt-move-joint``, ``stop``, ``gripper`` or ``reset``.
-        Validation that needs no planning (waypoint cap, gripper presence) raises here.
-        """
-        loop = asyncio.get_running_loop()
-        fn: Callable[[], dict[str, Any]]
-        executor: ThreadPoolExecutor = svc.executor
-        if kind == "rt-move-cartesian":
-            self.check_count(svc, len(body.waypoints))
-            args = body.service_args()
-            fn = functools.partial(
-                _as_dict,
-                svc.move_cartesian,
-                args,
-                body.on_infeasible,
-                times=body.times(),
-                path=body.path_options(),
-            )
-        elif kind == "rt-move-joint":
-            self.check_count(svc, len(body.waypoints))
-            args = body.service_args()
-            fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible, times=body.times())
-        elif kind == "stop":
-            fn = functools.partial(_as_dict, svc.stop)
-        elif kind == "reset":
-            fn = svc.reset
-        elif kind == "gripper":
-            gripper = svc.gripper
-            if gripper is None:
-                raise NoGripperError(
-                    f"robot {svc.id} has no gripper; only robots whose /v1/robots entry names a gripper "
-                    "accept gripper commands",
-                    robot_id=svc.id,
-                )
-            fn = functools.partial(gripper.command, body.action, body.width, body.force)
-            executor = self.gripper_executor(svc.id)
-        else:  # pragma: no cover - routes only pass the kinds above
-            raise ValidationError(f"unknown operation {kind!r}", field="type")
-        return loop.run_in_executor(executor, fn)
-
-    def record(
-        self,
-        robot_id: str | None,
-        kind: str,
-        transport: str,
-        outcome: str,
-        t0: float,
-        result: dict[str, Any] | None = None,
-        status: int | None = None,
-    ) -> None:
-        """Count and log one request (one structured ``key=value`` line on ``wosplan.access``)."""
-        self.counters.count(robot_id, kind, transport, outcome)
-        if not access_log.isEnabledFor(logging.INFO):
-            return
-        parts = [f"robot={robot_id or '-'}", f"type={kind}", f"transport={transport}", f"outcome={outcome}"]
-        if status is not None:
-            parts.append(f"status={status}")
-        parts.append(f"ms={(time.perf_counter() - t0) * 1e3:.3f}")
-        if result is not None:
-            timing = result.get("timing")
-            if timing:
-                parts.append(f"plan_ms={timing['plan_ms']:.3f} ik_ms={timing['ik_ms']:.3f}")
-            if "motion_id" in result:
-                parts.append(f"motion={result['motion_id']}")
-        access_log.info(" ".join(parts))
-
-    # -- lockstep clock ---------------------------------------------------------------------------
-    def runner(self) -> Any:
-        """The lockstep runner; raises ClockModeError (409) on a realtime daemon."""
-        runner = self.cell.runtime.runner if self.cell.is_lockstep else None
-        if runner is None:
-            raise ClockModeError(
-                "this daemon runs on the realtime clock; /v1/sim/advance, /pause and /resume need "
-                "a lockstep daemon (wosplan serve --clock lockstep)",
-                clock="realtime",
-            )
-        return runner
-
-    def sim_info(self) -> dict[str, Any]:
-        """``GET /v1/sim``: clock mode, robot-clock time [s], whether the lockstep clock is paused."""
-        lockstep = self.cell.is_lockstep
-        return {
-            "clock": "lockstep" if lockstep else "realtime",
-            "time": float(self.cell.now()),
-            "paused": bool(lockstep and self.paused),
-        }
-
-    def close(self) -> None:
-        """Shut the server's own executors down (joins their threads)."""
-        for ex in (self.query_executor, self.sim_executor, *self._gripper_executors.values()):
-            ex.shutdown(wait=True, cancel_futures=True)
-
-
-def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
-    return fn(*args, **kwargs).to_dict()
 
 
 class AccessLogMiddleware:
@@ -333,8 +133,6 @@ def create_app(
             starts the cell at start-up (``start_paused`` for a lockstep cell) and stops it at
             shutdown. max_rate_hz: largest ``state`` subscription rate [Hz].
     """
-    from wosplan.server import ws as ws_module
-
     daemon = Daemon(cell_service, token=token, max_body_bytes=max_body_bytes, max_rate_hz=max_rate_hz)
 
     @asynccontextmanager
@@ -364,7 +162,7 @@ def create_app(
         title="wosplan",
         version="1",
         summary="One real-time motion interface for collaborative robot arms.",
-        description="The wire contract v1 (shared/API.md) plus the extensions documented in docs/api.md. "
+        description="The wire contract v1 and its extensions, documented in docs/api.md. "
         "The WebSocket /v1/ws is described in docs/api.md. Units: m, rad, s.",
         lifespan=lifespan,
         docs_url=None,  # FastAPI's pages load from a CDN; install_docs serves them offline

@@ -23,7 +23,7 @@ class ServerSettings(BaseSettings):
     process, off the daemon's GIL) or ``thread`` (in the daemon; lockstep and the GUI always).
     ws_compression: offer permessage-deflate on the WebSocket (env ``WOSPLAN_WS_COMPRESSION``;
     default off: on loopback or a LAN, compressing and inflating every small frame costs more
-    latency than it saves, NOTES.md).
+    latency than it saves).
     qp_solver: what solves a joint whose plan would break a limit (env ``WOSPLAN_QP_SOLVER``):
     ``osqp`` (default) or ``active-set`` (exact too, and a little faster on binding requests).
     mqtt: broker URL ``mqtt://HOST[:PORT]`` or ``mqtts://`` (TLS) for the MQTT bridge (env

@@ -1,6 +1,7 @@
 """Error answers: every one is ``{"error": {"code", "message", "details"}}``, never a traceback.
 
-* :class:`~wosplan.errors.WosplanError` → its ``http_status`` and ``to_dict()``.
+* :class:`~wosplan.errors.WosplanError` → the status of its class in :data:`HTTP_STATUS` (the
+  nearest base class listed) and ``to_dict()``.
 * FastAPI's ``RequestValidationError`` → 422 ``invalid_request`` naming the field and what is
   accepted; malformed JSON → 400 ``invalid_request``.
 * Starlette HTTP errors (unknown route 404, wrong method 405) → the same shape, codes
@@ -22,7 +23,21 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
+from wosplan.errors import (
+    ClockModeError,
+    DriverError,
+    KinematicsError,
+    NoGripperError,
+    PayloadTooLargeError,
+    PlanningError,
+    RobotFaultError,
+    SolverError,
+    UnauthorizedError,
+    UnknownMotionError,
+    UnknownRobotError,
+    ValidationError,
+    WosplanError,
+)
 from wosplan.server.schemas import validation_error
 
 __all__ = [
@@ -31,12 +46,43 @@ __all__ = [
     "ResponseTracker",
     "error_body",
     "error_response",
+    "http_status",
     "install_handlers",
 ]
 
 log = logging.getLogger("wosplan.server")
 
 JSON_TYPE = "application/json"
+
+
+HTTP_STATUS: dict[type[WosplanError], int] = {
+    WosplanError: 500,
+    ValidationError: 422,
+    ClockModeError: 409,
+    PayloadTooLargeError: 413,
+    UnknownRobotError: 404,
+    UnknownMotionError: 404,
+    KinematicsError: 422,
+    PlanningError: 422,
+    SolverError: 500,
+    RobotFaultError: 409,
+    NoGripperError: 409,
+    UnauthorizedError: 401,
+    DriverError: 409,
+}
+"""The HTTP status of each error class; a class not listed answers with its nearest listed base's."""
+
+_STATUS_OF: dict[type, int] = {}
+
+
+def http_status(exc: WosplanError) -> int:
+    """The HTTP status ``exc`` answers with (:data:`HTTP_STATUS`, looked up once per class)."""
+    cls = type(exc)
+    status = _STATUS_OF.get(cls)
+    if status is None:
+        status = next((HTTP_STATUS[c] for c in cls.__mro__ if c in HTTP_STATUS), 500)
+        _STATUS_OF[cls] = status
+    return status
 
 
 def error_body(exc: WosplanError) -> bytes:
@@ -47,17 +93,23 @@ def error_body(exc: WosplanError) -> bytes:
 def error_response(
     exc: WosplanError, status: int | None = None, headers: dict[str, str] | None = None
 ) -> Response:
-    """The HTTP answer for ``exc`` (status defaults to ``exc.http_status``)."""
+    """The HTTP answer for ``exc`` (status defaults to :func:`http_status`)."""
     return Response(
-        error_body(exc), status_code=status or exc.http_status, media_type=JSON_TYPE, headers=headers
+        error_body(exc), status_code=status or _status(exc), media_type=JSON_TYPE, headers=headers
     )
 
 
 class _HTTPError(WosplanError):
+    """A routing error of the HTTP layer itself (404 no route, 405, ...), with its own status."""
+
     def __init__(self, code: str, status: int, message: str, **details: Any) -> None:
         super().__init__(message, **details)
         self.code = code
-        self.http_status = status
+        self.status = status
+
+
+def _status(exc: WosplanError) -> int:
+    return exc.status if isinstance(exc, _HTTPError) else http_status(exc)
 
 
 async def _send_error(
@@ -67,7 +119,7 @@ async def _send_error(
     await send(
         {
             "type": "http.response.start",
-            "status": status or exc.http_status,
+            "status": status or _status(exc),
             "headers": [
                 (b"content-type", JSON_TYPE.encode()),
                 (b"content-length", str(len(body)).encode()),

@@ -52,8 +52,8 @@ from wosplan.server.schemas import parse
 if TYPE_CHECKING:
     from fastapi import FastAPI
 
-    from wosplan.server.app import Daemon
     from wosplan.server.config import ServerSettings
+    from wosplan.server.daemon import Daemon
     from wosplan.service.robot import RobotService
 
 __all__ = [

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import uvicorn
 
+from wosplan.errors import ServeRefusedError
 from wosplan.server.config import ServerSettings
 
 if TYPE_CHECKING:
@@ -38,10 +39,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("wosplan.server")
-
-
-class ServeRefusedError(RuntimeError):
-    """The daemon refuses to start as configured (for example: off-loopback without a token)."""
 
 
 def is_loopback(host: str) -> bool:

@@ -30,7 +30,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from fastapi import FastAPI
 from starlette.responses import Response
@@ -38,6 +38,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
 from wosplan.server.auth import unauthorized, websocket_authorized
+from wosplan.server.daemon import Daemon
 from wosplan.server.envelope import BODIES as _BODIES
 from wosplan.server.envelope import dumps as _dumps
 from wosplan.server.envelope import err_frame as _err
@@ -46,9 +47,6 @@ from wosplan.server.envelope import ok_frame as _ok
 from wosplan.server.errors import error_body
 from wosplan.server.metrics import ServerCounters
 from wosplan.server.schemas import WS_TYPES, parse
-
-if TYPE_CHECKING:
-    from wosplan.server.app import Daemon
 
 __all__ = ["MAX_IN_FLIGHT", "MOTION_QUEUE", "Connection", "Outbox", "close_all", "install"]
 

@@ -378,8 +378,8 @@ class RobotService:
         lim = self.config.limits
         ref = self.dispatcher.reference()
         q, v, a = ref[0], ref[1], ref[2]
-        # A stop from speed v within T needs about 3 v / T of acceleration (NOTES.md); pick T so that
-        # stays at half the limit, and aim where a smooth deceleration ends up (clipped to limits).
+        # A stop from speed v within T needs about 3 v / T of acceleration (a quintic to rest); pick T
+        # so that it stays at half the limit, and aim where a smooth deceleration ends up (clipped to limits).
         T = float(max(0.1, np.max(6.0 * np.abs(v) / lim.a_max), np.max(np.sqrt(6.0 * np.abs(a) / lim.a_max))))
         T = math.ceil(T * self.config.control_hz) / self.config.control_hz
         target = np.clip(q + 0.5 * v * T, lim.q_min, lim.q_max)

@@ -1,4 +1,4 @@
-"""An in-memory driver without a simulator, for tests and dry runs of the dispatch layer."""
+"""An in-memory driver without a simulator, for the dispatch layer's tests."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Simple trajectories built without the planner: for tests, examples and drills of the dispatcher."""
+"""Simple trajectories built without the planner: for the dispatcher's tests and benchmarks."""
 
 from __future__ import annotations
 
