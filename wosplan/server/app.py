@@ -49,6 +49,7 @@ from wosplan.server.schemas import (
     TraceAnswer,
 )
 from wosplan.server.ui import install as install_dashboard
+from wosplan.server.wire import motion_answer
 from wosplan.service.cell import CellService
 
 __all__ = ["ClockModeError", "Daemon", "UnknownMotionError", "create_app", "ws_max_size_for"]
@@ -268,7 +269,7 @@ def create_app(
                 f"(the last {svc.limits.motions_kept} finished motions are kept)",
                 motion_id=motion_id,
             )
-        return json_response(rec)
+        return json_response(motion_answer(rec))
 
     @v1.get(
         "/robots/{robot_id}/trace", name="trace", tags=["robots"], responses={200: {"model": TraceAnswer}}

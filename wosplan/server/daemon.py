@@ -19,6 +19,7 @@ from starlette.responses import Response
 from wosplan.errors import ClockModeError, NoGripperError, ValidationError
 from wosplan.server.errors import JSON_TYPE
 from wosplan.server.metrics import ServerCounters
+from wosplan.server.wire import move_answer
 from wosplan.service.cell import CellService
 from wosplan.service.robot import RobotService
 
@@ -93,17 +94,6 @@ class Daemon:
         return data
 
     # -- operations shared by HTTP and WebSocket ------------------------------------------------
-    def check_count(self, svc: RobotService, n: int) -> None:
-        """Refuse more waypoints than the cap before any planning."""
-        cap = svc.limits.max_waypoints
-        if n > cap:
-            raise ValidationError(
-                f"{n} waypoints is more than the cap of {cap}; send at most {cap} per request",
-                field="waypoints",
-                count=n,
-                cap=cap,
-            )
-
     def gripper_executor(self, robot_id: str) -> ThreadPoolExecutor:
         """The robot's gripper thread (created on first use; never the arm's planning thread)."""
         ex = self._gripper_executors.get(robot_id)
@@ -116,13 +106,12 @@ class Daemon:
         """Start a robot operation now (arrival order) on its thread; the future is its wire dict.
 
         ``kind``: ``rt-move-cartesian``, ``rt-move-joint``, ``stop``, ``gripper`` or ``reset``.
-        Validation that needs no planning (waypoint cap, gripper presence) raises here.
+        A robot without a gripper is refused here; the service validates the rest.
         """
         loop = asyncio.get_running_loop()
         fn: Callable[[], dict[str, Any]]
         executor: ThreadPoolExecutor = svc.executor
         if kind == "rt-move-cartesian":
-            self.check_count(svc, len(body.waypoints))
             args = body.service_args()
             fn = functools.partial(
                 _as_dict,
@@ -133,7 +122,6 @@ class Daemon:
                 path=body.path_options(),
             )
         elif kind == "rt-move-joint":
-            self.check_count(svc, len(body.waypoints))
             args = body.service_args()
             fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible, times=body.times())
         elif kind == "stop":
@@ -208,4 +196,4 @@ class Daemon:
 
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
-    return fn(*args, **kwargs).to_dict()
+    return move_answer(fn(*args, **kwargs))

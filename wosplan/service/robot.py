@@ -8,6 +8,7 @@ one robot are planned one at a time in arrival order and never on the event loop
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -44,6 +45,29 @@ log = logging.getLogger("wosplan.service")
 MOTION_STATUSES = ("active", "succeeded", "preempted", "cancelled", "aborted")
 _TERMINAL = frozenset(MOTION_STATUSES[1:])
 
+# -- the switch lead: how far ahead of now a request reserves its switch tick ---------------------
+# A plan must be offered before its reserved tick passes (else it is planned again, later). The
+# lead follows the observed plan time dt: an exponential average (weight SWITCH_LEAD_WEIGHT) of
+# SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN, kept within [SWITCH_LEAD_MIN, SWITCH_LEAD_MAX]. A
+# plan that missed its tick is retried with max(2 * lead, 2 * dt + LATE_RETRY_MARGIN), at most
+# OFFER_ATTEMPTS times. In lockstep the tick is held while planning, so the lead never matters.
+SWITCH_LEAD_INITIAL = 0.003
+"""[s] lead of the first request."""
+SWITCH_LEAD_MIN = 0.002
+"""[s] smallest lead (one control period at 500 Hz)."""
+SWITCH_LEAD_MAX = 0.05
+"""[s] largest lead, so that a motion never starts much later than its request."""
+SWITCH_LEAD_PLANS = 3.0
+"""Plan times the lead covers (a plan up to this much slower than the average still makes its tick)."""
+SWITCH_LEAD_MARGIN = 0.001
+"""[s] added to the plan times."""
+SWITCH_LEAD_WEIGHT = 0.1
+"""Weight of the latest plan time in the lead's average."""
+LATE_RETRY_MARGIN = 0.002
+"""[s] added to twice the plan time for the lead of a retry after a missed tick."""
+OFFER_ATTEMPTS = 6
+"""Plans tried before a request fails with SolverError (the daemon is overloaded)."""
+
 #: Histogram buckets for IK and planning times [s].
 _TIME_BUCKETS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2, 0.5, 1.0, 5.0)
 
@@ -67,7 +91,11 @@ class ServiceLimits:
 
 @dataclass
 class MotionRecord:
-    """A motion's bookkeeping: id, status and timing on the robot clock [s]."""
+    """A motion's bookkeeping: id, status and timing on the robot clock [s] (its wire form is the
+    server's, :func:`wosplan.server.wire.motion_answer`).
+
+    max_tracking_error: the largest |q - q_ref| [rad] seen so far. reason: why it was aborted.
+    """
 
     id: str
     kind: str
@@ -77,22 +105,15 @@ class MotionRecord:
     max_tracking_error: float = 0.0
     reason: str | None = None
 
-    def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "id": self.id,
-            "status": self.status,
-            "start_time": self.start_time,
-            "duration": self.duration,
-            "max_tracking_error": self.max_tracking_error,
-        }
-        if self.reason:
-            out["reason"] = self.reason
-        return out
-
 
 @dataclass
 class MoveResult:
-    """What a move (or stop) answers; :meth:`to_dict` is the wire form."""
+    """What a move (or stop) answers (its wire form is :func:`wosplan.server.wire.move_answer`).
+
+    joint_waypoints: the waypoints planned through [rad], IK's answer for a Cartesian move.
+    ik_ms, plan_ms: time spent in IK and in planning [ms]. solution: the planner's answer.
+    extra: extension fields of the answer (``dropped_waypoints`` of a timed request).
+    """
 
     motion_id: str
     start_time: float
@@ -102,27 +123,6 @@ class MoveResult:
     plan_ms: float
     solution: Solution
     extra: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        sol = self.solution
-        out = {
-            "motion_id": self.motion_id,
-            "start_time": self.start_time,
-            "duration": self.duration,
-            "joint_waypoints": self.joint_waypoints,
-            "timing": {"ik_ms": self.ik_ms, "plan_ms": self.plan_ms},
-            # extensions of the v1 contract (documented in docs/api.md)
-            "plan": {
-                "path": sol.path,
-                "on_infeasible": sol.policy,
-                "applied": sol.applied,
-                "scale": sol.scale,
-                "tail_extension": sol.tail_extension,
-                "durations": [float(d) for d in sol.durations],
-            },
-        }
-        out.update(self.extra)
-        return out
 
 
 MotionEventFn = Callable[[str, dict[str, Any]], None]
@@ -173,7 +173,7 @@ class RobotService:
         self._motions_lock = threading.Lock()
         self._cancel_ids: set[str] = set()
         self._latest: str | None = None
-        self._lead = 0.003  # realtime switch lead [s], adapted to observed plan times
+        self._lead = SWITCH_LEAD_INITIAL  # realtime switch lead [s], adapted to observed plan times
         # metrics
         self.requests: dict[str, int] = {}
         self.errors: dict[str, int] = {}
@@ -248,7 +248,8 @@ class RobotService:
             )
         if n > self.limits.max_waypoints:
             raise ValidationError(
-                f"{n} waypoints is more than the cap of {self.limits.max_waypoints}",
+                f"{n} waypoints is more than the cap of {self.limits.max_waypoints}; send at most "
+                f"{self.limits.max_waypoints} per request",
                 field="waypoints",
                 count=n,
                 cap=self.limits.max_waypoints,
@@ -411,7 +412,7 @@ class RobotService:
         W_all = W
         dropped = 0
         path_info = None
-        for _attempt in range(6):
+        for _attempt in range(OFFER_ATTEMPTS):
             res: Reservation = self.box.reserve(lead)
             if timed:
                 W, Dp, dropped = self._timed_durations(W_all, D, res.time)
@@ -445,10 +446,12 @@ class RobotService:
             with self._motions_lock:
                 self._motions.pop(motion_id, None)
             self.late_offers += 1
-            lead = max(2 * lead, 2 * dt + 0.002)
+            lead = max(2 * lead, 2 * dt + LATE_RETRY_MARGIN)
         else:
             raise SolverError("could not install the plan before its switch tick; the daemon is overloaded")
-        self._lead = min(0.05, max(0.002, 0.9 * self._lead + 0.1 * (3 * dt + 0.001)))
+        w = SWITCH_LEAD_WEIGHT
+        target = SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN
+        self._lead = min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, (1.0 - w) * self._lead + w * target))
         self.plan_time.observe(t_plan)
         self._latest = motion_id
         self._emit(motion_id, "active")
@@ -467,9 +470,11 @@ class RobotService:
         )
 
     def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
-        """``tail`` for timestamped waypoints: rather than stretching the whole buffer when the arm
-        is behind it, drop the oldest waypoints (history the arm can no longer meet on time), which
-        gives the first kept segment their time, and only then fall back to ``stretch``.
+        """The ``tail`` policy for timestamped waypoints (a teleop buffer), a service policy on top
+        of the planner's: rather than stretching the whole buffer when the arm is behind it, drop
+        the oldest waypoints, one at a time (history the arm can no longer meet on time; the first
+        kept segment gets their time), and take the first trial the planner solves without a
+        stretch. If none, the planner's ``tail`` answer (stretched) stands.
 
         Returns ``(W, D, solution, dropped)``.
         """
@@ -539,15 +544,16 @@ class RobotService:
                 log.exception("motion event callback failed")
 
     # -- queries ---------------------------------------------------------------------------------
-    def motion(self, motion_id: str) -> dict[str, Any] | None:
-        """A motion's record as the wire dict, or None if unknown (or forgotten)."""
+    def motion(self, motion_id: str) -> MotionRecord | None:
+        """A copy of a motion's record (an active one with its tracking error so far), or None if
+        unknown (or forgotten)."""
         with self._motions_lock:
             rec = self._motions.get(motion_id)
             if rec is None:
                 return None
-            out = rec.to_dict()
-        if out["status"] == "active" and self.dispatcher.active_motion_id == motion_id:
-            out["max_tracking_error"] = max(out["max_tracking_error"], self.dispatcher.active_tracking_error)
+            out = dataclasses.replace(rec)
+        if out.status == "active" and self.dispatcher.active_motion_id == motion_id:
+            out.max_tracking_error = max(out.max_tracking_error, self.dispatcher.active_tracking_error)
         return out
 
     def latest_motion(self) -> dict[str, Any] | None:
