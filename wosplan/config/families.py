@@ -41,6 +41,7 @@ ENTRY_POINT_GROUP = "wosplan.driver_families"
 
 BUILTIN_FAMILIES: dict[str, str] = {
     "pybullet": "wosplan.drivers.family:PybulletFamily",
+    "libfranka": "wosplan.drivers.libfranka.family:LibfrankaFamily",
 }
 """wosplan's own families: name -> ``module:attribute`` of a DriverFamily subclass or instance."""
 

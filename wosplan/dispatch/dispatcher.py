@@ -164,6 +164,7 @@ class Dispatcher:
             ref = traj.evaluate_into(t, self._ref)
             if self.fault is None:
                 try:
+                    self.driver.tick_time = t
                     self.driver.write(ref[0], ref[1], ref[2])
                     q, qd = self.driver.read()
                 except DriverError as exc:

@@ -39,6 +39,9 @@ class Driver(ABC):
 
     dof: int
     fault: str | None = None
+    #: robot time [s] at which the reference being written was evaluated, set by the dispatcher
+    #: right before :meth:`write` (a driver that interpolates between ticks needs it exactly)
+    tick_time: float = 0.0
 
     @abstractmethod
     def read(self) -> tuple[np.ndarray, np.ndarray]:

@@ -142,10 +142,14 @@ class CellRuntime:
                 self.groups[fam.name] = group
                 for cfg in robots:
                     self._group_of[cfg.id] = group
+            realtime_only = {cfg.id for fam, robots in families if not getattr(fam, "lockstep", True)
+                             for cfg in robots}
             for cfg in cell.robots:
                 driver = self._group_of[cfg.id].drivers[cfg.id]
                 self.drivers[cfg.id] = driver
-                box = TrajectoryBox(cfg.dof, cfg.home)
+                # a real arm starts where it stands, not at the config's home
+                start = driver.read()[0] if cfg.id in realtime_only else cfg.home
+                box = TrajectoryBox(cfg.dof, start)
                 self.boxes[cfg.id] = box
                 self.dispatchers[cfg.id] = Dispatcher(
                     cfg.id, driver, cfg.control_hz, self.clock, box, trace_seconds=trace_seconds,
