@@ -95,6 +95,7 @@ def _serve(args: argparse.Namespace) -> int:
     require("pybullet", "wosplan serve")  # first: the server's modules import it
     from pydantic import ValidationError as SettingsError
 
+    from wosplan.errors import WosplanError
     from wosplan.server.config import ServerSettings
     from wosplan.server.run import ServeRefusedError, serve
 
@@ -127,6 +128,9 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         serve(settings, args.cell)
     except ServeRefusedError as exc:
+        print(f"wosplan serve: {exc}", file=sys.stderr)
+        return 2
+    except WosplanError as exc:  # a cell that cannot start (bad config, a missing extra, an arm offline)
         print(f"wosplan serve: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

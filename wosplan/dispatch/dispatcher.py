@@ -356,4 +356,6 @@ class Dispatcher:
             "callback_errors": self.callback_errors,
             "fault": self.fault,
             "rt_priority": self.rt_priority if self.scheduling.startswith("SCHED_FIFO") else 0,
+            # a driver with a loop of its own (libfranka's 1 kHz) reports it: cycles, missed_cycles...
+            "driver": self.driver.metrics() if hasattr(self.driver, "metrics") else {},
         }

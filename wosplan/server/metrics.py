@@ -135,6 +135,20 @@ def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCoun
         w.declare(name, kind, text)
         for rid, m in robots:
             w.sample(name, {"robot": rid}, get(m))
+    # drivers with a control loop of their own (libfranka: 1 kHz), counted by the driver itself
+    drivers = [(rid, m["dispatcher"].get("driver", {})) for rid, m in robots]
+    looped = [(rid, d) for rid, d in drivers if "cycles" in d]
+    for key, name, kind, text in (
+        ("cycles", "wosplan_driver_cycles_total", "counter", "Cycles of the driver's own control loop."),
+        ("missed_cycles", "wosplan_driver_missed_cycles_total", "counter",
+         "Control-loop cycles the driver missed (the robot bridged them)."),
+        ("control_command_success_rate", "wosplan_driver_command_success_rate", "gauge",
+         "The robot's share of commands received in its last 100 cycles (libfranka)."),
+    ):
+        if looped:
+            w.declare(name, kind, text)
+        for rid, d in looped:
+            w.sample(name, {"robot": rid}, float(d[key]))
     w.declare(
         "wosplan_service_requests_total", "counter", "Requests that reached the motion service, by type."
     )

@@ -11,11 +11,15 @@ Between references the segment is a quintic Hermite curve through two samples of
 (quintic) trajectory, which reproduces it. When no reference comes (the dispatcher stalled), the
 last reference is extrapolated for :data:`COAST` and then brought to rest.
 
-The loop's time follows the robot's: it advances by the durations ``readOnce`` reports (a cycle the
-client missed is a longer duration, which libfranka's server bridged by extrapolating), scaled by
-a rate within [1 - :data:`MAX_RATE_CORRECTION`, 1 + ...] that keeps it at the daemon's clock minus
-the delay. On a real arm the two clocks run at the same rate and the correction is nil; a
-simulator slower than real time is followed with proportionally faster commands.
+The loop's time is the robot's: it advances by the durations ``readOnce`` reports (a cycle the
+client missed is a longer duration, which the robot bridged by extrapolating), so the commands,
+differenced on the robot's clock, have exactly the planned velocity, acceleration and jerk, which
+the planner kept within the robot's limits. It starts at the daemon's clock minus the delay; on a
+real arm the two clocks run at the same rate. A simulator slower than real time falls behind the
+daemon during a motion (``time_lag`` in the metrics; the references wait in a queue) and catches
+up when the arm holds still: references of a hold at the commanded pose are skipped at once.
+Speeding the loop's time up instead scaled the commanded accelerations by the square of the
+speed-up, and a plan at the FR3's acceleration limit then tripped libfranka's reflexes.
 
 libfranka's own rate limiter and low-pass filter belong to its callback ``control()`` loop, which
 pylibfranka does not expose for joint positions; the references are within the robot's limits by
@@ -39,7 +43,7 @@ import numpy as np
 from wosplan.dispatch.driver import Driver
 from wosplan.errors import DriverError
 
-__all__ = ["COAST", "CYCLE", "DELAY", "MAX_RATE_CORRECTION", "LibfrankaDriver", "quintic"]
+__all__ = ["COAST", "CYCLE", "DELAY", "MAX_QUEUED", "LibfrankaDriver", "quintic"]
 
 CYCLE = 0.001
 """[s] libfranka's control period."""
@@ -48,16 +52,9 @@ DELAY = 0.013
 plus 3 ms for a late tick, so the segment's end reference has normally arrived."""
 COAST = 0.02
 """[s] how long the last reference is extrapolated when no new one comes, before stopping."""
-MAX_RATE_CORRECTION = 0.5
-"""Largest relative speed-up (or slow-down) of the loop's time to follow the daemon's clock."""
 MAX_QUEUED = 3000
 """References kept for the loop (30 s at 100 Hz): a simulator slower than real time falls behind
 the dispatcher during a motion and catches up while the arm holds."""
-RATE_TIME_CONSTANT = 0.2
-"""[s] time constant of that correction."""
-MAX_RATE_SLEW = 0.2
-"""[1/s] how fast the rate may change: at 2.6 rad/s a change of 2e-4 in one cycle steps the
-commanded acceleration by 0.5 rad/s², a tenth of what libfranka's jerk limit allows per cycle."""
 
 
 def quintic(
@@ -134,7 +131,6 @@ class LibfrankaDriver(Driver):
         self.cycles = 0
         self.missed_cycles = 0
         self.time_lag = 0.0  # [s] daemon clock - DELAY - loop time
-        self.rate = 1.0
         self.connects = 0
         self._connect()
 
@@ -204,7 +200,6 @@ class LibfrankaDriver(Driver):
         seg_t0, seg_T = tau, math.inf
         target = None  # the reference the segment ends on
         stopping = False
-        rate = 1.0
         while True:
             state, dur = ctl.readOnce()
             d = max(dur.to_sec(), 0.0)
@@ -215,21 +210,23 @@ class LibfrankaDriver(Driver):
             k = round(d / CYCLE)
             if k > 1:
                 self.missed_cycles += k - 1
-            lag = self.clock.now() - DELAY - tau
-            self.time_lag = lag
-            # the rate moves slowly: a step in it is a step in the commanded acceleration
-            want = 1.0 + max(-MAX_RATE_CORRECTION, min(MAX_RATE_CORRECTION, lag / RATE_TIME_CONSTANT))
-            rate += max(-MAX_RATE_SLEW * d, min(MAX_RATE_SLEW * d, want - rate))
-            self.rate = rate
+            now = self.clock.now() - DELAY  # where the loop's time should be
+            self.time_lag = now - tau
             prev = tau  # the time of the last command (cq, cv, ca)
-            tau += d * rate
+            tau += d
             latest = None
             with self._lock:
                 at_rest = not np.any(np.abs(cv) > 1e-6) and not np.any(np.abs(ca) > 1e-4)
                 # references of a hold at the commanded pose: nothing to move, skip their time
-                while refs and at_rest and not refs[0][2].any() and np.allclose(refs[0][1], cq, 0.0, 1e-9):
+                while (
+                    refs
+                    and at_rest
+                    and refs[0][0] <= now
+                    and not refs[0][2].any()
+                    and np.allclose(refs[0][1], cq, 0.0, 1e-9)
+                ):
                     tau = max(tau, refs[0][0])
-                    prev = max(prev, refs[0][0] - d * rate)
+                    prev = max(prev, refs[0][0] - d)
                     latest = refs.popleft()
                 while refs and refs[0][0] - prev < 2 * CYCLE:  # due already: the next one is the target
                     latest = refs.popleft()
@@ -280,7 +277,7 @@ class LibfrankaDriver(Driver):
             )
         t = self.tick_time  # when the dispatcher evaluated it (its wake-up, not the tick's deadline)
         ref = (
-            t + DELAY,
+            t,
             np.array(q_ref, dtype=float),
             np.array(qd_ref, dtype=float),
             np.array(qdd_ref, dtype=float),
@@ -336,7 +333,7 @@ class LibfrankaDriver(Driver):
 
     def metrics(self) -> dict[str, Any]:
         """The loop's counters: cycles, missed_cycles (counted from libfranka's durations),
-        missed_share, control_command_success_rate, robot_mode, time_lag [s], rate."""
+        missed_share, control_command_success_rate, robot_mode, time_lag [s], connects."""
         c, m = self.cycles, self.missed_cycles
         return {
             "cycles": c,
@@ -345,7 +342,6 @@ class LibfrankaDriver(Driver):
             "control_command_success_rate": self.control_command_success_rate,
             "robot_mode": self.robot_mode,
             "time_lag": self.time_lag,
-            "rate": self.rate,
             "connects": self.connects,
             "host": self.host,
             "realtime": self.realtime,

@@ -34,13 +34,11 @@ REALTIME_MODES = ("enforce", "ignore")
 
 
 def import_pylibfranka() -> Any:
-    """The pylibfranka module (ImportError, naming the extra, when it is not installed)."""
+    """The pylibfranka module (ImportError when it is not installed; the runtime names the extra)."""
     try:
         import pylibfranka
     except ImportError as exc:
-        raise ImportError(
-            f"pylibfranka is not installed ({exc}); pip install 'wosplan[franka]'", name="pylibfranka"
-        ) from exc
+        raise ImportError(f"pylibfranka is not installed ({exc})", name="pylibfranka") from exc
     return pylibfranka
 
 

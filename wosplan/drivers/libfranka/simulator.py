@@ -267,10 +267,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     ap.add_argument("--no-gripper", action="store_true", help="do not serve the Franka Hand (port 1338)")
     ap.add_argument("--version", default=FRANKA_SIM_VERSION, help="franka-sim release")
+    ap.add_argument("--prepare", action="store_true", help="only create the venv and the MJCF, then exit")
     args = ap.parse_args(argv)
     print(f"franka-sim {args.version}: preparing its venv under {cache_dir()} (once) ...", flush=True)
     python = ensure_venv(args.version, quiet=False)
     mjcf = ensure_mjcf(python)
+    if args.prepare:
+        print(f"franka-sim ready: {python}, model {mjcf}")
+        return 0
     sim = FrankaSim(python, mjcf, args.host, gripper=not args.no_gripper)
     sim.start()
     print(
