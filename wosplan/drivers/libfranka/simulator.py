@@ -276,6 +276,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"franka-sim ready: {python}, model {mjcf}")
         return 0
     sim = FrankaSim(python, mjcf, args.host, gripper=not args.no_gripper)
+
+    def _term(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)  # `kill <pid>` stops the server too, like Ctrl+C
     sim.start()
     print(
         f"franka-sim serving on {args.host} (robot 1337, gripper 1338); log {sim.log}; Ctrl+C stops",
