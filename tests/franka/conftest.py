@@ -43,7 +43,9 @@ def sim(
     franka_sim_python: Path, franka_mjcf: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[FrankaSim]:
     log = tmp_path_factory.mktemp("franka-sim") / "franka-sim.log"
-    s = FrankaSim(franka_sim_python, franka_mjcf, free_loopback_host(), log=log)
+    # the simulated arm gets the CPU first (a real arm has a controller of its own): on a loaded
+    # machine a starved franka-sim stalled past libfranka's 1 s UDP timeout
+    s = FrankaSim(franka_sim_python, franka_mjcf, free_loopback_host(), log=log, nice=-10)
     s.start()
     try:
         yield s

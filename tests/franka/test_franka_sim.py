@@ -110,9 +110,7 @@ def test_gripper_opens_and_closes_through_libfranka(daemon: Daemon) -> None:
     assert closed["width"] < opened["width"] - 0.03, closed
     assert closed["grasped"] is False  # franka-sim's hand holds nothing
     bad = daemon.post(f"/robots/{ROBOT}/gripper", {"action": "close", "width": 0.5}, status=422)
-    assert (
-        bad["error"]["details"]["field"] == "width" if "error" in bad else bad["details"]["field"] == "width"
-    )
+    assert bad["error"]["details"]["field"] == "width", bad
     assert daemon.state()["gripper"]["width"] == closed["width"]
 
 

@@ -168,6 +168,9 @@ class FrankaSim:
             velocity, acceleration or jerk limits, as the real robot does (franka-sim's default is
             to only log them).
         log: file for the server's output (default: beside the MJCF).
+        nice: niceness increment of the server process; a negative one (root only, ignored
+            otherwise) gives it the CPU first on a loaded machine, as a real arm has a controller
+            of its own.
     """
 
     def __init__(
@@ -179,6 +182,7 @@ class FrankaSim:
         gripper: bool = True,
         enforce_motion_limits: bool = True,
         log: Path | None = None,
+        nice: int = 0,
     ) -> None:
         self.python = Path(python)
         self.mjcf = Path(mjcf)
@@ -186,6 +190,7 @@ class FrankaSim:
         self.gripper = gripper
         self.enforce_motion_limits = enforce_motion_limits
         self.log = Path(log) if log is not None else self.mjcf.with_name(f"franka-sim-{host}.log")
+        self.nice = nice
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -219,6 +224,7 @@ class FrankaSim:
                 stdin=subprocess.DEVNULL,
                 env=env,
                 start_new_session=True,
+                preexec_fn=self._renice if self.nice else None,
             )
         ready = ["Server ready for new client connection"]
         if self.gripper:
@@ -234,6 +240,10 @@ class FrankaSim:
         tail = self.log.read_text(errors="replace")[-3000:]
         self.stop()
         raise RuntimeError(f"franka-sim on {self.host} did not become ready: {tail}")
+
+    def _renice(self) -> None:
+        with contextlib.suppress(OSError):
+            os.nice(self.nice)
 
     def kill(self) -> None:
         """SIGKILL the server (a robot that drops off the network at once)."""
