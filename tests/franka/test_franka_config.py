@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO, write_cell
+from franka_util import REPO, write_cell
 
 from wosplan.cli.main import main
 from wosplan.config.loader import load_cell

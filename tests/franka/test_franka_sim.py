@@ -11,7 +11,7 @@ import math
 import time
 
 import numpy as np
-from conftest import ROBOT, ROBOT_FILE, Daemon
+from franka_util import ROBOT, ROBOT_FILE, Daemon
 
 from wosplan.config.loader import load_robot
 from wosplan.drivers.libfranka.simulator import FrankaSim
