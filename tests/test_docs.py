@@ -27,7 +27,7 @@ USER_FACING = sorted(
 
 
 #: Files another branch is editing that still name such a path (strict: drop an entry once fixed).
-PENDING = {"docs/api.md"}
+PENDING: set[str] = set()
 
 
 def _rel(p: Path) -> str:

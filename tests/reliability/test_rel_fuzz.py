@@ -28,7 +28,7 @@ HOMES = {r.id: [float(x) for x in r.home] for r in load_cell().robots}
 EXAMPLES_PER_OPERATION = 20
 WAYPOINT_EXAMPLES = 100
 ERROR_STATUSES = {400, 404, 405, 409, 413, 422}
-#: The contract's error codes (shared/API.md) and the daemon's documented extensions (docs/api.md).
+#: The contract's error codes (docs/contract.md) and the daemon's documented extensions (docs/api.md).
 ERROR_CODES = {
     "invalid_request",
     "unknown_robot",

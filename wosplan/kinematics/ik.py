@@ -239,7 +239,7 @@ class IKSolver:
         """DLS from ``seed``: (solution or None, position residual [m], rotation residual [rad]).
 
         The loop runs ~2-3 times per streamed pose, and numpy's per-call overhead (~1 µs) is most
-        of its cost (pinocchio's kinematics take < 1 µs): it keeps the calls few (NOTES.md).
+        of its cost (pinocchio's kinematics take < 1 µs): it keeps the calls few.
         """
         model, data, fid = self._model, self._data, self._fid
         s = self.settings

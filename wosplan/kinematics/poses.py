@@ -1,6 +1,6 @@
 """End-effector poses on the wire and inside wosplan.
 
-The contract (``../shared/API.md``) accepts a pose in two forms:
+The contract (``docs/contract.md``) accepts a pose in two forms:
 
 * ``[x, y, z, roll, pitch, yaw]`` with ``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` (``pinocchio.rpy``);
 * ``{"position": [x, y, z], "quaternion": [qx, qy, qz, qw]}`` (a non-unit quaternion is

@@ -4,7 +4,7 @@ numpy and scipy each load an OpenBLAS with a thread pool of its own. The planner
 between them (numpy products, scipy's LAPACK factorisations and triangular solves) on matrices of
 at most a few hundred rows, where threads only add hand-offs, and on a 2-core machine the two
 pools' spinning threads take the cores from each other and from the daemon's own threads.
-Measured (docs/NOTES.md): 100 binding FR3 requests, median of 3 runs, p50 2.0 -> 1.77 ms and p99
+Measured: 100 binding FR3 requests, median of 3 runs, p50 2.0 -> 1.77 ms and p99
 6.4 -> 3.3 ms with one thread per pool. The daemon (:class:`~wosplan.service.cell.CellService`),
 its physics process and ``wosplan bench qp`` call :func:`limit_blas_threads`; a library user of
 :class:`~wosplan.planning.Planner` may call it too (it changes a process-wide setting).

@@ -171,7 +171,7 @@ def _equality_pattern(N: int, C: int) -> tuple[np.ndarray, ...]:
 
 
 #: Pieces per segment of the whole-segment hull test (:meth:`QPStructure.hull_within`): 1 passed
-#: 31 % of a teleop stream's new-duration requests, 2 passed 99.5 %, 4 all (docs/NOTES.md).
+#: 31 % of a teleop stream's new-duration requests, 2 passed 99.5 %, 4 all.
 HULL_TEST_PIECES = 4
 
 

@@ -12,7 +12,7 @@ qd and qdd at the N - 1 interior knots; jerk and snap continuity there give a bl
 system of 2(N - 1) equations, whatever the number of joints (they share it: one solve, one column
 per joint). Against the (4N + 2)-row KKT system of the general path (``qp._Core``) this builds and
 factorises an 8 x 8 matrix for N = 5 instead of a 52 x 52 one, and needs no cost matrix: the path
-of a request whose durations are new (``QPStructure.rhs_optimum``; docs/NOTES.md).
+of a request whose durations are new (``QPStructure.rhs_optimum``).
 
 Scaling: unknowns are ``τ qd`` and ``τ² qdd`` with ``τ`` the shortest duration, and the equations
 are multiplied by ``τ³`` (jerk) and ``τ⁴`` (snap), so entries are polynomials in ``τ / D_k <= 1``.
