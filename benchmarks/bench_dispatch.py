@@ -30,13 +30,13 @@ import numpy as np
 from wosplan.bench.floor import bare_loop
 from wosplan.config.loader import load_cell
 from wosplan.errors import RobotFaultError
-from wosplan.runtime import DEFAULT_SWITCH_INTERVAL, SimRuntime
+from wosplan.runtime import DEFAULT_SWITCH_INTERVAL, CellRuntime
 
 sys.path.append(str(Path(__file__).resolve().parents[1] / "tests"))  # the trajectory helper of the tests
 from support.trajectories import quintic_from_state
 
 
-def planning_load(rt: SimRuntime, stop: threading.Event, counters: dict[str, int]) -> None:
+def planning_load(rt: CellRuntime, stop: threading.Event, counters: dict[str, int]) -> None:
     """Planning-like work: dense solves and Python loops, and a small re-plan every 100 ms."""
     rng = np.random.default_rng(0)
     A = rng.normal(size=(120, 120)) + 120 * np.eye(120)
@@ -75,7 +75,7 @@ def run_rate(
         cell, robots=tuple(dataclasses.replace(r, control_hz=hz) for r in cell.robots)
     )
     counters = {"iterations": 0, "plans": 0, "late_offers": 0, "faults": 0}
-    with SimRuntime(
+    with CellRuntime(
         cell,
         clock_mode="realtime",
         trace_seconds=seconds + warmup + 5,

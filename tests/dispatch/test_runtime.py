@@ -1,5 +1,5 @@
-"""SimRuntime + LockstepRunner with the pybullet drivers: lockstep execution, holds, pacing,
-determinism, fault isolation, disconnects and thread hygiene."""
+"""CellRuntime (through its alias SimRuntime) + LockstepRunner with the pybullet drivers: lockstep
+execution, holds, pacing, determinism, fault isolation, disconnects and thread hygiene."""
 
 from __future__ import annotations
 

@@ -218,7 +218,7 @@ class _Meter:
             rid: lateness_delta(self.before[rid], m1, _hist_of(self.s, rid)) for rid, m1 in after.items()
         }
         children1 = _children_cpu(self.s.pid if self.s.pid is not None else os.getpid())
-        # the daemon's child processes: the physics process (SimRuntime physics="process")
+        # the daemon's child processes: the physics process (CellRuntime physics="process")
         physics = sum(v - self.children0.get(k, 0.0) for k, v in children1.items())
         out: dict[str, Any] = {"wall_s": wall, "physics_cpu_fraction": physics / wall}
         if self.s.pid is not None:
