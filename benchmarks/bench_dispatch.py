@@ -9,7 +9,7 @@ dispatchers' traces (the actual tick times) and counters:
 * tick lateness p50 / p99 / max [ms]: actual tick time − its deadline k/f_c;
 * missed ticks (more than one period late, skipped).
 
-Targets (issue 5, this 2-core machine): mean period within 0.1 %; p99 lateness ≤ 0.5 ms at 100 Hz
+Targets (this 2-core machine): mean period within 0.1 %; p99 lateness ≤ 0.5 ms at 100 Hz
 and ≤ 0.2 ms at 1 kHz. Usage: ``python benchmarks/bench_dispatch.py [--seconds 6] [--rates 100 1000]
 [--no-load] [--switch-interval S] [--rt-priority N | --compare-rt N] [--json]``.
 """

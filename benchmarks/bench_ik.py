@@ -1,6 +1,6 @@
 """IK benchmark: time per pose from a nearby seed, per robot of the default cell.
 
-Run: ``python benchmarks/bench_ik.py [--n 2000] [--sigma 0.05]``. Target (issue 4): FR3 p50 <= 0.15 ms.
+Run: ``python benchmarks/bench_ik.py [--n 2000] [--sigma 0.05]``. Target: FR3 p50 <= 0.15 ms.
 
 Three cases per robot:
   random  random in-limit configuration inside the workspace box, seed = q + N(0, sigma) rad;

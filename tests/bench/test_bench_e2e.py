@@ -1,7 +1,7 @@
 """Smoke tests of ``wosplan bench e2e`` and ``wosplan bench tail``: a handful of samples, the output
 parses, the figures are present, positive and finite.
 
-No timing assertions: timing never fails CI (the issue-6 goals are reported, never asserted).
+No timing assertions: timing never fails CI (the teleop goals are reported, never asserted).
 """
 
 from __future__ import annotations

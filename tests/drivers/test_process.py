@@ -131,7 +131,7 @@ def test_process_physics_needs_the_realtime_clock(default_cell, cell_of) -> None
         SimRuntime(cell_of(default_cell, "lite6"), clock_mode="realtime", physics="elsewhere")  # type: ignore[arg-type]
 
 
-# -- the review's cases: torn reads, timeouts, hangs, stray messages, signals, leftovers ---------
+# -- how the pipe and the shared block fail: torn reads, timeouts, hangs, stray messages, signals, leftovers
 def test_a_reader_never_returns_a_torn_state(default_cell, cell_of) -> None:
     """A writer stopped mid-write (odd counter) leaves the reader on its last consistent copy."""
     s = SimProcess(cell_of(default_cell, "ur5"), RealtimeClock())  # not started: nobody writes

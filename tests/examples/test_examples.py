@@ -1,6 +1,6 @@
 """The examples of ``examples/`` in their reduced CI form (``--quick``, embedded lockstep daemon):
 each runs in-process through its ``main([...])``, prints its numbers as one JSON object on the last
-line, writes its PNGs, and its numbers are checked against the bounds of issue 8."""
+line, writes its PNGs, and its numbers are checked against the bounds the examples promise."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def test_draw_shapes(tmp_path, capsys):
     code, res = run("draw_shapes", tmp_path, capsys)
     assert code == 0, res["failed_checks"]
     assert res["ok"] is True
-    assert res["fr3_line_planned_dev_mm"] <= 1.0  # the issue's bound
+    assert res["fr3_line_planned_dev_mm"] <= 1.0  # the required bound
     # waypoints lie on the circle; the chords between them fall inside it by the sagitta
     # r (1 - cos(pi / N)) = 1.22 mm; joint-space interpolation may bend the path about as much again
     sagitta_mm = 1e3 * 0.08 * (1 - math.cos(math.pi / 18))
@@ -64,7 +64,7 @@ def test_draw_shapes(tmp_path, capsys):
 def test_dynamic_grasp(tmp_path, capsys):
     code, res = run("dynamic_grasp", tmp_path, capsys)
     assert code == 0, res["failed_checks"]
-    assert res["grasped"] is True  # the issue's bound
+    assert res["grasped"] is True  # the required bound
     assert res["lifted_m"] >= 0.10  # and the cube really came home in the hand
     assert 0.0 < res["stop_to_grasp_s"] <= 6.0
     assert res["plans"] >= 5  # it tracked: several preempting single-waypoint moves before the grasp
@@ -81,7 +81,7 @@ def test_teleop(tmp_path, capsys):
     assert code == 0, res["failed_checks"]
     for prefix in ("", "ts_"):  # the duration form (the contract) and the timestamped extension
         assert res[f"{prefix}errors"] == 0
-        assert 150.0 <= res[f"{prefix}delay_ms"] <= 300.0  # the issue's bound (the paper: about 200 ms)
+        assert 150.0 <= res[f"{prefix}delay_ms"] <= 300.0  # the required bound (the paper: about 200 ms)
         assert res[f"{prefix}rms_error_after_delay_mm"] <= 5.0
         assert res[f"{prefix}max_accel_step_rad_s2"] <= 1.05 * res[f"{prefix}accel_step_bound_rad_s2"]
         assert res[f"{prefix}follower_requests"] >= 0.45 * res[f"{prefix}leader_requests"]  # 25 vs 50 Hz

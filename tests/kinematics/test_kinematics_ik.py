@@ -13,7 +13,7 @@ from wosplan.kinematics import RobotModel, parse_pose
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.poses import rotation_angle
 
-POS_TOL = 1e-6  # [m], the tolerance
+POS_TOL = 1e-6  # [m], the required tolerance
 ROT_TOL = 1e-5  # [rad]
 
 

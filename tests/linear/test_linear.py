@@ -1,4 +1,4 @@
-"""``"path": {"mode": "linear"}`` on rt-move-cartesian: straight segments within a bound (issue 23).
+"""``"path": {"mode": "linear"}`` on rt-move-cartesian: straight segments within a bound.
 
 Every check here is independent of the daemon's own: FK (a fresh RobotModel) of the references the
 dispatcher sent (``/trace`` q_ref, one row per control tick) or of the planned trajectory, and the

@@ -89,8 +89,9 @@ def test_limits_hold_between_the_ticks_only_with_the_hull_rows() -> None:
     ids=["peak097", "peak099"],
 )
 def test_feasible_position_bound_problems_are_solved(W: list[float], D: list[float]) -> None:
-    """Regression: at 476dde0 OSQP (eps 1e-9) stopped at max_iter here, its iterate broke q_max by
-    ~3e-5 and the planner answered "no duration scale up to 64 works" after ~35 s of search."""
+    """Feasible problems whose optimum touches q_max: OSQP alone (eps 1e-9) can stop at max_iter
+    here with an iterate breaking q_max by ~3e-5, and a planner trusting it answers "no duration
+    scale up to 64 works" after ~35 s of search."""
     W_arr, D_arr = np.array(W), np.array(D)
     lim = make_limits(1, q=1.0, v=10.0, a=100.0)
     # feasible: the independent reference meets every constraint exactly, q touches q_max
@@ -137,7 +138,7 @@ def test_fast_path_and_forced_osqp_agree_when_nothing_binds(rng: np.random.Gener
 
 
 def test_a_position_bound_problem_too_large_for_the_dense_sample_matrix_is_solved_exactly() -> None:
-    """Regression (review of the second session): with the between-ticks rows, 16 segments of
+    """With the between-ticks rows, 16 segments of
     0.3-0.6 s exceed the dense sample-matrix cap; the reduced solvers must still get their reduced
     rows (built block by block), or OSQP on the full problem stalls at the touched position limit
     and the request is refused."""

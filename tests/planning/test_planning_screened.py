@@ -170,7 +170,7 @@ def test_pool_refuses_bad_tolerances() -> None:
 
 
 def test_the_default_planner_solves_a_binding_joint_with_osqp() -> None:
-    """Issue 3: OSQP solves the QP when a limit binds (the default), exactly."""
+    """OSQP solves the QP when a limit binds (the default), exactly."""
     lim = make_limits(1, v=1.7, a=10.0)
     sol = Planner(lim, degree=5, control_hz=FC).solve(
         np.zeros((3, 1)), np.array([[0.5], [1.0]]), np.array([0.5, 0.5])
@@ -185,8 +185,8 @@ def test_stretch_and_min_scale_do_not_depend_on_the_solver(
     rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The policy searches settle their trials with the exact active set whatever ``qp_solver`` is
-    (a review found OSQP's iterations eating the refinement's budget: stretch 5.14 instead of
-    4.28); the plan a search found is then solved again by the configured solver, OSQP."""
+    (OSQP's iterations would eat the refinement's budget: stretch 5.14 instead of 4.28); the plan
+    a search found is then solved again by the configured solver, OSQP."""
     calls = []
     real = ScreenedOSQP.solve
     monkeypatch.setattr(ScreenedOSQP, "solve", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
@@ -264,7 +264,7 @@ def test_the_tail_policy_solves_the_requests_own_qp_with_osqp_and_no_plan_twice(
 ) -> None:
     """Under ``tail``, when the QP at the requested durations is the answer (a limit binds mid-
     buffer), that QP is the configured solver's, and a plan is never solved a second time unless
-    a search's active-set trial found it (a review found the final attempt re-solved as well)."""
+    a search's active-set trial found it (solving it again would only cost time)."""
     attempts = []
     real = Planner._attempt
     monkeypatch.setattr(Planner, "_attempt", lambda self, *a: attempts.append(a[-1]) or real(self, *a))

@@ -1,4 +1,4 @@
-"""The planning package's shape rules (issue 18): no function takes more than 6 parameters (self
+"""The planning package's shape rules: no function takes more than 6 parameters (self
 and cls not counted; inputs travel in small dataclasses), none holds a nested function or lambda
 (closures), planner.py stays readable in size, the solver order is data, and nothing links outside
 the repository."""

@@ -1,4 +1,4 @@
-"""Fixtures of the reliability suite (issue 9): real uvicorn servers on loopback, a log guard.
+"""Fixtures of the reliability suite: real uvicorn servers on loopback, a log guard.
 
 The servers come from ``tests/server/server_util.py`` (imported, not copied). ``rt_server`` is one
 realtime daemon shared by the WebSocket-abuse, fault and load modules; ``log_guard`` fails a test

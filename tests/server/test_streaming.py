@@ -1,4 +1,4 @@
-"""Teleoperation streams that never stall (issue 10), over the real server's WebSocket, in lockstep.
+"""Teleoperation streams that never stall, over the real server's WebSocket, in lockstep.
 
 The operator path is scripted in joint space on FR3 with peak joint speeds of about 1 rad/s, and
 streamed as the paper's buffer: the last 5 operator samples, 0.04 s apart, sent at 25 Hz.
