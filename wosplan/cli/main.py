@@ -160,7 +160,7 @@ def _robots(args: argparse.Namespace) -> int:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("bench", help="benchmarks (qp, e2e)", description="Run a benchmark.")
+    p = sub.add_parser("bench", help="benchmarks (listed by --help)", description="Run a benchmark.")
     bench_sub = p.add_subparsers(dest="bench", metavar="BENCH")
     try:
         module = importlib.import_module("wosplan.bench.cli")
