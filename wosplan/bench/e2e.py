@@ -853,12 +853,59 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
     )
     p.add_argument("--quick", action="store_true", help="a handful of samples per scenario (smoke test)")
     p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    other = p.add_mutually_exclusive_group()
+    other.add_argument(
+        "--mqtt",
+        metavar="URL",
+        help="instead of the scenarios: `wosplan bench mqtt --broker URL` (the teleop round trip through "
+        "the broker beside the WebSocket and a bare MQTT echo, and the state fan-out)",
+    )
+    other.add_argument(
+        "--cell",
+        metavar="FILE",
+        help="a cell with a libfranka robot (configs/cells/franka.toml): instead of the scenarios, "
+        "`wosplan bench franka` (a franka-sim started for the run, beside the pybullet FR3)",
+    )
     p.set_defaults(func=run_cli)
     return p
 
 
+def _delegate(args: argparse.Namespace) -> int:
+    """``--mqtt`` / ``--cell``: run that bench with its own parser's defaults (same output)."""
+    import importlib
+
+    if args.mqtt is not None:
+        name, argv = "mqtt", ["--broker", args.mqtt]
+    else:
+        from pathlib import Path
+
+        from wosplan.config.loader import load_cell
+
+        try:
+            kinds = {r.driver.kind for r in load_cell(Path(args.cell)).robots}
+        except WosplanError as exc:
+            print(f"wosplan bench e2e --cell: {exc.message}", file=sys.stderr)
+            return 2
+        if "libfranka" not in kinds:
+            print(
+                f"wosplan bench e2e --cell: {args.cell} has no libfranka robot (driver kinds: "
+                f"{', '.join(sorted(kinds))}); --cell runs the libfranka bench, e.g. with "
+                "configs/cells/franka.toml",
+                file=sys.stderr,
+            )
+            return 2
+        name, argv = "franka", []
+    parser = argparse.ArgumentParser(prog="wosplan bench")
+    importlib.import_module(f"wosplan.bench.{name}").add_parser(parser.add_subparsers())
+    argv += ["--seconds", f"{args.seconds:g}", *(["--json"] if args.json else [])]
+    ns = parser.parse_args([name, *argv])
+    return int(ns.func(ns))
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """Entry point of ``wosplan bench e2e``; returns the exit code."""
+    if getattr(args, "mqtt", None) is not None or getattr(args, "cell", None) is not None:
+        return _delegate(args)
     for module in ("httpx", "pybullet"):  # the clients; the daemon it starts (either way)
         require(module, "wosplan bench e2e")
     try:
