@@ -23,6 +23,8 @@ and what would be accepted, and structured ``details`` (joint, value, bounds, wa
     ├── NoGripperError                no_gripper        the robot has no gripper
     ├── UnauthorizedError             unauthorized      missing or wrong token
     ├── DriverError                   robot_fault       a driver failed (simulator gone, ...)
+    ├── LockstepFailedError           lockstep_failed   the lockstep clock's loop ended with an error
+    ├── LockstepTimeoutError          lockstep_timeout  the lockstep clock did not park in time
     └── ServeRefusedError             serve_refused     the daemon refuses to start as configured
 
 Which HTTP status each code answers with is the server's business (:mod:`wosplan.server.errors`).
@@ -41,6 +43,8 @@ __all__ = [
     "DriverError",
     "InfeasibleError",
     "KinematicsError",
+    "LockstepFailedError",
+    "LockstepTimeoutError",
     "NoGripperError",
     "OutOfWorkspaceError",
     "PayloadTooLargeError",
@@ -217,6 +221,20 @@ class DriverError(WosplanError):
     """A driver failed to read or command its robot (for example the simulator disconnected)."""
 
     code = "robot_fault"
+
+
+class LockstepFailedError(WosplanError):
+    """The lockstep runner's loop ended with an error (chained as ``__cause__``; ``details.error``):
+    the simulated clock no longer runs, every later ``advance`` or ``pause`` fails the same way."""
+
+    code = "lockstep_failed"
+
+
+class LockstepTimeoutError(WosplanError):
+    """The lockstep runner did not park within the timeout [s] (``details.timeout``), typically
+    because a tick waits on a reservation someone holds; the clock is left as it was."""
+
+    code = "lockstep_timeout"
 
 
 class ServeRefusedError(WosplanError):

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from wosplan.dispatch.clock import LockstepClock
 from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.threads import join_thread
-from wosplan.errors import DriverError, ValidationError
+from wosplan.errors import DriverError, LockstepFailedError, LockstepTimeoutError, ValidationError
 
 __all__ = ["LockstepRunner", "chain_steps"]
 
@@ -65,6 +65,10 @@ class LockstepRunner:
     Attributes:
         error: an unexpected exception that stopped the runner thread, if any.
         step_errors: physics steps that failed (simulator gone); time keeps advancing.
+
+    ``pause``, ``advance`` and ``run_until`` raise :class:`~wosplan.errors.LockstepFailedError` once
+    the loop has failed and :class:`~wosplan.errors.LockstepTimeoutError` when it does not park in
+    time, so that the daemon answers them like any other error.
     """
 
     def __init__(self, step: StepFn | None, dispatchers: Iterable[Dispatcher], clock: LockstepClock) -> None:
@@ -162,9 +166,15 @@ class LockstepRunner:
     def _wait_parked(self, timeout: float | None) -> None:
         ok = self._cond.wait_for(lambda: self._parked or self._stopping or not self.running, timeout)
         if self.error is not None:
-            raise RuntimeError("the lockstep runner failed") from self.error
+            raise LockstepFailedError(
+                f"the lockstep clock stopped: its loop failed ({self.error!r}); restart the daemon",
+                error=repr(self.error),
+            ) from self.error
         if not ok:
-            raise TimeoutError(f"lockstep runner did not park within {timeout} s (a reservation held?)")
+            raise LockstepTimeoutError(
+                f"the lockstep clock did not park within {timeout} s (a tick waits on a held reservation?)",
+                timeout=timeout,
+            )
 
     # -- the loop -------------------------------------------------------------------------------
     def _must_park(self) -> bool:

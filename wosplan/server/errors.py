@@ -27,6 +27,8 @@ from wosplan.errors import (
     ClockModeError,
     DriverError,
     KinematicsError,
+    LockstepFailedError,
+    LockstepTimeoutError,
     NoGripperError,
     PayloadTooLargeError,
     PlanningError,
@@ -69,6 +71,8 @@ HTTP_STATUS: dict[type[WosplanError], int] = {
     NoGripperError: 409,
     UnauthorizedError: 401,
     DriverError: 409,
+    LockstepFailedError: 500,
+    LockstepTimeoutError: 503,
 }
 """The HTTP status of each error class; a class not listed answers with its nearest listed base's."""
 
