@@ -12,6 +12,7 @@ from typing import Literal
 import numpy as np
 
 from wosplan.errors import InfeasibleError, ValidationError
+from wosplan.planning.budget import DEFAULT_DEADLINE_S, DEFAULT_WORK_BUDGET
 from wosplan.planning.limits import JointLimits
 from wosplan.planning.qp import CostKind
 from wosplan.planning.solvers import DEFAULT_QP_SOLVER, SOLVER_ORDERS, QPSolver
@@ -37,7 +38,10 @@ class PlannerOptions:
     order for a joint whose equality optimum breaks a limit (:data:`~wosplan.planning.solvers.
     SOLVER_ORDERS`): ``osqp`` (default: OSQP on the reduced QP over a working set of rows, the
     exact active set finishing what it does not settle) or ``active-set`` (the exact dual active
-    set first, a little faster).
+    set first, a little faster). work_budget: QP work one request may spend, all its trials
+    together, in row-iterations (:mod:`wosplan.planning.budget`); deadline_s: wall-clock time one
+    request may plan for [s] (None: none), the last line behind it. A request that runs out is
+    answered with what its search found so far (checked), or not found, saying so.
     """
 
     degree: int = 5
@@ -47,6 +51,8 @@ class PlannerOptions:
     cache_bytes: int = 48 * 2**20
     between_ticks: bool = True
     qp_solver: QPSolver = DEFAULT_QP_SOLVER
+    work_budget: int = DEFAULT_WORK_BUDGET
+    deadline_s: float | None = DEFAULT_DEADLINE_S
 
     def check(self) -> None:
         """Raise :class:`ValidationError` naming the first bad option."""
@@ -61,6 +67,15 @@ class PlannerOptions:
             raise ValidationError(f"cost must be 'exact' or 'sampled', got {self.cost!r}", field="cost")
         if not (isinstance(self.max_waypoints, int) and self.max_waypoints >= 1):
             raise ValidationError("max_waypoints must be an integer >= 1", field="max_waypoints")
+        if not (isinstance(self.work_budget, int | np.integer) and self.work_budget >= 0):
+            raise ValidationError(
+                f"work_budget must be an integer >= 0, got {self.work_budget!r}", field="work_budget"
+            )
+        dl = self.deadline_s
+        if dl is not None and not (isinstance(dl, int | float) and math.isfinite(dl) and dl > 0):
+            raise ValidationError(
+                f"deadline_s must be a positive number or None, got {dl!r}", field="deadline_s"
+            )
         if self.qp_solver not in SOLVER_ORDERS:
             raise ValidationError(
                 f"qp_solver must be 'active-set' or 'osqp', got {self.qp_solver!r}", field="qp_solver"

@@ -20,6 +20,7 @@ import numpy as np
 
 from wosplan.errors import InfeasibleError, SolverError
 from wosplan.planning import policies
+from wosplan.planning.budget import Budget
 from wosplan.planning.cache import ByteLRU
 from wosplan.planning.inputs import InfeasiblePolicy, PlannerOptions, validate_request
 from wosplan.planning.limits import JointLimits
@@ -61,6 +62,9 @@ class Solution:
         when a search's plan was solved again).
     qp_effort: QP work of the answer, in OSQP iterations (an active-set step counts
         :data:`~wosplan.planning.solvers.ACTIVE_SET_STEP_COST`). searches: policy trials made.
+    work: QP work of the whole request, every trial, in row-iterations (what its budget counts,
+        :mod:`wosplan.planning.budget`). budget_out: ``effort`` or ``deadline`` when the request's
+        budget ran out (a search then stopped early: its best scale so far, or not found), else None.
     """
 
     found: bool
@@ -78,13 +82,16 @@ class Solution:
     timing: dict[str, float] = field(default_factory=dict)
     qp_effort: int = 0
     searches: int = 0
+    work: int = 0
+    budget_out: str | None = None
 
 
 @dataclass
 class Attempt:
     """One solve at fixed durations: whether every joint is within limits, the coefficients
     ``X`` (n, dof), the joint paths, the failure, the QP effort, the trajectory tables of the fast
-    maps (None when rebuilt from X), and whether a search's QP trial settled it."""
+    maps (None when rebuilt from X), whether a search's QP trial settled it, and whether it failed
+    with the request's budget spent (a search then stops)."""
 
     ok: bool
     X: np.ndarray | None
@@ -93,15 +100,18 @@ class Attempt:
     qp_effort: int = 0
     tables: np.ndarray | None = None
     searched: bool = False
+    out_of_budget: bool = False
 
 
 @dataclass(frozen=True)
 class _Request:
-    """A validated request: initial q, qd, qdd (rows), waypoints, and the timing it accumulates."""
+    """A validated request: initial q, qd, qdd (rows), waypoints, the timing it accumulates, and
+    its budget (None: unbounded)."""
 
     init: np.ndarray
     W: np.ndarray
     timing: dict[str, float]
+    budget: Budget | None = None
 
 
 class Planner:
@@ -200,7 +210,8 @@ class Planner:
         """
         t0 = time.perf_counter()
         init, W, D = self.validate(initial, waypoints, durations, policy)
-        req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0})
+        budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
+        req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
         # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a
         # limit in its last (stop) segment, and proving that with the QP first would cost more
@@ -217,6 +228,8 @@ class Planner:
             out = policies.reject(solve_at, D, first)
         self._resolve_search_plan(solve_at, out, req.timing)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
+        if budget.reason is not None and not out.attempt.ok and out.attempt.error is not None:
+            budget.explain(out.attempt.error, retract=policies.NO_SCALE_WORKS)
         return self._solution(req, D, policy, out, start_time)
 
     def attempt(
@@ -273,6 +286,8 @@ class Planner:
             qp_effort=att.qp_effort,
             searches=out.searches,
         )
+        if req.budget is not None:
+            kw.update(work=req.budget.spent, budget_out=req.budget.reason)
         if not att.ok:
             return Solution(found=False, trajectory=None, error=att.error, **kw)
         used = out.durations
@@ -327,11 +342,16 @@ class Planner:
         effort = 0
         error = None
         solvers = SEARCH_SOLVERS if look.search else self.solvers
+        qp_effort = look.effort
+        unbuilt = False
+        if look.qp and len(bad_joints) and req.budget is not None:
+            qp_effort = dataclasses.replace(qp_effort, budget=req.budget)
+            unbuilt = st._reduced is None
         for j in bad_joints:
             if look.qp:
                 st.prepare_qp()
                 qp = JointQP(st, b[:, j], lo[:, j], hi[:, j], X[:, j], vals[:, j])
-                res = solve_joint(qp, solvers, look.effort)
+                res = solve_joint(qp, solvers, qp_effort)
                 paths[j] = res.solver
                 effort += res.iterations
                 if res.status is QPStatus.SOLVED:
@@ -342,13 +362,19 @@ class Planner:
             else:
                 error = InfeasibleError("infeasible", joint=int(j))
             break
+        if unbuilt and st._reduced:
+            # the reduced rows G = S Z were built for this trial: charged as one pass over their
+            # entries (at new durations a search's trial costs this more than its QP iterations)
+            req.budget.charge(st.rows.values.shape[0] * (st.n - st.m_eq))
         timing["solve_ms"] += (time.perf_counter() - ts) * 1e3
         if fresh or len(bad_joints):
             self.structures.resize(key, st, st.nbytes())  # structures grow as they are used
         if len(bad_joints):
             tables = None  # the QP changed some joints: the tables are rebuilt from X
         searched = look.search and look.qp and len(bad_joints) > 0
-        return Attempt(error is None, X, paths, error, effort, tables, searched)
+        # a failure with the budget spent: the searches stop (a success never pays for the check)
+        out = error is not None and req.budget is not None and req.budget.out()
+        return Attempt(error is None, X, paths, error, effort, tables, searched, out)
 
     def _describe(self, st: QPStructure, j: int, vals, lo, hi) -> InfeasibleError:
         """An InfeasibleError naming the joint, segment and limit that binds worst."""

@@ -31,6 +31,8 @@ MAX_SCALE = 64.0
 REFINE_ITER_BUDGET = 8_000
 #: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
 TAIL_STRETCH_STEP = 0.01
+#: What a ``reject`` failure says when the search found no scale.
+NO_SCALE_WORKS = f"; no duration scale up to {MAX_SCALE:g} works"
 #: Largest tail the tail policy tries before it falls back to stretch [s].
 MAX_TAIL = 10.0
 
@@ -123,7 +125,7 @@ def _bracket_and_bisect(solve_at: SolveAt, D: np.ndarray, run: _Bisection, best)
             best = att
             break
         lo, hi = hi, hi * 2.0
-        if hi > MAX_SCALE:
+        if hi > MAX_SCALE or att.out_of_budget:
             return None, None, n
     spent = 0
     while hi / lo > run.ratio:
@@ -135,6 +137,8 @@ def _bracket_and_bisect(solve_at: SolveAt, D: np.ndarray, run: _Bisection, best)
         spent += att.qp_effort
         if att.ok:
             hi, best = mid, att
+        elif att.out_of_budget:
+            break  # the request's budget ran out: the best scale so far (checked) stands
         else:
             lo = mid
     return hi, best, n
@@ -149,7 +153,7 @@ def reject(solve_at: SolveAt, D: np.ndarray, first) -> Outcome:
     if alpha is not None:
         err.message += f"; scaling all durations by {alpha:.4g} would work"
     else:
-        err.message += f"; no duration scale up to {MAX_SCALE:g} works"
+        err.message += NO_SCALE_WORKS
     err.args = (err.message,)
     return Outcome(D, first, searches=n)
 

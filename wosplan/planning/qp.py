@@ -55,6 +55,9 @@ DENSE_MAX_REDUCED_ENTRIES = 2_000_000
 
 CostKind = Literal["exact", "sampled"]
 
+#: Full-problem OSQP's iterations per solve, by ``fixed_rho`` (:meth:`QPStructure.full_osqp`).
+FULL_OSQP_MAX_ITER = {False: 4000, True: 10000}
+
 #: Largest ratio of the longest to the shortest duration for which the dense KKT matrix is
 #: factorised without Ruiz equilibration (its cost blocks then span at most RUIZ_FREE_SPREAD^5).
 RUIZ_FREE_SPREAD = 2.0
@@ -858,9 +861,9 @@ class QPStructure:
             m = A.shape[0]
             prob = osqp.OSQP(algebra="builtin")  # naming it skips a failed import per set-up
             extra = (
-                dict(rho=1.0, adaptive_rho=False, max_iter=10000, eps_abs=1e-5, eps_rel=1e-5)
+                dict(rho=1.0, adaptive_rho=False, eps_abs=1e-5, eps_rel=1e-5)
                 if fixed_rho
-                else dict(max_iter=4000, eps_abs=1e-5, eps_rel=1e-5)
+                else dict(eps_abs=1e-5, eps_rel=1e-5)
             )
             prob.setup(
                 P=P,
@@ -874,6 +877,7 @@ class QPStructure:
                 polishing=True,
                 polish_refine_iter=10,
                 warm_starting=True,
+                max_iter=FULL_OSQP_MAX_ITER[fixed_rho],
                 **extra,
             )
             self._osqp[fixed_rho] = prob

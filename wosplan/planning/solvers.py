@@ -18,7 +18,7 @@ that proves it (:attr:`proves_infeasibility`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Literal, Protocol
 
@@ -26,7 +26,9 @@ import numpy as np
 
 from wosplan.errors import SolverError
 from wosplan.planning.active_set import dual_active_set
-from wosplan.planning.qp import QPStructure
+from wosplan.planning.budget import Budget
+from wosplan.planning.qp import FULL_OSQP_MAX_ITER, QPStructure
+from wosplan.planning.screened import thread_pool
 
 __all__ = [
     "DEFAULT_QP_SOLVER",
@@ -69,19 +71,39 @@ class Effort:
     screened_iterations: OSQP iterations of the screened solver, all rounds (None: its pool's
     budget). active_set_steps: step cap of the dual active set. full_problem: OSQP on the whole QP
     also where a reduced form exists, with both its settings (else only where there is none, with
-    its first setting).
+    its first setting). full_work: row-iterations full-problem OSQP may spend on the joint (None:
+    as its settings allow). budget: the request's :class:`~wosplan.planning.budget.Budget`, shared
+    by every joint and trial (None: unbounded); no solver starts work it does not cover.
     """
 
     screened_iterations: int | None
     active_set_steps: int
     full_problem: bool
+    full_work: int | None = None
+    budget: Budget | None = field(default=None, compare=False)
+
+    def left(self) -> int | None:
+        """Row-iterations the request's budget still covers (None: unbounded)."""
+        return None if self.budget is None else self.budget.left()
+
+    def charge(self, work: int) -> None:
+        if self.budget is not None:
+            self.budget.charge(work)
+
+    def decline(self) -> None:
+        """Mark the request's budget out (what is left covers no useful work)."""
+        if self.budget is not None:
+            self.budget.decline()
 
 
 #: A request's own QP.
 FULL = Effort(screened_iterations=None, active_set_steps=400, full_problem=True)
 #: A quick look (policy search trials, the re-solve of a search's plan): a joint that the
-#: reduced solvers do not settle counts as infeasible.
-QUICK = Effort(screened_iterations=500, active_set_steps=60, full_problem=False)
+#: reduced solvers do not settle counts as infeasible, and full-problem OSQP (long requests) stops
+#: at ~0.1 s of work instead of 4000 iterations over 10^4..10^5 rows.
+QUICK = Effort(screened_iterations=500, active_set_steps=60, full_problem=False, full_work=4_000_000)
+#: Fewest OSQP iterations worth starting a full-problem solve for.
+FULL_MIN_ITER = 50
 
 
 @dataclass(frozen=True)
@@ -136,8 +158,17 @@ class ScreenedOSQP:
     def solve(self, qp: JointQP, effort: Effort) -> QPResult:
         if qp.st.reduced() is None:
             return QPResult(QPStatus.SKIPPED, None, 0, self.name)
+        screened = qp.st.screened_osqp()
+        iters, left = effort.screened_iterations, effort.left()
+        if left is not None:  # an iteration costs at most the working set's capacity in rows
+            cap = left // screened.capacity
+            if cap <= 0:
+                effort.decline()
+                return QPResult(QPStatus.GAVE_UP, None, 0, self.name)
+            iters = min(cap, (screened.pool or thread_pool()).budget if iters is None else iters)
         # OSQP problems: this thread's pool
-        res = qp.st.screened_osqp().solve(qp.vals0, qp.lo, qp.hi, budget=effort.screened_iterations)
+        res = screened.solve(qp.vals0, qp.lo, qp.hi, budget=iters)
+        effort.charge(res.iterations * screened.capacity)
         if res.status == "infeasible":
             return QPResult(QPStatus.INFEASIBLE, None, res.iterations, self.name)
         x = qp.from_reduced(res.y) if res.status == "solved" else None
@@ -154,12 +185,22 @@ class ActiveSet:
         rq = qp.st.reduced()
         if rq is None:
             return QPResult(QPStatus.SKIPPED, None, 0, self.name)
-        res = dual_active_set(rq, qp.vals0, qp.lo, qp.hi, max_steps=effort.active_set_steps)
+        rows, steps, left = rq.G.shape[0], effort.active_set_steps, effort.left()
+        if left is not None:  # a step checks every row
+            steps = min(steps, left // max(rows, 1))
+            if steps <= 0:
+                effort.decline()
+                return QPResult(QPStatus.GAVE_UP, None, 0, self.name)
+        res = dual_active_set(rq, qp.vals0, qp.lo, qp.hi, max_steps=steps)
+        effort.charge(res.steps * rows)
         spent = res.steps * ACTIVE_SET_STEP_COST
         if res.status == "infeasible":
             return QPResult(QPStatus.INFEASIBLE, None, spent, self.name)
         x = qp.from_reduced(res.y) if res.status == "solved" else None
         return QPResult(QPStatus.GAVE_UP if x is None else QPStatus.SOLVED, x, spent, self.name)
+
+
+_NO_TIME_LIMIT = 1e10  # OSQP's own default
 
 
 class FullOSQP:
@@ -177,16 +218,35 @@ class FullOSQP:
             return QPResult(QPStatus.SKIPPED, None, 0, self.name)
         st.prepare_qp()
         lower, upper = np.concatenate((qp.b, qp.lo)), np.concatenate((qp.b, qp.hi))
+        m = lower.size
         spent, found, proof = 0, [], False
         for fixed_rho in (False, True) if effort.full_problem else (False,):
+            # what this solve may spend: its setting's iterations, within the joint's and the
+            # request's work (an iteration costs ~ every row), and the request's deadline
+            max_iter = FULL_OSQP_MAX_ITER[fixed_rho]
+            if effort.full_work is not None:
+                max_iter = min(max_iter, (effort.full_work - spent * m) // m)
+            left = effort.left()
+            if left is not None and left // m < FULL_MIN_ITER:
+                effort.decline()  # the request's budget cannot pay for a useful solve
+                break
+            if left is not None:
+                max_iter = min(max_iter, left // m)
+            if max_iter < FULL_MIN_ITER:
+                break
+            seconds = None if effort.budget is None else effort.budget.seconds_left()
             prob = st.full_osqp(fixed_rho)
             try:
                 prob.update(l=lower, u=upper)
+                # every solve sets both, so no solve depends on what the one before it was allowed
+                limit = _NO_TIME_LIMIT if seconds is None else seconds
+                prob.update_settings(max_iter=int(max_iter), time_limit=limit)
                 prob.warm_start(x=qp.x0)
                 res = prob.solve(raise_error=False)
             except Exception as exc:  # osqp raises its own ValueError/OSQPException types
                 raise SolverError(f"OSQP failed: {exc}") from exc
             spent += int(res.info.iter)
+            effort.charge(int(res.info.iter) * m)
             status = res.info.status
             if res.x is None or not np.all(np.isfinite(res.x)):
                 continue
@@ -227,6 +287,8 @@ def solve_joint(qp: JointQP, solvers: tuple[Solver, ...], effort: Effort) -> QPR
     spent = 0
     last = QPResult(QPStatus.GAVE_UP, None, 0, solvers[0].name)
     for solver in solvers:
+        if effort.budget is not None and effort.budget.out():
+            break  # the request's budget ran out: not settled
         res = solver.solve(qp, effort)
         if res.status is QPStatus.SKIPPED:
             continue
