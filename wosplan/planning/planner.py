@@ -285,9 +285,9 @@ class Planner:
             timing=req.timing,
             qp_effort=att.qp_effort,
             searches=out.searches,
+            work=req.budget.spent,
+            budget_out=req.budget.reason,
         )
-        if req.budget is not None:
-            kw.update(work=req.budget.spent, budget_out=req.budget.reason)
         if not att.ok:
             return Solution(found=False, trajectory=None, error=att.error, **kw)
         used = out.durations
