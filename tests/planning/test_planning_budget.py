@@ -104,6 +104,11 @@ def test_a_passed_deadline_stops_the_search() -> None:
     assert not sol.found and sol.budget_out == "deadline"
     assert sol.error.details["budget"]["reason"] == "deadline"
     assert "deadline" in sol.error.message
+    assert sol.work == 0  # a passed deadline starts no QP work
+    # nor on a long request, where full-problem OSQP would otherwise run (its time limit is set)
+    planner, init, W, D = _mirror_line(deadline_s=1e-9)
+    sol = planner.solve(init, W, D, policy="stretch")
+    assert not sol.found and sol.budget_out == "deadline" and sol.work == 0
 
 
 BAD_OPTIONS = [("work_budget", -1), ("work_budget", 1.5), ("deadline_s", 0.0), ("deadline_s", float("nan"))]

@@ -223,6 +223,8 @@ class FullOSQP:
         for fixed_rho in (False, True) if effort.full_problem else (False,):
             # what this solve may spend: its setting's iterations, within the joint's and the
             # request's work (an iteration costs ~ every row), and the request's deadline
+            if effort.budget is not None and effort.budget.out():
+                break  # the deadline may pass during the first setting's solve
             max_iter = FULL_OSQP_MAX_ITER[fixed_rho]
             if effort.full_work is not None:
                 max_iter = min(max_iter, (effort.full_work - spent * m) // m)
@@ -239,7 +241,7 @@ class FullOSQP:
             try:
                 prob.update(l=lower, u=upper)
                 # every solve sets both, so no solve depends on what the one before it was allowed
-                limit = _NO_TIME_LIMIT if seconds is None else seconds
+                limit = _NO_TIME_LIMIT if seconds is None else max(seconds, 1e-6)  # 0: no limit
                 prob.update_settings(max_iter=int(max_iter), time_limit=limit)
                 prob.warm_start(x=qp.x0)
                 res = prob.solve(raise_error=False)
