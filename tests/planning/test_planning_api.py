@@ -249,3 +249,14 @@ def test_trajectory_refuses_non_positive_durations_and_places_its_breaks(n: int)
         D_bad[n // 2] = bad
         with pytest.raises(ValueError, match="positive"):
             Trajectory(0.0, D_bad, coeffs)
+
+
+def test_an_unknown_planner_option_is_a_validation_error_naming_it():
+    lim = make_limits(2)
+    with pytest.raises(ValidationError) as exc:
+        Planner(lim, cache_size=16)
+    assert exc.value.details["field"] == "cache_size"
+    assert "cache_bytes" in exc.value.message
+    with pytest.raises(ValidationError) as exc:
+        Planner(lim, degre=5)
+    assert exc.value.details["field"] == "degre" and "degree" in exc.value.message

@@ -5,9 +5,10 @@ position limits an :class:`~wosplan.errors.InfeasibleError` (no timing can fix i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -21,6 +22,10 @@ __all__ = ["POLICIES", "InfeasiblePolicy", "PlannerOptions", "validate_request"]
 
 InfeasiblePolicy = Literal["reject", "stretch", "tail"]
 POLICIES = ("reject", "stretch", "tail")
+
+
+#: Options that older versions took, and what replaced them (named in the error).
+_REMOVED_OPTIONS = {"cache_size": " (removed: the structure cache is bounded by cache_bytes alone)"}
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,25 @@ class PlannerOptions:
     qp_solver: QPSolver = DEFAULT_QP_SOLVER
     work_budget: int = DEFAULT_WORK_BUDGET
     deadline_s: float | None = DEFAULT_DEADLINE_S
+
+    @classmethod
+    def with_overrides(cls, options: PlannerOptions | None, overrides: dict[str, Any]) -> PlannerOptions:
+        """``options`` (default: the defaults) with ``overrides`` applied, checked.
+
+        Raises:
+            ValidationError: an unknown option (named, with the options there are) or a bad value.
+        """
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            hint = _REMOVED_OPTIONS.get(unknown[0], "")
+            raise ValidationError(
+                f"unknown planner option {unknown[0]!r}{hint}; the options are {', '.join(names)}",
+                field=unknown[0],
+            )
+        opts = dataclasses.replace(options or cls(), **overrides)
+        opts.check()
+        return opts
 
     def check(self) -> None:
         """Raise :class:`ValidationError` naming the first bad option."""

@@ -126,8 +126,7 @@ class Planner:
     """
 
     def __init__(self, limits: JointLimits, options: PlannerOptions | None = None, **overrides: Any) -> None:
-        opts = dataclasses.replace(options or PlannerOptions(), **overrides)
-        opts.check()
+        opts = PlannerOptions.with_overrides(options, overrides)
         self.options = opts
         self.limits = limits
         self.degree = int(opts.degree)
