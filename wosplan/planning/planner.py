@@ -181,9 +181,10 @@ class Planner:
         *,
         start_time: float = 0.0,
         policy: InfeasiblePolicy = "reject",
+        budget: Budget | None = None,
     ) -> Solution:
         """Like :meth:`solve`, but raises the :class:`InfeasibleError` when nothing was found."""
-        sol = self.solve(initial, waypoints, durations, start_time=start_time, policy=policy)
+        sol = self.solve(initial, waypoints, durations, start_time=start_time, policy=policy, budget=budget)
         if not sol.found:
             raise sol.error  # type: ignore[misc]
         return sol
@@ -196,6 +197,7 @@ class Planner:
         *,
         start_time: float = 0.0,
         policy: InfeasiblePolicy = "reject",
+        budget: Budget | None = None,
     ) -> Solution:
         """Plan from ``initial`` through ``waypoints`` with ``durations``.
 
@@ -206,10 +208,13 @@ class Planner:
 
         Raises :class:`ValidationError` for malformed input (and :class:`InfeasibleError` for a
         waypoint outside the position limits); limit infeasibility is reported in the Solution.
+        budget: what the request may still spend, shared with a caller that plans several times for
+        one request (linear mode's rounds); None: a fresh one from the options.
         """
         t0 = time.perf_counter()
         init, W, D = self.validate(initial, waypoints, durations, policy)
-        budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
+        if budget is None:
+            budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
         # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a

@@ -21,6 +21,10 @@ the TCP bows away from the segment a user drew. In ``linear`` mode the daemon in
    out of bounds, a pose is inserted halfway (in time) between the two planned poses around it and
    the plan is repeated, up to :data:`MAX_REFINEMENTS` rounds; if the bound is still not met the
    request is refused with ``infeasible`` (``details.limit`` ``max_deviation`` or ``max_rotation``).
+   The check runs :data:`CHECK_CHUNK` samples at a time; a motion that needs more than
+   :data:`MAX_CHECK_SAMPLES` is refused up front (``invalid_request`` on ``path``). All rounds plan
+   and check from one :class:`~wosplan.planning.budget.Budget` (the planner's ``work_budget`` and
+   ``deadline_s``): once it is out the request is refused with ``infeasible``, ``limit`` ``budget``.
 
 The first segment runs from the TCP pose at the switch tick when the arm is at rest there. From a
 moving start it is an unbounded joint-space blend, and the bound applies from the first waypoint
@@ -32,7 +36,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,6 +52,7 @@ from wosplan.errors import (
 )
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
+from wosplan.planning.budget import Budget
 from wosplan.planning.planner import Planner, Solution
 from wosplan.planning.policies import MAX_SCALE
 
@@ -54,6 +60,7 @@ __all__ = [
     "DEFAULT_MAX_DEVIATION",
     "DEFAULT_MAX_ROTATION",
     "DEVIATION_RANGE",
+    "MAX_CHECK_SAMPLES",
     "PATH_MODES",
     "ROTATION_RANGE",
     "LinearPaths",
@@ -83,6 +90,15 @@ CORNER_ANGLE = 0.02
 STOP_GAP_SHARE = 1.0 / 8.0
 #: Rounds of "insert where the check fails, plan again".
 MAX_REFINEMENTS = 8
+#: Samples of the deviation check one round may take (two per control tick of the motion, 300 s at
+#: 100 Hz): a longer linear request is refused up front, before the IK march.
+MAX_CHECK_SAMPLES = 60_000
+#: Samples the check evaluates at once (trajectory samples, FK, distances): its memory stays this
+#: size whatever the motion's length.
+CHECK_CHUNK = 2048
+#: What one checked sample is charged to the request's budget, in row-iterations
+#: (:mod:`wosplan.planning.budget`, ~25 ns each): its FK and distances take ~10 µs.
+CHECK_SAMPLE_WORK = 400
 #: Velocities [rad/s] and accelerations [rad/s²] below which the reference counts as at rest.
 _REST_V = 1e-6
 _REST_A = 1e-4
@@ -298,6 +314,12 @@ def _rotation_distance(Q: np.ndarray, qa: np.ndarray, qb: np.ndarray) -> np.ndar
     return 2.0 * np.arccos(np.clip(dots, -1.0, 1.0))
 
 
+def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
+    """``[lo, hi)`` index ranges of at most ``size`` covering ``range(n)``."""
+    for lo in range(0, n, size):
+        yield lo, min(n, lo + size)
+
+
 def _fail_at(exc: KinematicsError, segment: int, fraction: float, waypoint: int | None) -> KinematicsError:
     """The same kind of error, naming the segment and the fraction along it."""
     frm = "the pose at the switch tick" if segment == 0 else f"waypoint {segment - 1}"
@@ -332,6 +354,38 @@ class LinearPaths:
         pin.forwardKinematics(self._m, self._data, q)
         oMf = pin.updateFramePlacement(self._m, self._data, self._fid)
         return oMf.rotation.copy(), oMf.translation.copy()
+
+    def _tcp(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TCP positions (n, 3) and rotations (n, 3, 3) at joint rows Q (one chunk of the check)."""
+        P = np.empty((len(Q), 3))
+        Rs = np.empty((len(Q), 3, 3))
+        m, data, fid = self._m, self._data, self._fid
+        for r, q in enumerate(Q):
+            pin.forwardKinematics(m, data, q)
+            oMf = pin.updateFramePlacement(m, data, fid)
+            P[r] = oMf.translation
+            Rs[r] = oMf.rotation
+        return P, Rs
+
+    def check_samples(self, duration: float) -> int:
+        """Samples the deviation check takes on a motion of ``duration`` [s]: ticks and half ticks."""
+        return 2 * math.ceil(duration / self.dt - 1e-9) + 1
+
+    def check_length(self, duration: float) -> None:
+        """Refuse (ValidationError on ``path``) a motion too long for the deviation check's cap."""
+        n = self.check_samples(duration)
+        if n > MAX_CHECK_SAMPLES:
+            longest = (MAX_CHECK_SAMPLES - 1) // 2 * self.dt
+            raise ValidationError(
+                f"path: a {duration:.6g} s linear motion at {1.0 / self.dt:g} Hz needs {n} deviation "
+                f"samples, more than the cap of {MAX_CHECK_SAMPLES} ({longest:g} s of motion); send "
+                "shorter requests (a motion may follow the previous one) or use joint mode",
+                field="path",
+                count=n,
+                cap=MAX_CHECK_SAMPLES,
+                value=float(duration),
+                upper=longest,
+            )
 
     def prepare(
         self, targets: Sequence[tuple[np.ndarray, np.ndarray]], state: np.ndarray, options: PathOptions
@@ -525,17 +579,23 @@ class LinearPaths:
 
         Returns ``(joint waypoints of the user poses, solution, report)``; the solution's
         ``durations`` are per user segment (its trajectory has the inserted breaks).
-        Raises InfeasibleError (limits, or the bound not met), ValidationError (cap).
+        Raises InfeasibleError (limits, the bound not met, or the request's budget spent before it
+        was), ValidationError (cap). Every round (plan, check) spends from one budget, the
+        planner's ``work_budget`` and ``deadline_s`` for the whole request.
         """
         opt: PathOptions = prep["options"]
         segs: list[_Segment] = prep["segments"]
         n = len(segs)
         D = np.asarray(D, dtype=float)
+        self.check_length(float(D.sum()))
+        popt = self.planner.options
+        budget = Budget(popt.work_budget, popt.deadline_s, time.perf_counter())
         slopes = self._slopes(segs, D, prep["at_rest"])
         dense, T = self._schedule(prep, D)
         cap = self.max_waypoints
         quats = [s.quaternions() for s in segs]
         rounds = 0
+        dev: dict[str, Any] | None = None
         while True:
             if len(dense) > cap:
                 raise ValidationError(
@@ -550,26 +610,22 @@ class LinearPaths:
             times = np.array([d["t"] for d in dense])
             Dd = np.diff(np.concatenate(([0.0], times)))
             self._check_speed(state[0], W, Dd, dense, policy)
+            if rounds and budget.out():
+                raise self._out_of_budget(budget, rounds, len(dense) - n, dev)
             try:
-                sol = self.planner.plan(state, W, Dd, start_time=start_time, policy=policy)  # type: ignore[arg-type]
+                sol = self.planner.plan(state, W, Dd, start_time=start_time, policy=policy, budget=budget)  # type: ignore[arg-type]
             except InfeasibleError as exc:
                 raise self._user_segment_error(exc, dense) from None
-            dev = self._check(sol, dense, segs, quats, prep["at_rest"], start_time, opt)
-            bad = np.nonzero(dev["bad"])[0]
+            dev = self._check(sol, dense, segs, quats, prep["at_rest"], start_time, opt, budget)
+            if dev["stopped"]:
+                raise self._out_of_budget(budget, rounds, len(dense) - n, dev)
+            bad = dev["bad_k"]
             if not bad.size:
                 break
-            inserted = self._refine(dense, dev["k"][bad], segs, slopes, T, D, prep["q0"])
+            inserted = self._refine(dense, bad, segs, slopes, T, D, prep["q0"])
             rounds += 1
             if not inserted or rounds > MAX_REFINEMENTS:
-                k = int(bad[np.argmax(dev["excess"][bad])])
-                seg = int(dev["segment"][k])
-                which = (
-                    "max_rotation"
-                    if dev["rot"][k] / opt.max_rotation > dev["pos"][k] / opt.max_deviation
-                    else "max_deviation"
-                )
-                value = float(dev["rot"][k] if which == "max_rotation" else dev["pos"][k])
-                bound = opt.max_rotation if which == "max_rotation" else opt.max_deviation
+                seg, which, value, bound = self._worst(dev, opt)
                 raise InfeasibleError(
                     f"segment {seg}: the planned TCP leaves the {which} bound ({value:.3g} > {bound:g}) "
                     f"after {rounds} rounds of inserted poses ({len(dense) - n} inserted); the limits "
@@ -598,6 +654,37 @@ class LinearPaths:
         }
         sol = dataclasses.replace(sol, durations=D_used, requested_durations=D_req)
         return W[user], sol, report
+
+    @staticmethod
+    def _worst(dev: dict[str, Any], opt: PathOptions) -> tuple[int, str, float, float]:
+        """(user segment, bound name, value, bound) of the check's worst sample out of bounds."""
+        _, pos, rot, seg = dev["worst"]
+        which = "max_rotation" if rot / opt.max_rotation > pos / opt.max_deviation else "max_deviation"
+        value = float(rot if which == "max_rotation" else pos)
+        return seg, which, value, opt.max_rotation if which == "max_rotation" else opt.max_deviation
+
+    @staticmethod
+    def _out_of_budget(
+        budget: Budget, rounds: int, inserted: int, dev: dict[str, Any] | None
+    ) -> InfeasibleError:
+        """The answer when the request's budget ran out between or inside the rounds."""
+        why = (
+            "its deadline passed"
+            if budget.reason == "deadline"
+            else f"its work reached the budget of {budget.limit} row-iterations"
+        )
+        seg = None if dev is None or dev["worst"] is None else int(dev["worst"][3])
+        where = "the path" if seg is None else f"segment {seg}"
+        return InfeasibleError(
+            f"{where}: the planned TCP was not yet shown within the path bound after {rounds} rounds of "
+            f"inserted poses ({inserted} inserted); planning stopped early: {why}; use fewer or shorter "
+            "segments, a larger path.max_deviation / max_rotation or longer durations",
+            segment=seg,
+            limit="budget",
+            budget=budget.details(),
+            refinements=rounds,
+            inserted_waypoints=inserted,
+        )
 
     def _check_speed(self, q0: np.ndarray, W: np.ndarray, D: np.ndarray, dense, policy: str) -> None:
         """Refuse at once what no plan can do: between two consecutive poses a joint's mean velocity
@@ -633,55 +720,61 @@ class LinearPaths:
         )
 
     def _check(
-        self, sol, dense, segs, quats, at_rest: bool, start_time: float, opt: PathOptions
+        self, sol, dense, segs, quats, at_rest: bool, start_time: float, opt: PathOptions, budget: Budget
     ) -> dict[str, Any]:
-        """FK of the plan at every tick and halfway between ticks: deviation per dense segment."""
+        """FK of the plan at every tick and halfway between ticks, :data:`CHECK_CHUNK` samples at a
+        time: the dense segments with a sample out of bounds (``bad_k``), the worst such sample
+        ``(excess, pos, rot, user segment)``, the largest deviations and the samples checked. Each
+        chunk is paid from ``budget`` first; ``stopped`` is set when it cannot be."""
         traj = sol.trajectory
         breaks = traj.breaks  # (N + 1,)
         dt = self.dt
         n_ticks = math.ceil((traj.end_time - start_time) / dt - 1e-9)
-        ts = start_time + 0.5 * dt * np.arange(2 * n_ticks + 1)
-        ts = np.minimum(ts, traj.end_time)
-        k = np.clip(np.searchsorted(breaks, ts, side="right") - 1, 0, len(dense) - 1)  # dense segment
-        user_seg = np.array([d["seg"] for d in dense])[k]
-        # a sample at a break belongs to the segment that ends there (both are checked the same)
-        keep = np.array([segs[s].bounded for s in user_seg])
+        dense_seg = np.array([d["seg"] for d in dense])
+        bounded = np.array([s.bounded for s in segs])
+        t_from = -math.inf
         if not at_rest:
             first_user = next(j for j, d in enumerate(dense) if d["user"])
-            keep &= ts >= breaks[first_user + 1] - 1e-12
-        Q = traj.sample(ts[keep])[:, 0, :]
-        P = np.empty((len(Q), 3))
-        Rs = np.empty((len(Q), 3, 3))
-        m, data, fid = self._m, self._data, self._fid
-        for r, q in enumerate(Q):
-            pin.forwardKinematics(m, data, q)
-            oMf = pin.updateFramePlacement(m, data, fid)
-            P[r] = oMf.translation
-            Rs[r] = oMf.rotation
-        quat = _quats(Rs)
-        pos = np.zeros(len(ts))
-        rot = np.zeros(len(ts))
-        idx = np.nonzero(keep)[0]
-        us = user_seg[keep]
-        for s in np.unique(us):
-            rows = us == s
-            seg = segs[int(s)]
-            pos[idx[rows]] = _position_distance(P[rows], seg.pa, seg.pb)
-            qa, qb = quats[int(s)]
-            rot[idx[rows]] = _rotation_distance(quat[rows], qa, qb)
-        bad = (pos > opt.max_deviation) | (rot > opt.max_rotation)
-        excess = np.maximum(pos / opt.max_deviation, rot / opt.max_rotation)
-        return {
-            "pos": pos,
-            "rot": rot,
-            "bad": bad,
-            "excess": excess,
-            "k": k,
-            "segment": user_seg,
-            "samples": int(keep.sum()),
-            "max_pos": float(pos.max(initial=0.0)),
-            "max_rot": float(rot.max(initial=0.0)),
-        }
+            t_from = breaks[first_user + 1] - 1e-12
+        out: dict[str, Any] = {"worst": None, "samples": 0, "max_pos": 0.0, "max_rot": 0.0, "stopped": False}
+        bad_k: set[int] = set()
+        for lo, hi in _chunks(2 * n_ticks + 1, CHECK_CHUNK):
+            ts = np.minimum(start_time + 0.5 * dt * np.arange(lo, hi), traj.end_time)
+            k = np.clip(np.searchsorted(breaks, ts, side="right") - 1, 0, len(dense) - 1)  # dense segment
+            # a sample at a break belongs to the segment that ends there (both are checked the same)
+            keep = bounded[dense_seg[k]] & (ts >= t_from)
+            m = int(keep.sum())
+            if not m:
+                continue
+            if budget.left() < m * CHECK_SAMPLE_WORK:
+                budget.decline()
+                out["stopped"] = True
+                break
+            budget.charge(m * CHECK_SAMPLE_WORK)
+            k = k[keep]
+            us = dense_seg[k]
+            P, Rs = self._tcp(traj.sample(ts[keep])[:, 0, :])
+            quat = _quats(Rs)
+            pos = np.empty(m)
+            rot = np.empty(m)
+            for s in np.unique(us):
+                rows = us == s
+                seg = segs[int(s)]
+                pos[rows] = _position_distance(P[rows], seg.pa, seg.pb)
+                qa, qb = quats[int(s)]
+                rot[rows] = _rotation_distance(quat[rows], qa, qb)
+            out["samples"] += m
+            out["max_pos"] = max(out["max_pos"], float(pos.max()))
+            out["max_rot"] = max(out["max_rot"], float(rot.max()))
+            bad = np.nonzero((pos > opt.max_deviation) | (rot > opt.max_rotation))[0]
+            if bad.size:
+                bad_k.update(int(v) for v in k[bad])
+                excess = np.maximum(pos[bad] / opt.max_deviation, rot[bad] / opt.max_rotation)
+                r = int(bad[np.argmax(excess)])
+                if out["worst"] is None or float(excess.max()) > out["worst"][0]:
+                    out["worst"] = (float(excess.max()), float(pos[r]), float(rot[r]), int(us[r]))
+        out["bad_k"] = np.array(sorted(bad_k), dtype=int)
+        return out
 
     def _refine(self, dense, failing: np.ndarray, segs, slopes, T: np.ndarray, D: np.ndarray, q0) -> int:
         """Insert a pose halfway (in time) into each failing dense segment that one period allows."""

@@ -334,6 +334,8 @@ class RobotService:
     ) -> MoveResult:
         """Straight segments: the IK march runs here from the reference now and again at the
         reserved tick only if the start there differs (the arm was moving); then plan and check."""
+        box = self.dispatcher.box
+        self.linear.check_length(float(D[-1] - box.tick_time(max(box.last_index, 0)) if timed else D.sum()))
         t0 = time.perf_counter()
         ref = self.dispatcher.reference()[:3]
         prep = self.linear.prepare(targets, ref, options)
