@@ -139,3 +139,19 @@ def test_a_linear_request_whose_budget_cannot_pay_the_check_is_refused_saying_so
     assert d["budget"]["reason"] == "effort", d
     assert d["budget"]["spent"] <= d["budget"]["limit"], d
     assert "planning stopped early" in info.value.message
+
+
+def test_a_timed_linear_request_too_far_ahead_is_refused_up_front(server, monkeypatch):
+    home = _home(server)
+    marched = _calls(monkeypatch, server.cell.robot(RID).linear, "prepare")
+    t = server.now() + 1000.0  # 1000 s of motion from now, 2e5 samples at 100 Hz
+    body = {
+        "waypoints": [{"pose": [home[0], home[1] + 0.01, *home[2:]], "time": t}],
+        "path": {"mode": "linear"},
+    }
+    r = server.post(f"/v1/robots/{RID}/rt-move-cartesian", body)
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "invalid_request" and err["details"]["field"] == "path", err
+    assert err["details"]["cap"] == MAX_CHECK_SAMPLES, err
+    assert marched == []
