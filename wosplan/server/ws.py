@@ -5,7 +5,10 @@ Per connection:
 * a **receive loop** that parses each text frame, validates the envelope and the payload, and
   starts the request at once (moves, stop and gripper go to their robot's thread in arrival order),
   without waiting for planning; at most :data:`MAX_IN_FLIGHT` requests are outstanding, after which
-  the loop stops reading (TCP back-pressure) instead of queueing without bound;
+  the loop stops reading (TCP back-pressure) instead of queueing without bound. A request's slot
+  is freed only when the writer has sent its reply (immediate error replies to malformed or
+  binary frames take one too), so a client that never reads stops being read: the replies queued
+  for it stay under :data:`MAX_IN_FLIGHT` and its own sends block;
 * **lanes**: the replies of one robot's requests are sent in the order the requests arrived
   (gripper commands have their own lane, so a slow gripper never delays arm replies); requests
   without a robot (subscribe / unsubscribe for all robots) and malformed frames answer at once;
@@ -65,8 +68,9 @@ _ENVELOPE_KEYS = frozenset(("id", "robot_id", "type", "payload"))
 class Outbox:
     """A connection's bounded outbound queue (event-loop only).
 
-    Replies (bounded by :data:`MAX_IN_FLIGHT`) go first, then motion events (a deque of at most
-    ``motion_cap``; the oldest is dropped and counted), then the newest state frame per robot.
+    Replies (bounded by :data:`MAX_IN_FLIGHT`: each holds its request's slot until sent) go
+    first, then motion events (a deque of at most ``motion_cap``; the oldest is dropped and
+    counted), then the newest state frame per robot.
     """
 
     def __init__(self, motion_cap: int = MOTION_QUEUE, counters: ServerCounters | None = None) -> None:
@@ -103,21 +107,30 @@ class Outbox:
 
     def take(self) -> bytes | None:
         """The next frame to send, or None when empty."""
+        item = self.take_item()
+        return None if item is None else item[0]
+
+    def take_item(self) -> tuple[bytes, bool] | None:
+        """The next frame to send and whether it is a reply, or None when empty."""
         if self.replies:
-            return self.replies.popleft()
+            return self.replies.popleft(), True
         if self.motion:
-            return self.motion.popleft()
+            return self.motion.popleft(), False
         if self.state:
             robot_id = next(iter(self.state))
-            return self.state.pop(robot_id)
+            return self.state.pop(robot_id), False
         return None
 
     async def get(self) -> bytes:
         """Wait for and return the next frame."""
+        return (await self.get_item())[0]
+
+    async def get_item(self) -> tuple[bytes, bool]:
+        """Wait for and return the next frame and whether it is a reply."""
         while True:
-            frame = self.take()
-            if frame is not None:
-                return frame
+            item = self.take_item()
+            if item is not None:
+                return item
             self._wake.clear()
             await self._wake.wait()
 
@@ -139,9 +152,16 @@ class Connection:
     # -- lifecycle ---------------------------------------------------------------------------
     async def run(self) -> None:
         writer = asyncio.create_task(self._writer(), name="wosplan-ws-writer")
+        receiver = asyncio.create_task(self._receive_loop(), name="wosplan-ws-receiver")
+        # a writer that stops (client gone) frees no more slots: stop the receive loop too
+        writer.add_done_callback(lambda _: receiver.cancel())
         self.daemon.motion_listeners.add(self._on_motion)
         try:
-            await self._receive_loop()
+            try:
+                await receiver
+            except asyncio.CancelledError:
+                if not writer.done():
+                    raise
         finally:
             self.daemon.motion_listeners.discard(self._on_motion)
             for task in [*self.pushers.values(), writer]:
@@ -161,8 +181,12 @@ class Connection:
         send = self.ws.send
         try:
             while True:
-                frame = await self.outbox.get()
+                frame, is_reply = await self.outbox.get_item()
+                # the server's send waits while the socket's buffer is full (the client does not
+                # read); only then is the request's slot free for the receive loop to read more
                 await send({"type": "websocket.send", "text": frame.decode()})
+                if is_reply:
+                    self.in_flight.release()
         except (WebSocketDisconnect, RuntimeError, OSError):
             return  # the client went away; the receive loop ends too
 
@@ -176,6 +200,8 @@ class Connection:
                 return
             text = message.get("text")
             t0 = time.perf_counter()
+            # every reply holds a slot until it is sent, immediate error replies included
+            await self.in_flight.acquire()
             if text is None:
                 data = message.get("bytes") or b""
                 self._reply_now(
@@ -204,7 +230,6 @@ class Connection:
                     ),
                 )
                 continue
-            await self.in_flight.acquire()
             try:
                 self._handle(text, t0)
             except BaseException:
@@ -228,7 +253,7 @@ class Connection:
             self.daemon.record(robot_id, kind, "ws", "ok", t0, result if isinstance(result, dict) else None)
 
     def _handle(self, text: str, t0: float) -> None:
-        """Parse and start one request (releases the in-flight slot when it has its reply)."""
+        """Parse and start one request (its in-flight slot is freed when its reply is sent)."""
         rid: Any = None
         robot_id: str | None = None
         kind = "invalid"
@@ -304,10 +329,9 @@ class Connection:
             self._enqueue(robot_id, later)  # type: ignore[arg-type]
             return
         self._reply_now(rid, robot_id, kind, t0, exc, result)
-        self.in_flight.release()
 
     def _enqueue(self, lane: str, step: Callable[[], Coroutine[Any, Any, None]], work: Any = None) -> None:
-        """Run ``step()`` after the lane's previous request (releases the in-flight slot).
+        """Run ``step()`` after the lane's previous request (its reply frees the in-flight slot).
 
         The coroutine is made only when its turn comes: a lane cancelled while waiting (its
         connection closed) leaves no coroutine that is never awaited. ``work`` (the robot
@@ -324,8 +348,6 @@ class Connection:
                 if isinstance(work, asyncio.Future):
                     work.cancel()
                 raise
-            finally:
-                self.in_flight.release()
 
         task = asyncio.create_task(ordered())
         self.lanes[lane] = task

@@ -1,0 +1,140 @@
+"""A WebSocket client that sends and never reads costs the daemon a bounded queue: every request
+holds its in-flight slot until the writer has sent its reply (immediate error replies to binary
+frames included), so the receive loop stops reading and TCP back-pressure reaches the client,
+whose sends block. Once it reads, every reply comes, in order.
+
+A raw socket (small buffers) plays the client: a client library would read in the background."""
+
+from __future__ import annotations
+
+import base64
+import gc
+import os
+import socket
+import struct
+import time
+
+import orjson
+import pytest
+from server_util import running_server
+
+from wosplan.server.ws import MAX_IN_FLIGHT, Connection
+
+#: Frames offered at most: far more than the socket buffers on either side can hold.
+MAX_FRAMES = 200_000
+
+
+@pytest.fixture(scope="module")
+def server():
+    with running_server() as served:
+        yield served
+
+
+def _frame(payload: bytes, opcode: int = 0x1) -> bytes:
+    # a masked client frame; a zero masking key leaves the payload as it is (RFC 6455 allows it)
+    n = len(payload)
+    head = bytes([0x80 | opcode]) + (
+        bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack("!H", n)
+    )
+    return head + b"\0\0\0\0" + payload
+
+
+def _connect(server) -> socket.socket:
+    port = int(server.url.rsplit(":", 1)[1])
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall(
+        f"GET /v1/ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return s
+
+
+def _flood(s: socket.socket, frames: list[bytes]) -> int:
+    """Send until the socket blocks for 2 s (back-pressure) or all is sent; the frames sent whole."""
+    data = b"".join(frames)
+    s.settimeout(2.0)
+    sent = 0
+    try:
+        while sent < len(data):
+            sent += s.send(data[sent : sent + 65536])
+    except TimeoutError:
+        pass
+    s.settimeout(None)
+    size = len(frames[0])
+    assert all(len(f) == size for f in frames)
+    return sent // size
+
+
+def _connection() -> Connection:
+    (conn,) = [o for o in gc.get_objects() if isinstance(o, Connection)]
+    return conn
+
+
+def _read_texts(s: socket.socket, n: int) -> list[dict]:
+    buf = bytearray()
+    out: list[dict] = []
+    while len(out) < n:
+        while True:  # parse what is buffered
+            if len(buf) < 2:
+                break
+            op, ln = buf[0] & 0x0F, buf[1] & 0x7F
+            off = 2
+            if ln == 126:
+                if len(buf) < 4:
+                    break
+                ln, off = struct.unpack("!H", buf[2:4])[0], 4
+            elif ln == 127:
+                if len(buf) < 10:
+                    break
+                ln, off = struct.unpack("!Q", buf[2:10])[0], 10
+            if len(buf) < off + ln:
+                break
+            if op == 0x1:
+                out.append(orjson.loads(bytes(buf[off : off + ln])))
+            del buf[: off + ln]
+        if len(out) < n:
+            chunk = s.recv(65536)
+            assert chunk, f"the daemon closed after {len(out)} of {n} replies"
+            buf += chunk
+    return out
+
+
+@pytest.mark.parametrize("kind", ["get-state", "binary"])
+def test_a_client_that_never_reads_is_no_longer_read(server, kind):
+    if kind == "binary":
+        frames = [_frame(b"\x00" * 16, opcode=0x2)] * MAX_FRAMES
+    else:
+        frames = [
+            _frame(orjson.dumps({"id": 1_000_000 + i, "robot_id": "fr3", "type": "get-state"}))
+            for i in range(MAX_FRAMES)
+        ]
+    s = _connect(server)
+    try:
+        sent = _flood(s, frames)
+        # back-pressure reached the client: it could not hand over everything
+        assert sent < MAX_FRAMES
+        conn = _connection()
+        for _ in range(1000):  # the receive loop ends up waiting for a slot, every slot taken
+            if conn.in_flight.locked():
+                break
+            time.sleep(0.01)
+        assert conn.in_flight.locked()
+        assert len(conn.outbox.replies) <= MAX_IN_FLIGHT
+        # a reader gets every reply to what it sent whole, in order, none dropped
+        replies = _read_texts(s, sent)
+        assert len(replies) == sent
+        if kind == "binary":
+            assert all(r["ok"] is False and r["error"]["details"]["field"] == "frame" for r in replies)
+        else:
+            assert [r["id"] for r in replies] == [1_000_000 + i for i in range(sent)]
+            assert all(r["ok"] for r in replies)
+    finally:
+        s.close()
