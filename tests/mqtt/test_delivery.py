@@ -32,8 +32,10 @@ def test_the_same_request_published_twice_moves_once(broker, cella, client):
     # no motion was made in between: the next request's motion is the very next one
     nxt = client.request("cella", "fr3", "rt-move-joint", joint_move(q, 0.0, 0.3))
     assert _number(nxt["result"]["motion_id"]) == _number(mid) + 1
-    # an id names one request per reply topic: reused there, it is answered with the stored reply
-    assert client.request("cella", "fr3", "get-state", rid="dup-1") == first
+    # the same id with another request on that reply topic is refused, not given the stored reply
+    client.publish("wos/cella/fr3/request", {"id": "dup-1", "type": "get-state", "reply_to": client.reply_to})
+    reused = client.reply("dup-1", n=4)[3]
+    assert reused["ok"] is False and reused["error"]["details"]["field"] == "id", reused
     # another requester (reply topic) may use the same id: it is another request
     other = Client(broker, name="other")
     try:

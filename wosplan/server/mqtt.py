@@ -15,24 +15,33 @@ Threads: paho's network thread only hands each message to the event loop
 a WebSocket frame, and planning runs on the robot's thread. Publishing only queues the packet for
 the network thread, so the loop never waits on the broker.
 
-Redelivery: a request is named by its reply topic and its ``id`` (or, without an id, its
-correlation data). The replies of the last :data:`RECENT_IDS` requests of each of the last
-:data:`REQUESTERS` reply topics are kept; a request seen again is not run again, it gets the stored
-reply (or the reply of the running original when that comes).
+Redelivery: a request is named by its reply topic, its robot and its ``id`` (or, without an id,
+its correlation data), and remembered with a hash of its type and payload. The replies of the last
+:data:`RECENT_IDS` requests of each of the last :data:`REQUESTERS` reply topics are kept for
+:data:`REDELIVERY_S`; a request seen again is not run again, it gets the stored reply (or the reply
+of the running original when that comes). The same name with another content is refused: it is a
+new request under a reused id, and answering it with the old reply would hide that it never ran.
+
+Fairness: one MQTT connection carries every client's requests, so it is never paused; instead at
+most :data:`MAX_PER_LANE` requests may wait on one robot lane and :data:`MAX_PER_REQUESTER` on one
+reply topic (beyond that a request is refused), so one busy robot or requester cannot lock out the
+others. :data:`MAX_IN_FLIGHT` caps the whole bridge as a backstop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+import hashlib
 import logging
 import socket
 import ssl
 import threading
 import time
 import uuid
-from collections import OrderedDict
-from collections.abc import AsyncIterator, Coroutine
+from collections import Counter, OrderedDict
+from collections.abc import AsyncIterator, Callable, Coroutine
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -58,8 +67,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MAX_IN_FLIGHT",
+    "MAX_PER_LANE",
+    "MAX_PER_REQUESTER",
     "MQTT_TYPES",
     "RECENT_IDS",
+    "REDELIVERY_S",
     "REQUESTERS",
     "BrokerOptions",
     "BrokerRefusedError",
@@ -70,10 +82,16 @@ __all__ = [
 
 log = logging.getLogger("wosplan.server.mqtt")
 
-#: Requests the bridge has outstanding (all requesters) before it refuses new ones.
-MAX_IN_FLIGHT = 256
+#: Requests outstanding on one robot lane (a robot's arm, or its gripper) before new ones are refused.
+MAX_PER_LANE = 64
+#: Requests outstanding for one reply topic (one requester) before new ones are refused.
+MAX_PER_REQUESTER = 64
+#: Requests the bridge has outstanding (all lanes and requesters): a backstop over the caps above.
+MAX_IN_FLIGHT = 1024
 #: Replies kept per reply topic, and reply topics kept, for redelivered requests.
 RECENT_IDS, REQUESTERS = 256, 1024
+#: Seconds a reply is kept for a redelivered copy (a broker redelivers within its retry window).
+REDELIVERY_S = 60.0
 #: QoS 1 messages paho queues while the broker is away (motion events, replies); then dropped.
 MAX_QUEUED = 4096
 #: The request types of the MQTT envelope (subscriptions are the broker's business).
@@ -176,33 +194,46 @@ def broker_options(settings: ServerSettings) -> BrokerOptions:
 class _Entry:
     """A request seen: its reply once known, and who waits for it meanwhile."""
 
+    digest: bytes = b""  # hash of the request's type and payload
+    born: float = 0.0  # time.monotonic() when first seen
     frame: bytes | None = None
     waiters: list[tuple[str, bytes | None]] = field(default_factory=list)
 
 
 class _Recent:
-    """Bounded map reply topic -> request key -> :class:`_Entry` (least recently used evicted)."""
+    """Bounded map reply topic -> request key -> :class:`_Entry`: least recently used evicted, and
+    entries older than ``window`` seconds forgotten (their id may then name a new request)."""
 
-    def __init__(self, per_requester: int = RECENT_IDS, requesters: int = REQUESTERS) -> None:
+    def __init__(
+        self, per_requester: int = RECENT_IDS, requesters: int = REQUESTERS, window: float = REDELIVERY_S
+    ) -> None:
         self.per_requester = per_requester
         self.requesters = requesters
+        self.window = window
         self._by: OrderedDict[str, OrderedDict[bytes, _Entry]] = OrderedDict()
 
-    def get(self, requester: str, key: bytes) -> _Entry | None:
+    def get(self, requester: str, key: bytes, now: float) -> _Entry | None:
         ids = self._by.get(requester)
         if ids is None:
             return None
         self._by.move_to_end(requester)
+        # insertion order is age order: drop the expired ones from the old end
+        while ids:
+            oldest = next(iter(ids.values()))
+            if now - oldest.born <= self.window:
+                break
+            ids.popitem(last=False)
         return ids.get(key)
 
-    def add(self, requester: str, key: bytes) -> _Entry:
+    def add(self, requester: str, key: bytes, digest: bytes, now: float) -> _Entry:
         ids = self._by.get(requester)
         if ids is None:
             ids = self._by[requester] = OrderedDict()
             if len(self._by) > self.requesters:
                 self._by.popitem(last=False)
         self._by.move_to_end(requester)
-        entry = ids[key] = _Entry()
+        ids.pop(key, None)
+        entry = ids[key] = _Entry(digest=digest, born=now)
         if len(ids) > self.per_requester:
             ids.popitem(last=False)
         return entry
@@ -240,6 +271,8 @@ class MqttBridge:
         self._lanes: dict[str, asyncio.Task[None]] = {}
         self._tasks: set[asyncio.Task[Any]] = set()
         self._in_flight = 0
+        self._per_lane: Counter[str] = Counter()
+        self._per_requester: Counter[str] = Counter()
         self._announce_lock = threading.Lock()
         self._stopping = False
         self._first: threading.Event | None = None
@@ -520,6 +553,22 @@ class MqttBridge:
                     )
                 rid = req.get("id")
                 kind, svc, body, key = self._validate(req, robot_id, corr)
+                digest = hashlib.blake2b(
+                    orjson.dumps([kind, req.get("payload")], option=orjson.OPT_SORT_KEYS), digest_size=16
+                ).digest()
+                now = time.monotonic()
+                entry = self._recent.get(reply, key, now)
+                if entry is not None and entry.digest != digest:
+                    named = f"id {rid!r}" if rid is not None else "the correlation data"
+                    raise ValidationError(
+                        f"id reused with a different request: {named} named another type or payload "
+                        f"on this reply topic and robot within {self._recent.window:g} s; give every "
+                        "request a new id (a counter per client, or a UUID)",
+                        field="id",
+                    )
+                lane = f"{svc.id}/gripper" if kind == "gripper" else svc.id
+                if entry is None:
+                    self._check_caps(lane, reply)
             except WosplanError as exc:
                 if reply is None:
                     raise _DroppedError(exc) from None
@@ -532,7 +581,6 @@ class MqttBridge:
             self._drop(topic, exc)
             daemon.record(None, kind, "mqtt", exc.code, t0)
             return
-        entry = self._recent.get(reply, key)
         if entry is not None:  # a redelivered request: answer it, never run it again
             self.duplicates += 1
             daemon.record(svc.id, "redelivered", "mqtt", "ok", t0)
@@ -541,26 +589,29 @@ class MqttBridge:
             else:
                 entry.waiters.append((reply, corr))
             return
-        if self._in_flight >= MAX_IN_FLIGHT:
-            exc = ValidationError(
-                f"the daemon has {MAX_IN_FLIGHT} MQTT requests outstanding; wait for replies before "
-                "sending more",
-                field="id",
-                cap=MAX_IN_FLIGHT,
-            )
-            self._publish_reply(reply, corr, err_frame(rid, exc))
-            daemon.record(svc.id, kind, "mqtt", exc.code, t0)
-            return
-        entry = self._recent.add(reply, key)
+        entry = self._recent.add(reply, key, digest, now)
         entry.waiters.append((reply, corr))
         work: Any
         try:
             work = daemon.submit(svc, kind, body) if kind in MOTION_TYPES else None
         except WosplanError as exc:
             work = exc
-        self._in_flight += 1
-        lane = f"{svc.id}/gripper" if kind == "gripper" else svc.id
-        self._enqueue(lane, self._complete(rid, svc, kind, t0, work, entry))
+        self._enqueue(lane, reply, functools.partial(self._complete, rid, svc, kind, t0, work, entry), work)
+
+    def _check_caps(self, lane: str, reply: str) -> None:
+        """Refuse a new request over its lane's, its requester's or the bridge's cap."""
+        for count, cap, what in (
+            (self._per_lane[lane], MAX_PER_LANE, f"on the lane {lane!r}"),
+            (self._per_requester[reply], MAX_PER_REQUESTER, f"for the reply topic {reply!r}"),
+            (self._in_flight, MAX_IN_FLIGHT, "on the bridge"),
+        ):
+            if count >= cap:
+                raise ValidationError(
+                    f"{count} MQTT requests are outstanding {what} (the cap is {cap}); wait for replies "
+                    "before sending more",
+                    field="id",
+                    cap=cap,
+                )
 
     def _envelope(self, payload: bytes) -> dict[str, Any]:
         cap = self.max_body_bytes
@@ -606,10 +657,11 @@ class MqttBridge:
                 field="robot_id",
             )
         rid = req.get("id")
+        robot = robot_id.encode() + b"\x00"
         if rid is not None:
-            key = b"i" + orjson.dumps(rid, option=orjson.OPT_SORT_KEYS)
+            key = b"i" + robot + orjson.dumps(rid, option=orjson.OPT_SORT_KEYS)
         elif corr is not None:
-            key = b"c" + bytes(corr)
+            key = b"c" + robot + bytes(corr)
         else:
             raise ValidationError(
                 "id is required on MQTT (any JSON value, unique per reply topic): with the reply topic it "
@@ -620,17 +672,35 @@ class MqttBridge:
         body = parse(BODIES[typ], req.get("payload"), "payload")
         return typ, svc, body, key
 
-    def _enqueue(self, lane: str, coro: Coroutine[Any, Any, None]) -> None:
-        """Run ``coro`` after the lane's earlier requests (one robot's replies keep arrival order)."""
+    def _enqueue(
+        self, lane: str, reply: str, step: Callable[[], Coroutine[Any, Any, None]], work: Any = None
+    ) -> None:
+        """Run ``step()`` after the lane's earlier requests (one robot's replies keep arrival order).
+
+        The coroutine is made only when its turn comes: a lane cancelled while waiting (at stop)
+        leaves no coroutine that is never awaited. ``work`` (the robot operation's future) is
+        cancelled with it, so its outcome is not left unretrieved.
+        """
         prev = self._lanes.get(lane)
+        self._in_flight += 1
+        self._per_lane[lane] += 1
+        self._per_requester[reply] += 1
 
         async def ordered() -> None:
             try:
                 if prev is not None and not prev.done():
                     await asyncio.wait((prev,))
-                await coro
+                await step()
+            except asyncio.CancelledError:
+                if isinstance(work, asyncio.Future):
+                    work.cancel()
+                raise
             finally:
                 self._in_flight -= 1
+                for counts, name in ((self._per_lane, lane), (self._per_requester, reply)):
+                    counts[name] -= 1
+                    if counts[name] <= 0:
+                        del counts[name]
                 if self._lanes.get(lane) is task:
                     del self._lanes[lane]
 
