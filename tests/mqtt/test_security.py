@@ -1,5 +1,5 @@
-"""Security: off loopback the bridge needs credentials or TLS; a broker that requires credentials
-refuses a bridge without them at start, with a clear error; the documented ACL holds."""
+"""Security: off loopback the bridge needs credentials or a TLS client certificate; a broker that
+requires credentials refuses a bridge without them at start, with a clear error; the documented ACL holds."""
 
 from __future__ import annotations
 
@@ -26,16 +26,18 @@ DOCS = Path(__file__).resolve().parents[2] / "docs" / "design" / "mqtt.md"
         ({"mqtt": "mqtt://192.0.2.7", "mqtt_username": "cella"}, True),  # a username alone is no secret
         ({"mqtt": "mqtt://192.0.2.7", "mqtt_username": "cella", "mqtt_password": "s3cret"}, False),
         ({"mqtt": "mqtt://cella:s3cret@192.0.2.7"}, False),
-        ({"mqtt": "mqtts://192.0.2.7"}, False),
-        ({"mqtt": "mqtt://192.0.2.7", "mqtt_tls": True}, False),
+        ({"mqtt": "mqtts://192.0.2.7"}, True),  # TLS hides the traffic but names nobody
+        ({"mqtt": "mqtt://192.0.2.7", "mqtt_tls": True}, True),
+        ({"mqtt": "mqtts://192.0.2.7", "mqtt_cert_file": "c.pem", "mqtt_key_file": "k.pem"}, False),
+        ({"mqtt": "mqtt://192.0.2.7", "mqtt_cert_file": "c.pem", "mqtt_key_file": "k.pem"}, True),
         ({"mqtt": "mqtt://127.0.0.1:1883"}, False),
         ({"mqtt": "mqtt://localhost"}, False),
     ],
 )
-def test_off_loopback_the_bridge_needs_credentials_or_tls(kw, refused):
+def test_off_loopback_the_bridge_needs_credentials_or_a_client_certificate(kw, refused):
     settings = ServerSettings(**kw)
     if refused:
-        with pytest.raises(ServeRefusedError, match="without credentials or TLS"):
+        with pytest.raises(ServeRefusedError, match="without credentials"):
             check_mqtt(settings)
     else:
         opts = check_mqtt(settings)

@@ -68,7 +68,9 @@ def check_bind(settings: ServerSettings) -> None:
 
 def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
     """The MQTT bridge's options (None without ``--mqtt``). Refuses (:class:`ServeRefusedError`) a
-    bad URL or name, a missing paho-mqtt, and a broker off loopback without credentials or TLS."""
+    bad URL or name, a missing paho-mqtt, and a broker off loopback that would not know who we are:
+    without a username and password or a TLS client certificate (TLS alone only hides the traffic;
+    anyone who reaches the broker could still publish requests as this daemon's clients do)."""
     if not settings.mqtt:
         return None
     try:
@@ -83,11 +85,14 @@ def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
         options = broker_options(settings)
     except WosplanError as exc:
         raise ServeRefusedError(str(exc)) from exc
-    if not options.tls and not (options.username and options.password) and not is_loopback(options.host):
+    identified = bool(options.username and options.password) or bool(options.tls and options.cert_file)
+    if not identified and not is_loopback(options.host):
         raise ServeRefusedError(
-            f"refusing to connect to the MQTT broker {options.url} without credentials or TLS: anyone "
-            "on the way could read the states and move the robots. Set --mqtt-username and "
-            "WOSPLAN_MQTT_PASSWORD, or use mqtts:// (--mqtt-tls), or a broker on loopback."
+            f"refusing to connect to the MQTT broker {options.url} without credentials: a broker that "
+            "lets this daemon in anonymously lets anyone in to move the robots (TLS alone only hides "
+            "the traffic). Set --mqtt-username and WOSPLAN_MQTT_PASSWORD, or a TLS client "
+            "certificate (mqtts:// with --mqtt-cert-file and --mqtt-key-file), or use a broker on "
+            "loopback."
         )
     return options
 
