@@ -254,6 +254,23 @@ class Dispatcher:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def hold_at(self, q: np.ndarray) -> bool:
+        """Before :meth:`start`: hold at ``q`` [rad] instead (a real arm moved since the build).
+
+        Only while nothing was offered (the box holds its start pose with no motion pending);
+        returns whether it did."""
+        if self.running or self.ticks:
+            return False
+        motion_id = self.box.active[1]
+        if motion_id is not None or self.box.pending:
+            return False
+        q = np.array(q, dtype=float)
+        self.box.replace_active(Trajectory.hold(q))
+        self._ref[:] = 0.0
+        self._ref[0] = q
+        self._meas_q = q.copy()
+        return True
+
     def start(self) -> None:
         """Start the real-time thread ``wosplan-dispatch-<robot_id>``.
 

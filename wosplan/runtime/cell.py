@@ -132,6 +132,7 @@ class CellRuntime:
         self.runner: LockstepRunner | None = None
         self._started = False
         self._closed = False
+        self._realtime_only: list[str] = []
         self.switch_interval = switch_interval
         self._saved_switch_interval: float | None = None
         try:
@@ -144,6 +145,7 @@ class CellRuntime:
                     self._group_of[cfg.id] = group
             realtime_only = {cfg.id for fam, robots in families if not getattr(fam, "lockstep", True)
                              for cfg in robots}
+            self._realtime_only = sorted(realtime_only)
             for cfg in cell.robots:
                 driver = self._group_of[cfg.id].drivers[cfg.id]
                 self.drivers[cfg.id] = driver
@@ -205,6 +207,9 @@ class CellRuntime:
             sys.setswitchinterval(self.switch_interval)
         for g in self.groups.values():
             g.start()
+        for rid in self._realtime_only:
+            # the arm may have been moved by hand since the build: start from where it stands now
+            self.dispatchers[rid].hold_at(self.drivers[rid].read()[0])
         for d in self.dispatchers.values():
             d.start()
 

@@ -5,6 +5,9 @@ A robot file selects it with ``[driver] kind = "libfranka"`` and sets
 * ``host``: the arm's address (a real FR3's FCI address, or where franka-sim listens);
 * ``realtime``: ``"enforce"`` (libfranka's default, for a real arm on a real-time kernel) or
   ``"ignore"`` (a simulator, or a machine without real-time scheduling);
+* ``max_lag`` (optional, [s], default 0.5): how far the 1 kHz loop may fall behind the dispatcher
+  before the driver faults. A real arm runs on the robot's clock and never falls behind; a
+  simulator slower than real time does, during a motion, and catches up while the arm holds;
 * ``joint_names`` (optional): the arm's own names of its 7 joints, in order (default
   ``fr3_joint1`` ... ``fr3_joint7``, franka_description's and the offline MJCF's). libfranka
   addresses joints by position, so these only label them; the robot file's top-level
@@ -23,6 +26,7 @@ from typing import Any
 from wosplan.config.loader import ConfigTable
 from wosplan.config.schema import DriverConfig, RobotConfig
 from wosplan.dispatch.driver import DriverFamily, DriverGroup, FamilyContext, Gripper
+from wosplan.drivers.libfranka.driver import MAX_LAG
 from wosplan.errors import ConfigError, DriverError
 
 __all__ = ["FRANKA_DOF", "REALTIME_MODES", "LibfrankaFamily", "LibfrankaGroup", "import_pylibfranka"]
@@ -64,9 +68,10 @@ class LibfrankaGroup(DriverGroup):
                         opts["realtime"],
                         context.clock,
                         cfg.control_hz,
-                        cfg.limits.a_max,
+                        cfg.limits,
                         pf,
                         rt_priority=prio,
+                        max_lag=opts.get("max_lag", MAX_LAG),
                     )
                 except DriverError as exc:
                     field = f"robots.{cfg.id}.driver.{exc.details.get('field', 'host')}"
@@ -102,7 +107,8 @@ class LibfrankaFamily(DriverFamily):
     extra = "franka"
 
     def driver_config(self, kind: str, table: ConfigTable, dof: int) -> DriverConfig:
-        """``host`` (required), ``realtime`` (``enforce`` by default), ``joint_names`` (optional)."""
+        """``host`` (required), ``realtime`` (``enforce`` by default), ``max_lag`` and
+        ``joint_names`` (optional)."""
         if dof != FRANKA_DOF:
             robot_field = table.prefix.rsplit(".", 1)[0] if "." in table.prefix else table.prefix
             field = f"{robot_field}.joint_names" if robot_field else "joint_names"
@@ -111,6 +117,7 @@ class LibfrankaFamily(DriverFamily):
             )
         host = table.string("host")
         realtime = table.string("realtime", required=False, choices=REALTIME_MODES) or "enforce"
+        max_lag = table.number("max_lag", required=False, positive=True)
         names = table.strings("joint_names", required=False)
         if names is None:
             names = tuple(f"fr3_joint{i}" for i in range(1, FRANKA_DOF + 1))
@@ -118,7 +125,13 @@ class LibfrankaFamily(DriverFamily):
             raise table.error(table.field("joint_names"), f"expected {FRANKA_DOF} names, got {len(names)}")
         table.finish()
         return DriverConfig(
-            kind=kind, options={"host": host, "realtime": realtime, "joint_names": list(names)}
+            kind=kind,
+            options={
+                "host": host,
+                "realtime": realtime,
+                "joint_names": list(names),
+                "max_lag": MAX_LAG if max_lag is None else float(max_lag),
+            },
         )
 
     def open(self, context: FamilyContext) -> LibfrankaGroup:

@@ -4,13 +4,20 @@
 which answers whether an object is held (the hand's own grasp check: the fingers stopped between
 ``width - epsilon_inner`` and ``width + epsilon_outer``). A close to the smallest width (the default)
 accepts any object: its outer tolerance is the hand's whole stroke. Commands block the calling
-thread (the robot's gripper worker) while the hand moves; :meth:`state` returns what the last
-command and read left, without a network call.
+thread (the robot's gripper worker) while the hand moves, at most the contract's ``timeout``;
+:meth:`state` returns what the last command and read left, without a network call.
+
+The connection lives in a child process of its own: pylibfranka's ``Gripper`` calls hold Python's
+GIL while they wait for the hand, so a hand that stops answering would freeze every thread of the
+daemon (dispatchers included), and no thread could time it out. The parent waits on a pipe instead
+and, on a timeout or :meth:`close`, stops that process by its pid; the next command starts a new one.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
+import time
 from typing import Any
 
 from wosplan.config.schema import RobotConfig
@@ -21,6 +28,31 @@ __all__ = ["EPSILON", "FrankaHand"]
 
 EPSILON = 0.005
 """[m] libfranka's default grasp tolerance (inner, and outer for a close to a given width)."""
+CONNECT_TIMEOUT = 60.0
+"""[s] for the hand's process to start and connect (a cold start imports pylibfranka)."""
+_POLL = 0.05  # [s] how often a waiting command looks whether the hand was closed
+
+
+def _serve(conn: Any, host: str) -> None:
+    """The hand's process: one ``pylibfranka.Gripper``, one command at a time from ``conn``."""
+    try:
+        import pylibfranka
+
+        hand = pylibfranka.Gripper(host)
+        conn.send(("ok", (False, float(hand.read_once().width))))
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    while True:
+        try:
+            op, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            grasped = bool(hand.grasp(*args)) if op == "grasp" else (hand.move(*args) and False)
+            conn.send(("ok", (grasped, float(hand.read_once().width))))
+        except Exception as exc:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
 class FrankaHand:
@@ -44,55 +76,101 @@ class FrankaHand:
         self._closed = False
         self._grasped = False
         self._moving = False
-        self._hand: Any = None
+        self._proc: Any = None
+        self._conn: Any = None
         self._width = 0.0
         self._connect()
 
     def _connect(self) -> None:
+        ctx = multiprocessing.get_context("spawn")  # no fork of a threaded daemon
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve, args=(child, self.host), name=f"wosplan-franka-hand-{self.robot_id}", daemon=True
+        )
+        self._proc.start()
+        child.close()
+        self._conn = parent
         try:
-            self._hand = self.pf.Gripper(self.host)
-            self._width = float(self._hand.read_once().width)
-        except Exception as exc:
-            self._hand = None
+            self._width = self._answer("connect", CONNECT_TIMEOUT)[1]
+        except DriverError as exc:
             raise DriverError(
                 f"robot {self.robot_id!r}: cannot reach the Franka Hand at driver.host {self.host!r}: "
-                f"{type(exc).__name__}: {exc}",
+                f"{exc.details.get('reason', exc)}",
                 robot_id=self.robot_id,
                 field="host",
                 value=self.host,
             ) from exc
 
+    def _drop(self) -> None:
+        """Stop the hand's process by its pid (a hung call cannot be interrupted otherwise)."""
+        proc, conn, self._proc, self._conn = self._proc, self._conn, None, None
+        if conn is not None:
+            conn.close()
+        if proc is not None and proc.is_alive():
+            proc.kill()
+            proc.join(5.0)
+
+    def _answer(self, action: str, timeout: float) -> tuple[bool, float]:
+        deadline = time.monotonic() + max(float(timeout), 0.0)
+        conn = self._conn
+        try:
+            while not conn.poll(min(_POLL, max(deadline - time.monotonic(), 0.0))):
+                if self._closed or time.monotonic() >= deadline:
+                    self._drop()
+                    if self._closed:
+                        raise DriverError(
+                            f"robot {self.robot_id!r} gripper was shut down during the command",
+                            robot_id=self.robot_id,
+                        )
+                    raise DriverError(
+                        f"robot {self.robot_id!r} gripper {action} did not finish within {timeout:g} s "
+                        f"of wall time (the Franka Hand at {self.host!r} did not answer)",
+                        robot_id=self.robot_id, action=action, timeout=timeout, width=self._width,
+                        reason="timeout",
+                    )
+            status, value = conn.recv()
+        except (EOFError, OSError) as exc:
+            self._drop()
+            status, value = "error", f"the hand's process ended ({type(exc).__name__})"
+        if status != "ok":
+            self._drop()  # reconnect on the next command
+            raise DriverError(
+                f"robot {self.robot_id!r} gripper {action} failed: libfranka: {value}",
+                robot_id=self.robot_id, action=action, reason=value,
+            )
+        return value
+
     def command(
         self, action: str, width: float | None = None, force: float | None = None, *, timeout: float = 10.0
     ) -> dict[str, Any]:
-        """Open or close; see :meth:`SimGripper.command` for the contract. ``timeout`` is the
-        hand's own (libfranka waits for the hand's answer)."""
+        """Open or close; see :meth:`SimGripper.command` for the contract. Waits at most
+        ``timeout`` s of wall time for the hand (DriverError with ``details["timeout"]``; the
+        hand's process is stopped and the next command reconnects); :meth:`close` ends the wait."""
         action, w, f = self.validate(action, width, force)
         with self._lock:
             if self._closed:
                 raise DriverError(f"robot {self.robot_id!r} gripper is shut down", robot_id=self.robot_id)
+            self._moving = True
+            if action == "open":
+                self._grasped = False
             try:
-                if self._hand is None:
+                if self._conn is None:
                     self._connect()
-                self._moving = True
                 if action == "open":
-                    self._grasped = False
-                    self._hand.move(w, self.gc.speed)
-                    grasped = False
+                    msg = ("move", (w, self.gc.speed))
                 else:
                     outer = self.gc.width_max if w <= self.gc.width_min + 1e-9 else EPSILON
-                    grasped = bool(self._hand.grasp(w, self.gc.speed, f, EPSILON, outer))
-                self._width = float(self._hand.read_once().width)
-            except DriverError:
-                raise
-            except Exception as exc:
-                self._hand = None  # reconnect on the next command
-                raise DriverError(
-                    f"robot {self.robot_id!r} gripper {action} failed: "
-                    f"libfranka: {type(exc).__name__}: {exc}",
-                    robot_id=self.robot_id,
-                    action=action,
-                ) from exc
+                    msg = ("grasp", (w, self.gc.speed, f, EPSILON, outer))
+                try:
+                    self._conn.send(msg)
+                except OSError as exc:
+                    self._drop()
+                    raise DriverError(
+                        f"robot {self.robot_id!r} gripper {action} failed: the hand's process ended "
+                        f"({type(exc).__name__})",
+                        robot_id=self.robot_id, action=action,
+                    ) from exc
+                grasped, self._width = self._answer(action, timeout)
             finally:
                 self._moving = False
             self._grasped = grasped
@@ -102,5 +180,7 @@ class FrankaHand:
         return {"width": self._width, "grasped": self._grasped, "moving": self._moving}
 
     def close(self) -> None:
+        """Refuse new commands, end a waiting one with a DriverError and stop the hand's process."""
         self._closed = True
-        self._hand = None
+        if not self._lock.locked():
+            self._drop()

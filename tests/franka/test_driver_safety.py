@@ -1,0 +1,227 @@
+"""The libfranka driver's safety nets: the stop after a stall keeps every limit, a loop that falls
+too far behind faults instead of dropping references, a hung hand times out, and a real arm's
+start pose is read at start.
+
+The stop is checked directly on :func:`plan_stop` (deterministic); the rest runs against franka-sim
+(a hung hand is a SIGSTOPped franka-sim).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from franka_util import ROBOT_FILE, write_cell
+
+from wosplan.config.loader import load_cell, load_robot
+from wosplan.drivers.libfranka.driver import CYCLE, LibfrankaDriver, plan_stop
+from wosplan.drivers.libfranka.family import import_pylibfranka
+from wosplan.drivers.libfranka.hand import FrankaHand
+from wosplan.drivers.libfranka.simulator import FrankaSim
+from wosplan.errors import DriverError
+from wosplan.planning.limits import JointLimits
+from wosplan.runtime.cell import CellRuntime
+
+LIM = load_robot(ROBOT_FILE).limits
+# the reviewer's case needs braking at 15 rad/s² to be within the limits
+LIM15 = JointLimits(LIM.q_min, LIM.q_max, LIM.v_max, np.full(7, 15.0), LIM.j_max)
+
+
+def _states() -> list[tuple[str, JointLimits, np.ndarray, np.ndarray, np.ndarray]]:
+    mid = 0.5 * (LIM.q_min + LIM.q_max)
+    out = []
+    # 1 rad/s braking at 15 rad/s² with q_max 0.04 rad ahead: the plan stops within 0.033 rad
+    q = mid.copy()
+    q[0] = LIM.q_max[0] - 0.04
+    v, a = np.zeros(7), np.zeros(7)
+    v[0], a[0] = 1.0, -15.0
+    out.append(("braking toward q_max", LIM15, q, v, a))
+    # every joint at once: cruising, accelerating, braking toward q_min, at rest, slow
+    q = mid.copy()
+    q[2] = LIM.q_min[2] + 0.2
+    v = np.array([1.3, -1.0, -1.5, 0.0, 2.0, -0.5, 1e-4])
+    a = np.array([0.0, -4.0, 9.0, 0.0, 3.0, 2.0, 0.0])
+    out.append(("mixed", LIM, q, v, a))
+    out.append(("at rest", LIM, mid.copy(), np.zeros(7), np.zeros(7)))
+    q = LIM.q_min + 0.3
+    out.append(("accelerating toward q_min", LIM, q, -np.full(7, 0.8), -np.full(7, 4.0)))
+    return out
+
+
+@pytest.mark.parametrize(("name", "lim", "q", "v", "a"), _states(), ids=[s[0] for s in _states()])
+def test_stop_after_a_stall_keeps_every_limit(
+    name: str, lim: JointLimits, q: np.ndarray, v: np.ndarray, a: np.ndarray
+) -> None:
+    stop = plan_stop(q, v, a, lim)
+    assert stop.within_limits and stop.worst <= 1.0, (name, stop.worst)
+    p0, v0, a0 = stop.sample(0.0)
+    np.testing.assert_allclose(np.vstack([p0, v0, a0]), np.vstack([q, v, a]), atol=1e-9)
+    # densely, and as libfranka sees it: the 1 kHz commands' finite differences
+    t = np.arange(0.0, stop.duration + 2 * CYCLE, 1e-4)
+    P, V, A = (np.array(x) for x in zip(*(stop.sample(s) for s in t), strict=True))
+    assert np.all(lim.q_min - 1e-12 <= P) and np.all(lim.q_max + 1e-12 >= P), name
+    assert np.all(np.abs(V) <= lim.v_max * (1 + 1e-9)), np.abs(V).max(0)
+    assert np.all(np.abs(A) <= lim.a_max * (1 + 1e-9)), np.abs(A).max(0)
+    J = np.diff(A, axis=0) / 1e-4
+    assert np.all(np.abs(J) <= lim.j_max * (1 + 1e-6)), np.abs(J).max(0)
+    Q = P[:: round(CYCLE / 1e-4)]
+    dq = np.diff(Q, axis=0) / CYCLE
+    assert np.all(np.abs(dq) <= lim.v_max), np.abs(dq).max(0)
+    assert np.all(np.abs(np.diff(dq, axis=0)) / CYCLE <= lim.a_max * 1.01), name
+    # and it comes to rest, going on the way it went (no reversal)
+    pe, ve, ae = stop.sample(stop.duration)
+    assert np.allclose(ve, 0.0, atol=1e-9) and np.allclose(ae, 0.0, atol=1e-6)
+    moving = np.abs(v) > 1e-3
+    assert np.all(np.sign(pe - q)[moving] == np.sign(v)[moving])
+    if name == "braking toward q_max":
+        assert pe[0] - q[0] <= 0.04 + 1e-12  # the former stop travelled 0.100 rad here
+
+
+def test_stop_with_no_stop_within_limits_still_keeps_the_position() -> None:
+    # 1 rad/s braking at the 15 rad/s² limit, q_max 0.0345 rad ahead: a quintic needs ~0.036 rad
+    q = 0.5 * (LIM.q_min + LIM.q_max)
+    q[0] = LIM.q_max[0] - 0.0345
+    v, a = np.zeros(7), np.zeros(7)
+    v[0], a[0] = 1.0, -15.0
+    stop = plan_stop(q, v, a, LIM15)
+    assert not stop.within_limits and stop.worst > 1.0
+    t = np.arange(0.0, stop.duration, 1e-4)
+    P = np.array([stop.sample(s)[0] for s in t])
+    assert np.all(LIM.q_max + 1e-12 >= P)  # the position reflex is the one not to trip
+
+
+class _Clock:
+    """The daemon's clock with an offset: moving it on is a loop that fell behind."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+
+    def now(self) -> float:
+        return time.monotonic() + self.offset
+
+
+@pytest.fixture(scope="module")
+def pf():
+    return import_pylibfranka()
+
+
+def test_a_loop_too_far_behind_faults_instead_of_dropping_references(sim: FrankaSim, pf) -> None:
+    cfg = load_robot(ROBOT_FILE)
+    clock = _Clock()
+    drv = LibfrankaDriver("franka", 7, sim.host, "ignore", clock, 100.0, cfg.limits, pf, max_lag=0.5)
+    try:
+        drv.start()
+        while drv.cycles < 20:
+            time.sleep(0.01)
+        q = drv.read()[0]
+        z = np.zeros(7)
+        clock.offset = 0.3  # behind, within the bound: queued, nothing dropped
+        drv.tick_time = clock.now()
+        drv.write(q, z, z)
+        assert drv.fault is None
+        clock.offset = 1.0
+        drv.tick_time = clock.now()
+        with pytest.raises(DriverError) as err:
+            drv.write(q, z, z)
+        assert err.value.details["lag"] > 0.5 and err.value.details["max_lag"] == 0.5
+        assert "behind the dispatcher" in drv.fault
+        assert drv.metrics()["queued"] == 0
+        with pytest.raises(DriverError):  # stays faulted until reset
+            drv.write(q, z, z)
+    finally:
+        drv.close()
+
+
+def test_a_stalled_dispatcher_mid_motion_brings_the_arm_to_rest(sim: FrankaSim, pf) -> None:
+    cfg = load_robot(ROBOT_FILE)
+    drv = LibfrankaDriver("franka", 7, sim.host, "ignore", _Clock(), 100.0, cfg.limits, pf, max_lag=30.0)
+    try:
+        drv.start()
+        while drv.cycles < 20:
+            time.sleep(0.01)
+        q0 = drv.read()[0]
+        # joint 1 on a 0.3 rad minimum-jerk move over 1 s; the references stop at its peak speed
+        t0 = drv.clock.now() + 0.02
+        for k in range(51):
+            x = k / 100
+            q, v, a = q0.copy(), np.zeros(7), np.zeros(7)
+            q[0] += 0.3 * (10 * x**3 - 15 * x**4 + 6 * x**5)
+            v[0] = 0.3 * (30 * x**2 - 60 * x**3 + 30 * x**4)
+            a[0] = 0.3 * (60 * x - 180 * x**2 + 120 * x**3)
+            drv.tick_time = t0 + k / 100  # on time: the references' times match their values
+            time.sleep(max(drv.tick_time - drv.clock.now(), 0.0))
+            drv.write(q, v, a)
+        while drv.stops == 0 or np.abs(drv.read()[1]).max() > 1e-3:
+            assert drv.fault is None, drv.fault
+            time.sleep(0.05)
+        assert drv.fault is None and drv.stops == 1
+        assert drv.read()[0][0] < q0[0] + 0.3  # stopped short of where the move went
+    finally:
+        drv.close()
+
+
+def test_start_reads_the_pose_the_arm_stands_at(sim: FrankaSim, pf, tmp_path: Path) -> None:
+    rt = CellRuntime(load_cell(write_cell(tmp_path, sim.host)), clock_mode="realtime")
+    try:
+        drv = rt.drivers["franka"]
+        built = drv.read()[0]
+        # move joint 1 by 0.1 rad through the idle connection ("by hand", before start)
+        ctl = drv._robot.start_joint_position_control(pf.ControllerMode.JointImpedance)
+        state, _ = ctl.readOnce()
+        q0, t = np.array(state.q), 0.0
+        while True:
+            state, d = ctl.readOnce()
+            t += d.to_sec()
+            x = min(t, 1.0)
+            q = q0.copy()
+            q[0] += 0.1 * (10 * x**3 - 15 * x**4 + 6 * x**5)
+            cmd = pf.JointPositions(q.tolist())
+            cmd.motion_finished = t >= 1.05
+            ctl.writeOnce(cmd)
+            if cmd.motion_finished:
+                break
+        del ctl
+        rt.start()
+        ref = rt.dispatchers["franka"].reference()[0]
+        assert abs(ref[0] - built[0] - 0.1) < 0.01, (ref[0], built[0])
+        assert abs(rt.boxes["franka"].active[0].state_at(0.0)[0][0] - ref[0]) < 1e-9
+    finally:
+        rt.stop()
+
+
+def test_a_hung_hand_times_out_and_close_does_not_wait(sim: FrankaSim, pf) -> None:
+    cfg = load_robot(ROBOT_FILE)
+    hand = FrankaHand(cfg, sim.host, pf)
+    assert hand.command("open")["action"] == "open"
+    os.kill(sim.pid, signal.SIGSTOP)  # the hand stops answering
+    try:
+        with pytest.raises(DriverError) as err:
+            hand.command("close", 0.02, timeout=0.5)
+        assert err.value.details["timeout"] == 0.5 and "did not finish" in str(err.value)
+        box: dict[str, BaseException] = {}
+
+        def wait() -> None:
+            try:
+                hand.command("close", 0.02, timeout=600.0)
+            except DriverError as exc:
+                box["err"] = exc
+
+        th = threading.Thread(target=wait, daemon=True)
+        th.start()
+        while not hand.state()["moving"]:
+            time.sleep(0.01)
+        hand.close()
+        th.join(60.0)
+        assert not th.is_alive() and "shut down" in str(box["err"])
+    finally:
+        os.kill(sim.pid, signal.SIGCONT)
+    hand2 = FrankaHand(cfg, sim.host, pf)  # the hand answers again
+    try:
+        assert hand2.command("open")["action"] == "open"
+    finally:
+        hand2.close()
