@@ -65,6 +65,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="what solves a joint whose plan would break a limit: osqp (default, env "
         "WOSPLAN_QP_SOLVER) or active-set (exact too, a little faster on binding requests)",
     )
+    p.add_argument(
+        "--stream-timing",
+        choices=("grid", "paper"),
+        help="grid (default, env WOSPLAN_STREAM_TIMING): waypoint times on control ticks, a stream's "
+        "continuation keeps its schedule; paper: durations count from each request's switch tick",
+    )
     _add_mqtt_flags(p)
     p.set_defaults(func=_serve)
 
@@ -114,6 +120,7 @@ def _serve(args: argparse.Namespace) -> int:
             "physics": args.physics,
             "ws_compression": args.ws_compression,
             "qp_solver": args.qp_solver,
+            "stream_timing": args.stream_timing,
         }.items()
         if v is not None
     }

@@ -26,6 +26,9 @@ class ServerSettings(BaseSettings):
     latency than it saves).
     qp_solver: what solves a joint whose plan would break a limit (env ``WOSPLAN_QP_SOLVER``):
     ``osqp`` (default) or ``active-set`` (exact too, and a little faster on binding requests).
+    stream_timing: ``grid`` (default: waypoint times on control ticks, stream continuations keep
+    their schedule) or ``paper`` (each request's durations count from its switch tick; env
+    ``WOSPLAN_STREAM_TIMING``, the benchmarks' baseline; docs/design/streaming.md).
     mqtt: broker URL ``mqtt://HOST[:PORT]`` or ``mqtts://`` (TLS) for the MQTT bridge (env
     ``WOSPLAN_MQTT``; none: no bridge); mqtt_name: this daemon's topic level (default the host
     name); mqtt_username / mqtt_password: broker credentials; mqtt_tls, mqtt_ca_file,
@@ -47,6 +50,7 @@ class ServerSettings(BaseSettings):
     physics: Literal["process", "thread"] | None = None
     ws_compression: bool = False
     qp_solver: Literal["osqp", "active-set"] = "osqp"
+    stream_timing: Literal["grid", "paper"] = "grid"
     mqtt: str | None = None
     mqtt_name: str | None = None
     mqtt_username: str | None = None

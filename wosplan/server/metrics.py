@@ -131,6 +131,19 @@ def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCoun
             lambda m: m["dispatcher"].get("rt_priority", 0),
         ),
     )
+    scalars += (
+        ("wosplan_ik_cache_hits_total", "counter", "IK poses answered from the pose cache.",
+         lambda m: m.get("ik_cache_hits", 0)),
+        ("wosplan_ik_cache_misses_total", "counter", "IK poses solved (not in the pose cache).",
+         lambda m: m.get("ik_cache_misses", 0)),
+        ("wosplan_plan_cache_hits_total", "counter", "Planner QP-structure lookups answered from its cache.",
+         lambda m: m.get("plan_cache_hits", 0)),
+        ("wosplan_plan_cache_misses_total", "counter", "Planner QP structures built (cache misses).",
+         lambda m: m.get("plan_cache_misses", 0)),
+        ("wosplan_stream_continued_total", "counter",
+         "Duration-form requests that continued the previous request's schedule.",
+         lambda m: m.get("stream_continued", 0)),
+    )  # fmt: skip
     for name, kind, text, get in scalars:
         w.declare(name, kind, text)
         for rid, m in robots:

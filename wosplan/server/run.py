@@ -263,7 +263,11 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             cell_cfg,
             clock_mode=settings.clock,
             gui=settings.gui,
-            limits=ServiceLimits(max_waypoints=settings.max_waypoints, qp_solver=settings.qp_solver),
+            limits=ServiceLimits(
+                max_waypoints=settings.max_waypoints,
+                qp_solver=settings.qp_solver,
+                stream_timing=settings.stream_timing,
+            ),
             rt_priority=settings.rt_priority,
             physics=settings.physics,
         )

@@ -37,6 +37,7 @@ from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
+from wosplan.service.stream import StreamClock, StreamTiming
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -80,6 +81,9 @@ class ServiceLimits:
     max_total_duration: largest total motion time [s]. motions_kept: finished motion records kept.
     qp_solver: what solves a joint whose plan would break a limit (:class:`Planner`): ``osqp``
     (default) or ``active-set``.
+    stream_timing: ``grid`` (default): waypoint times on control ticks, and a request that
+    continues the previous one keeps its schedule (:mod:`wosplan.service.stream`); ``paper``: the
+    paper's form (durations count from each request's switch tick), the benchmarks' baseline.
     """
 
     max_waypoints: int = 10_000
@@ -87,6 +91,15 @@ class ServiceLimits:
     max_total_duration: float = 24 * 3600.0
     motions_kept: int = 1000
     qp_solver: QPSolver = DEFAULT_QP_SOLVER
+    stream_timing: str = "grid"
+
+    def __post_init__(self) -> None:
+        if self.stream_timing not in ("grid", "paper"):
+            raise ValidationError(
+                f"stream_timing must be 'grid' or 'paper', got {self.stream_timing!r}",
+                field="stream_timing",
+                value=self.stream_timing,
+            )
 
 
 @dataclass
@@ -167,6 +180,7 @@ class RobotService:
             qp_solver=self.limits.qp_solver,
         )
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
+        self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
         self._ids = itertools.count(1)
         self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
@@ -327,7 +341,11 @@ class RobotService:
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
-        return self._plan_and_offer(W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None)
+        # the client's values identify a waypoint across requests (a stream's continuation)
+        keys = np.array([np.concatenate((R.reshape(-1), p)) for R, p in targets])
+        return self._plan_and_offer(
+            W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None, keys=keys
+        )
 
     def _move_linear(
         self, targets, D: np.ndarray, policy: str, options: PathOptions, *, timed: bool
@@ -374,7 +392,7 @@ class RobotService:
                 )
             W[i] = row
         self._check_fault()
-        return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0, timed=times is not None)
+        return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0, timed=times is not None, keys=W)
 
     def _stop(self) -> MoveResult:
         self._check_fault()
@@ -401,11 +419,15 @@ class RobotService:
         *,
         timed: bool = False,
         plan: Callable[..., tuple[np.ndarray, Solution, dict[str, Any]]] | None = None,
+        keys: np.ndarray | None = None,
     ) -> MoveResult:
         """Reserve a switch tick, plan from the reference there, offer; retry if the tick passed.
 
         W: (N, dof) joint waypoints [rad]. D: durations [s], or with ``timed`` the waypoints'
-        robot-clock times [s], turned into durations from the reserved tick.
+        robot-clock times [s], turned into durations from the reserved tick. keys: (N, k) the
+        client's waypoint values, with which a request continues the previous one
+        (:class:`~wosplan.service.stream.StreamClock`); None (a stop, a linear path): no
+        continuation.
         plan: instead of the planner, ``plan(reservation, W, durations) -> (W, solution, path)``
         (``linear`` mode; its ``path`` report joins the answer).
         """
@@ -414,10 +436,15 @@ class RobotService:
         W_all = W
         dropped = 0
         path_info = None
+        timing: StreamTiming | None = None
         for _attempt in range(OFFER_ATTEMPTS):
             res: Reservation = self.box.reserve(lead)
             if timed:
-                W, Dp, dropped = self._timed_durations(W_all, D, res.time)
+                timing = self.stream.times(D, res.index, res.time)
+            elif keys is not None:
+                timing = self.stream.durations(keys, D, res.index, self._active_latest())
+            if timing is not None:
+                W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
             else:
                 W, Dp = W_all, D
             tp = time.perf_counter()
@@ -451,6 +478,10 @@ class RobotService:
             lead = max(2 * lead, 2 * dt + LATE_RETRY_MARGIN)
         else:
             raise SolverError("could not install the plan before its switch tick; the daemon is overloaded")
+        if timing is not None and keys is not None:
+            self.stream.commit(keys, timing, res.index, motion_id)
+        else:
+            self.stream.forget()
         w = SWITCH_LEAD_WEIGHT
         target = SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN
         self._lead = min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, (1.0 - w) * self._lead + w * target))
@@ -464,7 +495,7 @@ class RobotService:
             motion_id=motion_id,
             start_time=res.time,
             duration=float(sol.durations.sum()),
-            joint_waypoints=W.tolist(),
+            joint_waypoints=(W if timed or plan is not None else W_all).tolist(),
             ik_ms=ik_ms,
             plan_ms=t_plan * 1e3,
             solution=sol,
@@ -494,21 +525,14 @@ class RobotService:
                 return Wd, Dd, sol, drop
         return W, D, first, 0
 
-    def _timed_durations(
-        self, W: np.ndarray, T: np.ndarray, t_switch: float
-    ) -> tuple[np.ndarray, np.ndarray, int]:
-        """Durations from the switch tick for timestamped waypoints; drops the ones already due.
-
-        A waypoint due less than one control period after the switch tick cannot be reached on time
-        (the request arrived late): it is dropped and the next one absorbs the difference. If none
-        is left, the last waypoint is kept one period out and the policy lengthens as needed.
-        """
-        dt = 1.0 / self.config.control_hz
-        keep = t_switch + dt - 1e-9 < T
-        if not keep.any():
-            return W[-1:], np.array([dt]), int(W.shape[0] - 1)
-        Tk = T[keep]
-        return W[keep], np.diff(np.concatenate(([t_switch], Tk))), int((~keep).sum())
+    def _active_latest(self) -> str | None:
+        """The newest motion's id while it is active (a stream's previous request), else None."""
+        mid = self._latest
+        if mid is None:
+            return None
+        with self._motions_lock:
+            rec = self._motions.get(mid)
+            return mid if rec is not None and rec.status == "active" else None
 
     def _trim(self) -> None:
         excess = len(self._motions) - self.limits.motions_kept
@@ -598,6 +622,7 @@ class RobotService:
     def reset(self) -> dict[str, Any]:
         """Clear a fault: re-initialise the driver and hold the measured position at rest."""
         self.dispatcher.reset()
+        self.stream.forget()
         return {"robot_id": self.id, "fault": self.dispatcher.fault}
 
     def metrics(self) -> dict[str, Any]:
@@ -612,6 +637,7 @@ class RobotService:
             "ik_cache_misses": self.ik.cache_misses,
             "plan_cache_hits": self.planner.cache_hits,
             "plan_cache_misses": self.planner.cache_misses,
+            "stream_continued": self.stream.continued,
             "dispatcher": self.dispatcher.metrics(),
         }
 

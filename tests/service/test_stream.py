@@ -1,0 +1,95 @@
+"""StreamClock: waypoint times on the control grid, and a stream's continuations."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wosplan.service.stream import MAX_DRIFT, StreamClock
+
+HZ = 100.0
+
+
+def _keys(first: int, n: int = 5) -> np.ndarray:
+    """Waypoint values of samples first .. first + n - 1 (2 numbers each)."""
+    i = np.arange(first, first + n, dtype=float)
+    return np.stack((i, -i), axis=1)
+
+
+def _installed(clock: StreamClock, keys: np.ndarray, switch: int, motion: str, active: str | None = None):
+    t = clock.durations(keys, np.full(len(keys), 0.04), switch, active)
+    clock.commit(keys, t, switch, motion)
+    return t
+
+
+def test_durations_are_whole_ticks_from_the_switch_tick() -> None:
+    t = StreamClock(HZ).durations(_keys(0), np.full(5, 0.04), 100, None)
+    assert t.shift is None and t.keep.all() and t.dropped == 0
+    assert t.ticks.tolist() == [104, 108, 112, 116, 120]
+    # integer tick counts times the period: bit-identical vectors for the structure cache
+    assert t.durations.tobytes() == (np.full(5, 4) * (1.0 / HZ)).tobytes()
+
+
+def test_a_shifted_buffer_keeps_the_previous_schedule_whatever_its_switch_tick() -> None:
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")
+    for switch in (103, 104, 105, 106):  # the reply delay moves the switch tick
+        t = clock.durations(_keys(1), np.full(5, 0.04), switch, "m1")
+        assert t.shift == 1
+        assert t.ticks.tolist() == [108, 112, 116, 120, 124]
+        assert t.durations.tobytes() == (np.diff([switch, 108, 112, 116, 120, 124]) * (1.0 / HZ)).tobytes()
+    # a lost request: two new samples
+    t = clock.durations(_keys(2), np.full(5, 0.04), 108, "m1")
+    assert t.shift == 2 and t.ticks.tolist() == [112, 116, 120, 124, 128]
+    # the same buffer again (a client sending faster than it samples)
+    t = clock.durations(_keys(0), np.full(5, 0.04), 102, "m1")
+    assert t.shift == 0 and t.ticks.tolist() == [104, 108, 112, 116, 120]
+
+
+def test_waypoints_due_within_a_tick_of_the_switch_are_dropped() -> None:
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")
+    t = clock.durations(_keys(1), np.full(5, 0.04), 108, "m1")  # 108: the first shared one is due now
+    assert t.dropped == 1 and t.keep.tolist() == [False, True, True, True, True]
+    assert np.allclose(t.durations, [0.04, 0.04, 0.04, 0.04])
+
+
+def test_no_continuation_without_a_match_or_when_it_would_drift() -> None:
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")
+    assert clock.durations(_keys(10), np.full(5, 0.04), 104, "m1").shift is None  # other waypoints
+    assert clock.durations(_keys(1), np.full(5, 0.04), 104, "m2").shift is None  # another motion runs
+    assert clock.durations(_keys(1), np.full(5, 0.04), 104, None).shift is None  # none runs
+    late = 104 + round(MAX_DRIFT * HZ) + 1  # the same buffer long after: a new rhythm
+    t = clock.durations(_keys(1), np.full(5, 0.04), late, "m1")
+    assert t.shift is None and t.ticks[0] == late + 4
+    # the shared waypoints must keep their spacing
+    D = np.array([0.04, 0.05, 0.04, 0.04, 0.04])
+    assert clock.durations(_keys(1), D, 104, "m1").shift is None
+
+
+def test_off_grid_durations_and_the_paper_form_are_planned_as_sent() -> None:
+    D = np.array([0.045, 0.04, 0.04])
+    t = StreamClock(HZ).durations(_keys(0, 3), D, 7, None)
+    assert t.ticks is None and t.durations is D
+    paper = StreamClock(HZ, grid=False)
+    _installed(paper, _keys(0), 100, "m1")
+    t = paper.durations(_keys(1), np.full(5, 0.04), 104, "m1")
+    assert t.shift is None and t.ticks is None and np.array_equal(t.durations, np.full(5, 0.04))
+
+
+def test_timestamps_are_rounded_to_ticks() -> None:
+    clock = StreamClock(HZ)
+    T = np.array([1.0432, 1.0831, 1.1229, 1.1634])
+    t = clock.times(T, 100, 1.0)
+    assert t.ticks.tolist() == [104, 108, 112, 116]
+    assert t.durations.tobytes() == (np.full(4, 4) * (1.0 / HZ)).tobytes()
+    late = clock.times(T, 108, 1.08)
+    assert late.dropped == 2 and np.allclose(late.durations, [0.04, 0.04])
+    gone = clock.times(T, 200, 2.0)  # all due: the last one is kept a period out
+    assert gone.dropped == 3 and np.allclose(gone.durations, [0.01])
+    # two times within one tick are left as sent (validation names the short duration)
+    t = clock.times(np.array([1.041, 1.043]), 100, 1.0)
+    assert t.ticks is None and np.allclose(t.durations, [0.041, 0.002])
+    # the paper form: float differences from the switch tick
+    t = StreamClock(HZ, grid=False).times(T, 100, 1.0)
+    assert t.ticks is None and np.allclose(t.durations, np.diff(np.concatenate(([1.0], T))))

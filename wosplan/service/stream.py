@@ -1,0 +1,174 @@
+"""Stream timing: a request's waypoint times on the control grid, and continuations of a stream.
+
+The dispatcher only samples at ticks, so the service puts every waypoint of an ``rt-move`` on a
+tick: the durations it plans with are whole tick counts times the control period, computed from
+integer tick indices (never float differences, so that a stream's duration vectors repeat bit for
+bit and hit the planner's structure cache).
+
+Duration form (the paper's): a request whose leading waypoints equal the trailing waypoints of
+the previous request (a teleoperation buffer that dropped its oldest ``s`` samples and appended
+``s`` new ones) *continues* it: the shared waypoints keep the previous request's ticks and the new
+ones follow the last of them by their own durations. Without this, each request's times would
+count from its own switch tick, whose phase against the client's clock moves with every reply
+delay; the plan would then have to change speed abruptly at every switch. A request that does not
+continue the previous one (or whose continuation would move its schedule more than
+:data:`MAX_DRIFT` from where the request's own durations put it) counts from the switch tick, as
+the paper does.
+
+Both forms drop a waypoint due less than one control period after the switch tick (it cannot be
+reached on time); the next one absorbs the difference. If none is left, the last is kept one period
+out and the planner's policy lengthens as needed.
+
+:class:`StreamClock` with ``grid=False`` reproduces the paper's form exactly (durations as sent,
+timestamps as float differences, no continuation): the baseline the benchmarks compare with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["MAX_DRIFT", "StreamClock", "StreamTiming"]
+
+#: Largest shift [s] of a continuation's last waypoint from where the request's own durations would
+#: put it (counted from the switch tick). Beyond it the request starts a new rhythm: a client that
+#: re-sends a slow move's target must not pin it to the old schedule.
+MAX_DRIFT = 0.1
+#: Tolerance on waypoint values (the client's numbers) for a continuation match.
+MATCH_ATOL = 1e-9
+#: Relative tolerance for a duration or time to count as a whole number of ticks.
+_TICK_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class StreamTiming:
+    """How a request is timed: ``keep`` (bool, per sent waypoint), the ``durations`` [s] of the
+    kept ones from the switch tick, ``dropped`` (waypoints already due), ``shift`` (s when the
+    request continues the previous one, else None) and ``ticks`` (absolute tick index of every
+    sent waypoint, None off the grid)."""
+
+    keep: np.ndarray
+    durations: np.ndarray
+    dropped: int
+    shift: int | None
+    ticks: np.ndarray | None
+
+
+@dataclass
+class _Sent:
+    keys: np.ndarray  # (N, k) the client's waypoint values
+    ticks: np.ndarray  # (N,) int absolute tick of each waypoint
+    switch: int  # the switch tick it was planned from
+    motion_id: str
+
+
+class StreamClock:
+    """One robot's stream timing (used from its planning thread only).
+
+    control_hz: the dispatcher rate [Hz]. grid: put times on ticks and continue streams (default);
+    False: the paper's form (the baseline).
+    """
+
+    def __init__(self, control_hz: float, *, grid: bool = True) -> None:
+        self.control_hz = float(control_hz)
+        self.dt = 1.0 / self.control_hz
+        self.grid = bool(grid)
+        self._last: _Sent | None = None
+        self.continued = 0  # requests that continued the previous one
+
+    # -- the two forms -----------------------------------------------------------------------------
+    def durations(self, keys: np.ndarray, D: np.ndarray, switch: int, active_id: str | None) -> StreamTiming:
+        """Duration form: ``keys`` (N, k) the client's waypoint values, ``D`` (N,) durations [s],
+        ``switch`` the reserved tick index, ``active_id`` the motion running (or about to) there."""
+        n = D.size
+        every = np.ones(n, dtype=bool)
+        if not self.grid:
+            return StreamTiming(every, D, 0, None, None)
+        k = self._whole_ticks(D)
+        if k is None or k.min() < 1:
+            return StreamTiming(every, D, 0, None, None)  # off the grid: as sent
+        ticks = switch + np.cumsum(k)
+        shift = None
+        prev = self._last
+        if prev is not None and prev.motion_id == active_id:
+            shift, anchored = self._continuation(keys, k, prev, int(ticks[-1]))
+            if shift is not None:
+                ticks = anchored
+        return self._from_ticks(ticks, switch, shift)
+
+    def times(self, T: np.ndarray, switch: int, t_switch: float) -> StreamTiming:
+        """Timestamped form: ``T`` (N,) robot-clock times [s], rounded to ticks."""
+        if self.grid:
+            ticks = np.rint(T * self.control_hz).astype(np.int64)
+            if (np.diff(ticks) > 0).all():
+                return self._from_ticks(ticks, switch, None)
+            # two times within one tick: left as sent, so validation names the short duration
+        keep = t_switch + self.dt - 1e-9 < T
+        if not keep.any():
+            keep = np.zeros(T.size, dtype=bool)
+            keep[-1] = True
+            return StreamTiming(keep, np.array([self.dt]), T.size - 1, None, None)
+        Tk = T[keep]
+        return StreamTiming(keep, np.diff(np.concatenate(([t_switch], Tk))), int((~keep).sum()), None, None)
+
+    def commit(self, keys: np.ndarray, timing: StreamTiming, switch: int, motion_id: str) -> None:
+        """Remember a request that was installed (the next one may continue it)."""
+        if timing.ticks is None:
+            self._last = None
+            return
+        if timing.shift is not None:
+            self.continued += 1
+        self._last = _Sent(np.array(keys, dtype=float), timing.ticks.copy(), switch, motion_id)
+
+    def forget(self) -> None:
+        """Start over (a stop, a reset)."""
+        self._last = None
+
+    # -- internals ---------------------------------------------------------------------------------
+    def _whole_ticks(self, D: np.ndarray) -> np.ndarray | None:
+        x = D * self.control_hz
+        k = np.rint(x)
+        if np.all(np.abs(x - k) <= _TICK_RTOL * np.maximum(1.0, x)):
+            return k.astype(np.int64)
+        return None
+
+    def _continuation(
+        self, keys: np.ndarray, k: np.ndarray, prev: _Sent, own_last: int
+    ) -> tuple[int | None, np.ndarray]:
+        """The shift s whose overlap matches (the one whose schedule is nearest to the request's own,
+        within MAX_DRIFT), and the anchored ticks; ``(None, ...)`` if none."""
+        n, m_prev = keys.shape[0], prev.keys.shape[0]
+        if keys.shape[1:] != prev.keys.shape[1:]:
+            return None, np.empty(0, dtype=np.int64)
+        best: tuple[int, int, np.ndarray] | None = None
+        limit = math.floor(MAX_DRIFT * self.control_hz + 1e-9)
+        for s in range(m_prev):
+            m = min(m_prev - s, n)  # shared waypoints
+            if not np.allclose(keys[:m], prev.keys[s : s + m], rtol=0.0, atol=MATCH_ATOL):
+                continue
+            # the shared waypoints must keep the previous request's spacing
+            if m > 1 and not np.array_equal(np.diff(prev.ticks[s : s + m]), k[1:m]):
+                continue
+            anchored = np.empty(n, dtype=np.int64)
+            anchored[:m] = prev.ticks[s : s + m]
+            if m < n:
+                anchored[m:] = anchored[m - 1] + np.cumsum(k[m:])
+            drift = abs(int(anchored[-1]) - own_last)
+            if drift <= limit and (best is None or drift < best[0]):
+                best = (drift, s, anchored)
+        if best is None:
+            return None, np.empty(0, dtype=np.int64)
+        return best[1], best[2]
+
+    def _from_ticks(self, ticks: np.ndarray, switch: int, shift: int | None) -> StreamTiming:
+        keep = ticks >= switch + 1
+        if not keep.any():
+            keep = np.zeros(ticks.size, dtype=bool)
+            keep[-1] = True
+            kept = np.array([switch + 1], dtype=np.int64)
+        else:
+            kept = ticks[keep]
+        D = np.diff(np.concatenate(([switch], kept))) * self.dt
+        return StreamTiming(keep, D, int(ticks.size - keep.sum()), shift, ticks)
