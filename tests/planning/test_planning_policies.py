@@ -110,12 +110,11 @@ def test_tail_lengthens_only_the_last_segment_by_whole_control_periods() -> None
     assert k >= 1 and abs(ext * FC - k) < 1e-9
     assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-5
     assert max(condition_residuals(sol.trajectory, init, W).values()) <= 1e-6
-    # minimal on the grid in the fast-path sense: one control period less breaks a limit
+    # a power of two periods at or above the stopping bound (a stream's few tail lengths), which
+    # works in the fast-path sense
+    assert k & (k - 1) == 0, k
     if sol.path == "fast":
         assert _fast_path_ok(planner, init, W, sol.durations)
-        shorter = sol.durations.copy()
-        shorter[-1] -= 1.0 / FC
-        assert not _fast_path_ok(planner, init, W, shorter)
 
 
 def test_structure_cache_is_reused_for_equal_durations() -> None:

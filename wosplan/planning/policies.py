@@ -302,15 +302,25 @@ class TailPolicy:
         return (1.0 + step) ** hi, trials(hi), trials.n
 
 
+def tail_candidates(k_guess: int, k_max: int) -> tuple[int, ...]:
+    """The tail search's first checks [control periods]: the power of two at or above the
+    stopping bound's guess, and the next one (each at most ``k_max``)."""
+    first = min(1 << max(0, k_guess - 1).bit_length(), k_max)
+    second = min(2 * first, k_max)
+    return (first,) if second == first else (first, second)
+
+
 def search_tail(solve_at: SolveAt, D: np.ndarray, X: np.ndarray, stop: Stop, look: Look, longest_first: bool):
     """Shortest last segment, on the control-period grid, that makes the plan feasible under
     ``look`` (fast-path trials on the streaming hot path; the caller retries with QP trials).
 
-    X: the request's equality optimum (it breaks a limit). The start guess comes from the
+    X: the request's equality optimum (it breaks a limit). The guess comes from the
     streaming-stop bound (peak acceleration ~ 3 v / D for a stop within D from speed v) at the
-    junction before the last waypoint; then doubling and an integer bisection. Extensions are
-    whole control periods, so repeated stream requests hit the structure cache.
-    Returns ``(durations, attempt, trials)`` or ``(None, None, trials)``.
+    junction before the last waypoint. The first two checks are the powers of two (in control
+    periods) at or above it (:func:`tail_candidates`): a stream's requests then share a few tail
+    lengths, whose structures are cached, and a trial is a cached product rather than a build.
+    Only when both fail does the full search run (doubling, then an integer bisection for the
+    shortest extension). Returns ``(durations, attempt, trials)`` or ``(None, None, trials)``.
     """
     dt, C, N = stop.dt, stop.n_coef, D.size
     # velocity at the start of the last segment of the (infeasible) equality optimum
@@ -324,6 +334,9 @@ def search_tail(solve_at: SolveAt, D: np.ndarray, X: np.ndarray, stop: Stop, loo
     k_guess = min(k_guess, k_max)  # a wild speed estimate must never size a huge problem
     if longest_first and not ok(k_max):
         return None, None, trials.n
+    for k in tail_candidates(k_guess, k_max):
+        if ok(k):
+            return _with_tail(D, dt, k), trials(k), trials.n
     lo, hi = 0, k_guess
     if not ok(hi):
         # the longest tail next: when even that fails (a limit that binds before the stop, as
