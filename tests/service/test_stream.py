@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wosplan.service.stream import MAX_DRIFT, StreamClock
+from wosplan.service.stream import MAX_AHEAD, MAX_LATE, StreamClock
 
 HZ = 100.0
 
@@ -59,9 +59,15 @@ def test_no_continuation_without_a_match_or_when_it_would_drift() -> None:
     assert clock.durations(_keys(10), np.full(5, 0.04), 104, "m1").shift is None  # other waypoints
     assert clock.durations(_keys(1), np.full(5, 0.04), 104, "m2").shift is None  # another motion runs
     assert clock.durations(_keys(1), np.full(5, 0.04), 104, None).shift is None  # none runs
-    late = 104 + round(MAX_DRIFT * HZ) + 1  # the same buffer long after: a new rhythm
+    late = 104 + round(MAX_LATE * HZ)  # a late reply: continued, the due waypoints dropped
     t = clock.durations(_keys(1), np.full(5, 0.04), late, "m1")
-    assert t.shift is None and t.ticks[0] == late + 4
+    assert t.shift == 1 and t.dropped == 4 and t.ticks[-1] == 124
+    t = clock.durations(_keys(1), np.full(5, 0.04), late + 1, "m1")  # the same buffer long after
+    assert t.shift is None and t.ticks[0] == late + 5
+    # the continued schedule may lag the request's own by MAX_AHEAD at most (a slow first reply)
+    ahead = 104 - round(MAX_AHEAD * HZ)
+    assert clock.durations(_keys(1), np.full(5, 0.04), ahead, "m1").shift == 1
+    assert clock.durations(_keys(1), np.full(5, 0.04), ahead - 1, "m1").shift is None
     # the shared waypoints must keep their spacing
     D = np.array([0.04, 0.05, 0.04, 0.04, 0.04])
     assert clock.durations(_keys(1), D, 104, "m1").shift is None

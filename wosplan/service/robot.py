@@ -451,7 +451,8 @@ class RobotService:
             try:
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
-                elif timed and policy == "tail":
+                # a continued stream is timed like timestamps: when behind, drop its oldest first
+                elif policy == "tail" and (timed or (timing is not None and timing.shift is not None)):
                     W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
                     dropped += extra_drop
                 else:
@@ -503,11 +504,11 @@ class RobotService:
         )
 
     def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
-        """The ``tail`` policy for timestamped waypoints (a teleop buffer), a service policy on top
-        of the planner's: rather than stretching the whole buffer when the arm is behind it, drop
-        the oldest waypoints, one at a time (history the arm can no longer meet on time; the first
-        kept segment gets their time), and take the first trial the planner solves without a
-        stretch. If none, the planner's ``tail`` answer (stretched) stands.
+        """The ``tail`` policy for timestamped waypoints (a teleop buffer) and continued streams, a
+        service policy on top of the planner's: rather than stretching the whole buffer when the arm
+        is behind it, drop the oldest waypoints, one at a time (history the arm can no longer meet
+        on time; the first kept segment gets their time), and take the first trial the planner
+        solves without a stretch. If none, the planner's ``tail`` answer (stretched) stands.
 
         Returns ``(W, D, solution, dropped)``.
         """
@@ -518,6 +519,9 @@ class RobotService:
             Wd = W[drop:]
             Dd = D[drop:].copy()
             Dd[0] = D[: drop + 1].sum()
+            ticks = round(Dd[0] * self.config.control_hz)
+            if abs(Dd[0] * self.config.control_hz - ticks) < 1e-6:
+                Dd[0] = ticks * (1.0 / self.config.control_hz)  # on the grid: the cache's bytes
             # solve, not plan: a later trial that finds nothing must not refuse a request the first
             # trial already planned (stretched)
             sol = self.planner.solve(res.state[:3], Wd, Dd, start_time=res.time, policy="tail")

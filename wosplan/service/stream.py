@@ -11,9 +11,9 @@ the previous request (a teleoperation buffer that dropped its oldest ``s`` sampl
 ones follow the last of them by their own durations. Without this, each request's times would
 count from its own switch tick, whose phase against the client's clock moves with every reply
 delay; the plan would then have to change speed abruptly at every switch. A request that does not
-continue the previous one (or whose continuation would move its schedule more than
-:data:`MAX_DRIFT` from where the request's own durations put it) counts from the switch tick, as
-the paper does.
+continue the previous one (or whose continued schedule would be more than :data:`MAX_LATE`
+earlier or :data:`MAX_AHEAD` later than where the request's own durations put it) counts from the
+switch tick, as the paper does.
 
 Both forms drop a waypoint due less than one control period after the switch tick (it cannot be
 reached on time); the next one absorbs the difference. If none is left, the last is kept one period
@@ -30,12 +30,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MAX_DRIFT", "StreamClock", "StreamTiming"]
+__all__ = ["MAX_AHEAD", "MAX_LATE", "StreamClock", "StreamTiming"]
 
-#: Largest shift [s] of a continuation's last waypoint from where the request's own durations would
-#: put it (counted from the switch tick). Beyond it the request starts a new rhythm: a client that
-#: re-sends a slow move's target must not pin it to the old schedule.
-MAX_DRIFT = 0.1
+#: How much later [s] than the continued schedule a request's own durations may put its last
+#: waypoint (counted from its switch tick: the request arrived late). The shared waypoints keep
+#: their times and those already due are dropped; beyond it the request starts a new rhythm (a
+#: client that re-sends a slow move's target must not pin it to the old schedule).
+MAX_LATE = 0.3
+#: How much later [s] the continued schedule may be than the request's own (the stream's first
+#: request was slow to arrive): beyond it the stream starts again from the switch tick, which bounds
+#: the lag a slow first reply leaves.
+MAX_AHEAD = 0.06
 #: Tolerance on waypoint values (the client's numbers) for a continuation match.
 MATCH_ATOL = 1e-9
 #: Relative tolerance for a duration or time to count as a whole number of ticks.
@@ -138,12 +143,13 @@ class StreamClock:
         self, keys: np.ndarray, k: np.ndarray, prev: _Sent, own_last: int
     ) -> tuple[int | None, np.ndarray]:
         """The shift s whose overlap matches (the one whose schedule is nearest to the request's own,
-        within MAX_DRIFT), and the anchored ticks; ``(None, ...)`` if none."""
+        within MAX_LATE / MAX_AHEAD), and the anchored ticks; ``(None, ...)`` if none."""
         n, m_prev = keys.shape[0], prev.keys.shape[0]
         if keys.shape[1:] != prev.keys.shape[1:]:
             return None, np.empty(0, dtype=np.int64)
         best: tuple[int, int, np.ndarray] | None = None
-        limit = math.floor(MAX_DRIFT * self.control_hz + 1e-9)
+        late = math.floor(MAX_LATE * self.control_hz + 1e-9)
+        ahead = math.floor(MAX_AHEAD * self.control_hz + 1e-9)
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
             if not np.allclose(keys[:m], prev.keys[s : s + m], rtol=0.0, atol=MATCH_ATOL):
@@ -155,9 +161,9 @@ class StreamClock:
             anchored[:m] = prev.ticks[s : s + m]
             if m < n:
                 anchored[m:] = anchored[m - 1] + np.cumsum(k[m:])
-            drift = abs(int(anchored[-1]) - own_last)
-            if drift <= limit and (best is None or drift < best[0]):
-                best = (drift, s, anchored)
+            drift = int(anchored[-1]) - own_last  # > 0: the continued schedule is the later one
+            if -late <= drift <= ahead and (best is None or abs(drift) < best[0]):
+                best = (abs(drift), s, anchored)
         if best is None:
             return None, np.empty(0, dtype=np.int64)
         return best[1], best[2]
