@@ -18,7 +18,7 @@ from wosplan._requires import MissingDependencyError
 __all__ = ["MODULES", "add_parsers"]
 
 #: The bench modules registered as ``wosplan bench <name>``, in help order.
-MODULES: tuple[str, ...] = ("qp", "e2e", "tail", "soak", "mqtt", "franka", "echo", "report")
+MODULES: tuple[str, ...] = ("qp", "e2e", "tail", "soak", "mqtt", "franka", "echo", "report", "teleop")
 
 
 def add_parsers(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -24,7 +24,10 @@ are an upper bound of what a client in another process would see. Scenarios, eac
    fr3 at 25 and 50 Hz (5 waypoints spaced 1/rate) with ``tail`` and ``reject``, and the
    timestamped form (``{"q", "time": measured-at + 0.2 s}``) with ``tail``: refusals, what the
    planner applied, follower lag (the delay d that best maps the dispatched q_ref onto the operator
-   path op(t - d), from ``/trace``) and reply latency.
+   path op(t - d), from ``/trace``) and reply latency;
+6. ``teleop_stream`` (issue 19, subprocess daemons only): :mod:`wosplan.bench.teleop`, FR3
+   Cartesian streams at 25 and 50 Hz in both forms, with grid and with paper stream timing (a
+   daemon each), every figure beside a bare WebSocket echo of the same frame at the same rate.
 
 Per scenario: request-to-reply latency (client-side ``perf_counter``, send to reply) [ms]; the
 daemon's ``plan_ms`` / ``ik_ms`` from the replies; dispatcher tick lateness p50 / p99 / max and
@@ -632,6 +635,12 @@ def run(
             finally:
                 meter.close()  # after finish() a no-op; stops the floor probe if the scenario failed
             result[name] = figs
+    if daemon == "subprocess" and (scenarios is None or "teleop_stream" in scenarios):
+        # FR3 streams with grid and paper timing beside their echo floor; wosplan.bench.teleop
+        # runs daemons of its own (one per timing), after this one stopped
+        from wosplan.bench import teleop
+
+        result["teleop_stream"] = teleop.run(seconds, rates=(25.0,) if quick else teleop.RATES)
     result["loadavg_end"] = list(os.getloadavg())
     result["targets"] = _targets(result)
     return result
@@ -794,6 +803,11 @@ def format_text(r: dict[str, Any]) -> str:
             if figs["errors"]:
                 lines.append(f"    errors {figs['errors']}")
         lines.append(_res_line(figs["resources"]))
+    if r.get("teleop_stream"):
+        from wosplan.bench import teleop
+
+        lines.append("[teleop_stream] (issue 19: grid and paper timing, each beside the echo floor)")
+        lines.append(teleop.format_text(r["teleop_stream"]))
     lines.append("[targets, issue 6]")
     for k, v in r["targets"].items():
         if isinstance(v, dict):
@@ -840,7 +854,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
         "--scenarios",
         nargs="+",
         default=None,
-        choices=["offline", "interruptible", "teleop_ws", "teleop_http", "three_robots", "streaming"],
+        choices=[
+            "offline",
+            "interruptible",
+            "teleop_ws",
+            "teleop_http",
+            "three_robots",
+            "streaming",
+            "teleop_stream",
+        ],
         help="run only these scenarios",
     )
     p.add_argument(
