@@ -55,8 +55,10 @@ class Look:
 
 #: A request's own attempt.
 REQUEST = Look()
-#: The request's durations, fast path only (the ``tail`` policy's first look).
-FAST_LOOK = Look(qp=False)
+#: The request's durations, fast path only (the ``tail`` policy's first look). Its failure is never
+#: the one reported (the policy ends with the request's own attempt), so it is not described: on a
+#: stream's hot path the description cost more than the look.
+FAST_LOOK = Look(qp=False, locate=False)
 #: The request's QP with a quick look's effort (also the re-solve of a search's plan).
 QUICK_LOOK = Look(effort=QUICK)
 #: Search trials: fast path only; QP with a quick look's effort; QP at full effort (refinement).

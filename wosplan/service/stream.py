@@ -152,7 +152,10 @@ class StreamClock:
         ahead = math.floor(MAX_AHEAD * self.control_hz + 1e-9)
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
-            if not np.allclose(keys[:m], prev.keys[s : s + m], rtol=0.0, atol=MATCH_ATOL):
+            # the first row alone rules out most shifts (np.allclose costs more than the plan)
+            if float(np.abs(keys[0] - prev.keys[s]).max()) > MATCH_ATOL:
+                continue
+            if m > 1 and float(np.abs(keys[1:m] - prev.keys[s + 1 : s + m]).max()) > MATCH_ATOL:
                 continue
             # the shared waypoints must keep the previous request's spacing
             if m > 1 and not np.array_equal(np.diff(prev.ticks[s : s + m]), k[1:m]):
