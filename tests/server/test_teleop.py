@@ -24,7 +24,7 @@ from wosplan.bench.teleop_path import operator_pose, stream_payload
 
 HZ = 100.0
 DT = 1.0 / HZ
-RATE, SPACING, N = 25.0, 0.04, 5
+SPACING, N = 0.04, 5
 TS_DELAY = 0.2  # the timestamped form's client delay [s]
 SECONDS = 3.0
 STEADY_FROM = 1.2  # [s] after the start: the ease-in is over and the caches are warm
@@ -52,7 +52,7 @@ def _metric(served: Served, name: str) -> float:
     return float(lines[0][len(prefix) :])
 
 
-def _stream(served: Served, form: str, pattern: str) -> dict[str, Any]:
+def _stream(served: Served, form: str, pattern: str, rate: float) -> dict[str, Any]:
     served.ok("POST", "/v1/robots/fr3/stop")
     served.advance(1.0)
     home = served.state("fr3")["pose"]
@@ -72,13 +72,15 @@ def _stream(served: Served, form: str, pattern: str) -> dict[str, Any]:
     replies, counters = [], {}
     try:
         with connect(served.ws_url, max_size=None) as ws:
-            for k in range(round(SECONDS * RATE)):
-                if k == round(STEADY_FROM * RATE):
+            for k in range(round(SECONDS * rate)):
+                if k == round(STEADY_FROM * rate):
                     counters = {m: _metric(served, m) for m in _COUNTERS}
-                send_at = t0 + k / RATE + _send_delay(k, pattern, rng)
-                served.advance(send_at - served.now())
+                send_at = t0 + k / rate + _send_delay(k, pattern, rng)
+                now = served.now()
+                if send_at > now:  # else the previous request was later than this one's slot
+                    served.advance(send_at - now)
                 delay = TS_DELAY if form == "times" else None
-                payload = stream_payload(home, k, RATE, SPACING, delay=delay, t0=t0)
+                payload = stream_payload(home, k, rate, SPACING, delay=delay, t0=t0)
                 ws.send(
                     json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-cartesian", "payload": payload})
                 )
@@ -140,10 +142,16 @@ def _lag(served: Served, run: dict[str, Any]) -> tuple[float, float]:
     return best[1], best[0]
 
 
-@pytest.mark.parametrize("pattern", ["jitter", "delay1", "delay2"])
-@pytest.mark.parametrize("form", ["durations", "times"])
-def test_stream_on_the_grid(served: Served, form: str, pattern: str) -> None:
-    run = _stream(served, form, pattern)
+CASES = [
+    (form, pattern, 25.0) for form in ("durations", "times") for pattern in ("jitter", "delay1", "delay2")
+]
+# 50 Hz: the paper's loop, which appends to its 0.04 s buffer every other cycle (a request repeats)
+CASES += [("durations", "jitter", 50.0), ("times", "jitter", 50.0)]
+
+
+@pytest.mark.parametrize(("form", "pattern", "rate"), CASES)
+def test_stream_on_the_grid(served: Served, form: str, pattern: str, rate: float) -> None:
+    run = _stream(served, form, pattern, rate)
     replies = run["replies"]
     refused = [r for r in replies if not r["ok"]]
     assert not refused, refused[:2]
@@ -157,7 +165,7 @@ def test_stream_on_the_grid(served: Served, form: str, pattern: str) -> None:
         1.0, st["wosplan_ik_cache_hits_total"] + st["wosplan_ik_cache_misses_total"]
     )
     print(
-        f"\n[{form}, {pattern}] applied tail {applied.count('tail')} none {applied.count('none')} "
+        f"\n[{form}, {pattern}, {rate:g} Hz] tail {applied.count('tail')} none {applied.count('none')} "
         f"stretch {applied.count('stretch')}; lag {lag * 1e3:.1f} ms, path error {err * 1e3:.2f} mm; "
         f"steady structure hits {plan_hits:.3f}, IK hits {ik_hits:.3f}"
     )

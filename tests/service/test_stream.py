@@ -99,3 +99,14 @@ def test_timestamps_are_rounded_to_ticks() -> None:
     # the paper form: float differences from the switch tick
     t = StreamClock(HZ, grid=False).times(T, 100, 1.0)
     assert t.ticks is None and np.allclose(t.durations, np.diff(np.concatenate(([1.0], T))))
+
+
+def test_a_slow_arm_moves_a_late_started_stream_onto_a_quicker_reply() -> None:
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")  # the first reply was slow
+    # a quicker one, 2 periods earlier against its own schedule: kept while the arm moves fast ...
+    assert clock.durations(_keys(1), np.full(5, 0.04), 102, "m1").shift == 1
+    # ... a new phase while it is slow, where that costs nothing
+    t = clock.durations(_keys(1), np.full(5, 0.04), 102, "m1", slow=True)
+    assert t.shift is None and t.ticks[0] == 106
+    assert clock.durations(_keys(1), np.full(5, 0.04), 103, "m1", slow=True).shift == 1

@@ -156,7 +156,8 @@ def lockstep_stream(
             with connect(srv.ws_url, max_size=None) as ws:
                 for k in range(round(seconds * rate)):
                     send_at = t0 + k / rate + rng.uniform(0.0, 0.03)
-                    now = ok("POST", "/v1/sim/advance", {"seconds": send_at - now})["time"]
+                    if send_at > now:  # else the previous request was later than this one's slot
+                        now = ok("POST", "/v1/sim/advance", {"seconds": send_at - now})["time"]
                     delay = TS_DELAY if form == "times" else None
                     payload = stream_payload(home, k, rate, SPACING, delay=delay, t0=t0)
                     frame = {"id": k, "robot_id": "fr3", "type": "rt-move-cartesian", "payload": payload}

@@ -37,7 +37,7 @@ from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
-from wosplan.service.stream import StreamClock, StreamTiming
+from wosplan.service.stream import SLOW, StreamClock, StreamTiming
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -442,7 +442,8 @@ class RobotService:
             if timed:
                 timing = self.stream.times(D, res.index, res.time)
             elif keys is not None:
-                timing = self.stream.durations(keys, D, res.index, self._active_latest())
+                slow = bool(np.all(np.abs(res.state[1]) <= SLOW * self.config.limits.v_max))
+                timing = self.stream.durations(keys, D, res.index, self._active_latest(), slow=slow)
             if timing is not None:
                 W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
             else:

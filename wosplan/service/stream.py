@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MAX_AHEAD", "MAX_LATE", "StreamClock", "StreamTiming"]
+__all__ = ["MAX_AHEAD", "MAX_LATE", "SLOW", "StreamClock", "StreamTiming"]
 
 #: How much later [s] than the continued schedule a request's own durations may put its last
 #: waypoint (counted from its switch tick: the request arrived late). The shared waypoints keep
@@ -39,8 +39,11 @@ __all__ = ["MAX_AHEAD", "MAX_LATE", "StreamClock", "StreamTiming"]
 MAX_LATE = 0.3
 #: How much later [s] the continued schedule may be than the request's own (the stream's first
 #: request was slow to arrive): beyond it the stream starts again from the switch tick, which bounds
-#: the lag a slow first reply leaves.
+#: the lag a slow first reply leaves. While the arm is slow (:data:`SLOW`), where a new phase costs
+#: nothing, one control period: a stream that starts from rest settles on its quickest reply.
 MAX_AHEAD = 0.06
+#: Below this share of every joint's v_max the arm counts as slow.
+SLOW = 0.05
 #: Tolerance on waypoint values (the client's numbers) for a continuation match.
 MATCH_ATOL = 1e-9
 #: Relative tolerance for a duration or time to count as a whole number of ticks.
@@ -84,9 +87,12 @@ class StreamClock:
         self.continued = 0  # requests that continued the previous one
 
     # -- the two forms -----------------------------------------------------------------------------
-    def durations(self, keys: np.ndarray, D: np.ndarray, switch: int, active_id: str | None) -> StreamTiming:
+    def durations(
+        self, keys: np.ndarray, D: np.ndarray, switch: int, active_id: str | None, *, slow: bool = False
+    ) -> StreamTiming:
         """Duration form: ``keys`` (N, k) the client's waypoint values, ``D`` (N,) durations [s],
-        ``switch`` the reserved tick index, ``active_id`` the motion running (or about to) there."""
+        ``switch`` the reserved tick index, ``active_id`` the motion running (or about to) there,
+        ``slow`` whether the arm moves slowly there (see :data:`MAX_AHEAD`)."""
         n = D.size
         every = np.ones(n, dtype=bool)
         if not self.grid:
@@ -98,7 +104,7 @@ class StreamClock:
         shift = None
         prev = self._last
         if prev is not None and prev.motion_id == active_id:
-            shift, anchored = self._continuation(keys, k, prev, int(ticks[-1]))
+            shift, anchored = self._continuation(keys, k, prev, int(ticks[-1]), slow)
             if shift is not None:
                 ticks = anchored
         return self._from_ticks(ticks, switch, shift)
@@ -140,7 +146,7 @@ class StreamClock:
         return None
 
     def _continuation(
-        self, keys: np.ndarray, k: np.ndarray, prev: _Sent, own_last: int
+        self, keys: np.ndarray, k: np.ndarray, prev: _Sent, own_last: int, slow: bool
     ) -> tuple[int | None, np.ndarray]:
         """The shift s whose overlap matches (the one whose schedule is nearest to the request's own,
         within MAX_LATE / MAX_AHEAD), and the anchored ticks; ``(None, ...)`` if none."""
@@ -149,7 +155,7 @@ class StreamClock:
             return None, np.empty(0, dtype=np.int64)
         best: tuple[int, int, np.ndarray] | None = None
         late = math.floor(MAX_LATE * self.control_hz + 1e-9)
-        ahead = math.floor(MAX_AHEAD * self.control_hz + 1e-9)
+        ahead = 1 if slow else math.floor(MAX_AHEAD * self.control_hz + 1e-9)
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
             # the first row alone rules out most shifts (np.allclose costs more than the plan)
