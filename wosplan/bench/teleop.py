@@ -232,10 +232,15 @@ def _realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any)
         http.post("/v1/robots/fr3/stop")
         time.sleep(0.6)
         home = model.pose_list(np.asarray(http.get("/v1/robots/fr3/state").json()["q_ref"]))
-        # the robot clock against this process's perf_counter (midpoint of the request)
-        a = time.perf_counter()
-        robot_now = http.get("/v1/clock").json()["time"]
-        offset = robot_now - 0.5 * (a + time.perf_counter())
+        # the robot clock against this process's perf_counter: the midpoint of the quickest of a
+        # few round trips (docs/api.md, clock mapping)
+        trips = []
+        for _ in range(7):
+            a = time.perf_counter()
+            robot_now = http.get("/v1/clock").json()["time"]
+            b = time.perf_counter()
+            trips.append((b - a, robot_now - 0.5 * (a + b)))
+        offset = min(trips)[1]
     lat: list[float] = []
     replies: list[dict[str, Any]] = []
     c0: dict[str, float] = {}
