@@ -87,6 +87,11 @@ def stream_figures(
 ) -> dict[str, Any]:
     """Refusals, applied policies, plan time, lag, path error and qdd step of one stream."""
     ok = [r["result"] for r in replies if r.get("ok")]
+    errors: dict[str, int] = {}
+    for r in replies:
+        if not r.get("ok"):
+            code = r.get("error", {}).get("code", "?")
+            errors[code] = errors.get(code, 0) + 1
     applied: dict[str, int] = {}
     for r in ok:
         a = r["plan"]["applied"]
@@ -100,6 +105,7 @@ def stream_figures(
     return {
         "requests": len(replies),
         "refused": len(replies) - len(ok),
+        "errors": errors,
         "applied": applied,
         "stretched": applied.get("stretch", 0),
         "plan_p50_ms": float(np.percentile(plan, 50)),
@@ -345,6 +351,9 @@ def format_text(r: dict[str, Any]) -> str:
             f"{f['refused']:5d} {f['lag_ms']:6.0f} {f['path_error_mm']:6.2f} {f['qdd_step']:8.2f} "
             f"{f['structure_hits']:6.3f} {f['ik_hits']:5.3f}"
         )
+    for key, f in r["streams"].items():
+        if f["errors"]:
+            lines.append(f"  {key} refusals: {f['errors']}")
     for key, t in r.get("targets", {}).items():
         missed = [k for k, ok in t.items() if not ok]
         lines.append(f"  targets {key}: " + ("all met" if not missed else "missed " + ", ".join(missed)))
