@@ -218,9 +218,9 @@ def figure(path: str, seconds: float = 4.0) -> dict[str, Any]:
 
 
 # -- realtime: the benchmark -----------------------------------------------------------------------
-def _realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any):
-    """One stream against the spawned daemon ``d`` from where the arm rests (so that no two
-    streams share a pose); figures plus the cache counters' rates."""
+def _realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, index: int = 0):
+    """One stream against the spawned daemon ``d`` from the cell's home; figures plus the cache
+    counters' rates."""
     import httpx
     from websockets.sync.client import connect
 
@@ -235,9 +235,15 @@ def _realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any)
         return out
 
     with httpx.Client(base_url=d.url, timeout=30) as http:
-        http.post("/v1/robots/fr3/stop")
-        time.sleep(0.6)
+        # every stream from the cell's home: where one ends, the next would start further out
+        q_home = [float(v) for v in model.config.home]
+        back = {"waypoints": [{"q": q_home, "duration": 1.5}], "on_infeasible": "stretch"}
+        r = http.post("/v1/robots/fr3/rt-move-joint", json=back)
+        if r.status_code != 200:
+            raise WosplanError(f"moving fr3 home: {r.status_code} {r.text[:300]}")
+        time.sleep(r.json()["duration"] + 0.3)
         home = model.pose_list(np.asarray(http.get("/v1/robots/fr3/state").json()["q_ref"]))
+        home[0] += 1e-3 * index  # no pose of an earlier stream: the IK cache starts cold
         # the robot clock against this process's perf_counter: the midpoint of the quickest of a
         # few round trips (docs/api.md, clock mapping)
         trips = []
@@ -299,7 +305,8 @@ def run(seconds: float = 5.0, rates: tuple[float, ...] = RATES) -> dict[str, Any
             for rate in rates:
                 for form in ("durations", "times"):
                     key = f"{timing} {rate:g}hz {form}"
-                    out["streams"][key] = _realtime_stream(d, rate, form, seconds, model)
+                    n = len(out["streams"]) + 1
+                    out["streams"][key] = _realtime_stream(d, rate, form, seconds, model, n)
     out["targets"] = _targets(out)
     return out
 
