@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from wosplan.config import RobotConfig, load_cell
@@ -30,14 +29,3 @@ def model(request: pytest.FixtureRequest, models: dict[str, RobotModel]) -> Robo
 @pytest.fixture
 def solver(model: RobotModel) -> IKSolver:
     return IKSolver(model)
-
-
-def random_reachable(model: RobotModel, rng: np.random.Generator, n: int) -> np.ndarray:
-    """``n`` random in-limit configurations whose EE position lies inside the workspace box."""
-    lim = model.config.limits
-    out = []
-    while len(out) < n:
-        q = rng.uniform(lim.q_min, lim.q_max)
-        if model.config.workspace.contains(model.fk_position(q)):
-            out.append(q)
-    return np.array(out)

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import random_reachable
+from kin_util import random_reachable
 
 from wosplan.errors import BranchJumpError, OutOfWorkspaceError, UnreachableError, ValidationError
 from wosplan.kinematics import RobotModel, parse_pose

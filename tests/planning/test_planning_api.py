@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
 from planning_reference import condition_residuals, limit_excess
+from planning_util import FC, make_limits
 
 from wosplan.errors import InfeasibleError, ValidationError
 from wosplan.planning.planner import Planner

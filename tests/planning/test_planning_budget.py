@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
 from planning_reference import limit_excess
+from planning_util import FC, make_limits
 
 from wosplan.config import load_cell
 from wosplan.errors import InfeasibleError, ValidationError

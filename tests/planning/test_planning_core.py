@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
 from planning_reference import (
     build_reference,
     condition_residuals,
@@ -16,6 +15,7 @@ from planning_reference import (
     solve_equality_only,
     tick_times,
 )
+from planning_util import FC, make_limits
 
 from wosplan.planning.planner import Planner
 from wosplan.planning.qp import QPStructure

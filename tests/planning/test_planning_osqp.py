@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
 from planning_reference import (
     build_reference,
     condition_residuals,
@@ -14,6 +13,7 @@ from planning_reference import (
     solve_equality_only,
     solve_slsqp,
 )
+from planning_util import FC, make_limits
 
 from wosplan.planning.planner import Planner
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
 from planning_reference import (
     build_reference,
     condition_residuals,
     limit_excess,
     solve_equality_only,
 )
+from planning_util import FC, make_limits
 
 from wosplan.errors import InfeasibleError, PlanningError
 from wosplan.planning.planner import Planner

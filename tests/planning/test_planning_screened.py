@@ -8,7 +8,7 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import FC, make_limits
+from planning_util import FC, make_limits
 
 from wosplan.planning import screened
 from wosplan.planning.active_set import ReducedQP, dual_active_set

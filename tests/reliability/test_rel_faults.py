@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import assert_within_limits
+from rel_util import assert_within_limits
 from server_util import Served
 from websockets.sync.client import connect
 

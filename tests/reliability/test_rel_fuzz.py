@@ -15,10 +15,10 @@ from typing import Any
 import httpx
 import pytest
 import schemathesis
-from conftest import assert_within_limits
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
+from rel_util import assert_within_limits
 from server_util import MAX_WAYPOINTS, Served, running_server
 
 from wosplan.config import load_cell

@@ -10,7 +10,7 @@ import logging
 import time
 
 import pytest
-from conftest import LogGuard
+from rel_util import LogGuard
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
