@@ -8,7 +8,10 @@ from typing import Any
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = [
     "--no-sandbox",  # the tests may run as root
-    "--disable-gpu",
+    # WebGL on SwiftShader through ANGLE directly: with --disable-gpu each Playwright action waited
+    # about 1.5 s for a frame on a loaded 2-core machine (0.1 s this way), the same software renderer
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
     "--disable-quic",
     "--no-first-run",
     "--disable-background-networking",
