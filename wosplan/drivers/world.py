@@ -105,9 +105,10 @@ class SimWorld:
     Attributes:
         lock: re-entrant lock around every pybullet call. client_id: the pybullet client.
         physics_dt: physics step [s]. steps: physics steps taken. models: a RobotModel per robot
-            (for the world's own use; drivers build their own per thread). hook_errors: exceptions
-            raised by step hooks (counted, not raised). missed_steps: real-time steps dropped
-            because the physics thread fell too far behind.
+            (for the world's own use; drivers build their own per thread). gui: the GUI is open
+            (visual shapes are loaded only then). hook_errors: exceptions raised by step hooks
+            (counted, not raised). missed_steps: real-time steps dropped because the physics thread
+            fell too far behind.
     """
 
     def __init__(self, cell: CellConfig, *, gui: bool = False, clock: Clock | None = None) -> None:
@@ -117,6 +118,7 @@ class SimWorld:
                 value=cell.physics_dt,
             )
         self.cell = cell
+        self.gui = gui
         self.physics_dt = float(cell.physics_dt)
         self.clock = clock
         self.lock = threading.RLock()
@@ -164,10 +166,13 @@ class SimWorld:
         urdf = rewrite_urdf_meshes(model.urdf_path, self._tmp, cfg.id)
         pose = np.asarray(cfg.base_pose, dtype=float)
         orn = p.getQuaternionFromEuler(pose[3:6].tolist())
+        flags = p.URDF_USE_INERTIA_FROM_FILE
+        if not self.gui:
+            # nothing renders in DIRECT mode: parsing the visual meshes took ~1 s of each start
+            flags |= p.URDF_IGNORE_VISUAL_SHAPES
         with _quiet():
             body = p.loadURDF(
-                str(urdf), pose[:3].tolist(), orn, useFixedBase=True,
-                flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid,
+                str(urdf), pose[:3].tolist(), orn, useFixedBase=True, flags=flags, physicsClientId=cid,
             )
         self._bodies[cfg.id] = body
         names: dict[str, int] = {}
