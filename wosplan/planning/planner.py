@@ -1,11 +1,10 @@
 """The min-jerk multi-segment planner: validate -> attempt -> policy.
 
 Building a problem (:class:`~wosplan.planning.qp.QPStructure`, cached by durations) is separate
-from solving it (:meth:`Planner.solve`, which returns a :class:`Solution` saying whether it was
-found). :meth:`Planner.plan` is the raising form. One attempt at fixed durations takes the fast
-path (the equality-only optimum) for every joint and settles a joint that breaks a limit with the
-planner's solver order (:mod:`wosplan.planning.solvers`); the infeasibility policies work over
-attempts (:mod:`wosplan.planning.policies`).
+from solving it (:meth:`Planner.solve`, a :class:`Solution` saying whether it was found;
+:meth:`Planner.plan` raises instead). One attempt at fixed durations takes the fast path (the
+equality-only optimum) for every joint and settles a joint that breaks a limit with the solver
+order (:mod:`wosplan.planning.solvers`); the policies work over attempts (:mod:`.policies`).
 """
 
 from __future__ import annotations
@@ -205,21 +204,19 @@ class Planner:
         waypoints: (N, dof) joint positions d_i [rad]. durations: (N,) time to reach each from the
         previous [s]. start_time: robot-clock time of the first sample, a dispatcher tick [s].
         policy: what to do when the limits cannot be met (``reject``, ``stretch``, ``tail``).
+        budget: what the request may still spend, shared by a caller that plans one request several
+        times (linear mode's rounds); None: a fresh one from the options.
 
         Raises :class:`ValidationError` for malformed input (and :class:`InfeasibleError` for a
-        waypoint outside the position limits); limit infeasibility is reported in the Solution.
-        budget: what the request may still spend, shared with a caller that plans several times for
-        one request (linear mode's rounds); None: a fresh one from the options.
-        """
+        waypoint outside the position limits); limit infeasibility is reported in the Solution."""
         t0 = time.perf_counter()
         init, W, D = self.validate(initial, waypoints, durations, policy)
         if budget is None:
             budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
-        # Under `tail`, the first look is fast-path only: a stream's buffer nearly always breaks a
-        # limit in its last (stop) segment, and proving that with the QP first would cost more
-        # than the whole tail search.
+        # tail's first look is fast-path only: a stream's buffer nearly always breaks a limit in its
+        # last (stop) segment, and proving that with the QP would cost more than the tail search
         first = solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
         if first.ok:
             out = Outcome(D, first)
