@@ -74,7 +74,8 @@ def _flood(s: socket.socket, frames: list[bytes]) -> int:
 
 
 def _connection() -> Connection:
-    (conn,) = [o for o in gc.get_objects() if isinstance(o, Connection)]
+    # type(), not isinstance(): gc also holds dead weak proxies, which isinstance() dereferences
+    (conn,) = [o for o in gc.get_objects() if type(o) is Connection]
     return conn
 
 

@@ -151,6 +151,7 @@ def _echo_main(broker: str, topic: str) -> None:
     with contextlib.suppress(KeyboardInterrupt):
         while True:
             time.sleep(3600)
+    client.close()
 
 
 def _circle(home: list[float], t: float) -> list[float]:
@@ -202,7 +203,11 @@ def _echo(broker: str, home: list[float], seconds: float) -> dict[str, Any]:
         return _figures(lat, {})
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(10)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:  # a SIGINT that landed inside paho's own code: stop it
+            proc.kill()
+            proc.wait(10)
         client.close()
 
 
