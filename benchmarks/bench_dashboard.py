@@ -95,12 +95,64 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
     }  # fmt: skip
 
 
+def open_pages(browser: Any, url: str, pages: list[Any], n: int) -> None:
+    """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
+    while len(pages) > n:
+        pages.pop().close()
+    while len(pages) < n:
+        p = browser.new_page(viewport={"width": 1280, "height": 800})
+        p.goto(f"{url}/ui/")
+        p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120_000)
+        pages.append(p)
+
+
+def teleop_with_pages(counts: list[int], seconds: float) -> int:
+    """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
+    ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run."""
+    from playwright.sync_api import sync_playwright
+
+    from wosplan.bench import echo
+    from wosplan.bench.teleop import realtime_stream
+    from wosplan.config import load_cell
+    from wosplan.kinematics.model import RobotModel
+
+    model = RobotModel(load_cell().robot("fr3"))
+    floor = echo.run(min(seconds, 3.0), 25.0)["ws"]["p50_ms"]
+    rows = []
+    with spawn_daemon() as daemon, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
+            pages: list[Any] = []
+            for i, n in enumerate(counts):
+                open_pages(browser, daemon.url, pages, n)
+                time.sleep(2.0)
+                rows.append((n, realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)))
+        finally:
+            browser.close()
+    print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open; "
+          f"bare echo p50 {floor:.2f} ms in the same run; load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")  # fmt: skip
+    print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
+          f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}")  # fmt: skip
+    for n, f in rows:
+        r = f["reply"]
+        print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
+              f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}")  # fmt: skip
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_dashboard.py", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measurement per page count [s]")
     ap.add_argument("--pages", default="0,1,5", help="page counts, comma-separated (default 0,1,5)")
     ap.add_argument("--rate", type=float, help="state topic rate of each page [Hz] (default: the page's own)")
+    ap.add_argument("--teleop", action="store_true",
+                    help="instead: the FR3 25 Hz teleop stream's figures with each page count open, "
+                    "beside the bare echo floor of the same run")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.teleop:
+        return teleop_with_pages([int(c) for c in args.pages.split(",")], args.seconds)
     counts = [int(c) for c in args.pages.split(",")]
     from playwright.sync_api import sync_playwright
 

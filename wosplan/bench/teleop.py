@@ -34,7 +34,16 @@ import numpy as np
 from wosplan.bench.teleop_path import RAMP_S, operator_pose, stream_payload
 from wosplan.errors import WosplanError
 
-__all__ = ["TARGETS", "add_parser", "figure", "lockstep_stream", "qdd_step", "run", "stream_figures"]
+__all__ = [
+    "TARGETS",
+    "add_parser",
+    "figure",
+    "lockstep_stream",
+    "qdd_step",
+    "realtime_stream",
+    "run",
+    "stream_figures",
+]
 
 #: Buffer: waypoints, spacing [s]; the timestamped form's delay [s]; rates [Hz].
 N, SPACING, TS_DELAY, RATES = 5, 0.04, 0.2, (25.0, 50.0)
@@ -218,9 +227,11 @@ def figure(path: str, seconds: float = 4.0) -> dict[str, Any]:
 
 
 # -- realtime: the benchmark -----------------------------------------------------------------------
-def _realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, index: int = 0):
-    """One stream against the spawned daemon ``d`` from the cell's home; figures plus the cache
-    counters' rates."""
+def realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, index: int = 0):
+    """One FR3 stream (``rate`` Hz, ``form`` ``durations`` or ``times``) against the spawned daemon
+    ``d`` (:func:`wosplan.bench._common.spawn_daemon`) from the cell's home; figures plus the cache
+    counters' rates. ``model``: the FR3's RobotModel; ``index`` shifts the poses so that the IK
+    cache starts cold."""
     import httpx
     from websockets.sync.client import connect
 
@@ -301,12 +312,12 @@ def run(seconds: float = 5.0, rates: tuple[float, ...] = RATES) -> dict[str, Any
         out["floor"][f"{rate:g}"] = echo.run(min(seconds, 3.0), rate)["ws"]
     for timing in ("grid", "paper"):
         with spawn_daemon(extra_args=("--stream-timing", timing)) as d:
-            _realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up
+            realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up
             for rate in rates:
                 for form in ("durations", "times"):
                     key = f"{timing} {rate:g}hz {form}"
                     n = len(out["streams"]) + 1
-                    out["streams"][key] = _realtime_stream(d, rate, form, seconds, model, n)
+                    out["streams"][key] = realtime_stream(d, rate, form, seconds, model, n)
     out["targets"] = _targets(out)
     return out
 
