@@ -39,7 +39,7 @@ SCENARIOS = ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robo
 
 def run(quick: bool = False) -> dict[str, Any]:
     """Run the benches; every result in one dict (``qp``, ``echo``, ``e2e``, ``machine``, ...)."""
-    from wosplan.bench import e2e, echo, qp
+    from wosplan.bench import e2e, echo, qp, teleop
 
     seconds = 2.0 if quick else 5.0
     cfg = qp.QPBenchConfig(
@@ -57,6 +57,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     # the echo right before the daemon, same pacing, so both see the machine in the same state
     out["echo"] = echo.run(seconds)
     out["e2e"] = e2e.public(e2e.run(seconds, scenarios=SCENARIOS))
+    # issue 19's streams: grid against the paper's timing, each beside its own echo floor
+    out["teleop"] = teleop.run(seconds, rates=(25.0,) if quick else teleop.RATES)
     out["loadavg_end"] = list(os.getloadavg())
     return out
 
@@ -125,6 +127,23 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
     if mc:
         what = f"fr3 request steps (validate, IK, plan) after {mc['idle_ms']:g} ms idle, p50"
         pair(what, mc["cold_ms"], "the same steps back-to-back", mc["warm_ms"])
+    tel = r.get("teleop") or {}
+    for key, f in (tel.get("streams") or {}).items():
+        timing_kind, rate, form = key.split()
+        floor_ws = (tel.get("floor") or {}).get(rate.removesuffix("hz"))
+        what = f"fr3 stream, {rate.removesuffix('hz')} Hz, {form} form, {timing_kind} timing"
+        if floor_ws:
+            timing(f"{what}: reply", f["reply"], ws, floor_ws)
+        out.append(
+            (
+                f"{what}: plan p50, stretched, refused, lag",
+                f"{_ms(f['plan_p50_ms'])}, {f['stretched']}/{f['requests']}, {f['refused']}, "
+                f"{f['lag_ms']:.0f} ms",
+                "targets (issue 19)",
+                "0.3 ms, <= 2 %, 0, <= 220 ms",
+                "–",
+            )
+        )
     for name in ("teleop_ws", "three_robots"):
         res = (e.get(name) or {}).get("resources") or {}
         fl = res.get("floor")
