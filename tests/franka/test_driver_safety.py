@@ -28,6 +28,7 @@ from wosplan.planning.limits import JointLimits
 from wosplan.runtime.cell import CellRuntime
 
 LIM = load_robot(ROBOT_FILE).limits
+FR3_JERK = 5000.0  # [rad/s³] libfranka's kMaxJointJerk (FR3): the acceleration-discontinuity reflex
 # the reviewer's case needs braking at 15 rad/s² to be within the limits
 LIM15 = JointLimits(LIM.q_min, LIM.q_max, LIM.v_max, np.full(7, 15.0), LIM.j_max)
 
@@ -73,6 +74,21 @@ def test_stop_after_a_stall_keeps_every_limit(
     dq = np.diff(Q, axis=0) / CYCLE
     assert np.all(np.abs(dq) <= lim.v_max), np.abs(dq).max(0)
     assert np.all(np.abs(np.diff(dq, axis=0)) / CYCLE <= lim.a_max * 1.01), name
+    # the junction: the coast before it (constant acceleration) then the stop, at 1 kHz, and with
+    # the robot bridging lost cycles at the start at frozen acceleration, against libfranka's limits
+    steps = np.arange(1, round(stop.duration / CYCLE) + 3) * CYCLE
+    for lost in (0, 1, 2):
+        Q = [q - v * k * CYCLE + 0.5 * a * (k * CYCLE) ** 2 for k in (3, 2, 1, 0)]
+        Q += [stop.sample(s)[0] for s in steps]
+        Q = np.array(Q)
+        for g in range(4, 4 + lost):
+            Q[g] = Q[g - 1] + (Q[g - 1] - Q[g - 2]) + (Q[g - 1] - 2 * Q[g - 2] + Q[g - 3])
+        dq = np.diff(Q, axis=0) / CYCLE
+        ddq = np.diff(dq, axis=0) / CYCLE
+        dddq = np.diff(ddq, axis=0) / CYCLE
+        assert np.all(np.abs(dq) <= lim.v_max * 1.01), (name, lost, np.abs(dq).max(0))
+        assert np.all(np.abs(ddq) <= lim.a_max * 1.01), (name, lost, np.abs(ddq).max(0))
+        assert np.all(np.abs(dddq) <= FR3_JERK), (name, lost, np.abs(dddq).max(0))
     # and it comes to rest, going on the way it went (no reversal)
     pe, ve, ae = stop.sample(stop.duration)
     assert np.allclose(ve, 0.0, atol=1e-9) and np.allclose(ae, 0.0, atol=1e-6)
@@ -156,10 +172,20 @@ def test_a_stalled_dispatcher_mid_motion_brings_the_arm_to_rest(sim: FrankaSim, 
             drv.tick_time = t0 + k / 100  # on time: the references' times match their values
             time.sleep(max(drv.tick_time - drv.clock.now(), 0.0))
             drv.write(q, v, a)
-        while drv.stops == 0 or np.abs(drv.read()[1]).max() > 1e-3:
+        while drv.stops == 0:
+            assert drv.fault is None, drv.fault
+            time.sleep(0.002)
+        time.sleep(0.03)  # a loaded machine: the stalled stream's next reference comes mid-stop
+        x = 0.51
+        q[0] = q0[0] + 0.3 * (10 * x**3 - 15 * x**4 + 6 * x**5)
+        v[0] = 0.3 * (30 * x**2 - 60 * x**3 + 30 * x**4)
+        a[0] = 0.3 * (60 * x - 180 * x**2 + 120 * x**3)
+        drv.tick_time = t0 + 0.51
+        drv.write(q, v, a)
+        while np.abs(drv.read()[1]).max() > 1e-3:
             assert drv.fault is None, drv.fault
             time.sleep(0.05)
-        assert drv.fault is None and drv.stops == 1
+        assert drv.fault is None and drv.stops == 1 and drv.metrics()["dropped_in_stop"] == 1
         assert drv.read()[0][0] < q0[0] + 0.3  # stopped short of where the move went
     finally:
         drv.close()

@@ -10,7 +10,9 @@ than one dispatcher period, so a segment always ends on a reference that has alr
 Between references the segment is a quintic Hermite curve through two samples of the planned
 (quintic) trajectory, which reproduces it. When no reference comes (the dispatcher stalled), the
 last reference is extrapolated for :data:`COAST` and then brought to rest by :func:`plan_stop`,
-within the robot's position, velocity, acceleration and jerk limits.
+within the robot's position, velocity, acceleration and jerk limits. A stop, once begun, runs to
+rest: references arriving meanwhile, and the stalled stream's (older than the stop) after it, are
+discarded (``dropped_in_stop``), since joining them from the braked state would be a jump.
 
 The loop's time is the robot's: it advances by the durations ``readOnce`` reports (a cycle the
 client missed is a longer duration, which the robot bridged by extrapolating), so the commands,
@@ -206,6 +208,7 @@ class LibfrankaDriver(Driver):
         self.time_lag = 0.0  # [s] daemon clock - DELAY - loop time
         self.max_time_lag = 0.0
         self.stops = 0  # stops planned after a stall
+        self.dropped_in_stop = 0  # references that arrived while a stop ran (discarded)
         self.connects = 0
         self._connect()
 
@@ -286,6 +289,7 @@ class LibfrankaDriver(Driver):
         seg_Tj: np.ndarray | None = None  # a stop's per-joint durations [s]
         target = None  # the reference the segment ends on
         stopping = False
+        stop_t0 = -math.inf  # when the running stop began [s]
         while True:
             state, dur = ctl.readOnce()
             d = max(dur.to_sec(), 0.0)
@@ -305,6 +309,12 @@ class LibfrankaDriver(Driver):
             latest = None
             with self._lock:
                 at_rest = not np.any(np.abs(cv) > 1e-6) and not np.any(np.abs(ca) > 1e-4)
+                # a stop runs to rest, and the stalled stream's references (older than the stop)
+                # are not resumed after it: the braked arm no longer follows them, and a segment
+                # back to one in the few ms left would break the acceleration and jerk limits
+                while refs and stopping and (not at_rest or refs[0][0] <= stop_t0):
+                    refs.popleft()
+                    self.dropped_in_stop += 1
                 # references of a hold at the commanded pose: nothing to move, skip their time
                 while (
                     refs
@@ -347,6 +357,7 @@ class LibfrankaDriver(Driver):
                     stop = plan_stop(cq, cv, ca, self.limits)
                     self.stops += 1
                     seg, seg_t0, seg_T, seg_Tj = stop.coeffs, prev, stop.duration, stop.T
+                    stop_t0 = prev
                     cq, cv, ca = stop.sample(tau - prev)
                 else:
                     cq, cv, ca = _eval(seg, seg_Tj)
@@ -451,6 +462,7 @@ class LibfrankaDriver(Driver):
             "max_time_lag": self.max_time_lag,
             "queued": len(self._refs),
             "stops": self.stops,
+            "dropped_in_stop": self.dropped_in_stop,
             "connects": self.connects,
             "host": self.host,
             "realtime": self.realtime,
