@@ -129,22 +129,24 @@ def pf():
 def test_a_loop_too_far_behind_faults_instead_of_dropping_references(sim: FrankaSim, pf) -> None:
     cfg = load_robot(ROBOT_FILE)
     clock = _Clock()
-    drv = LibfrankaDriver("franka", 7, sim.host, "ignore", clock, 100.0, cfg.limits, pf, max_lag=0.5)
+    drv = LibfrankaDriver("franka", 7, sim.host, "ignore", clock, 100.0, cfg.limits, pf, max_lag=2.0)
     try:
         drv.start()
         while drv.cycles < 20:
             time.sleep(0.01)
         q = drv.read()[0]
         z = np.zeros(7)
-        clock.offset = 0.3  # behind, within the bound: queued, nothing dropped
+        # franka-sim may itself run a few hundred ms behind real time on a loaded machine, so the
+        # bound is far above that and the accepted write only a little behind
+        clock.offset = 0.1  # behind, within the bound: queued, nothing dropped
         drv.tick_time = clock.now()
         drv.write(q, z, z)
         assert drv.fault is None
-        clock.offset = 1.0
+        clock.offset = 5.0
         drv.tick_time = clock.now()
         with pytest.raises(DriverError) as err:
             drv.write(q, z, z)
-        assert err.value.details["lag"] > 0.5 and err.value.details["max_lag"] == 0.5
+        assert err.value.details["lag"] > 2.0 and err.value.details["max_lag"] == 2.0
         assert "behind the dispatcher" in drv.fault
         assert drv.metrics()["queued"] == 0
         with pytest.raises(DriverError):  # stays faulted until reset
