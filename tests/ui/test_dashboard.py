@@ -158,6 +158,8 @@ def test_screenshot_during_a_drawing_motion(page, daemon, tmp_path_factory):
         page.wait_for_function(
             f"(window.wosplanDashboard.state('lite6') || {{time: 0}}).time >= {t - 0.0101}")
     page.wait_for_function("window.wosplanDashboard.pathPoints('lite6').length > 20")
+    # the scene renders on demand at a capped rate: wait until the last pose is on the canvas
+    page.wait_for_function("window.wosplanDashboard.sceneDrawn")
     out = tmp_path_factory.mktemp("dashboard") / "dashboard.png"
     page.screenshot(path=str(out))
     print(f"\ndashboard screenshot: {out}")

@@ -109,7 +109,9 @@ async function start(tried = false) {
   });
   pollMetrics();
   setInterval(pollMetrics, METRICS_S * 1000);
-  setInterval(() => { if (plotDirty) drawPlots(); }, 200);
+  // Plots redraw at a few Hz at most, and not while the page is hidden (the daemon shares its cores).
+  setInterval(() => { if (plotDirty && !document.hidden) drawPlots(); }, 250);
+  document.addEventListener('visibilitychange', () => { if (plotDirty && !document.hidden) drawPlots(); });
   loadScene();
   selectRobot(robots[0].id);
 }
@@ -355,6 +357,7 @@ async function pollMetrics() {
 window.wosplanDashboard = {
   get started() { return started; },
   get sceneReady() { return sceneReady; },
+  get sceneDrawn() { return !!scene && sceneReady && !scene.dirty && !scene.pending; }, // no frame owed
   robots: () => robots.map(r => r.id),
   state: id => state[id] || null,
   status: id => robotStatus[id] || null,

@@ -9,7 +9,9 @@ import { LineGeometry } from 'three/examples/jsm/lines/LineGeometry.js';
 import { LineMaterial } from 'three/examples/jsm/lines/LineMaterial.js';
 import URDFLoader from 'urdf-loader';
 
-const MAX_FPS = 12; // software rendering in a headless browser is costly; the state topic is 20 Hz
+// Rendering is on demand (a new pose, path or camera move) and capped: software WebGL in a headless
+// browser costs a core at 60 fps, and the state topic is 20 Hz anyway. Nothing is drawn while hidden.
+const MAX_FPS = 10;
 
 export const COLOURS = ['#2f6fde', '#e07b00', '#2e9d5b', '#b03aa8', '#c62828', '#00838f'];
 
@@ -25,7 +27,7 @@ export class Scene {
     this.camera.position.set(2.35, -0.55, 1.9);
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.set(0, 0, 0.15);
-    this.controls.addEventListener('change', () => { this.dirty = true; });
+    this.controls.addEventListener('change', () => this.invalidate());
     this.controls.update();
     this.scene.add(new THREE.HemisphereLight('#ffffff', '#8090a0', 2.2));
     const sun = new THREE.DirectionalLight('#ffffff', 1.6);
@@ -35,28 +37,41 @@ export class Scene {
     grid.rotation.x = Math.PI / 2; // GridHelper lies in XZ; the world floor is XY
     this.scene.add(grid);
     this.robots = new Map();
-    this.dirty = true;
-    new ResizeObserver(() => this.resize()).observe(canvas);
-    this.resize();
+    this.dirty = false;
+    this.pending = false;
+    this.lastRender = -Infinity;
     this.materials = [];
-    let last = 0;
-    const loop = now => {
-      if (this.dirty && now - last >= 1000 / MAX_FPS) {
-        last = now; this.dirty = false;
-        this.renderer.render(this.scene, this.camera);
-      }
-      requestAnimationFrame(loop);
-    };
-    requestAnimationFrame(loop);
+    new ResizeObserver(() => this.resize()).observe(canvas);
+    document.addEventListener('visibilitychange', () => { if (this.dirty) this._schedule(); });
+    this.resize();
+  }
+
+  // Ask for one frame; bursts of changes within 1/MAX_FPS share it.
+  invalidate() {
+    this.dirty = true;
+    this._schedule();
+  }
+
+  _schedule() {
+    if (this.pending || document.hidden) return;
+    this.pending = true;
+    const wait = Math.max(0, this.lastRender + 1000 / MAX_FPS - performance.now());
+    setTimeout(() => requestAnimationFrame(now => {
+      this.pending = false;
+      if (!this.dirty || document.hidden) return;
+      this.dirty = false;
+      this.lastRender = now;
+      this.renderer.render(this.scene, this.camera);
+    }), wait);
   }
 
   resize() {
     const w = this.canvas.clientWidth || 640, h = this.canvas.clientHeight || 400;
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
-    for (const m of this.materials || []) m.resolution.set(w, h);
+    for (const m of this.materials) m.resolution.set(w, h);
     this.camera.updateProjectionMatrix();
-    this.dirty = true;
+    this.invalidate();
   }
 
   // Load one robot (URDF + meshes, each fetched with the auth headers); resolves once all are in.
@@ -85,26 +100,29 @@ export class Scene {
       let failed = null;
       manager.onError = url => { failed = failed || url; };
       manager.onLoad = () => {
-        this.dirty = true;
+        this.invalidate();
         if (failed) reject(new Error(`could not load ${failed}`));
         else resolve(rec);
       };
       loader.load(entry.urdf, robot => {
         rec.robot = robot;
         base.add(robot);
-        if (rec.q) this.setJoints(entry.id, rec.q, rec.fingers);
+        if (rec.q) this.setJoints(entry.id, rec.q, rec.fingers, true);
       }, undefined, err => reject(err));
     });
   }
 
-  setJoints(id, q, fingerWidth) {
+  setJoints(id, q, fingerWidth, force = false) {
     const rec = this.robots.get(id);
     if (!rec) return;
+    // An idle arm keeps sending the same pose at the state rate: nothing to draw then.
+    const same = !force && rec.robot && rec.q && rec.fingers === fingerWidth && rec.q.length === q.length && rec.q.every((v, i) => v === q[i]);
     rec.q = q; rec.fingers = fingerWidth;
+    if (same) return;
     if (!rec.robot) return;
     rec.entry.joint_names.forEach((name, i) => rec.robot.setJointValue(name, q[i]));
     for (const name of rec.entry.gripper_joints) rec.robot.setJointValue(name, (fingerWidth || 0) / 2);
-    this.dirty = true;
+    this.invalidate();
   }
 
   // Live trail: the TCP positions [base frame] of the running motion, restarted for each new one.
@@ -136,7 +154,7 @@ export class Scene {
     rec.motionId = motionId;
     rec.trail = pts;
     this._setPath(rec, pts);
-    if (rec.q) this.setJoints(id, rec.q, rec.fingers);
+    if (rec.q) this.setJoints(id, rec.q, rec.fingers, true);
   }
 
   _setPath(rec, pts) {
@@ -147,7 +165,7 @@ export class Scene {
       rec.path.geometry.dispose();
       rec.path.geometry = geom;
     }
-    this.dirty = true;
+    this.invalidate();
   }
 
   pathPoints(id) {
