@@ -73,9 +73,14 @@ def _flood(s: socket.socket, frames: list[bytes]) -> int:
     return sent // size
 
 
-def _connection() -> Connection:
+def _connection(server) -> Connection:
+    """The one open Connection of this test's daemon (gc may still hold other tests' ones)."""
     # type(), not isinstance(): gc also holds dead weak proxies, which isinstance() dereferences
-    (conn,) = [o for o in gc.get_objects() if type(o) is Connection]
+    (conn,) = [
+        o
+        for o in gc.get_objects()
+        if type(o) is Connection and o.daemon.cell is server.cell and o.ws in o.daemon.ws_connections
+    ]
     return conn
 
 
@@ -122,7 +127,7 @@ def test_a_client_that_never_reads_is_no_longer_read(server, kind):
         sent = _flood(s, frames)
         # back-pressure reached the client: it could not hand over everything
         assert sent < MAX_FRAMES
-        conn = _connection()
+        conn = _connection(server)
         for _ in range(1000):  # the receive loop ends up waiting for a slot, every slot taken
             if conn.in_flight.locked():
                 break
