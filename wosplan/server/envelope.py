@@ -7,6 +7,8 @@ or the topic) and the same replies (``{"id", "ok": true, "result"}`` or ``{"id",
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 import orjson
@@ -22,7 +24,7 @@ from wosplan.server.schemas import (
     UnsubscribeBody,
 )
 
-__all__ = ["BODIES", "MOTION_TYPES", "dumps", "err_frame", "load_object", "ok_frame"]
+__all__ = ["BODIES", "MOTION_TYPES", "after_lane", "dumps", "err_frame", "load_object", "ok_frame"]
 
 #: The payload model of each request type.
 BODIES: dict[str, type[Any]] = {
@@ -73,3 +75,17 @@ def load_object(data: str | bytes, what: str, shape: str) -> dict[str, Any]:
             field=what,
         )
     return req
+
+
+async def after_lane(prev: Any, step: Callable[[], Coroutine[Any, Any, None]], work: Any = None) -> None:
+    """Run ``step()`` once ``prev`` (the lane's previous request) is done; the coroutine is made
+    only then, so a lane cancelled while waiting leaves none unawaited. On cancel, ``work`` (the
+    robot operation's future) is cancelled too, so its outcome is not left unretrieved."""
+    try:
+        if prev is not None and not prev.done():
+            await asyncio.wait((prev,))
+        await step()
+    except asyncio.CancelledError:
+        if isinstance(work, asyncio.Future):
+            work.cancel()
+        raise

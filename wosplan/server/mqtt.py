@@ -55,7 +55,7 @@ from paho.mqtt.properties import Properties
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from wosplan.errors import ConfigError, PayloadTooLargeError, ValidationError, WosplanError
-from wosplan.server.envelope import BODIES, MOTION_TYPES, dumps, err_frame, load_object, ok_frame
+from wosplan.server.envelope import BODIES, MOTION_TYPES, after_lane, dumps, err_frame, load_object, ok_frame
 from wosplan.server.schemas import parse
 
 if TYPE_CHECKING:
@@ -688,13 +688,7 @@ class MqttBridge:
 
         async def ordered() -> None:
             try:
-                if prev is not None and not prev.done():
-                    await asyncio.wait((prev,))
-                await step()
-            except asyncio.CancelledError:
-                if isinstance(work, asyncio.Future):
-                    work.cancel()
-                raise
+                await after_lane(prev, step, work)
             finally:
                 self._in_flight -= 1
                 for counts, name in ((self._per_lane, lane), (self._per_requester, reply)):

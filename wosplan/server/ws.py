@@ -43,9 +43,9 @@ from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
 from wosplan.server.auth import unauthorized, websocket_authorized
 from wosplan.server.daemon import Daemon
 from wosplan.server.envelope import BODIES as _BODIES
+from wosplan.server.envelope import after_lane, load_object
 from wosplan.server.envelope import dumps as _dumps
 from wosplan.server.envelope import err_frame as _err
-from wosplan.server.envelope import load_object
 from wosplan.server.envelope import ok_frame as _ok
 from wosplan.server.errors import error_body
 from wosplan.server.metrics import ServerCounters
@@ -339,17 +339,7 @@ class Connection:
         """
         prev = self.lanes.get(lane)
 
-        async def ordered() -> None:
-            try:
-                if prev is not None and not prev.done():
-                    await asyncio.wait((prev,))
-                await step()
-            except asyncio.CancelledError:
-                if isinstance(work, asyncio.Future):
-                    work.cancel()
-                raise
-
-        task = asyncio.create_task(ordered())
+        task = asyncio.create_task(after_lane(prev, step, work))
         self.lanes[lane] = task
         self.tasks.add(task)
         task.add_done_callback(self.tasks.discard)
