@@ -108,21 +108,8 @@ class IKSolver:
                 residual_pos [m], residual_rot [rad]).
         """
         R, p, seed = self._check_inputs(R, p, seed, index)
-        key = R.tobytes() + p.tobytes()
-        cached = self._cache.get(key)
-        if cached is not None and float(np.abs(cached - seed).max()) <= self.settings.max_branch_jump:
-            self._cache.move_to_end(key)
-            self.cache_hits += 1
-            return cached.copy()
-        self.cache_misses += 1
-        self._check_target(R, p, index)
-        q = self._solve_uncached(R, p, seed, index)
-        if self.settings.cache_size > 0:
-            self._cache[key] = q.copy()
-            self._cache.move_to_end(key)
-            while len(self._cache) > self.settings.cache_size:
-                self._cache.popitem(last=False)
-        return q
+        q = self._cached(R, p, seed)
+        return q.copy() if q is not None else self._solve_new(R, p, seed, index)
 
     def solve_path(self, targets: list[tuple[np.ndarray, np.ndarray]], seed: np.ndarray) -> np.ndarray:
         """Solve consecutive poses, each seeded with the previous solution (the first with ``seed``).
@@ -137,27 +124,31 @@ class IKSolver:
             UnreachableError, OutOfWorkspaceError, ValidationError: as :meth:`solve`.
         """
         prev = self._vector(seed, "seed", None)
+        Rs, ps = self._check_path(targets, prev)
         out = np.empty((len(targets), self.dof))
         limit = self.settings.max_branch_jump
-        for i, (R, p) in enumerate(targets):
-            q = self.solve(R, p, prev, index=i)
-            diff = np.abs(q - prev)
-            j = int(np.argmax(diff))
-            if diff[j] > limit:
-                frm = "the start configuration" if i == 0 else f"waypoint {i - 1}"
-                raise BranchJumpError(
-                    f"waypoint {i}: IK solution jumps {diff[j]:.3f} rad on joint {self._names[j]} "
-                    f"from {frm}, "
-                    f"more than max_branch_jump {limit} rad (the pose needs another IK branch; add "
-                    f"intermediate waypoints or move in joint space)",
-                    waypoint=i,
-                    joint=j,
-                    joint_name=self._names[j],
-                    jump=float(diff[j]),
-                    threshold=limit,
-                )
+        for i in range(len(targets)):
+            R, p = Rs[i], ps[i]
+            q = self._cached(R, p, prev)  # within max_branch_jump of prev: no check needed
+            if q is None:
+                q = self._solve_new(R, p, prev, i)
+                diff = np.abs(q - prev)
+                j = int(np.argmax(diff))
+                if diff[j] > limit:
+                    frm = "the start configuration" if i == 0 else f"waypoint {i - 1}"
+                    raise BranchJumpError(
+                        f"waypoint {i}: IK solution jumps {diff[j]:.3f} rad on joint {self._names[j]} "
+                        f"from {frm}, "
+                        f"more than max_branch_jump {limit} rad (the pose needs another IK branch; add "
+                        f"intermediate waypoints or move in joint space)",
+                        waypoint=i,
+                        joint=j,
+                        joint_name=self._names[j],
+                        jump=float(diff[j]),
+                        threshold=limit,
+                    )
             out[i] = q
-            prev = q
+            prev = out[i]
         return out
 
     def clear_cache(self) -> None:
@@ -165,6 +156,45 @@ class IKSolver:
         self._cache.clear()
 
     # -- internals ------------------------------------------------------------------------------
+    def _cached(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
+        """The cached solution of (R, p) when it is on seed's branch (within max_branch_jump), else
+        None. R, p: contiguous float arrays (the key is their bytes)."""
+        key = R.tobytes() + p.tobytes()
+        q = self._cache.get(key)
+        if q is None or float(np.abs(q - seed).max()) > self.settings.max_branch_jump:
+            return None
+        self._cache.move_to_end(key)
+        self.cache_hits += 1
+        return q
+
+    def _solve_new(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, index: int) -> np.ndarray:
+        self.cache_misses += 1
+        self._check_target(R, p, index)
+        q = self._solve_uncached(R, p, seed, index)
+        if self.settings.cache_size > 0:
+            key = R.tobytes() + p.tobytes()
+            self._cache[key] = q.copy()
+            self._cache.move_to_end(key)
+            while len(self._cache) > self.settings.cache_size:
+                self._cache.popitem(last=False)
+        return q
+
+    def _check_path(self, targets: list[tuple[np.ndarray, np.ndarray]], seed: np.ndarray):
+        """All targets as (N, 3, 3) and (N, 3) float arrays, checked at once (the streaming hot
+        path); on any problem the per-waypoint check names the culprit."""
+        n = len(targets)
+        try:
+            Rs = np.array([t[0] for t in targets], dtype=float)
+            ps = np.array([t[1] for t in targets], dtype=float)
+        except (ValueError, TypeError, IndexError):
+            Rs = ps = None
+        shaped = Rs is not None and Rs.shape == (n, 3, 3) and ps.shape == (n, 3)
+        if not (shaped and np.isfinite(Rs).all() and np.isfinite(ps).all()):
+            for i, (R, p) in enumerate(targets):
+                self._check_inputs(R, p, seed, i)
+            raise ValidationError("targets must be (rotation (3, 3), position (3,)) pairs", field="pose")
+        return Rs, ps
+
     def _vector(self, x: np.ndarray, name: str, index: int | None) -> np.ndarray:
         arr = np.asarray(x, dtype=float)
         if arr.shape != (self.dof,) or not np.isfinite(arr).all():

@@ -12,6 +12,7 @@ robot's base frame.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from numbers import Real
 from typing import Any
@@ -71,7 +72,10 @@ def _numbers(obj: Any, n: int, field: str, index: int | None) -> np.ndarray:
                 raise _fail(
                     f"{field}[{i}] must be a number, got {type(v).__name__}", f"{field}[{i}]", index, v
                 )
-        arr = np.array(obj, dtype=float)
+        try:
+            arr = np.array(obj, dtype=float)
+        except OverflowError:
+            raise _fail(f"{field} has a number too large for a float", field, index, obj) from None
     bad = np.nonzero(~np.isfinite(arr))[0]
     if bad.size:
         i = int(bad[0])
@@ -119,6 +123,13 @@ def parse_pose(obj: Any, index: int | None = None) -> tuple[np.ndarray, np.ndarr
         ValidationError: wrong type or length, non-finite number, zero-norm quaternion, unknown key;
             ``details.field`` names the offending part.
     """
+    if type(obj) is list and len(obj) == 6:
+        # the wire's common form, all plain numbers: checked in Python (numpy's per-call cost is
+        # most of a pose's parse on the streaming path); anything else takes the checks below
+        if all(type(v) is float or (type(v) is int and abs(v) < 2**53) for v in obj):
+            x, y, z, roll, pitch, yaw = (float(v) for v in obj)
+            if math.isfinite(x + y + z + roll + pitch + yaw):
+                return rpy_to_matrix(roll, pitch, yaw), np.array((x, y, z))
     if isinstance(obj, Mapping):
         keys = set(obj)
         missing = {"position", "quaternion"} - keys

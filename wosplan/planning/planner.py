@@ -138,6 +138,7 @@ class Planner:
         #: QP structures by durations (:mod:`wosplan.planning.cache`)
         self.structures: ByteLRU[QPStructure] = ByteLRU(opts.cache_bytes)
         self.tail = TailPolicy()
+        self.warmed = 0  # structures built ahead of use (:meth:`warm`)
         self._with_jerk = limits.j_max is not None
         self._hull_bounds = hull_bounds(limits, self.degree + 1, self._with_jerk)
 
@@ -164,6 +165,19 @@ class Planner:
             )
             self.structures.put(key, st, st.nbytes())
         return st
+
+    def warm(self, durations: np.ndarray) -> bool:
+        """Build the structure for ``durations`` with its fast maps, unless cached (idle time: a
+        stream's next request then finds it ready). Not a lookup: ``warmed`` counts these builds,
+        the cache's hits and misses stay the requests'. Returns whether it built one."""
+        D = np.asarray(durations, dtype=float)
+        if self.structures.peek(D.tobytes()) is not None:
+            return False
+        st = QPStructure(D, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks)
+        st.fast_maps(warm=True)
+        self.structures.put(D.tobytes(), st, st.nbytes())
+        self.warmed += 1
+        return True
 
     def validate(
         self, initial: np.ndarray, waypoints: np.ndarray, durations: np.ndarray, policy: str
@@ -215,13 +229,16 @@ class Planner:
             budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
+        stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1])
         # tail's first look is fast-path only: a stream's buffer nearly always breaks a limit in its
         # last (stop) segment, and proving that with the QP would cost more than the tail search
-        first = solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
-        if first.ok:
+        out = self.tail.predicted(solve_at, D, np.vstack((init[:1], W)), stop) if policy == "tail" else None
+        first = None if out is not None else solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
+        if first is None:
+            pass
+        elif first.ok:
             out = Outcome(D, first)
         elif policy == "tail":
-            stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1])
             out = self.tail.run(solve_at, D, first, stop)
         elif policy == "stretch":
             out = policies.stretch(solve_at, D, first)
@@ -359,7 +376,7 @@ class Planner:
                     X[:, j] = res.x
                     continue
             if look.locate:
-                error = self._describe(st, j, vals[:, j], lo[:, j], hi[:, j])
+                error = st.violation(self.limits, j, vals[:, j], lo[:, j], hi[:, j])
             else:
                 error = InfeasibleError("infeasible", joint=int(j))
             break
@@ -376,25 +393,3 @@ class Planner:
         # a failure with the budget spent: the searches stop (a success never pays for the check)
         out = error is not None and req.budget is not None and req.budget.out()
         return Attempt(error is None, X, paths, error, effort, tables, searched, out)
-
-    def _describe(self, st: QPStructure, j: int, vals, lo, hi) -> InfeasibleError:
-        """An InfeasibleError naming the joint, segment and limit that binds worst."""
-        span = np.maximum(np.abs(hi), 1e-12)
-        excess = np.maximum(vals - hi, lo - vals) / span
-        row = int(np.argmax(excess))
-        limit, seg, t, factor = st.unscale_row(row)
-        value = float(vals[row] * factor)
-        bound = float((hi[row] if vals[row] > hi[row] else lo[row]) * factor)
-        name = self.limits.joint_name(j)
-        return InfeasibleError(
-            f"{name} cannot meet its {limit} limit in segment {seg}: the plan needs {value:.6g} at "
-            f"t = {t:.3f} s but the limit is {bound:.6g}",
-            joint=int(j),
-            joint_name=name,
-            segment=seg,
-            limit=limit,
-            value=value,
-            bound=bound,
-            min_scale=None,
-            time=t,
-        )

@@ -250,6 +250,34 @@ class TailPolicy:
         self.last_applied = out.applied
         return out
 
+    def predicted(self, solve_at: SolveAt, D: np.ndarray, points: np.ndarray, stop: Stop) -> Outcome | None:
+        """One fast-path trial at the tail the stopping bound predicts from the waypoints alone,
+        before any other look: a live stream's buffer ends at rest, so its last segment nearly
+        always needs a tail, and this settles the request in one trial instead of two (the
+        request's own look, then the tail's). None when the bound predicts no tail, while the
+        stream is catching up (its first segments bind, see :meth:`_choose`), or when the trial
+        fails: the caller then looks at the request's durations as without it.
+
+        points: (N + 1, dof) the start position and the waypoints. The velocity at the last
+        junction is the finite difference across it (the equality optimum's own is only known
+        after the look this saves); :func:`search_tail` sizes the tail with the same bound.
+        """
+        n = D.size
+        if self.last_applied == "stretch" or n < 2:
+            return None
+        v = np.abs(points[-1] - points[-3]) / (D[-1] + D[-2])
+        need = float(np.max(3.0 * v / stop.a_max))
+        if need <= D[-1]:
+            return None
+        k_max = max(1, min(int(MAX_TAIL / stop.dt), math.ceil(max(1.0, 4.0 * need) / stop.dt)))
+        k = tail_candidates(min(math.ceil((need - D[-1]) / stop.dt), k_max), k_max)[0]
+        Dk = _with_tail(D, stop.dt, k)
+        att = solve_at(Dk, FAST_TRIAL)
+        if not att.ok:
+            return None
+        self.last_applied = "tail"
+        return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), 1)
+
     def _choose(self, solve_at: SolveAt, D: np.ndarray, first, stop: Stop) -> Outcome:
         # a stream that needed a stretch last time is catching up: its first segments bind, so the
         # longest tail is tried first (one trial when, as usual then, even that fails)

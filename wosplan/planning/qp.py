@@ -42,7 +42,7 @@ import scipy.linalg.lapack
 import scipy.sparse as sp
 import scipy.sparse.linalg
 
-from wosplan.errors import SolverError
+from wosplan.errors import InfeasibleError, SolverError
 from wosplan.planning.cache import ByteLRU
 from wosplan.planning.spline import SPLINE_MAX_SPREAD, clamped_quintic_spline
 
@@ -729,6 +729,29 @@ class QPStructure:
         lo, hi, lo_t, hi_t = (np.repeat(x[seq], counts, axis=0) for x in parts)
         return lo, hi, lo_t, hi_t
 
+    def violation(self, limits, j: int, vals: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> InfeasibleError:
+        """An InfeasibleError naming the joint ``j``, segment and limit that binds worst, from its
+        sample-row values and bounds."""
+        span = np.maximum(np.abs(hi), 1e-12)
+        excess = np.maximum(vals - hi, lo - vals) / span
+        row = int(np.argmax(excess))
+        limit, seg, t, factor = self.unscale_row(row)
+        value = float(vals[row] * factor)
+        bound = float((hi[row] if vals[row] > hi[row] else lo[row]) * factor)
+        name = limits.joint_name(j)
+        return InfeasibleError(
+            f"{name} cannot meet its {limit} limit in segment {seg}: the plan needs {value:.6g} at "
+            f"t = {t:.3f} s but the limit is {bound:.6g}",
+            joint=int(j),
+            joint_name=name,
+            segment=seg,
+            limit=limit,
+            value=value,
+            bound=bound,
+            min_scale=None,
+            time=t,
+        )
+
     def unscale_row(self, row: int) -> tuple[str, int, float, float]:
         """(limit name, segment, time [s] since the plan's start, factor to physical units) of a
         sample row (for a row between ticks, the time of the piece's start)."""
@@ -737,15 +760,15 @@ class QPStructure:
         return name, int(self.rows.segment[row]), float(self.rows.time[row]), 1.0 / self.d_ref**order
 
     # -- equality-only optimum ----------------------------------------------------------------------
-    def fast_maps(self) -> tuple[np.ndarray, int, int] | None:
+    def fast_maps(self, *, warm: bool = False) -> tuple[np.ndarray, int, int] | None:
         """``(F, rows, tables)`` for the dense case, with ``F = [S·M; T·M; M]``: one matmul ``F @ b``
         gives the sample-row values (the first ``rows`` rows), the trajectory tables (the next
         ``tables`` rows) and the coefficients (the rest) of the equality optimum straight from the
-        right-hand sides; None when large, or on a structure's first use."""
+        right-hand sides; None when large, or on a structure's first use (``warm``: build now)."""
         if self._fast_maps is None:
             # built on the second use: a structure seen once (new durations) would pay more to
             # build the maps than one request saves
-            self._uses += 1
+            self._uses += 2 if warm else 1
             S = self.dense_samples() if self._uses >= 2 and self.dense else None
             if S is None:
                 return None

@@ -26,6 +26,7 @@ from wosplan.service.robot import RobotService
 __all__ = ["Daemon", "dumps", "json_response"]
 
 access_log = logging.getLogger("wosplan.access")
+log = logging.getLogger("wosplan.server.daemon")
 
 _ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
 
@@ -140,7 +141,11 @@ class Daemon:
             executor = self.gripper_executor(svc.id)
         else:  # pragma: no cover - routes only pass the kinds above
             raise ValidationError(f"unknown operation {kind!r}", field="type")
-        return loop.run_in_executor(executor, fn)
+        fut = loop.run_in_executor(executor, fn)
+        if kind in ("rt-move-cartesian", "rt-move-joint"):
+            # queued behind the move on its thread: runs once the reply is computed (one build at most)
+            executor.submit(_idle, svc)
+        return fut
 
     def record(
         self,
@@ -197,3 +202,10 @@ class Daemon:
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
     return move_answer(fn(*args, **kwargs))
+
+
+def _idle(svc: RobotService) -> None:
+    try:
+        svc.idle()
+    except Exception:  # preparation only: a failure must not reach anyone's request
+        log.exception("idle-time preparation failed for %s", svc.id)

@@ -37,7 +37,7 @@ from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import parse_pose
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
-from wosplan.service.stream import SLOW, StreamClock, StreamTiming
+from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
 
@@ -187,6 +187,7 @@ class RobotService:
         self._motions_lock = threading.Lock()
         self._cancel_ids: set[str] = set()
         self._latest: str | None = None
+        self._warm_seed: tuple[np.ndarray, float] | None = None  # the last stream request's timing
         self._lead = SWITCH_LEAD_INITIAL  # realtime switch lead [s], adapted to observed plan times
         # metrics
         self.requests: dict[str, int] = {}
@@ -342,7 +343,10 @@ class RobotService:
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
         # the client's values identify a waypoint across requests (a stream's continuation)
-        keys = np.array([np.concatenate((R.reshape(-1), p)) for R, p in targets])
+        n = len(targets)
+        keys = np.concatenate(
+            (np.array([R for R, _ in targets]).reshape(n, 9), np.array([p for _, p in targets])), axis=1
+        )
         return self._plan_and_offer(
             W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None, keys=keys
         )
@@ -484,6 +488,10 @@ class RobotService:
             self.stream.commit(keys, timing, res.index, motion_id)
         else:
             self.stream.forget()
+        # a stream's next request will likely differ by a tick of phase or a tail step: idle()
+        # builds those structures between requests
+        live = policy == "tail" and timing is not None and timing.ticks is not None
+        self._warm_seed = (sol.durations, sol.tail_extension) if live else None
         w = SWITCH_LEAD_WEIGHT
         target = SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN
         self._lead = min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, (1.0 - w) * self._lead + w * target))
@@ -529,6 +537,20 @@ class RobotService:
             if sol.found and sol.applied != "stretch":
                 return Wd, Dd, sol, drop
         return W, D, first, 0
+
+    def idle(self) -> bool:
+        """Idle-time work on the planning thread (the daemon queues it behind every move): build at
+        most one QP structure that a live stream's next request will likely need
+        (:func:`~wosplan.service.stream.neighbours`, :meth:`Planner.warm`), so that it finds it
+        cached. Returns whether it built one."""
+        seed = self._warm_seed
+        if seed is None:
+            return False
+        for D in neighbours(seed[0], seed[1], self.config.control_hz):
+            if self.planner.warm(D):
+                return True
+        self._warm_seed = None  # all cached
+        return False
 
     def _active_latest(self) -> str | None:
         """The newest motion's id while it is active (a stream's previous request), else None."""
@@ -642,6 +664,7 @@ class RobotService:
             "ik_cache_misses": self.ik.cache_misses,
             "plan_cache_hits": self.planner.cache_hits,
             "plan_cache_misses": self.planner.cache_misses,
+            "plan_cache_warmed": self.planner.warmed,
             "stream_continued": self.stream.continued,
             "dispatcher": self.dispatcher.metrics(),
         }

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MAX_AHEAD", "MAX_LATE", "SLOW", "StreamClock", "StreamTiming"]
+__all__ = ["MAX_AHEAD", "MAX_LATE", "SLOW", "StreamClock", "StreamTiming", "neighbours"]
 
 #: How much later [s] than the continued schedule a request's own durations may put its last
 #: waypoint (counted from its switch tick: the request arrived late). The shared waypoints keep
@@ -187,3 +187,30 @@ class StreamClock:
             kept = ticks[keep]
         D = np.diff(np.concatenate(([switch], kept))) * self.dt
         return StreamTiming(keep, D, int(ticks.size - keep.sum()), shift, ticks)
+
+
+def neighbours(durations: np.ndarray, tail_extension: float, control_hz: float) -> list[np.ndarray]:
+    """The duration vectors a stream's next request will most likely plan with, given this one's
+    (on the grid, ``tail_extension`` [s] added to the last segment by the ``tail`` policy): the
+    first segment a tick shorter or longer (the switch tick's phase moves with reply delays), and
+    the tail one power-of-two step longer or shorter (the operator speeds up or slows down). Built
+    with the same float operations as the stream timing and the tail policy, so that they are the
+    very bytes those will look up. Empty off the grid."""
+    dt = 1.0 / control_hz
+    ticks = np.rint(np.asarray(durations) * control_hz).astype(np.int64)
+    ext = round(tail_extension * control_hz)
+    if not np.allclose(ticks * dt, durations, rtol=_TICK_RTOL, atol=0.0) or ext < 0 or ticks[-1] - ext < 1:
+        return []
+    base = ticks.copy()
+    base[-1] -= ext
+    out = []
+    for first, k in ((-1, ext), (1, ext), (0, 2 * ext if ext else 1), (0, ext // 2)):
+        t = base.copy()
+        t[0] += first
+        if t[0] < 1 or (first == 0 and k == ext):
+            continue
+        D = t * dt
+        if k:
+            D[-1] = D[-1] + k * dt  # as the tail policy lengthens: the same bytes
+        out.append(D)
+    return out
