@@ -156,6 +156,24 @@ def test_teleop_sliding_buffer_hits_the_cache(models):
     assert solver.cache_misses == 20 and solver.cache_hits == 16 * 5 - 20
 
 
+def test_solve_path_hits_are_copies_and_bad_targets_name_their_waypoint(models):
+    m = models["fr3"]
+    solver = IKSolver(m)
+    home = m.config.home
+    poses = [m.fk_rp(home + d) for d in (0.01, 0.02, 0.03)]
+    first = solver.solve_path(poses, home)
+    again = solver.solve_path(poses, home)
+    assert solver.cache_hits == 3
+    np.testing.assert_array_equal(first, again)
+    again[:] = 0.0
+    np.testing.assert_array_equal(solver.solve_path(poses, home), first)  # the cache kept its own
+    R, p = poses[1]
+    for bad in ((R, np.array([0.3, np.nan, 0.5])), (R[:2], p), (R, p[:2])):
+        with pytest.raises(ValidationError) as ei:
+            solver.solve_path([poses[0], bad, poses[2]], home)
+        assert ei.value.details["waypoint"] == 1
+
+
 def test_multi_turn_joint_returns_solution_nearest_the_seed(models):
     m = models["ur5"]
     solver = IKSolver(m)

@@ -66,6 +66,7 @@ def test_round_trip_list_and_quaternion():
         ([0, 0, 0, float("inf"), 0, 0], "pose[3]"),
         ([0, 0, "1", 0, 0, 0], "pose[2]"),
         ([True, 0, 0, 0, 0, 0], "pose[0]"),
+        ([0, 10**400, 0, 0, 0, 0], "pose"),
         ("0 0 0 0 0 0", "pose"),
         (None, "pose"),
         ({"position": [0, 0, 0], "quaternion": [0, 0, 0, 0]}, "pose.quaternion"),
@@ -84,3 +85,14 @@ def test_bad_poses_raise_validation_error_with_field_and_index(pose, field):
     assert err.details["field"] == field
     assert err.details["waypoint"] == 7
     assert "waypoint 7" in err.message and "[x, y, z, roll, pitch, yaw]" in err.message
+
+
+@pytest.mark.parametrize(
+    "pose", [[0.3, -0.1, 0.5, 3.1, 0.2, -1.0], [1, 0, 2, 0, 1, 0], [0.1, 2, 0.3, 1, 0.5, 2**52]]
+)
+def test_the_plain_list_form_parses_as_the_general_one(pose):
+    R, p = parse_pose(pose)
+    R_ref, p_ref = parse_pose(np.array(pose, dtype=float))  # an array takes the general checks
+    np.testing.assert_array_equal(R, R_ref)
+    np.testing.assert_array_equal(p, p_ref)
+    assert p.dtype == float and R.shape == (3, 3)

@@ -159,3 +159,44 @@ def test_tail_falls_back_to_the_smallest_stretch_on_its_one_percent_grid_whateve
     assert other.tail.last_stretch_k > k + 20  # its grid search starts far from this request's answer
     again = other.solve(init, W, D, policy="tail")
     assert again.applied == "stretch" and again.scale == sol.scale
+
+
+def test_a_stream_request_settles_in_one_trial_at_the_predicted_tail() -> None:
+    planner, init, W, D = _stream_request()
+    trials: list[np.ndarray] = []
+    attempt = planner._attempt
+    planner._attempt = lambda req, Dk, look: trials.append(Dk.copy()) or attempt(req, Dk, look)  # type: ignore[method-assign]
+    sol = planner.solve(init, W, D, policy="tail")
+    assert sol.found and sol.applied == "tail" and sol.scale == 1.0
+    # the only trial was the tail itself: the request's own durations were never looked at
+    assert len(trials) == 1 and trials[0].tobytes() == sol.durations.tobytes()
+    k = round(sol.tail_extension * FC)
+    assert k >= 1 and k & (k - 1) == 0
+    assert max(limit_excess(sol.trajectory, planner.limits, FC).values()) <= 1e-5
+    assert max(condition_residuals(sol.trajectory, init, W).values()) <= 1e-6
+
+
+def test_the_tail_prediction_stays_out_of_the_way_when_no_tail_is_needed() -> None:
+    planner, init, _, D = _stream_request()
+    slow = init.copy()
+    slow[1] *= 0.05
+    Ws = slow[0] + np.cumsum(D * 20)[:, None] * slow[1][None, :]  # 1 s segments: nothing binds
+    sol = planner.solve(slow, Ws, D * 20, policy="tail")
+    assert sol.found and sol.applied == "none" and sol.tail_extension == 0.0
+    np.testing.assert_array_equal(sol.durations, D * 20)
+
+
+def test_warm_builds_a_structure_ahead_of_use_without_counting_a_lookup() -> None:
+    planner, init, W, D = _stream_request()
+    Dk = D.copy()
+    Dk[-1] = D[-1] + 4 * (1.0 / FC)
+    assert planner.warm(Dk) and planner.warmed == 1
+    assert (planner.cache_hits, planner.cache_misses) == (0, 0)
+    assert not planner.warm(Dk) and planner.warmed == 1  # cached: nothing built
+    st = planner.structures.peek(Dk.tobytes())
+    assert st is not None and st._fast_maps is not None  # ready for the fast path on first use
+    att = planner.attempt(init, W, Dk)  # one attempt at these durations
+    assert (planner.cache_hits, planner.cache_misses) == (1, 0)
+    ref = Planner(planner.limits, degree=5, control_hz=FC).attempt(init, W, Dk)
+    assert att.ok == ref.ok
+    np.testing.assert_allclose(att.X, ref.X, atol=1e-12)

@@ -97,6 +97,7 @@ def _stream(served: Served, form: str, pattern: str, rate: float) -> dict[str, A
         "home": home,
         "t0": t0,
         "steady": {m: after[m] - counters[m] for m in _COUNTERS},
+        "total": after,
         "trace": served.trace("fr3", 60.0),
     }
 
@@ -106,6 +107,7 @@ _COUNTERS = (
     "wosplan_plan_cache_misses_total",
     "wosplan_ik_cache_hits_total",
     "wosplan_ik_cache_misses_total",
+    "wosplan_plan_cache_warmed_total",
 )
 
 
@@ -176,6 +178,8 @@ def test_stream_on_the_grid(served: Served, form: str, pattern: str, rate: float
     # a steady stream's structures come from a small set; 4 of 5 poses were in the previous request
     assert plan_hits > 0.95
     assert ik_hits >= 0.79
+    # the hits are lookups that found the structure; what was built between requests is counted apart
+    assert run["total"]["wosplan_plan_cache_warmed_total"] > 0
     lim = limits_of(served.cell, "fr3")
     _between_ticks(run["installed"], lim)
     # the stream stopped: at rest at the last pose's joints, within the limits all the way

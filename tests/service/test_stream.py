@@ -110,3 +110,32 @@ def test_a_slow_arm_moves_a_late_started_stream_onto_a_quicker_reply() -> None:
     t = clock.durations(_keys(1), np.full(5, 0.04), 102, "m1", slow=True)
     assert t.shift is None and t.ticks[0] == 106
     assert clock.durations(_keys(1), np.full(5, 0.04), 103, "m1", slow=True).shift == 1
+
+
+def test_neighbours_are_the_bytes_the_next_request_looks_up() -> None:
+    from wosplan.planning.policies import _with_tail
+    from wosplan.service.stream import neighbours
+
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")
+    now = clock.durations(_keys(1), np.full(5, 0.04), 104, "m1")  # first segment 4 ticks
+    tailed = _with_tail(now.durations, 1.0 / HZ, 4)
+    near = {d.tobytes() for d in neighbours(tailed, 4 / HZ, HZ)}
+    assert tailed.tobytes() not in near  # itself is cached already
+    # the next request one tick earlier or later (its reply delay moved the switch tick), with
+    # the same tail, or the same phase with the tail one step longer or shorter
+    for switch, k in ((105, 4), (103, 4), (104, 8), (104, 2)):
+        t = clock.durations(_keys(1), np.full(5, 0.04), switch, "m1")
+        assert _with_tail(t.durations, 1.0 / HZ, k).tobytes() in near, (switch, k)
+    assert neighbours(np.array([0.0401, 0.04]), 0.0, HZ) == []  # off the grid: nothing to guess
+
+
+def test_switch_lead_follows_the_plan_times_but_not_one_stall() -> None:
+    from wosplan.service.robot import SWITCH_LEAD_MAX, SWITCH_LEAD_MIN, switch_lead
+
+    steady = [0.0005] * 15
+    lead = switch_lead(steady)
+    assert SWITCH_LEAD_MIN <= lead < 0.004
+    assert switch_lead([*steady, 0.3]) == lead  # one stalled plan: the next switch ticks stay near
+    assert switch_lead(steady[:10] + [0.008] * 6) > 0.02  # a slower machine: the lead grows
+    assert switch_lead([1.0] * 16) == SWITCH_LEAD_MAX

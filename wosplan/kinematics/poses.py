@@ -83,6 +83,11 @@ def _numbers(obj: Any, n: int, field: str, index: int | None) -> np.ndarray:
     return arr
 
 
+def _plain(v: Any) -> bool:
+    """A float, or an int a float holds exactly (never a bool)."""
+    return type(v) is float or (type(v) is int and abs(v) < 2**53)
+
+
 def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """``Rz(yaw) · Ry(pitch) · Rx(roll)`` as a (3, 3) array (angles in rad)."""
     return np.asarray(pin.rpy.rpyToMatrix(float(roll), float(pitch), float(yaw)))
@@ -123,13 +128,12 @@ def parse_pose(obj: Any, index: int | None = None) -> tuple[np.ndarray, np.ndarr
         ValidationError: wrong type or length, non-finite number, zero-norm quaternion, unknown key;
             ``details.field`` names the offending part.
     """
-    if type(obj) is list and len(obj) == 6:
-        # the wire's common form, all plain numbers: checked in Python (numpy's per-call cost is
-        # most of a pose's parse on the streaming path); anything else takes the checks below
-        if all(type(v) is float or (type(v) is int and abs(v) < 2**53) for v in obj):
-            x, y, z, roll, pitch, yaw = (float(v) for v in obj)
-            if math.isfinite(x + y + z + roll + pitch + yaw):
-                return rpy_to_matrix(roll, pitch, yaw), np.array((x, y, z))
+    # the wire's common form, all plain numbers: checked in Python (numpy's per-call cost is most
+    # of a pose's parse on the streaming path); anything else takes the checks below
+    if type(obj) is list and len(obj) == 6 and all(_plain(v) for v in obj):
+        x, y, z, roll, pitch, yaw = (float(v) for v in obj)
+        if math.isfinite(x + y + z + roll + pitch + yaw):
+            return rpy_to_matrix(roll, pitch, yaw), np.array((x, y, z))
     if isinstance(obj, Mapping):
         keys = set(obj)
         missing = {"position", "quaternion"} - keys

@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -39,7 +39,7 @@ from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solut
 from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
 
-__all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits"]
+__all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits", "switch_lead"]
 
 log = logging.getLogger("wosplan.service")
 
@@ -48,10 +48,13 @@ _TERMINAL = frozenset(MOTION_STATUSES[1:])
 
 # -- the switch lead: how far ahead of now a request reserves its switch tick ---------------------
 # A plan must be offered before its reserved tick passes (else it is planned again, later). The
-# lead follows the observed plan time dt: an exponential average (weight SWITCH_LEAD_WEIGHT) of
-# SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN, kept within [SWITCH_LEAD_MIN, SWITCH_LEAD_MAX]. A
-# plan that missed its tick is retried with max(2 * lead, 2 * dt + LATE_RETRY_MARGIN), at most
-# OFFER_ATTEMPTS times. In lockstep the tick is held while planning, so the lead never matters.
+# lead covers SWITCH_LEAD_PLANS times a high quantile (SWITCH_LEAD_QUANTILE) of the last
+# SWITCH_LEAD_WINDOW plan times, plus SWITCH_LEAD_MARGIN, within [SWITCH_LEAD_MIN, SWITCH_LEAD_MAX]:
+# a quantile rather than an average, so that one stalled plan (a CPU hiccup) does not push the
+# switch ticks of the next requests far ahead, which would make their first segments short and
+# their plans hard. A plan that missed its tick is retried with max(2 * lead, 2 * dt +
+# LATE_RETRY_MARGIN), at most OFFER_ATTEMPTS times. In lockstep the tick is held while planning,
+# so the lead never matters.
 SWITCH_LEAD_INITIAL = 0.003
 """[s] lead of the first request."""
 SWITCH_LEAD_MIN = 0.002
@@ -59,15 +62,29 @@ SWITCH_LEAD_MIN = 0.002
 SWITCH_LEAD_MAX = 0.05
 """[s] largest lead, so that a motion never starts much later than its request."""
 SWITCH_LEAD_PLANS = 3.0
-"""Plan times the lead covers (a plan up to this much slower than the average still makes its tick)."""
+"""Plan times the lead covers (a plan up to this much slower than the quantile still makes its tick)."""
 SWITCH_LEAD_MARGIN = 0.001
 """[s] added to the plan times."""
-SWITCH_LEAD_WEIGHT = 0.1
-"""Weight of the latest plan time in the lead's average."""
+SWITCH_LEAD_WINDOW = 16
+"""Recent plan times the lead is taken from."""
+SWITCH_LEAD_QUANTILE = 0.85
+"""Quantile of those plan times the lead covers (of 16: the third largest)."""
 LATE_RETRY_MARGIN = 0.002
 """[s] added to twice the plan time for the lead of a retry after a missed tick."""
 OFFER_ATTEMPTS = 6
 """Plans tried before a request fails with SolverError (the daemon is overloaded)."""
+
+WARM_DONE_MAX = 256
+"""Stream timings remembered as having every neighbour built (:meth:`RobotService.idle`)."""
+
+
+def switch_lead(plan_times: Sequence[float]) -> float:
+    """The switch lead [s] for recent plan times [s] (newest last; see the constants above)."""
+    recent = sorted(list(plan_times)[-SWITCH_LEAD_WINDOW:])
+    if not recent:
+        return SWITCH_LEAD_INITIAL
+    high = recent[int(SWITCH_LEAD_QUANTILE * (len(recent) - 1))]
+    return min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, SWITCH_LEAD_PLANS * high + SWITCH_LEAD_MARGIN))
 
 #: Histogram buckets for IK and planning times [s].
 _TIME_BUCKETS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2, 0.5, 1.0, 5.0)
@@ -188,7 +205,9 @@ class RobotService:
         self._cancel_ids: set[str] = set()
         self._latest: str | None = None
         self._warm_seed: tuple[np.ndarray, float] | None = None  # the last stream request's timing
+        self._warm_done: set[bytes] = set()  # durations whose neighbours are all built
         self._lead = SWITCH_LEAD_INITIAL  # realtime switch lead [s], adapted to observed plan times
+        self._plan_times: deque[float] = deque(maxlen=SWITCH_LEAD_WINDOW)
         # metrics
         self.requests: dict[str, int] = {}
         self.errors: dict[str, int] = {}
@@ -492,9 +511,8 @@ class RobotService:
         # builds those structures between requests
         live = policy == "tail" and timing is not None and timing.ticks is not None
         self._warm_seed = (sol.durations, sol.tail_extension) if live else None
-        w = SWITCH_LEAD_WEIGHT
-        target = SWITCH_LEAD_PLANS * dt + SWITCH_LEAD_MARGIN
-        self._lead = min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, (1.0 - w) * self._lead + w * target))
+        self._plan_times.append(dt)
+        self._lead = switch_lead(self._plan_times)
         self.plan_time.observe(t_plan)
         self._latest = motion_id
         self._emit(motion_id, "active")
@@ -544,12 +562,16 @@ class RobotService:
         (:func:`~wosplan.service.stream.neighbours`, :meth:`Planner.warm`), so that it finds it
         cached. Returns whether it built one."""
         seed = self._warm_seed
-        if seed is None:
-            return False
+        self._warm_seed = None
+        if seed is None or seed[0].tobytes() in self._warm_done:
+            return False  # (a steady stream: answered here without touching numpy)
         for D in neighbours(seed[0], seed[1], self.config.control_hz):
             if self.planner.warm(D):
+                self._warm_seed = seed  # the rest next time
                 return True
-        self._warm_seed = None  # all cached
+        if len(self._warm_done) >= WARM_DONE_MAX:
+            self._warm_done.clear()  # (structures may have been evicted since)
+        self._warm_done.add(seed[0].tobytes())
         return False
 
     def _active_latest(self) -> str | None:

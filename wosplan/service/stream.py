@@ -153,29 +153,29 @@ class StreamClock:
         n, m_prev = keys.shape[0], prev.keys.shape[0]
         if keys.shape[1:] != prev.keys.shape[1:]:
             return None, np.empty(0, dtype=np.int64)
-        best: tuple[int, int, np.ndarray] | None = None
+        # which waypoint of this request equals which of the previous one, all pairs in one
+        # product; the shifts are then walked in Python (numpy's per-call cost would dominate)
+        same = (np.abs(keys[:, None, :] - prev.keys[None, :, :]).max(axis=2) <= MATCH_ATOL).tolist()
+        ticks, steps = prev.ticks.tolist(), k.tolist()
         late = math.floor(MAX_LATE * self.control_hz + 1e-9)
         ahead = 1 if slow else math.floor(MAX_AHEAD * self.control_hz + 1e-9)
+        best: tuple[int, int, list[int]] | None = None
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
-            # the first row alone rules out most shifts (np.allclose costs more than the plan)
-            if float(np.abs(keys[0] - prev.keys[s]).max()) > MATCH_ATOL:
-                continue
-            if m > 1 and float(np.abs(keys[1:m] - prev.keys[s + 1 : s + m]).max()) > MATCH_ATOL:
+            if not all(same[i][s + i] for i in range(m)):
                 continue
             # the shared waypoints must keep the previous request's spacing
-            if m > 1 and not np.array_equal(np.diff(prev.ticks[s : s + m]), k[1:m]):
+            if any(ticks[s + i] - ticks[s + i - 1] != steps[i] for i in range(1, m)):
                 continue
-            anchored = np.empty(n, dtype=np.int64)
-            anchored[:m] = prev.ticks[s : s + m]
-            if m < n:
-                anchored[m:] = anchored[m - 1] + np.cumsum(k[m:])
-            drift = int(anchored[-1]) - own_last  # > 0: the continued schedule is the later one
+            anchored = ticks[s : s + m]
+            for i in range(m, n):
+                anchored.append(anchored[-1] + steps[i])
+            drift = anchored[-1] - own_last  # > 0: the continued schedule is the later one
             if -late <= drift <= ahead and (best is None or abs(drift) < best[0]):
                 best = (abs(drift), s, anchored)
         if best is None:
             return None, np.empty(0, dtype=np.int64)
-        return best[1], best[2]
+        return best[1], np.array(best[2], dtype=np.int64)
 
     def _from_ticks(self, ticks: np.ndarray, switch: int, shift: int | None) -> StreamTiming:
         keep = ticks >= switch + 1
