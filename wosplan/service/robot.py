@@ -507,9 +507,10 @@ class RobotService:
             self.stream.commit(keys, timing, res.index, motion_id)
         else:
             self.stream.forget()
-        # a stream's next request will likely differ by a tick of phase or a tail step: idle()
-        # builds those structures between requests
-        live = policy == "tail" and timing is not None and timing.ticks is not None
+        # a steady stream's next request will likely differ by a tick of phase or a tail step:
+        # idle() builds those structures between requests (not while it catches up: too varied)
+        on_grid = timing is not None and timing.ticks is not None
+        live = policy == "tail" and on_grid and sol.applied != "stretch"
         self._warm_seed = (sol.durations, sol.tail_extension) if live else None
         self._plan_times.append(dt)
         self._lead = switch_lead(self._plan_times)
