@@ -414,6 +414,7 @@ def _figure_text(path: str, figs: dict[str, Any]) -> str:
         lines.append(
             f"  {timing:<5s} stretched {f['stretched']}/{f['requests']}, refused {f['refused']}, "
             f"lag {f['lag_ms']:.0f} ms, path error {f['path_error_mm']:.2f} mm, "
-            f"largest qdd step {f['qdd_step']:.3f} rad/s^2"
+            f"largest qdd step {f['qdd_step']:.3f} rad/s^2, plan p50 / p99 {f['plan_p50_ms']:.3f} / "
+            f"{f['plan_p99_ms']:.3f} ms (the clock waits while it plans)"
         )
     return "\n".join(lines)
