@@ -230,20 +230,17 @@ class Planner:
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
         stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1])
-        # tail's first look is fast-path only: a stream's buffer nearly always breaks a limit in its
-        # last (stop) segment, and proving that with the QP would cost more than the tail search
-        out = self.tail.predicted(solve_at, D, np.vstack((init[:1], W)), stop) if policy == "tail" else None
+        # tail looks fast-path only: a stream's buffer nearly always breaks a limit in its last
+        # (stop) segment, and proving that with the QP would cost more than the tail search
+        optimum = partial(self._optimum, req)
+        out = self.tail.predicted(solve_at, D, optimum, stop) if policy == "tail" else None
         first = None if out is not None else solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
-        if first is None:
-            pass
-        elif first.ok:
+        if first is not None and first.ok:
             out = Outcome(D, first)
-        elif policy == "tail":
+        elif first is not None and policy == "tail":
             out = self.tail.run(solve_at, D, first, stop)
-        elif policy == "stretch":
-            out = policies.stretch(solve_at, D, first)
-        else:
-            out = policies.reject(solve_at, D, first)
+        elif first is not None:
+            out = (policies.stretch if policy == "stretch" else policies.reject)(solve_at, D, first)
         self._resolve_search_plan(solve_at, out, req.timing)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         if budget.reason is not None and not out.attempt.ok and out.attempt.error is not None:
@@ -315,6 +312,13 @@ class Planner:
         traj = Trajectory(start_time, used, coeffs, initial_state=state, tables=att.tables)
         wp_err = float(np.abs(coeffs.sum(axis=1) - req.W).max())
         return Solution(found=True, trajectory=traj, waypoint_error=wp_err, **kw)
+
+    def _optimum(self, req: _Request, D: np.ndarray) -> np.ndarray:
+        """The equality optimum's coefficients at ``D`` (the fast path's product, no limit check)."""
+        st = self.structure(D)
+        b = st.rhs(req.init[0], req.init[1], req.init[2], req.W)
+        maps = st.fast_maps()
+        return st.rhs_optimum(b) if maps is None else maps[0][maps[1] + maps[2] :] @ b
 
     # -- one attempt at fixed durations ----------------------------------------------------------
     def _attempt(self, req: _Request, D: np.ndarray, look: Look) -> Attempt:

@@ -250,22 +250,22 @@ class TailPolicy:
         self.last_applied = out.applied
         return out
 
-    def predicted(self, solve_at: SolveAt, D: np.ndarray, points: np.ndarray, stop: Stop) -> Outcome | None:
-        """One fast-path trial at the tail the stopping bound predicts from the waypoints alone,
-        before any other look: a live stream's buffer ends at rest, so its last segment nearly
-        always needs a tail, and this settles the request in one trial instead of two (the
-        request's own look, then the tail's). None when the bound predicts no tail, while the
-        stream is catching up (its first segments bind, see :meth:`_choose`), or when the trial
-        fails: the caller then looks at the request's durations as without it.
-
-        points: (N + 1, dof) the start position and the waypoints. The velocity at the last
-        junction is the finite difference across it (the equality optimum's own is only known
-        after the look this saves); :func:`search_tail` sizes the tail with the same bound.
-        """
+    def predicted(
+        self, solve_at: SolveAt, D: np.ndarray, optimum: Callable[[np.ndarray], np.ndarray], stop: Stop
+    ) -> Outcome | None:
+        """One fast-path trial at the tail the stopping bound predicts, before any other look: a
+        live stream's buffer ends at rest, so its last segment nearly always needs a tail, and this
+        settles the request in one trial instead of two (the request's own look, then the tail's).
+        The bound reads the speed at the last junction from ``optimum(D)``, the equality optimum's
+        coefficients (a product, without the look's limit checks), as :func:`search_tail` does, so
+        the tail is the one that search would try first. None when the bound predicts no tail,
+        while the stream is catching up (its first segments bind, see :meth:`_choose`), or when the
+        trial fails: the caller then looks at the request's durations as without it."""
         n = D.size
         if self.last_applied == "stretch" or n < 2:
             return None
-        v = np.abs(points[-1] - points[-3]) / (D[-1] + D[-2])
+        X = optimum(D)
+        v = np.abs(X[(n - 1) * stop.n_coef + 1] / D[-1])
         need = float(np.max(3.0 * v / stop.a_max))
         if need <= D[-1]:
             return None
