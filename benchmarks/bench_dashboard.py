@@ -1,32 +1,40 @@
 """What an open dashboard costs the daemon: bytes per second per page, daemon CPU with 0, 1, 5 pages.
 
 Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--rate HZ]``
+or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N]``
 
 A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
-chromium pages (Playwright with ``/usr/bin/chromium``, as in tests/ui). For each page count the
+chromium pages (Playwright with ``/usr/bin/chromium`` and the flags of tests/ui: WebGL on
+SwiftShader, compositing in software, as on a machine without a GPU). For each page count the
 pages are opened and loaded (models included), then the daemon's CPU time (its process and its
-children) and the bytes every page received (WebSocket frames and HTTP bodies, as the page counts
-them in ``window.wosplanDashboard.stats()``) are measured over the same ``--seconds``. The floor is
-the daemon with no page open, measured in the same run; CPU is printed as a share of one core and
-as a ratio to that floor. Needs the test extra (playwright) and chromium.
+children), chromium's (every process of it) and the bytes every page received (WebSocket frames
+and HTTP bodies, as the page counts them in ``window.wosplanDashboard.stats()``) are measured over
+the same ``--seconds``. The floor is the daemon with no page open, measured in the same run; CPU is
+printed as a share of one core and as a ratio to that floor.
+
+``--teleop`` instead runs the FR3 teleop stream of ``wosplan bench teleop`` with each page count
+open and prints its figures beside the bare echo floor of the same run, with the daemon's and
+chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N (roughly a viewer
+on another machine). Needs the test extra (playwright) and chromium.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import httpx
 
-from wosplan.bench._common import child_pids, dispatch_metrics, spawn_daemon
+from wosplan.bench._common import child_pids, dispatch_metrics, proc_cpu, spawn_daemon, stat_fields
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "ui"))
+from ui_util import CHROMIUM, FLAGS  # the browser tests' chromium and flags
 
 
 def _stat_cpu(path: str) -> float:
@@ -43,6 +51,42 @@ def cpu_seconds(pid: int) -> tuple[float, float]:
     main thread alone: the event loop, where serving pages costs."""
     total = sum(_stat_cpu(f"/proc/{p}/stat") for p in (pid, *child_pids(pid)))
     return total, _stat_cpu(f"/proc/{pid}/task/{pid}/stat")
+
+
+def descendants(root: int) -> set[int]:
+    """Every process below ``root`` (children, their children, ...), from ``/proc``."""
+    parent: dict[int, int] = {}
+    for e in os.listdir("/proc"):
+        if e.isdigit() and (f := stat_fields(e)) is not None:
+            parent[int(e)] = int(f[1])
+    out: set[int] = set()
+    frontier = {root}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def browser_pids(daemon_pid: int) -> set[int]:
+    """The chromium processes this script started (browser, zygotes, renderers, GPU process)."""
+    mine = descendants(os.getpid()) - descendants(daemon_pid) - {daemon_pid}
+    out = set()
+    for p in mine:
+        try:
+            if "chrom" in os.readlink(f"/proc/{p}/exe"):
+                out.add(p)
+        except OSError:
+            pass
+    return out
+
+
+def browser_cpu(pids: set[int]) -> dict[int, float]:
+    return {p: c for p in pids if not math.isnan(c := proc_cpu(p))}
+
+
+def cpu_share(before: dict[int, float], after: dict[int, float], dt: float) -> float:
+    """CPU of the processes alive at both ends over ``dt`` [s], as a share of one core."""
+    return sum(after[p] - before[p] for p in after if p in before) / dt
 
 
 def dispatch_figures(url: str) -> dict[str, dict]:
@@ -75,9 +119,10 @@ def page_counts(pages: list[Any]) -> list[tuple[float, float, float, float]]:
 
 def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, float]:
     b0, m0 = page_counts(pages), dispatch_figures(url)
-    (c0, l0), t0 = cpu_seconds(pid), time.monotonic()
+    pids = browser_pids(pid)
+    (c0, l0), t0, r0 = cpu_seconds(pid), time.monotonic(), browser_cpu(pids)
     time.sleep(seconds)
-    (c1, l1), t1 = cpu_seconds(pid), time.monotonic()
+    (c1, l1), t1, r1 = cpu_seconds(pid), time.monotonic(), browser_cpu(pids)
     b1, m1 = page_counts(pages), dispatch_figures(url)
     dt = t1 - t0
     n = max(len(pages), 1)
@@ -87,7 +132,7 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
 
     robots = [r for r in m1 if r in m0]
     return {
-        "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt,
+        "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt, "browser_cpu": cpu_share(r0, r1, dt),
         "ws_bytes": rate(0), "ws_frames": rate(1), "http_bytes": rate(2),
         "ticks": sum(m1[r]["ticks"] - m0[r]["ticks"] for r in robots),
         "missed": sum(m1[r]["missed_ticks"] - m0[r]["missed_ticks"] for r in robots),
@@ -95,20 +140,35 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
     }  # fmt: skip
 
 
-def open_pages(browser: Any, url: str, pages: list[Any], n: int) -> None:
+def open_pages(browser: Any, url: str, pages: list[Any], n: int, query: str = "") -> None:
     """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
     while len(pages) > n:
         pages.pop().close()
     while len(pages) < n:
         p = browser.new_page(viewport={"width": 1280, "height": 800})
-        p.goto(f"{url}/ui/")
+        p.goto(f"{url}/ui/{query}")
         p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120_000)
         pages.append(p)
 
 
-def teleop_with_pages(counts: list[int], seconds: float) -> int:
+def renice(pids: set[int], nice: int) -> None:
+    """Every thread of these processes to ``nice`` (Linux applies a priority per thread); children
+    forked later (new renderers) inherit it from their zygote."""
+    for p in pids:
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{p}/task")]
+        except OSError:
+            continue
+        for t in tids:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, t, nice)
+
+
+def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: str = "") -> int:
     """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
-    ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run."""
+    ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
+    row the CPU of the daemon (with its physics process) and of every chromium process over the
+    stream, and the load average after it."""
     from playwright.sync_api import sync_playwright
 
     from wosplan.bench import echo
@@ -125,20 +185,33 @@ def teleop_with_pages(counts: list[int], seconds: float) -> int:
             realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
             pages: list[Any] = []
             for i, n in enumerate(counts):
-                open_pages(browser, daemon.url, pages, n)
+                open_pages(browser, daemon.url, pages, n, query)
+                if nice:
+                    renice(browser_pids(daemon.pid), nice)
                 time.sleep(2.0)
-                rows.append((n, realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)))
+                pids = browser_pids(daemon.pid)
+                b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
+                b1, (d1, _), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                figs["browser_cpu"] = cpu_share(b0, b1, t1 - t0)
+                figs["daemon_cpu"] = (d1 - d0) / (t1 - t0)
+                figs["load"] = os.getloadavg()[0]
+                rows.append((n, figs))
         finally:
             browser.close()
-    print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open; "
-          f"bare echo p50 {floor:.2f} ms in the same run; load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} cores")  # fmt: skip
+    prio = f", chromium at nice {nice}" if nice else ", chromium at the daemon's priority"
+    print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
+          f"bare echo p50 {floor:.2f} ms in the same run; {os.cpu_count()} cores; CPU over each "
+          f"stream (its homing move included) in % of one core")  # fmt: skip
     print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
-          f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}")  # fmt: skip
+          f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
+          f"{'chromium CPU':>12}  {'load 1 min':>10}")  # fmt: skip
     for n, f in rows:
         r = f["reply"]
+        cpu = f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['browser_cpu']:>11.0f}%"
         print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
-              f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}")  # fmt: skip
+              f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
+              f"{f['load']:>10.2f}")  # fmt: skip
     return 0
 
 
@@ -150,10 +223,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teleop", action="store_true",
                     help="instead: the FR3 25 Hz teleop stream's figures with each page count open, "
                     "beside the bare echo floor of the same run")  # fmt: skip
+    ap.add_argument("--nice", type=int, default=0,
+                    help="with --teleop: run chromium at this nice value (a viewer on another "
+                    "machine, roughly); default 0, the daemon's own priority")  # fmt: skip
     args = ap.parse_args(argv)
-    if args.teleop:
-        return teleop_with_pages([int(c) for c in args.pages.split(",")], args.seconds)
     counts = [int(c) for c in args.pages.split(",")]
+    query = f"?rate={args.rate:g}" if args.rate else ""
+    if args.teleop:
+        return teleop_with_pages(counts, args.seconds, args.nice, query)
     from playwright.sync_api import sync_playwright
 
     rows = []
@@ -161,24 +238,18 @@ def main(argv: list[str] | None = None) -> int:
         url, pid = daemon.url, daemon.pid
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
         try:
-            query = f"?rate={args.rate:g}" if args.rate else ""
             pages: list[Any] = []
             rate = None
             for n in counts:
-                while len(pages) > n:
-                    pages.pop().close()
-                while len(pages) < n:
-                    p = browser.new_page(viewport={"width": 1280, "height": 800})
-                    p.goto(f"{url}/ui/{query}")
-                    p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady",
-                                        timeout=120_000)
-                    rate = p.evaluate("window.wosplanDashboard.stateRate")
-                    pages.append(p)
+                open_pages(browser, url, pages, n, query)
+                if pages:
+                    rate = pages[0].evaluate("window.wosplanDashboard.stateRate")
                 time.sleep(2.0)  # past the page loads (models, first /trace) before measuring
                 m = measure(url, pid, pages, args.seconds)
                 rows.append((n, m))
                 print(f"  {n} page(s): daemon CPU {100 * m['cpu']:.1f} % of a core, event loop "
-                      f"{100 * m['loop_cpu']:.1f} %", flush=True)  # fmt: skip
+                      f"{100 * m['loop_cpu']:.1f} %, chromium {100 * m['browser_cpu']:.1f} %",
+                      flush=True)  # fmt: skip
         finally:
             browser.close()
     floor = next((m["cpu"] for n, m in rows if n == 0), None)
@@ -190,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'pages':>5}  {'daemon CPU [% core]':>19}  {'vs 0':>5}  "
           f"{'event loop [% core]':>19}  {'vs 0':>5}  "
           f"{'ticks':>5}  {'missed':>6}  {'p99 late ≤':>10}  "
+          f"{'chromium [% core]':>17}  "
           f"{'per page [kB/s]':>15}  {'WS frames/s':>11}  {'WS kB/s':>7}  {'HTTP kB/s':>9}")  # fmt: skip
     for n, m in rows:
         ratio = f"{m['cpu'] / floor:.2f}x" if floor else "-"
@@ -202,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             per = f"{'-':>15}"
         print(f"{n:>5}  {100 * m['cpu']:>19.1f}  {ratio:>5}  {100 * m['loop_cpu']:>19.1f}  {loop_ratio:>5}  "
-              f"{disp}  {per}")  # fmt: skip
+              f"{disp}  {100 * m['browser_cpu']:>17.1f}  {per}")  # fmt: skip
     return 0
 
 

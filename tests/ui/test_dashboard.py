@@ -134,6 +134,50 @@ def test_error_message_is_shown_as_the_daemon_sent_it(page, daemon):
     page.log.errors.clear()
 
 
+HIDE = """() => {
+  for (const [k, v] of [['hidden', true], ['visibilityState', 'hidden']])
+    Object.defineProperty(document, k, { configurable: true, get: () => v });
+  document.dispatchEvent(new Event('visibilitychange'));
+}"""
+SHOW = """() => {
+  delete document.hidden; delete document.visibilityState;  // the prototype's getters again
+  document.dispatchEvent(new Event('visibilitychange'));
+}"""
+
+
+def test_a_hidden_page_draws_nothing_and_fills_the_plots_from_trace_when_shown(page, daemon):
+    dash = "window.wosplanDashboard"
+    page.select_option("#robot-select", "fr3")
+    page.wait_for_function(f"{dash}.stateRate === 10")
+    page.evaluate(HIDE)
+    page.wait_for_function(f"{dash}.stateRate === 1")  # the daemon confirmed the lower rate
+    frames, shown_time = page.evaluate(f"{dash}.frames()"), page.inner_text("#sim-time")
+    t = daemon.advance(0.8)  # no motion: the plots' new rows come from the topic and the show
+    page.wait_for_function(f"({dash}.state('fr3') || {{time: 0}}).time >= {t - 0.0101}", timeout=20_000)
+    # a new state arrived (new time, new plot rows), yet nothing was drawn: no frame, text or plot
+    assert page.evaluate(f"{dash}.frames()") == frames
+    assert page.inner_text("#sim-time") == shown_time
+    page.evaluate(SHOW)
+    page.wait_for_function(f"{dash}.stateRate === 10")
+    page.wait_for_function(
+        f"(f => f.page > {frames['page']} && f.plots > {frames['plots']})({dash}.frames())"
+    )
+    page.wait_for_function(f"document.querySelector('#sim-time').textContent !== {shown_time!r}")
+    # the plots hold every tick of the hidden span (from /trace, not the 1 Hz topic), exactly
+    tr = daemon.trace("fr3", last=1.0)
+    want = tr["t"][tr["t"] > t - 0.8]
+    page.wait_for_function(
+        f"(d => d.robot === 'fr3' && {list(map(float, want))}"
+        f".every(t => d.t.some(x => Math.abs(x - t) < 1e-9)))({dash}.plotData())"
+    )
+    data = page.evaluate(f"{dash}.plotData()")
+    j = data["joint"]
+    i = data["t"].index(min(data["t"], key=lambda x: abs(x - want[len(want) // 2])))
+    k = int(np.argmin(np.abs(tr["t"] - data["t"][i])))
+    assert abs(data["q_ref"][i] - tr["q_ref"][k, j]) <= 1e-6
+    assert page.log.errors == []
+
+
 def test_screenshot_during_a_drawing_motion(page, daemon, tmp_path_factory):
     """A square drawn by the FR3 and a circle by the Lite 6, pictured halfway through."""
     waypoints = {}
@@ -151,6 +195,11 @@ def test_screenshot_during_a_drawing_motion(page, daemon, tmp_path_factory):
         waypoints[robot] = [{"pose": [*xyz, *p0[3:]], "duration": d} for xyz in pts]
         daemon.ok("POST", f"/v1/robots/{robot}/rt-move-cartesian", {"waypoints": waypoints[robot]})
     page.select_option("#robot-select", "fr3")
+    # software WebGL (this headless chromium) draws the collision meshes unless asked: the picture
+    # shows the detailed ones, switched on with the page's own box
+    assert page.evaluate("window.wosplanDashboard.meshes()")["detailed"] is False
+    page.check("#detail")
+    assert page.evaluate("window.wosplanDashboard.meshes()")["detailed"] is True
     t_end = daemon.now() + 0.6 * 4.0
     while daemon.now() < t_end:  # short steps so that the state topic samples the whole path
         t = daemon.advance(0.08)

@@ -12,6 +12,9 @@ FLAGS = [
     # about 1.5 s for a frame on a loaded 2-core machine (0.1 s this way), the same software renderer
     "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
+    # the page composited in software, as chromium does on a machine without a GPU: compositing
+    # through SwiftShader cost an open dashboard ~30 % of a core more (benchmarks/bench_dashboard.py)
+    "--disable-gpu-compositing",
     "--disable-quic",
     "--no-first-run",
     "--disable-background-networking",

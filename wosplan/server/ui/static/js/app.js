@@ -1,11 +1,25 @@
 // The dashboard: talks to the daemon only through its public API (HTTP /v1, the WebSocket /v1/ws
 // and /metrics), with the token when the daemon has one. Rates are modest on purpose: one `state`
 // subscription for all robots at STATE_HZ, /metrics every METRICS_S, /trace only on demand.
+//
+// A page must not slow the daemon it watches, which may share its cores with the browser. Messages
+// only update the data (state, plot history, status records, the TCP trail); everything visible
+// (text, 3D scene, plots) changes in one animation frame at most frameHz() times a second, and only
+// when something changed, so the compositor draws a few frames a second instead of one per message.
+// In a headless or GPU-less browser every frame is drawn in software on the CPU, in bursts that
+// take both cores of a small machine: there the page draws 3 frames a second, with a GPU 10.
 import { Scene, COLOURS } from './scene.js';
 import { History, Plots, WINDOW } from './plots.js';
 
 const params = new URLSearchParams(location.search);
-const STATE_HZ = Number(params.get('rate')) || 20; // [Hz] of wall time
+// [Hz] of wall time: the live plots' resolution until /trace brings every tick of a finished
+// motion; more than the frame rate would buy the 3D view nothing
+const STATE_HZ = Number(params.get('rate')) || 10;
+const HIDDEN_HZ = 1; // [Hz] state rate while the tab is hidden: faults and the clock stay current
+const FRAME_HZ = Number(params.get('fps')) || 0; // [1/s] page frames while something changes; 0: auto
+const frameHz = () => FRAME_HZ || (scene && !scene.software ? 10 : 3);
+const PLOT_HZ = 2; // [1/s] plot redraws at most (the data plotted is every row received)
+const PATH_QUIET_S = 0.5; // [s] the exact path of a finished motion is fetched once no new one began
 const METRICS_S = 2.0;
 const TOKEN_KEY = 'wosplan-token';
 const TERMINAL = new Set(['succeeded', 'cancelled', 'aborted']);
@@ -28,7 +42,11 @@ const motionStatus = {};   // motion id -> status
 let lastMove = null;       // {robot, motion_id, status}
 let selected = null, joint = 0, plotDirty = false;
 let scene = null, plots = null, ws = null, sceneReady = false, started = false, lockstep = false;
-const pathJobs = {};       // robot id -> {running, next}
+let stateRate = null;      // the state rate the daemon confirmed [Hz]
+const pathJobs = {};       // robot id -> {running, next, timer}
+const dirty = { poses: new Set(), status: new Set(), time: false };
+const frames = { page: 0, plots: 0 }; // drawn so far (for tests and the curious)
+let frameDue = false, lastFrame = -Infinity, lastPlot = -Infinity, hiddenAt = null;
 
 class DaemonError extends Error {
   constructor(status, err) {
@@ -109,9 +127,7 @@ async function start(tried = false) {
   });
   pollMetrics();
   setInterval(pollMetrics, METRICS_S * 1000);
-  // Plots redraw at a few Hz at most, and not while the page is hidden (the daemon shares its cores).
-  setInterval(() => { if (plotDirty && !document.hidden) drawPlots(); }, 250);
-  document.addEventListener('visibilitychange', () => { if (plotDirty && !document.hidden) drawPlots(); });
+  document.addEventListener('visibilitychange', onVisibility);
   loadScene();
   selectRobot(robots[0].id);
 }
@@ -150,13 +166,72 @@ function selectRobot(id) {
   refreshTrace(id, WINDOW);
 }
 
+// -- one frame for everything visible ----------------------------------------------------------------
+// Ask for a frame; changes until then share it. requestAnimationFrame does not run while hidden.
+function requestFrame() {
+  if (frameDue) return;
+  frameDue = true;
+  const wait = Math.max(0, lastFrame + 1000 / frameHz() - performance.now());
+  setTimeout(() => requestAnimationFrame(frame), wait);
+}
+
+function frame(now) {
+  frameDue = false;
+  if (document.hidden) return; // onVisibility asks again
+  lastFrame = now;
+  frames.page++;
+  if (scene) {
+    for (const id of dirty.poses) {
+      const s = state[id];
+      scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+    }
+    scene.update();
+  }
+  dirty.poses.clear();
+  for (const id of dirty.status) renderStatus(id);
+  dirty.status.clear();
+  if (dirty.time) {
+    dirty.time = false;
+    const t = Math.max(...Object.values(state).map(x => x.time));
+    setText($('#sim-time'), `t = ${t.toFixed(2)} s`);
+  }
+  if (plotDirty) {
+    if (now - lastPlot >= 1000 / PLOT_HZ - 1) drawPlots();
+    else requestFrame(); // the plots' turn comes in a later frame
+  }
+}
+
+function setText(node, text) { if (node.textContent !== text) node.textContent = text; } // no reflow if equal
+
+// Hidden: the state topic drops to HIDDEN_HZ and nothing is drawn; back in view, /trace fills the
+// plots over the hidden span at the tick rate, then the state topic resumes at STATE_HZ.
+function onVisibility() {
+  const t = () => Math.max(0, ...Object.values(state).map(x => x.time));
+  if (document.hidden) {
+    hiddenAt = t();
+    subscribeState(HIDDEN_HZ);
+    return;
+  }
+  subscribeState(STATE_HZ);
+  if (hiddenAt !== null && selected) refreshTrace(selected, Math.min(t() - hiddenAt + 0.1, WINDOW));
+  hiddenAt = null;
+  pollMetrics();
+  requestFrame();
+}
+
 // -- WebSocket: state and motion topics --------------------------------------------------------------
+function subscribeState(rate) {
+  if (ws && ws.readyState === WebSocket.OPEN) {
+    ws.send(JSON.stringify({ id: 'sub-state', type: 'subscribe', payload: { topic: 'state', rate_hz: rate } }));
+  }
+}
+
 function connect() {
   const q = token ? `?token=${encodeURIComponent(token)}` : '';
   ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/v1/ws${q}`);
   ws.onopen = () => {
     $('#connection').textContent = 'live'; $('#connection').className = 'pill ok';
-    ws.send(JSON.stringify({ id: 'sub-state', type: 'subscribe', payload: { topic: 'state', rate_hz: STATE_HZ } }));
+    subscribeState(document.hidden ? HIDDEN_HZ : STATE_HZ);
     ws.send(JSON.stringify({ id: 'sub-motion', type: 'subscribe', payload: { topic: 'motion' } }));
   };
   ws.onmessage = ev => {
@@ -165,6 +240,7 @@ function connect() {
     if (msg.topic === 'state') onState(msg.robot_id, msg.data);
     else if (msg.topic === 'motion') onMotion(msg.robot_id, msg.data);
     else if (msg.ok === false) showError(new DaemonError(0, msg.error));
+    else if (msg.id === 'sub-state') stateRate = msg.result.rate_hz;
   };
   ws.onclose = () => {
     $('#connection').textContent = 'disconnected'; $('#connection').className = 'pill bad';
@@ -172,18 +248,17 @@ function connect() {
   };
 }
 
+// Data only: what is visible changes in the next frame.
 function onState(id, s) {
   state[id] = s;
   if (history[id] && history[id].push(s) && id === selected) plotDirty = true;
-  if (scene) {
-    scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
-    if (s.motion && s.motion.status === 'active') scene.addTrailPoint(id, s.motion.id, s.pose);
-  }
+  if (scene && s.motion && s.motion.status === 'active') scene.addTrailPoint(id, s.motion.id, s.pose);
+  dirty.poses.add(id);
   const st = robotStatus[id];
   if (st && s.motion && !motionStatus[s.motion.id]) setMotion(id, s.motion.id, s.motion.status);
-  if (st && s.fault !== st.fault) { st.fault = s.fault; renderStatus(id); }
-  const t = Math.max(...Object.values(state).map(x => x.time));
-  $('#sim-time').textContent = `t = ${t.toFixed(2)} s`;
+  if (st && s.fault !== st.fault) { st.fault = s.fault; dirty.status.add(id); }
+  dirty.time = true;
+  requestFrame();
 }
 
 function onMotion(id, ev) {
@@ -191,17 +266,21 @@ function onMotion(id, ev) {
   const st = robotStatus[id];
   st.events.unshift(`${ev.id} ${ev.status}`);
   st.events.length = Math.min(st.events.length, 5);
-  renderStatus(id);
   if (ev.status === 'aborted') {
-    act(async () => { st.reason = (await request('GET', `/v1/robots/${id}/motions/${ev.id}`)).reason || null; renderStatus(id); });
+    act(async () => {
+      st.reason = (await request('GET', `/v1/robots/${id}/motions/${ev.id}`)).reason || null;
+      dirty.status.add(id); requestFrame();
+    });
   }
   if (TERMINAL.has(ev.status)) drawFinishedPath(id, ev.id);
+  else if (ev.status === 'active') quietPath(id);
 }
 
 function setMotion(id, mid, status) {
   motionStatus[mid] = status;
   const st = robotStatus[id];
-  if (st) { st.motion = { id: mid, status }; renderStatus(id); }
+  if (st) { st.motion = { id: mid, status }; dirty.status.add(id); requestFrame(); }
+  // a move sent from this page: its outcome shows at once (a few per click)
   if (lastMove && lastMove.motion_id === mid) { lastMove.status = status; renderLastMove(); }
 }
 
@@ -209,12 +288,13 @@ function renderStatus(id) {
   const st = robotStatus[id], li = document.querySelector(`#robots li[data-robot="${id}"]`);
   if (!li) return;
   const m = li.querySelector('.motion');
-  if (st.motion) {
-    m.replaceChildren('motion ', el('span', { class: `status-${st.motion.status}` }, `${st.motion.id} ${st.motion.status}`));
+  if (st.motion && m.dataset.shown !== `${st.motion.id} ${st.motion.status}`) {
+    m.dataset.shown = `${st.motion.id} ${st.motion.status}`;
+    m.replaceChildren('motion ', el('span', { class: `status-${st.motion.status}` }, m.dataset.shown));
   }
   const fault = st.fault ? `fault: ${typeof st.fault === 'string' ? st.fault : JSON.stringify(st.fault)}` : '';
-  li.querySelector('.fault').textContent = [fault, st.reason ? `last abort: ${st.reason}` : ''].filter(Boolean).join(' · ');
-  li.querySelector('.events').textContent = st.events.join(' · ');
+  setText(li.querySelector('.fault'), [fault, st.reason ? `last abort: ${st.reason}` : ''].filter(Boolean).join(' · '));
+  setText(li.querySelector('.events'), st.events.join(' · '));
 }
 
 function renderLastMove() {
@@ -263,23 +343,37 @@ function advance() {
 async function refreshTrace(id, last) {
   await act(async () => {
     const tr = await request('GET', `/v1/robots/${id}/trace?last=${last}`);
-    if (history[id].merge(tr) && id === selected) drawPlots();
+    if (history[id].merge(tr) && id === selected) { plotDirty = true; requestFrame(); }
   });
 }
 
 function drawPlots() {
   plotDirty = false;
+  lastPlot = performance.now();
+  frames.plots++;
   if (plots && selected) plots.draw(selected, joint, history[selected]);
 }
 
-// One job per robot at a time; a motion that finishes meanwhile replaces the queued one.
+// The exact path of a finished motion, once PATH_QUIET_S passed without a new one on that robot
+// (a stream of preempting moves, as in teleoperation, costs no request per move; its live trail
+// shows meanwhile). One job per robot at a time; a later motion replaces the queued one.
+function quietPath(id) {
+  const job = pathJobs[id];
+  if (job) { clearTimeout(job.timer); job.timer = null; job.next = null; }
+}
+
 function drawFinishedPath(id, mid) {
-  const job = pathJobs[id] || (pathJobs[id] = { running: false, next: null });
+  const job = pathJobs[id] || (pathJobs[id] = { running: false, again: false, next: null, timer: null });
   job.next = mid;
-  if (job.running) return;
+  clearTimeout(job.timer);
+  job.timer = setTimeout(() => { job.timer = null; runPathJob(id, job); }, PATH_QUIET_S * 1000);
+}
+
+function runPathJob(id, job) {
+  if (job.running) { job.again = true; return; }
   job.running = true;
   (async () => {
-    while (job.next) {
+    while (job.next && !job.timer) { // a pending timer: not quiet yet, it runs the job again
       const m = job.next; job.next = null;
       await act(async () => {
         const info = await request('GET', `/v1/robots/${id}/motions/${m}`);
@@ -290,9 +384,11 @@ function drawFinishedPath(id, mid) {
         const rows = tr.q_ref.filter((_, i) => tr.t[i] >= info.start_time - 1e-9 && tr.t[i] <= end);
         if (scene && sceneReady) scene.setPathFromJoints(id, m, rows);
         if (history[id].merge(tr) && id === selected) plotDirty = true;
+        requestFrame();
       });
     }
     job.running = false;
+    if (job.again) { job.again = false; runPathJob(id, job); }
   })();
 }
 
@@ -300,9 +396,14 @@ function drawFinishedPath(id, mid) {
 async function loadScene() {
   await act(async () => {
     scene = new Scene($('#scene'));
+    if (params.get('meshes')) scene.setDetailed(params.get('meshes') === 'detailed');
+    const box = $('#detail');
+    box.checked = scene.detailed;
+    box.addEventListener('change', () => scene.setDetailed(box.checked));
     const entries = (await request('GET', '/v1/ui/scene')).robots;
     await Promise.all(entries.map((e, i) => scene.addRobot(e, headers(), COLOURS[i % COLOURS.length])));
-    for (const [id, s] of Object.entries(state)) scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+    for (const id of Object.keys(state)) dirty.poses.add(id);
+    requestFrame();
     sceneReady = true;
     $('#scene-status').textContent = `${entries.length} robots · drag to orbit, wheel to zoom`;
   });
@@ -342,14 +443,19 @@ async function pollMetrics() {
   if (document.hidden) return;
   await act(async () => {
     const m = parseMetrics(await request('GET', '/metrics', undefined, true));
-    const rows = robots.map(r => {
+    const body = $('#metrics tbody');
+    for (const r of robots) { // cells updated in place: no new rows, no reflow for equal text
       const x = m[r.id] || { buckets: [] };
-      const tr = el('tr', { 'data-robot': r.id });
-      tr.append(el('td', {}, r.id), el('td', {}, String(x.ticks ?? '–')), el('td', { class: 'missed' }, String(x.missed ?? '–')),
-        el('td', {}, String(x.lateOffers ?? '–')), el('td', {}, ms(x.count ? x.sum / x.count : null)), el('td', {}, ms(p99Bound(x))));
-      return tr;
-    });
-    $('#metrics tbody').replaceChildren(...rows);
+      let tr = body.querySelector(`tr[data-robot="${r.id}"]`);
+      if (!tr) {
+        tr = el('tr', { 'data-robot': r.id });
+        tr.append(el('td', {}, r.id), el('td'), el('td', { class: 'missed' }), el('td'), el('td'), el('td'));
+        body.append(tr);
+      }
+      const cells = [String(x.ticks ?? '–'), String(x.missed ?? '–'), String(x.lateOffers ?? '–'),
+        ms(x.count ? x.sum / x.count : null), ms(p99Bound(x))];
+      cells.forEach((text, i) => setText(tr.children[i + 1], text));
+    }
   });
 }
 
@@ -357,7 +463,11 @@ async function pollMetrics() {
 window.wosplanDashboard = {
   get started() { return started; },
   get sceneReady() { return sceneReady; },
-  get sceneDrawn() { return !!scene && sceneReady && !scene.dirty && !scene.pending; }, // no frame owed
+  get sceneDrawn() { // no frame owed: the canvas shows the latest pose
+    return !!scene && sceneReady && !scene.dirty && !scene.pending && !frameDue && dirty.poses.size === 0;
+  },
+  frames: () => ({ ...frames }),
+  meshes: () => (scene ? { detailed: scene.detailed, software: scene.software, renderer: scene.rendererName } : null),
   robots: () => robots.map(r => r.id),
   state: id => state[id] || null,
   status: id => robotStatus[id] || null,
@@ -366,7 +476,8 @@ window.wosplanDashboard = {
   selectRobot, selectJoint: j => { joint = j; $('#joint-select').value = j; drawPlots(); },
   pathPoints: id => (scene ? scene.pathPoints(id) : []),
   stats: () => ({ ...stats, seconds: (performance.now() - stats.since) / 1000 }),
-  stateRate: STATE_HZ,
+  get stateRate() { return stateRate; }, // as the daemon confirmed it
+  get frameHz() { return frameHz(); },
 };
 
 start();

@@ -9,16 +9,28 @@ import { LineGeometry } from 'three/examples/jsm/lines/LineGeometry.js';
 import { LineMaterial } from 'three/examples/jsm/lines/LineMaterial.js';
 import URDFLoader from 'urdf-loader';
 
-// Rendering is on demand (a new pose, path or camera move) and capped: software WebGL in a headless
-// browser costs a core at 60 fps, and the state topic is 20 Hz anyway. Nothing is drawn while hidden.
-const MAX_FPS = 10;
+// Rendering is on demand and capped. Robot poses and paths only mark the scene dirty: the page
+// renders it in its own frame (app.js, a few per second while robots move), together with the text
+// and plots, so one compositor frame carries all. Camera moves and loads render here, at most
+// MAX_FPS. Nothing is drawn while hidden. No antialiasing and no preserved drawing buffer: each
+// costs a resolve or a copy per frame.
+//
+// Software WebGL (SwiftShader, llvmpipe: a headless or GPU-less browser) spends its time on
+// triangles: the URDFs' visual meshes are ~240k, 7k-30k a link, about 0.1 s of a core per frame.
+// There, links with a collision mesh show it instead (a few hundred triangles, tinted with the
+// robot's colour) and the canvas is drawn at half its size in each direction (SwiftShader runs
+// its fragment work on every core at once: a quarter of the pixels keeps each frame's burst
+// short). The page's "detailed meshes" box switches to the visual meshes at full size, the
+// default with a GPU.
+const MAX_FPS = 20;
+const SOFTWARE = /swiftshader|llvmpipe|softpipe|software|basic render/i;
 
 export const COLOURS = ['#2f6fde', '#e07b00', '#2e9d5b', '#b03aa8', '#c62828', '#00838f'];
 
 export class Scene {
   constructor(canvas) {
     this.canvas = canvas;
-    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
     this.renderer.setPixelRatio(1);
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color('#dfe4ec');
@@ -41,6 +53,11 @@ export class Scene {
     this.pending = false;
     this.lastRender = -Infinity;
     this.materials = [];
+    const gl = this.renderer.getContext();
+    const info = gl.getExtension('WEBGL_debug_renderer_info');
+    this.rendererName = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+    this.software = SOFTWARE.test(this.rendererName);
+    this.detailed = !this.software;
     new ResizeObserver(() => this.resize()).observe(canvas);
     document.addEventListener('visibilitychange', () => { if (this.dirty) this._schedule(); });
     this.resize();
@@ -52,22 +69,43 @@ export class Scene {
     this._schedule();
   }
 
+  // Inside an animation frame: draw now if anything changed.
+  update(now = performance.now()) {
+    if (!this.dirty || document.hidden) return;
+    this.dirty = false;
+    this.lastRender = now;
+    for (const rec of this.robots.values()) if (rec.pathDirty) this._buildPath(rec);
+    this.renderer.render(this.scene, this.camera);
+  }
+
   _schedule() {
     if (this.pending || document.hidden) return;
     this.pending = true;
     const wait = Math.max(0, this.lastRender + 1000 / MAX_FPS - performance.now());
     setTimeout(() => requestAnimationFrame(now => {
       this.pending = false;
-      if (!this.dirty || document.hidden) return;
-      this.dirty = false;
-      this.lastRender = now;
-      this.renderer.render(this.scene, this.camera);
+      this.update(now);
     }), wait);
+  }
+
+  // Visual meshes (true) or, where a link has one, its collision mesh (false).
+  setDetailed(detailed) {
+    this.detailed = detailed;
+    for (const rec of this.robots.values()) this._showMeshes(rec);
+    this.resize();
+  }
+
+  _showMeshes(rec) {
+    for (const { visual, collision } of rec.swaps) {
+      for (const v of visual) v.visible = this.detailed;
+      for (const c of collision) c.visible = !this.detailed;
+    }
   }
 
   resize() {
     const w = this.canvas.clientWidth || 640, h = this.canvas.clientHeight || 400;
-    this.renderer.setSize(w, h, false);
+    const k = this.detailed ? 1 : 0.5;
+    this.renderer.setSize(Math.round(k * w), Math.round(k * h), false); // CSS keeps the canvas size
     this.camera.aspect = w / h;
     for (const m of this.materials) m.resolution.set(w, h);
     this.camera.updateProjectionMatrix();
@@ -80,7 +118,7 @@ export class Scene {
       const manager = new THREE.LoadingManager();
       const loader = new URDFLoader(manager);
       loader.fetchOptions = { headers };
-      loader.parseCollision = false;
+      loader.parseCollision = true; // both forms are loaded: switching is then free
       loader.loadMeshCb = (path, mgr, material, done) => loadMesh(path, mgr, material, headers, done);
       const base = new THREE.Group();
       const [x, y, z, roll, pitch, yaw] = entry.base_pose;
@@ -95,11 +133,12 @@ export class Scene {
       path.renderOrder = 1; // drawn over the arm, so the path shows where the hand hides it
       path.visible = false;
       base.add(path);
-      const rec = { entry, base, path, robot: null, trail: [], motionId: null, q: null, fingers: 0 };
+      const rec = { entry, base, path, pathDirty: false, robot: null, trail: [], motionId: null, q: null, fingers: 0, swaps: [] };
       this.robots.set(entry.id, rec);
       let failed = null;
       manager.onError = url => { failed = failed || url; };
       manager.onLoad = () => {
+        if (rec.robot) this._pairMeshes(rec, colour);
         this.invalidate();
         if (failed) reject(new Error(`could not load ${failed}`));
         else resolve(rec);
@@ -112,6 +151,22 @@ export class Scene {
     });
   }
 
+  // Per link: its visual groups drawn from a mesh file and its collision groups, if it has a
+  // collision mesh; other links keep their visual (primitives are cheap) and hide the collision.
+  _pairMeshes(rec, colour) {
+    const tint = new THREE.MeshPhongMaterial({ color: new THREE.Color(colour).lerp(new THREE.Color('#ffffff'), 0.55) });
+    const fromMesh = g => !!g.urdfNode && !!g.urdfNode.querySelector('mesh');
+    for (const link of Object.values(rec.robot.links)) {
+      const visual = link.children.filter(c => c.isURDFVisual);
+      const collision = link.children.filter(c => c.isURDFCollider);
+      // flat normals: some exported STL files carry zero normals (drawn black otherwise)
+      for (const c of collision) c.traverse(o => { if (o.isMesh) { o.material = tint; o.geometry.computeVertexNormals(); } });
+      if (visual.some(fromMesh) && collision.some(fromMesh)) rec.swaps.push({ visual, collision });
+      else for (const c of collision) c.visible = false;
+    }
+    this._showMeshes(rec);
+  }
+
   setJoints(id, q, fingerWidth, force = false) {
     const rec = this.robots.get(id);
     if (!rec) return;
@@ -122,7 +177,7 @@ export class Scene {
     if (!rec.robot) return;
     rec.entry.joint_names.forEach((name, i) => rec.robot.setJointValue(name, q[i]));
     for (const name of rec.entry.gripper_joints) rec.robot.setJointValue(name, (fingerWidth || 0) / 2);
-    this.invalidate();
+    this.dirty = true; // drawn in the page's next frame
   }
 
   // Live trail: the TCP positions [base frame] of the running motion, restarted for each new one.
@@ -133,7 +188,7 @@ export class Scene {
     const last = rec.trail[rec.trail.length - 1];
     if (last && Math.hypot(pos[0] - last[0], pos[1] - last[1], pos[2] - last[2]) < 1e-5) return;
     rec.trail.push(pos.slice(0, 3));
-    this._setPath(rec, rec.trail);
+    this._setPath(rec);
   }
 
   // The exact path of a finished motion: forward kinematics of the URDF over its q_ref rows.
@@ -153,19 +208,25 @@ export class Scene {
     }
     rec.motionId = motionId;
     rec.trail = pts;
-    this._setPath(rec, pts);
+    this._setPath(rec);
     if (rec.q) this.setJoints(id, rec.q, rec.fingers, true);
   }
 
-  _setPath(rec, pts) {
-    rec.path.visible = pts.length >= 2;
+  // Every point is kept; the line is rebuilt once per drawn frame, not once per point.
+  _setPath(rec) {
+    rec.pathDirty = true;
+    this.dirty = true;
+  }
+
+  _buildPath(rec) {
+    rec.pathDirty = false;
+    rec.path.visible = rec.trail.length >= 2;
     if (rec.path.visible) {
       const geom = new LineGeometry();
-      geom.setPositions(pts.flat());
+      geom.setPositions(rec.trail.flat());
       rec.path.geometry.dispose();
       rec.path.geometry = geom;
     }
-    this.invalidate();
   }
 
   pathPoints(id) {
