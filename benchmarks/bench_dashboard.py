@@ -117,6 +117,13 @@ def page_counts(pages: list[Any]) -> list[tuple[float, float, float, float]]:
     return [tuple(float(v) for v in p.evaluate(js)) for p in pages]  # type: ignore[misc]
 
 
+def per_page_rate(before: list[tuple[float, ...]], after: list[tuple[float, ...]], k: int) -> float:
+    """Mean over the pages of count ``k`` of :func:`page_counts` per second, each page over its
+    own clock's interval; 0 without pages."""
+    rates = [(y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(before, after, strict=True)]
+    return sum(rates) / len(rates) if rates else 0.0
+
+
 def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, float]:
     b0, m0 = page_counts(pages), dispatch_figures(url)
     pids = browser_pids(pid)
@@ -125,15 +132,12 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
     (c1, l1), t1, r1 = cpu_seconds(pid), time.monotonic(), browser_cpu(pids)
     b1, m1 = page_counts(pages), dispatch_figures(url)
     dt = t1 - t0
-    n = max(len(pages), 1)
-
-    def rate(k: int) -> float:  # mean over the pages [1/s], each over its own interval
-        return sum((y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(b0, b1, strict=True)) / n
 
     robots = [r for r in m1 if r in m0]
     return {
         "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt, "browser_cpu": cpu_share(r0, r1, dt),
-        "ws_bytes": rate(0), "ws_frames": rate(1), "http_bytes": rate(2),
+        "ws_bytes": per_page_rate(b0, b1, 0), "ws_frames": per_page_rate(b0, b1, 1),
+        "http_bytes": per_page_rate(b0, b1, 2),
         "ticks": sum(m1[r]["ticks"] - m0[r]["ticks"] for r in robots),
         "missed": sum(m1[r]["missed_ticks"] - m0[r]["missed_ticks"] for r in robots),
         "p99": p99_lateness(m0, m1),
@@ -189,10 +193,12 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
                 if nice:
                     renice(browser_pids(daemon.pid), nice)
                 time.sleep(2.0)
-                pids = browser_pids(daemon.pid)
+                pids, w0 = browser_pids(daemon.pid), page_counts(pages)
                 b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
                 figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
                 b1, (d1, _), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                w1 = page_counts(pages)
+                figs["ws_frames"] = per_page_rate(w0, w1, 1)
                 figs["browser_cpu"] = cpu_share(b0, b1, t1 - t0)
                 figs["daemon_cpu"] = (d1 - d0) / (t1 - t0)
                 figs["load"] = os.getloadavg()[0]
@@ -205,10 +211,10 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
           f"stream (its homing move included) in % of one core")  # fmt: skip
     print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
           f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
-          f"{'chromium CPU':>12}  {'load 1 min':>10}")  # fmt: skip
+          f"{'chromium CPU':>12}  {'WS frames/s a page':>18}  {'load 1 min':>10}")  # fmt: skip
     for n, f in rows:
         r = f["reply"]
-        cpu = f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['browser_cpu']:>11.0f}%"
+        cpu = f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['browser_cpu']:>11.0f}%  {f['ws_frames']:>18.0f}"
         print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
               f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
               f"{f['load']:>10.2f}")  # fmt: skip
