@@ -4,9 +4,9 @@ Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--ra
 or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N]``
 
 A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
-chromium pages (Playwright with ``/usr/bin/chromium`` and the flags of tests/ui: WebGL on
-SwiftShader, compositing in software, as on a machine without a GPU). For each page count the
-pages are opened and loaded (models included), then the daemon's CPU time (its process and its
+chromium pages (``/usr/bin/chromium`` with the flags of tests/ui: WebGL on SwiftShader, compositing
+in software, as on a machine without a GPU; no automation attached, see :class:`Viewer`). For each
+page count the pages are opened and loaded (models included), then the daemon's CPU time (its process and its
 children), chromium's (every process of it) and the bytes every page received (WebSocket frames
 and HTTP bodies, as the page counts them in ``window.wosplanDashboard.stats()``) are measured over
 the same ``--seconds``. The floor is the daemon with no page open, measured in the same run; CPU is
@@ -15,16 +15,19 @@ printed as a share of one core and as a ratio to that floor.
 ``--teleop`` instead runs the FR3 teleop stream of ``wosplan bench teleop`` with each page count
 open and prints its figures beside the bare echo floor of the same run, with the daemon's and
 chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N (roughly a viewer
-on another machine). Needs the test extra (playwright) and chromium.
+on another machine). Needs chromium.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
+import json
 import math
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -144,28 +147,93 @@ def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, f
     }  # fmt: skip
 
 
-def open_pages(browser: Any, url: str, pages: list[Any], n: int, query: str = "") -> None:
+def devtools(ws_url: str, method: str, params: dict[str, Any]) -> dict[str, Any]:
+    """One DevTools command over a connection of its own; its result."""
+    from websockets.sync.client import connect
+
+    with connect(ws_url, max_size=None, open_timeout=30) as ws:
+        ws.send(json.dumps({"id": 1, "method": method, "params": params}))
+        while (msg := json.loads(ws.recv(timeout=60))).get("id") != 1:
+            pass
+    if "error" in msg:
+        raise RuntimeError(f"{method}: {msg['error']}")
+    return msg["result"]
+
+
+class Page:
+    """One tab of :class:`Viewer`, read through a DevTools connection opened per look."""
+
+    def __init__(self, viewer: Viewer, target: dict[str, Any]) -> None:
+        self.viewer, self.id, self.ws_url = viewer, target["id"], target["webSocketDebuggerUrl"]
+
+    def evaluate(self, expression: str) -> Any:
+        res = devtools(self.ws_url, "Runtime.evaluate", {"expression": expression, "returnByValue": True})
+        if "exceptionDetails" in res:
+            raise RuntimeError(f"{expression}: {res['exceptionDetails']}")
+        return res["result"].get("value")
+
+    def wait_for(self, expression: str, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while not self.evaluate(f"!!({expression})"):
+            if time.monotonic() > end:
+                raise TimeoutError(f"{expression} still false after {timeout:g} s")
+            time.sleep(0.5)
+
+    def close(self) -> None:
+        httpx.get(f"{self.viewer.http}/json/close/{self.id}", timeout=30)
+
+
+class Viewer:
+    """Headless Debian chromium with the browser tests' flags, and no automation attached: tabs
+    are opened through its DevTools HTTP endpoint and read by a short DevTools connection per look,
+    so between looks a page runs as in anyone's browser. (Playwright's driver, attached, received
+    every WebSocket frame of the page as well: about 4 % of a core more, in its own process.)
+    ``nice``: the niceness of every chromium process."""
+
+    def __init__(self, nice: int = 0) -> None:
+        self.dir = tempfile.mkdtemp(prefix="wosplan-chromium-")
+        args = [CHROMIUM, "--headless", *FLAGS, "--remote-debugging-port=0", f"--user-data-dir={self.dir}",
+                "--window-size=1280,800", "about:blank"]  # fmt: skip
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)  # fmt: skip
+        port_file, end = Path(self.dir) / "DevToolsActivePort", time.monotonic() + 60
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if self.proc.poll() is not None or time.monotonic() > end:
+                self.close()
+                raise RuntimeError(f"{CHROMIUM} did not start (exit code {self.proc.returncode})")
+            time.sleep(0.1)
+        self.http = f"http://127.0.0.1:{port_file.read_text().split()[0]}"
+
+    def new_page(self, url: str) -> Page:
+        """A tab in a window of its own: a headless tab behind another one is hidden (and the
+        page then draws nothing and takes the state at 1 Hz)."""
+        browser = httpx.get(f"{self.http}/json/version", timeout=30).json()["webSocketDebuggerUrl"]
+        tid = devtools(browser, "Target.createTarget", {"url": url, "newWindow": True})["targetId"]
+        targets = httpx.get(f"{self.http}/json/list", timeout=30).json()
+        return Page(self, next(t for t in targets if t["id"] == tid))
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str = "") -> None:
     """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
     while len(pages) > n:
         pages.pop().close()
     while len(pages) < n:
-        p = browser.new_page(viewport={"width": 1280, "height": 800})
-        p.goto(f"{url}/ui/{query}")
-        p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120_000)
+        p = viewer.new_page(f"{url}/ui/{query}")
+        p.wait_for("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120)
         pages.append(p)
-
-
-def renice(pids: set[int], nice: int) -> None:
-    """Every thread of these processes to ``nice`` (Linux applies a priority per thread); children
-    forked later (new renderers) inherit it from their zygote."""
-    for p in pids:
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{p}/task")]
-        except OSError:
-            continue
-        for t in tids:
-            with contextlib.suppress(OSError):
-                os.setpriority(os.PRIO_PROCESS, t, nice)
+    hidden = [i for i, p in enumerate(pages) if p.evaluate("document.visibilityState") != "visible"]
+    if hidden:
+        raise RuntimeError(f"pages {hidden} are hidden: they would not draw")
 
 
 def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: str = "") -> int:
@@ -173,8 +241,6 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
     ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
     row the CPU of the daemon (with its physics process) and of every chromium process over the
     stream, and the load average after it."""
-    from playwright.sync_api import sync_playwright
-
     from wosplan.bench import echo
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
@@ -183,15 +249,13 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
     model = RobotModel(load_cell().robot("fr3"))
     floor = echo.run(min(seconds, 3.0), 25.0)["ws"]["p50_ms"]
     rows = []
-    with spawn_daemon() as daemon, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+    with spawn_daemon() as daemon:
+        browser = Viewer(nice)
         try:
             realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
-            pages: list[Any] = []
+            pages: list[Page] = []
             for i, n in enumerate(counts):
                 open_pages(browser, daemon.url, pages, n, query)
-                if nice:
-                    renice(browser_pids(daemon.pid), nice)
                 time.sleep(2.0)
                 pids, w0 = browser_pids(daemon.pid), page_counts(pages)
                 b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
@@ -237,14 +301,12 @@ def main(argv: list[str] | None = None) -> int:
     query = f"?rate={args.rate:g}" if args.rate else ""
     if args.teleop:
         return teleop_with_pages(counts, args.seconds, args.nice, query)
-    from playwright.sync_api import sync_playwright
-
     rows = []
-    with spawn_daemon() as daemon, sync_playwright() as pw:
+    with spawn_daemon() as daemon:
         url, pid = daemon.url, daemon.pid
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        browser = Viewer()
         try:
-            pages: list[Any] = []
+            pages: list[Page] = []
             rate = None
             for n in counts:
                 open_pages(browser, url, pages, n, query)
