@@ -38,7 +38,8 @@ let robots = [];           // /v1/robots entries
 const state = {};          // robot id -> latest state
 const history = {};        // robot id -> History
 const robotStatus = {};    // robot id -> {motion: {id, status}, fault, reason, events: []}
-const motionStatus = {};   // motion id -> status
+const motionStatus = new Map(); // motion id -> status, the last MOTIONS_KEPT (a teleop stream makes 25/s)
+const MOTIONS_KEPT = 1000;
 let lastMove = null;       // {robot, motion_id, status}
 let selected = null, joint = 0, plotDirty = false;
 let scene = null, plots = null, ws = null, sceneReady = false, started = false, lockstep = false;
@@ -255,7 +256,7 @@ function onState(id, s) {
   if (scene && s.motion && s.motion.status === 'active') scene.addTrailPoint(id, s.motion.id, s.pose);
   dirty.poses.add(id);
   const st = robotStatus[id];
-  if (st && s.motion && !motionStatus[s.motion.id]) setMotion(id, s.motion.id, s.motion.status);
+  if (st && s.motion && !motionStatus.has(s.motion.id)) setMotion(id, s.motion.id, s.motion.status);
   if (st && s.fault !== st.fault) { st.fault = s.fault; dirty.status.add(id); }
   dirty.time = true;
   requestFrame();
@@ -277,7 +278,9 @@ function onMotion(id, ev) {
 }
 
 function setMotion(id, mid, status) {
-  motionStatus[mid] = status;
+  motionStatus.delete(mid); // re-inserted last: the oldest go first
+  motionStatus.set(mid, status);
+  if (motionStatus.size > MOTIONS_KEPT) motionStatus.delete(motionStatus.keys().next().value);
   const st = robotStatus[id];
   if (st) { st.motion = { id: mid, status }; dirty.status.add(id); requestFrame(); }
   // a move sent from this page: its outcome shows at once (a few per click)
@@ -304,7 +307,7 @@ function renderLastMove() {
 }
 
 function noteMove(ans) {
-  lastMove = { robot: selected, motion_id: ans.motion_id, status: motionStatus[ans.motion_id] || 'active' };
+  lastMove = { robot: selected, motion_id: ans.motion_id, status: motionStatus.get(ans.motion_id) || 'active' };
   renderLastMove();
   return ans;
 }
