@@ -1,32 +1,43 @@
 """What an open dashboard costs the daemon: bytes per second per page, daemon CPU with 0, 1, 5 pages.
 
 Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--rate HZ]``
+or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N]``
 
 A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
-chromium pages (Playwright with ``/usr/bin/chromium``, as in tests/ui). For each page count the
-pages are opened and loaded (models included), then the daemon's CPU time (its process and its
-children) and the bytes every page received (WebSocket frames and HTTP bodies, as the page counts
-them in ``window.wosplanDashboard.stats()``) are measured over the same ``--seconds``. The floor is
-the daemon with no page open, measured in the same run; CPU is printed as a share of one core and
-as a ratio to that floor. Needs the test extra (playwright) and chromium.
+chromium pages (``/usr/bin/chromium`` with the flags of tests/ui: WebGL on SwiftShader, compositing
+in software, as on a machine without a GPU; no automation attached, see :class:`Viewer`). For each
+page count the pages are opened and loaded (models included), then the daemon's CPU time (its process and its
+children), chromium's (every process of it) and the bytes every page received (WebSocket frames
+and HTTP bodies, as the page counts them in ``window.wosplanDashboard.stats()``) are measured over
+the same ``--seconds``. The floor is the daemon with no page open, measured in the same run; CPU is
+printed as a share of one core and as a ratio to that floor.
+
+``--teleop`` instead runs the FR3 teleop stream of ``wosplan bench teleop`` with each page count
+open and prints its figures beside the bare echo floor of the same run, with the daemon's and
+chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N (roughly a viewer
+on another machine). Needs chromium.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import httpx
 
-from wosplan.bench._common import child_pids, dispatch_metrics, spawn_daemon
+from wosplan.bench._common import child_pids, dispatch_metrics, proc_cpu, spawn_daemon, stat_fields
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "ui"))
+from ui_util import CHROMIUM, FLAGS  # the browser tests' chromium and flags
 
 
 def _stat_cpu(path: str) -> float:
@@ -43,6 +54,42 @@ def cpu_seconds(pid: int) -> tuple[float, float]:
     main thread alone: the event loop, where serving pages costs."""
     total = sum(_stat_cpu(f"/proc/{p}/stat") for p in (pid, *child_pids(pid)))
     return total, _stat_cpu(f"/proc/{pid}/task/{pid}/stat")
+
+
+def descendants(root: int) -> set[int]:
+    """Every process below ``root`` (children, their children, ...), from ``/proc``."""
+    parent: dict[int, int] = {}
+    for e in os.listdir("/proc"):
+        if e.isdigit() and (f := stat_fields(e)) is not None:
+            parent[int(e)] = int(f[1])
+    out: set[int] = set()
+    frontier = {root}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def browser_pids(daemon_pid: int) -> set[int]:
+    """The chromium processes this script started (browser, zygotes, renderers, GPU process)."""
+    mine = descendants(os.getpid()) - descendants(daemon_pid) - {daemon_pid}
+    out = set()
+    for p in mine:
+        try:
+            if "chrom" in os.readlink(f"/proc/{p}/exe"):
+                out.add(p)
+        except OSError:
+            pass
+    return out
+
+
+def browser_cpu(pids: set[int]) -> dict[int, float]:
+    return {p: c for p in pids if not math.isnan(c := proc_cpu(p))}
+
+
+def cpu_share(before: dict[int, float], after: dict[int, float], dt: float) -> float:
+    """CPU of the processes alive at both ends over ``dt`` [s], as a share of one core."""
+    return sum(after[p] - before[p] for p in after if p in before) / dt
 
 
 def dispatch_figures(url: str) -> dict[str, dict]:
@@ -73,44 +120,127 @@ def page_counts(pages: list[Any]) -> list[tuple[float, float, float, float]]:
     return [tuple(float(v) for v in p.evaluate(js)) for p in pages]  # type: ignore[misc]
 
 
+def per_page_rate(before: list[tuple[float, ...]], after: list[tuple[float, ...]], k: int) -> float:
+    """Mean over the pages of count ``k`` of :func:`page_counts` per second, each page over its
+    own clock's interval; 0 without pages."""
+    rates = [(y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(before, after, strict=True)]
+    return sum(rates) / len(rates) if rates else 0.0
+
+
 def measure(url: str, pid: int, pages: list[Any], seconds: float) -> dict[str, float]:
     b0, m0 = page_counts(pages), dispatch_figures(url)
-    (c0, l0), t0 = cpu_seconds(pid), time.monotonic()
+    pids = browser_pids(pid)
+    (c0, l0), t0, r0 = cpu_seconds(pid), time.monotonic(), browser_cpu(pids)
     time.sleep(seconds)
-    (c1, l1), t1 = cpu_seconds(pid), time.monotonic()
+    (c1, l1), t1, r1 = cpu_seconds(pid), time.monotonic(), browser_cpu(pids)
     b1, m1 = page_counts(pages), dispatch_figures(url)
     dt = t1 - t0
-    n = max(len(pages), 1)
-
-    def rate(k: int) -> float:  # mean over the pages [1/s], each over its own interval
-        return sum((y[k] - x[k]) / (y[3] - x[3]) for x, y in zip(b0, b1, strict=True)) / n
 
     robots = [r for r in m1 if r in m0]
     return {
-        "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt,
-        "ws_bytes": rate(0), "ws_frames": rate(1), "http_bytes": rate(2),
+        "cpu": (c1 - c0) / dt, "loop_cpu": (l1 - l0) / dt, "browser_cpu": cpu_share(r0, r1, dt),
+        "ws_bytes": per_page_rate(b0, b1, 0), "ws_frames": per_page_rate(b0, b1, 1),
+        "http_bytes": per_page_rate(b0, b1, 2),
         "ticks": sum(m1[r]["ticks"] - m0[r]["ticks"] for r in robots),
         "missed": sum(m1[r]["missed_ticks"] - m0[r]["missed_ticks"] for r in robots),
         "p99": p99_lateness(m0, m1),
     }  # fmt: skip
 
 
-def open_pages(browser: Any, url: str, pages: list[Any], n: int) -> None:
+def devtools(ws_url: str, method: str, params: dict[str, Any]) -> dict[str, Any]:
+    """One DevTools command over a connection of its own; its result."""
+    from websockets.sync.client import connect
+
+    with connect(ws_url, max_size=None, open_timeout=30) as ws:
+        ws.send(json.dumps({"id": 1, "method": method, "params": params}))
+        while (msg := json.loads(ws.recv(timeout=60))).get("id") != 1:
+            pass
+    if "error" in msg:
+        raise RuntimeError(f"{method}: {msg['error']}")
+    return msg["result"]
+
+
+class Page:
+    """One tab of :class:`Viewer`, read through a DevTools connection opened per look."""
+
+    def __init__(self, viewer: Viewer, target: dict[str, Any]) -> None:
+        self.viewer, self.id, self.ws_url = viewer, target["id"], target["webSocketDebuggerUrl"]
+
+    def evaluate(self, expression: str) -> Any:
+        res = devtools(self.ws_url, "Runtime.evaluate", {"expression": expression, "returnByValue": True})
+        if "exceptionDetails" in res:
+            raise RuntimeError(f"{expression}: {res['exceptionDetails']}")
+        return res["result"].get("value")
+
+    def wait_for(self, expression: str, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while not self.evaluate(f"!!({expression})"):
+            if time.monotonic() > end:
+                raise TimeoutError(f"{expression} still false after {timeout:g} s")
+            time.sleep(0.5)
+
+    def close(self) -> None:
+        httpx.get(f"{self.viewer.http}/json/close/{self.id}", timeout=30)
+
+
+class Viewer:
+    """Headless Debian chromium with the browser tests' flags, and no automation attached: tabs
+    are opened through its DevTools HTTP endpoint and read by a short DevTools connection per look,
+    so between looks a page runs as in anyone's browser. (Playwright's driver, attached, received
+    every WebSocket frame of the page as well: about 4 % of a core more, in its own process.)
+    ``nice``: the niceness of every chromium process."""
+
+    def __init__(self, nice: int = 0) -> None:
+        self.dir = tempfile.mkdtemp(prefix="wosplan-chromium-")
+        args = [CHROMIUM, "--headless", *FLAGS, "--remote-debugging-port=0", f"--user-data-dir={self.dir}",
+                "--window-size=1280,800", "about:blank"]  # fmt: skip
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)  # fmt: skip
+        port_file, end = Path(self.dir) / "DevToolsActivePort", time.monotonic() + 60
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if self.proc.poll() is not None or time.monotonic() > end:
+                self.close()
+                raise RuntimeError(f"{CHROMIUM} did not start (exit code {self.proc.returncode})")
+            time.sleep(0.1)
+        self.http = f"http://127.0.0.1:{port_file.read_text().split()[0]}"
+
+    def new_page(self, url: str) -> Page:
+        """A tab in a window of its own: a headless tab behind another one is hidden (and the
+        page then draws nothing and takes the state at 1 Hz)."""
+        browser = httpx.get(f"{self.http}/json/version", timeout=30).json()["webSocketDebuggerUrl"]
+        tid = devtools(browser, "Target.createTarget", {"url": url, "newWindow": True})["targetId"]
+        targets = httpx.get(f"{self.http}/json/list", timeout=30).json()
+        return Page(self, next(t for t in targets if t["id"] == tid))
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str = "") -> None:
     """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
     while len(pages) > n:
         pages.pop().close()
     while len(pages) < n:
-        p = browser.new_page(viewport={"width": 1280, "height": 800})
-        p.goto(f"{url}/ui/")
-        p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120_000)
+        p = viewer.new_page(f"{url}/ui/{query}")
+        p.wait_for("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120)
         pages.append(p)
+    hidden = [i for i, p in enumerate(pages) if p.evaluate("document.visibilityState") != "visible"]
+    if hidden:
+        raise RuntimeError(f"pages {hidden} are hidden: they would not draw")
 
 
-def teleop_with_pages(counts: list[int], seconds: float) -> int:
+def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: str = "") -> int:
     """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
-    ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run."""
-    from playwright.sync_api import sync_playwright
-
+    ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
+    row the CPU of the daemon (with its physics process) and of every chromium process over the
+    stream, and the load average after it."""
     from wosplan.bench import echo
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
@@ -119,26 +249,39 @@ def teleop_with_pages(counts: list[int], seconds: float) -> int:
     model = RobotModel(load_cell().robot("fr3"))
     floor = echo.run(min(seconds, 3.0), 25.0)["ws"]["p50_ms"]
     rows = []
-    with spawn_daemon() as daemon, sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+    with spawn_daemon() as daemon:
+        browser = Viewer(nice)
         try:
             realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
-            pages: list[Any] = []
+            pages: list[Page] = []
             for i, n in enumerate(counts):
-                open_pages(browser, daemon.url, pages, n)
+                open_pages(browser, daemon.url, pages, n, query)
                 time.sleep(2.0)
-                rows.append((n, realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)))
+                pids, w0 = browser_pids(daemon.pid), page_counts(pages)
+                b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
+                b1, (d1, _), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                w1 = page_counts(pages)
+                figs["ws_frames"] = per_page_rate(w0, w1, 1)
+                figs["browser_cpu"] = cpu_share(b0, b1, t1 - t0)
+                figs["daemon_cpu"] = (d1 - d0) / (t1 - t0)
+                figs["load"] = os.getloadavg()[0]
+                rows.append((n, figs))
         finally:
             browser.close()
-    print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open; "
-          f"bare echo p50 {floor:.2f} ms in the same run; load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} cores")  # fmt: skip
+    prio = f", chromium at nice {nice}" if nice else ", chromium at the daemon's priority"
+    print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
+          f"bare echo p50 {floor:.2f} ms in the same run; {os.cpu_count()} cores; CPU over each "
+          f"stream (its homing move included) in % of one core")  # fmt: skip
     print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
-          f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}")  # fmt: skip
+          f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
+          f"{'chromium CPU':>12}  {'WS frames/s a page':>18}  {'load 1 min':>10}")  # fmt: skip
     for n, f in rows:
         r = f["reply"]
+        cpu = f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['browser_cpu']:>11.0f}%  {f['ws_frames']:>18.0f}"
         print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
-              f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}")  # fmt: skip
+              f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
+              f"{f['load']:>10.2f}")  # fmt: skip
     return 0
 
 
@@ -150,35 +293,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teleop", action="store_true",
                     help="instead: the FR3 25 Hz teleop stream's figures with each page count open, "
                     "beside the bare echo floor of the same run")  # fmt: skip
+    ap.add_argument("--nice", type=int, default=0,
+                    help="with --teleop: run chromium at this nice value (a viewer on another "
+                    "machine, roughly); default 0, the daemon's own priority")  # fmt: skip
     args = ap.parse_args(argv)
-    if args.teleop:
-        return teleop_with_pages([int(c) for c in args.pages.split(",")], args.seconds)
     counts = [int(c) for c in args.pages.split(",")]
-    from playwright.sync_api import sync_playwright
-
+    query = f"?rate={args.rate:g}" if args.rate else ""
+    if args.teleop:
+        return teleop_with_pages(counts, args.seconds, args.nice, query)
     rows = []
-    with spawn_daemon() as daemon, sync_playwright() as pw:
+    with spawn_daemon() as daemon:
         url, pid = daemon.url, daemon.pid
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        browser = Viewer()
         try:
-            query = f"?rate={args.rate:g}" if args.rate else ""
-            pages: list[Any] = []
+            pages: list[Page] = []
             rate = None
             for n in counts:
-                while len(pages) > n:
-                    pages.pop().close()
-                while len(pages) < n:
-                    p = browser.new_page(viewport={"width": 1280, "height": 800})
-                    p.goto(f"{url}/ui/{query}")
-                    p.wait_for_function("window.wosplanDashboard && window.wosplanDashboard.sceneReady",
-                                        timeout=120_000)
-                    rate = p.evaluate("window.wosplanDashboard.stateRate")
-                    pages.append(p)
+                open_pages(browser, url, pages, n, query)
+                if pages:
+                    rate = pages[0].evaluate("window.wosplanDashboard.stateRate")
                 time.sleep(2.0)  # past the page loads (models, first /trace) before measuring
                 m = measure(url, pid, pages, args.seconds)
                 rows.append((n, m))
                 print(f"  {n} page(s): daemon CPU {100 * m['cpu']:.1f} % of a core, event loop "
-                      f"{100 * m['loop_cpu']:.1f} %", flush=True)  # fmt: skip
+                      f"{100 * m['loop_cpu']:.1f} %, chromium {100 * m['browser_cpu']:.1f} %",
+                      flush=True)  # fmt: skip
         finally:
             browser.close()
     floor = next((m["cpu"] for n, m in rows if n == 0), None)
@@ -190,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'pages':>5}  {'daemon CPU [% core]':>19}  {'vs 0':>5}  "
           f"{'event loop [% core]':>19}  {'vs 0':>5}  "
           f"{'ticks':>5}  {'missed':>6}  {'p99 late ≤':>10}  "
+          f"{'chromium [% core]':>17}  "
           f"{'per page [kB/s]':>15}  {'WS frames/s':>11}  {'WS kB/s':>7}  {'HTTP kB/s':>9}")  # fmt: skip
     for n, m in rows:
         ratio = f"{m['cpu'] / floor:.2f}x" if floor else "-"
@@ -202,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             per = f"{'-':>15}"
         print(f"{n:>5}  {100 * m['cpu']:>19.1f}  {ratio:>5}  {100 * m['loop_cpu']:>19.1f}  {loop_ratio:>5}  "
-              f"{disp}  {per}")  # fmt: skip
+              f"{disp}  {100 * m['browser_cpu']:>17.1f}  {per}")  # fmt: skip
     return 0
 
 
