@@ -299,8 +299,22 @@ def realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, 
     return figs
 
 
-def run(seconds: float = 5.0, rates: tuple[float, ...] = RATES) -> dict[str, Any]:
-    """The echo floor, then both daemons' streams; one JSON-ready dict."""
+def run(
+    seconds: float = 5.0, rates: tuple[float, ...] = RATES, cpu_latency: int | None = None
+) -> dict[str, Any]:
+    """The echo floor, then both daemons' streams; one JSON-ready dict. ``cpu_latency`` [us]:
+    hold that PM QoS request over the whole run (machine-wide: floor and daemons alike)."""
+    from wosplan.runtime.latency import CpuLatencyRequest
+
+    if cpu_latency is None:
+        return _run(seconds, rates, None)
+    with CpuLatencyRequest(cpu_latency) as req:
+        if not req.active:
+            raise WosplanError(f"--cpu-latency {cpu_latency}: {req.reason}")
+        return _run(seconds, rates, cpu_latency)
+
+
+def _run(seconds: float, rates: tuple[float, ...], cpu_latency: int | None) -> dict[str, Any]:
     from wosplan.bench import echo
     from wosplan.bench._common import machine_info, spawn_daemon
     from wosplan.config import load_cell
@@ -308,6 +322,7 @@ def run(seconds: float = 5.0, rates: tuple[float, ...] = RATES) -> dict[str, Any
 
     model = RobotModel(load_cell().robot("fr3"))
     out: dict[str, Any] = {"machine": machine_info(), "seconds": seconds, "floor": {}, "streams": {}}
+    out["cpu_latency_us"] = cpu_latency
     for rate in rates:
         out["floor"][f"{rate:g}"] = echo.run(min(seconds, 3.0), rate)["ws"]
     for timing in ("grid", "paper"):
@@ -350,7 +365,9 @@ def format_text(r: dict[str, Any]) -> str:
     """One line per stream, beside the echo floor of its rate."""
     lines = [
         f"wosplan bench teleop: FR3 rt-move-cartesian streams, {N} x {SPACING:g} s buffer, "
-        f"{r['seconds']:g} s each; machine {r['machine']['cpu']} ({r['machine']['cores']} cores)",
+        f"{r['seconds']:g} s each; machine {r['machine']['cpu']} ({r['machine']['cores']} cores); "
+        + ("no CPU latency request" if r.get("cpu_latency_us") is None
+           else f"CPU latency request {r['cpu_latency_us']} us held over floor and streams"),
     ]
     for rate, f in r["floor"].items():
         lines.append(f"  echo floor {rate} Hz: WS p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms")
@@ -389,6 +406,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
     p.add_argument("--seconds", type=float, default=5.0, help="length of each stream [s] (default 5)")
     p.add_argument("--figure", metavar="PNG", help="draw qdd_ref of both timings (lockstep) instead")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--cpu-latency",
+        metavar="US",
+        type=int,
+        help="hold a PM QoS CPU wake-up latency request of US microseconds over the whole run, echo "
+        "floor included (what `wosplan serve --cpu-latency` holds; needs /dev/cpu_dma_latency)",
+    )
     p.set_defaults(func=run_cli)
     return p
 
@@ -400,7 +424,7 @@ def run_cli(args: argparse.Namespace) -> int:
             figs = figure(args.figure, max(args.seconds, 3.0))
             print(json.dumps(figs, indent=2) if args.json else _figure_text(args.figure, figs))
             return 0
-        r = run(args.seconds)
+        r = run(args.seconds, cpu_latency=args.cpu_latency)
     except WosplanError as exc:
         print(f"wosplan bench teleop: {exc.message}", file=sys.stderr)
         return 2

@@ -47,6 +47,14 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads (Linux, needs CAP_SYS_NICE)",
     )
     p.add_argument(
+        "--cpu-latency",
+        metavar="US",
+        type=int,
+        help="opt-in: hold a Linux PM QoS CPU wake-up latency of US microseconds while serving (0: "
+        "idle CPUs poll, so a request after an idle gap does not wait for a halted CPU; needs "
+        "write access to /dev/cpu_dma_latency)",
+    )
+    p.add_argument(
         "--physics",
         choices=("process", "thread"),
         help="where the realtime physics runs: process (default on POSIX: pybullet in a child "
@@ -117,6 +125,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
             "rt_priority": args.rt_priority,
+            "cpu_latency": args.cpu_latency,
             "physics": args.physics,
             "ws_compression": args.ws_compression,
             "qp_solver": args.qp_solver,

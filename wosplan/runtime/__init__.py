@@ -17,6 +17,7 @@ from wosplan.config.families import (
 from wosplan.dispatch.driver import Driver, DriverFamily, DriverGroup, FamilyContext, Gripper
 from wosplan.drivers.family import PhysicsMode, resolve_physics
 from wosplan.runtime.cell import DEFAULT_SWITCH_INTERVAL, CellEventFn, CellRuntime, SimRuntime
+from wosplan.runtime.latency import CpuLatencyRequest
 from wosplan.runtime.lockstep import LockstepRunner
 
 __all__ = [
@@ -24,6 +25,7 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "CellEventFn",
     "CellRuntime",
+    "CpuLatencyRequest",
     "Driver",
     "DriverFamily",
     "DriverGroup",

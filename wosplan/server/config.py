@@ -19,6 +19,9 @@ class ServerSettings(BaseSettings):
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
     threads (physics one below; Linux, needs CAP_SYS_NICE; refused → normal priority and a warning).
+    cpu_latency: opt-in Linux PM QoS CPU wake-up latency [us] held while serving (0: CPUs poll
+    when idle; :mod:`wosplan.runtime.latency`; needs write access to /dev/cpu_dma_latency, else a
+    warning and nothing changes).
     physics: where the realtime physics runs: ``process`` (default on POSIX: pybullet in a child
     process, off the daemon's GIL) or ``thread`` (in the daemon; lockstep and the GUI always).
     ws_compression: offer permessage-deflate on the WebSocket (env ``WOSPLAN_WS_COMPRESSION``;
@@ -47,6 +50,7 @@ class ServerSettings(BaseSettings):
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False
     rt_priority: int | None = Field(None, ge=1, le=99)
+    cpu_latency: int | None = Field(None, ge=0, le=1_000_000)
     physics: Literal["process", "thread"] | None = None
     ws_compression: bool = False
     qp_solver: Literal["osqp", "active-set"] = "osqp"

@@ -243,6 +243,20 @@ def serve_in_thread(
         sock.close()
 
 
+def _cpu_latency(microseconds: int | None):
+    """The opt-in PM QoS request, held (logged either way), or None."""
+    if microseconds is None:
+        return None
+    from wosplan.runtime.latency import CpuLatencyRequest
+
+    req = CpuLatencyRequest(microseconds)
+    if req.acquire():
+        log.info("holding a CPU wake-up latency request of %d us", microseconds)
+        return req
+    log.warning("--cpu-latency %d not applied (%s); CPUs idle as usual", microseconds, req.reason)
+    return None
+
+
 def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None:
     """Run the daemon until interrupted. Raises :class:`ServeRefusedError` before building anything when
     the configuration is unsafe or invalid."""
@@ -288,8 +302,13 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
 
             install(app, bridge)
         server = uvicorn.Server(uvicorn_config(app, settings))
-        with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
-            server.run()
+        latency = _cpu_latency(settings.cpu_latency)
+        try:
+            with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
+                server.run()
+        finally:
+            if latency is not None:
+                latency.release()
     finally:
         cell.stop()  # idempotent: a no-op when the lifespan already stopped it
         if bridge is not None:
