@@ -273,3 +273,27 @@ def test_a_stuck_client_costs_bounded_memory():
         daemon.close()
 
     asyncio.run(go())
+
+
+def test_motion_events_wake_the_loop_only_for_subscribers() -> None:
+    from wosplan.server.daemon import Daemon
+
+    class _Loop:
+        def __init__(self) -> None:
+            self.calls: list[tuple] = []
+
+        def call_soon_threadsafe(self, *args) -> None:
+            self.calls.append(args)
+
+    daemon = Daemon(_FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
+    loop = _Loop()
+    daemon.loop = loop  # type: ignore[assignment]
+    daemon.on_motion_threadsafe("a", {"id": "a-1", "status": "active"})
+    assert loop.calls == []  # nobody listens: the planning thread does not wake the loop
+    got: list[bytes] = []
+    daemon.motion_listeners.add(lambda rid, frame: got.append(frame))
+    daemon.on_motion_threadsafe("a", {"id": "a-2", "status": "active"})
+    assert len(loop.calls) == 1
+    fn, *args = loop.calls[0]
+    fn(*args)
+    assert json.loads(got[0])["data"] == {"id": "a-2", "status": "active"}

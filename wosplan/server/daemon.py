@@ -69,9 +69,11 @@ class Daemon:
 
     # -- motion events (from dispatcher / planner threads) --------------------------------------
     def on_motion_threadsafe(self, robot_id: str, event: dict[str, Any]) -> None:
-        """``CellService.on_motion``: hand the event to the loop without waiting (never blocks)."""
+        """``CellService.on_motion``: hand the event to the loop without waiting (never blocks).
+        With nobody subscribed the loop is not woken: the planning thread emits ``active`` in the
+        middle of a request, and a woken loop would take the GIL from it."""
         loop = self.loop
-        if loop is None or self.closing:
+        if loop is None or self.closing or not self.motion_listeners:
             return
         with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
             loop.call_soon_threadsafe(self._publish_motion, robot_id, dict(event))

@@ -155,7 +155,6 @@ class Connection:
         receiver = asyncio.create_task(self._receive_loop(), name="wosplan-ws-receiver")
         # a writer that stops (client gone) frees no more slots: stop the receive loop too
         writer.add_done_callback(lambda _: receiver.cancel())
-        self.daemon.motion_listeners.add(self._on_motion)
         try:
             try:
                 await receiver
@@ -388,6 +387,8 @@ class Connection:
                     self.pushers[rid] = asyncio.create_task(self._push_state(rid, rate))
                 return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate}
             self.motion_robots.update(robot_ids)
+            # listed only while subscribed: with no listener the daemon does not wake the loop
+            self.daemon.motion_listeners.add(self._on_motion)
             return {"topic": "motion", "robot_ids": robot_ids}
         if body.topic == "state":
             for rid in robot_ids:
@@ -397,6 +398,8 @@ class Connection:
                 self.outbox.state.pop(rid, None)
         else:
             self.motion_robots.difference_update(robot_ids)
+            if not self.motion_robots:
+                self.daemon.motion_listeners.discard(self._on_motion)
         return {"topic": body.topic, "robot_ids": robot_ids, "subscribed": False}
 
     def _on_motion(self, robot_id: str, frame: bytes) -> None:
