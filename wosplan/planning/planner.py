@@ -159,25 +159,25 @@ class Planner:
         caller has it already)."""
         key = durations.tobytes() if key is None else key
         st = self.structures.get(key)
-        if st is None:
-            st = QPStructure(
-                durations, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks
-            )
-            self.structures.put(key, st, st.nbytes())
-        return st
+        return self._new_structure(durations, key) if st is None else st
 
     def warm(self, durations: np.ndarray) -> bool:
-        """Build the structure for ``durations`` with its fast maps, unless cached (idle time: a
-        stream's next request then finds it ready). Not a lookup: ``warmed`` counts these builds,
-        the cache's hits and misses stay the requests'. Returns whether it built one."""
+        """Build the structure for ``durations`` with its fast maps unless cached (idle time: a stream's
+        next request finds it ready); counted in ``warmed``, not as a lookup. Whether it built one."""
         D = np.asarray(durations, dtype=float)
-        if self.structures.peek(D.tobytes()) is not None:
+        key = D.tobytes()
+        if self.structures.peek(key) is not None:
             return False
-        st = QPStructure(D, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks)
-        st.fast_maps(warm=True)
-        self.structures.put(D.tobytes(), st, st.nbytes())
+        self._new_structure(D, key, maps=True)
         self.warmed += 1
         return True
+
+    def _new_structure(self, D: np.ndarray, key: bytes, *, maps: bool = False) -> QPStructure:
+        st = QPStructure(D, self.degree, self.control_hz, self.cost, self._with_jerk, hull=self.between_ticks)
+        if maps:
+            st.fast_maps(warm=True)
+        self.structures.put(key, st, st.nbytes())
+        return st
 
     def validate(
         self, initial: np.ndarray, waypoints: np.ndarray, durations: np.ndarray, policy: str
@@ -234,13 +234,14 @@ class Planner:
         # (stop) segment, and proving that with the QP would cost more than the tail search
         optimum = partial(self._optimum, req)
         out = self.tail.predicted(solve_at, D, optimum, stop) if policy == "tail" else None
-        first = None if out is not None else solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
-        if first is not None and first.ok:
-            out = Outcome(D, first)
-        elif first is not None and policy == "tail":
-            out = self.tail.run(solve_at, D, first, stop)
-        elif first is not None:
-            out = (policies.stretch if policy == "stretch" else policies.reject)(solve_at, D, first)
+        if out is None:
+            first = solve_at(D, FAST_LOOK if policy == "tail" else REQUEST)
+            if first.ok:
+                out = Outcome(D, first)
+            elif policy == "tail":
+                out = self.tail.run(solve_at, D, first, stop)
+            else:
+                out = (policies.stretch if policy == "stretch" else policies.reject)(solve_at, D, first)
         self._resolve_search_plan(solve_at, out, req.timing)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         if budget.reason is not None and not out.attempt.ok and out.attempt.error is not None:

@@ -206,7 +206,7 @@ class RobotService:
         self._latest: str | None = None
         self._warm_seed: tuple[np.ndarray, float] | None = None  # the last stream request's timing
         self._warm_done: set[bytes] = set()  # durations whose neighbours are all built
-        self._lead = SWITCH_LEAD_INITIAL  # realtime switch lead [s], adapted to observed plan times
+        # recent plan times [s]: the realtime switch lead follows them (switch_lead)
         self._plan_times: deque[float] = deque(maxlen=SWITCH_LEAD_WINDOW)
         # metrics
         self.requests: dict[str, int] = {}
@@ -455,7 +455,7 @@ class RobotService:
         (``linear`` mode; its ``path`` report joins the answer).
         """
         t_plan = 0.0
-        lead = self._lead
+        lead = switch_lead(self._plan_times)
         W_all = W
         dropped = 0
         path_info = None
@@ -513,7 +513,6 @@ class RobotService:
         live = policy == "tail" and on_grid and sol.applied != "stretch"
         self._warm_seed = (sol.durations, sol.tail_extension) if live else None
         self._plan_times.append(dt)
-        self._lead = switch_lead(self._plan_times)
         self.plan_time.observe(t_plan)
         self._latest = motion_id
         self._emit(motion_id, "active")
