@@ -127,19 +127,33 @@ def test_serve_flags_reach_the_settings(monkeypatch):
     assert [s.ws_compression for s in seen] == [False, True, True, False]
 
 
-def test_serve_qp_solver_flag_and_env_reach_the_settings(monkeypatch):
-    """--qp-solver (flag over env, osqp by default) arrives in the settings; a bad name is refused."""
+@pytest.mark.parametrize(
+    ("flag", "field", "default", "other", "bad"),
+    [
+        ("--qp-solver", "qp_solver", "osqp", "active-set", "simplex"),
+        ("--stream-timing", "stream_timing", "grid", "paper", "sometimes"),
+        ("--cpu-latency", "cpu_latency", None, 0, "-5"),
+    ],
+)
+def test_serve_flag_and_env_reach_the_settings(monkeypatch, flag, field, default, other, bad):
+    """The flag wins over the env (WOSPLAN_<FIELD>), the default stands without either, and a bad
+    env value is refused before serving."""
     import wosplan.server.run as run
 
+    env = f"WOSPLAN_{field.upper()}"
     seen = []
     monkeypatch.setattr(run, "serve", lambda settings, *args, **kw: seen.append(settings))
-    monkeypatch.delenv("WOSPLAN_QP_SOLVER", raising=False)
+    monkeypatch.delenv(env, raising=False)
     assert main(["serve", "--port", "1"]) == 0
-    assert main(["serve", "--port", "1", "--qp-solver", "active-set"]) == 0
-    monkeypatch.setenv("WOSPLAN_QP_SOLVER", "active-set")
+    assert main(["serve", "--port", "1", flag, str(other)]) == 0
+    monkeypatch.setenv(env, str(other))
     assert main(["serve", "--port", "1"]) == 0
-    assert main(["serve", "--port", "1", "--qp-solver", "osqp"]) == 0
-    assert [s.qp_solver for s in seen] == ["osqp", "active-set", "active-set", "osqp"]
-    monkeypatch.setenv("WOSPLAN_QP_SOLVER", "simplex")
+    if default is not None:
+        assert main(["serve", "--port", "1", flag, str(default)]) == 0
+        expected = [default, other, other, default]
+    else:
+        expected = [default, other, other]
+    assert [getattr(s, field) for s in seen] == expected
+    monkeypatch.setenv(env, bad)
     assert main(["serve", "--port", "1"]) != 0
-    assert len(seen) == 4
+    assert len(seen) == len(expected)

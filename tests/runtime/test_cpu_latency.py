@@ -38,3 +38,25 @@ def test_serve_takes_the_option() -> None:
     assert ServerSettings(cpu_latency=0).cpu_latency == 0
     with pytest.raises(ValueError):
         ServerSettings(cpu_latency=-5)
+
+
+def test_serve_holds_the_request_or_warns(tmp_path, monkeypatch, caplog) -> None:
+    import wosplan.runtime.latency as latency
+    from wosplan.server.run import _cpu_latency
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+
+    class _Here(latency.CpuLatencyRequest):
+        def __init__(self, microseconds: int) -> None:
+            super().__init__(microseconds, device=str(dev))
+
+    assert _cpu_latency(None) is None  # not asked: nothing opened
+    monkeypatch.setattr(latency, "CpuLatencyRequest", _Here)
+    held = _cpu_latency(0)
+    assert held is not None and held.active and struct.unpack("i", dev.read_bytes()) == (0,)
+    held.release()
+    dev.unlink()
+    with caplog.at_level("WARNING", logger="wosplan.server"):
+        assert _cpu_latency(0) is None
+    assert "--cpu-latency 0 not applied" in caplog.text and "No such file" in caplog.text

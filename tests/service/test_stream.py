@@ -139,3 +139,14 @@ def test_switch_lead_follows_the_plan_times_but_not_one_stall() -> None:
     assert switch_lead([*steady, 0.3]) == lead  # one stalled plan: the next switch ticks stay near
     assert switch_lead(steady[:10] + [0.008] * 6) > 0.02  # a slower machine: the lead grows
     assert switch_lead([1.0] * 16) == SWITCH_LEAD_MAX
+
+
+def test_service_limits_refuse_an_unknown_stream_timing() -> None:
+    import pytest
+
+    from wosplan.errors import ValidationError
+    from wosplan.service.robot import ServiceLimits
+
+    assert ServiceLimits().stream_timing == "grid"
+    with pytest.raises(ValidationError, match="stream_timing"):
+        ServiceLimits(stream_timing="sometimes")
