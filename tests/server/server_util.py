@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import math
+import os
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -126,3 +129,23 @@ def rows_at(tr: dict[str, np.ndarray], times: Any) -> np.ndarray:
 
 def angle_wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
+
+
+def raw_ws(port: int, *, rcvbuf: int = 4096, sndbuf: int | None = None) -> socket.socket:
+    """A WebSocket client on a bare socket (small buffers: back-pressure comes soon), upgraded on
+    ``/v1/ws``; the tests write frames and read (or do not read) themselves."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    if sndbuf is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
+    sock.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall(
+        f"GET /v1/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return sock

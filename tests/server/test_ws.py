@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
 import os
 import socket
 import time
 
-from server_util import running_server
+from server_util import raw_ws, running_server
 from websockets.sync.client import connect
 
 from wosplan.bench._common import parse_metrics
@@ -175,18 +174,7 @@ def test_outbox_is_bounded_and_coalesces_state():
 
 def _raw_ws(port: int, text: str) -> socket.socket:
     """A WebSocket client on a bare socket that sends one text frame and then never reads."""
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a tiny window: back-pressure soon
-    sock.connect(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall(
-        f"GET /v1/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
-    )
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
+    sock = raw_ws(port)  # a tiny window: back-pressure soon
     data = text.encode()
     mask = os.urandom(4)
     assert len(data) < 126

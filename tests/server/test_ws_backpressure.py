@@ -7,16 +7,14 @@ A raw socket (small buffers) plays the client: a client library would read in th
 
 from __future__ import annotations
 
-import base64
 import gc
-import os
 import socket
 import struct
 import time
 
 import orjson
 import pytest
-from server_util import running_server
+from server_util import raw_ws, running_server
 
 from wosplan.server.ws import MAX_IN_FLIGHT, Connection
 
@@ -40,21 +38,7 @@ def _frame(payload: bytes, opcode: int = 0x1) -> bytes:
 
 
 def _connect(server) -> socket.socket:
-    port = int(server.url.rsplit(":", 1)[1])
-    s = socket.socket()
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
-    s.connect(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    s.sendall(
-        f"GET /v1/ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
-    )
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += s.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
-    return s
+    return raw_ws(int(server.url.rsplit(":", 1)[1]), sndbuf=4096)
 
 
 def _flood(s: socket.socket, frames: list[bytes]) -> int:
