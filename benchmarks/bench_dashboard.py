@@ -40,20 +40,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "ui"))
 from ui_util import CHROMIUM, FLAGS  # the browser tests' chromium and flags
 
 
-def _stat_cpu(path: str) -> float:
-    try:
-        with open(path, encoding="ascii") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def cpu_seconds(pid: int) -> tuple[float, float]:
     """CPU [s] (utime + stime) of the daemon with its children (the physics process), and of its
-    main thread alone: the event loop, where serving pages costs."""
-    total = sum(_stat_cpu(f"/proc/{p}/stat") for p in (pid, *child_pids(pid)))
-    return total, _stat_cpu(f"/proc/{pid}/task/{pid}/stat")
+    main thread alone: the event loop, where serving pages costs (a process gone counts 0)."""
+    total = sum(c for p in (pid, *child_pids(pid)) if not math.isnan(c := proc_cpu(p)))
+    loop = proc_cpu(f"{pid}/task/{pid}")
+    return total, 0.0 if math.isnan(loop) else loop
 
 
 def descendants(root: int) -> set[int]:

@@ -391,8 +391,9 @@ def stat_fields(pid: int | str) -> list[str] | None:
         return None
 
 
-def proc_cpu(pid: int) -> float:
-    """CPU seconds (utime + stime) of process ``pid``; ``nan`` if unreadable."""
+def proc_cpu(pid: int | str) -> float:
+    """CPU seconds (utime + stime) of process ``pid`` (or a thread, ``"<pid>/task/<tid>"``); ``nan``
+    if unreadable."""
     f = stat_fields(pid)
     return math.nan if f is None else (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
