@@ -61,9 +61,15 @@ export class Plots {
     this.robot = null;
     this.joint = 0;
     this.version = 0;
+    // Resize only when the cell's width really changed: a chart that follows every callback can
+    // feed its own size back through the layout and resize forever.
+    let width = els.q.clientWidth;
     new ResizeObserver(() => {
+      const w = els.q.clientWidth;
+      if (!w || w === width) return;
+      width = w;
       for (const [c, el] of [[this.q, els.q], [this.err, els.err], [this.qd, els.qd], [this.qdd, els.qdd]]) {
-        c.setSize({ width: el.clientWidth || 420, height: 150 });
+        c.setSize({ width: el.clientWidth || w, height: 150 });
       }
     }).observe(els.q);
   }
