@@ -7,6 +7,7 @@ streamed as the paper's buffer: the last 5 operator samples, 0.04 s apart, sent 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -157,3 +158,38 @@ def test_clock_route_and_timing_form_validation(served: Served) -> None:
     backwards = [{"q": q, "time": served.now() + 2.0}, {"q": q, "time": served.now() + 1.0}]
     r = served.post("/v1/robots/fr3/rt-move-joint", {"waypoints": backwards})
     assert r.status_code == 422 and "increase" in r.json()["error"]["message"]
+
+
+def test_idle_time_work_starts_only_after_the_reply_is_out(served, monkeypatch):
+    """A move's idle-time work (``RobotService.idle``, a structure build that holds the GIL) is
+    queued on the planning thread only after the event loop has put that move's reply out."""
+    from wosplan.server.ws import Connection
+
+    events: list[str] = []
+    svc = served.cell.robot("fr3")
+    idle = svc.idle
+
+    def recording_idle() -> bool:
+        events.append("idle")
+        return idle()
+
+    reply_now = Connection._reply_now
+
+    def recording_reply(self: Any, rid: Any, robot_id: Any, kind: str, *args: Any, **kw: Any) -> None:
+        if kind == "rt-move-joint":
+            events.append("reply")
+        reply_now(self, rid, robot_id, kind, *args, **kw)
+
+    monkeypatch.setattr(svc, "idle", recording_idle)
+    monkeypatch.setattr(Connection, "_reply_now", recording_reply)
+    home = np.asarray(served.state("fr3")["q"])
+    with connect(served.ws_url) as ws:
+        for k in range(4):
+            q = (home + 0.02 * (k + 1)).tolist()
+            payload = {"waypoints": [{"q": q, "duration": 0.3}], "on_infeasible": "tail"}
+            ws.send(json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-joint", "payload": payload}))
+            assert json.loads(ws.recv())["ok"]
+            deadline = time.monotonic() + 5.0
+            while len(events) < 2 * (k + 1) and time.monotonic() < deadline:
+                time.sleep(0.001)
+    assert events == ["reply", "idle"] * 4

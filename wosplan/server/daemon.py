@@ -29,6 +29,9 @@ access_log = logging.getLogger("wosplan.access")
 log = logging.getLogger("wosplan.server.daemon")
 
 _ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
+#: Seconds after a move's answer reaches the event loop before its idle-time work is queued on the
+#: robot's planning thread (:meth:`RobotService.idle`): the loop sends the answer meanwhile.
+IDLE_AFTER_S = 0.001
 
 
 def dumps(obj: Any) -> bytes:
@@ -145,8 +148,7 @@ class Daemon:
             raise ValidationError(f"unknown operation {kind!r}", field="type")
         fut = loop.run_in_executor(executor, fn)
         if kind in ("rt-move-cartesian", "rt-move-joint"):
-            # queued behind the move on its thread: runs once the reply is computed (one build at most)
-            executor.submit(_idle, svc)
+            fut.add_done_callback(functools.partial(_after_move, loop, executor, svc))
         return fut
 
     def record(
@@ -204,6 +206,19 @@ class Daemon:
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
     return move_answer(fn(*args, **kwargs))
+
+
+def _after_move(
+    loop: asyncio.AbstractEventLoop, executor: ThreadPoolExecutor, svc: RobotService, _: Any
+) -> None:
+    # Idle work holds the GIL in switch-interval slices, and this loop still has to send the
+    # answer (a few loop iterations): queue it a little later, not behind the move itself.
+    loop.call_later(IDLE_AFTER_S, _queue_idle, executor, svc)
+
+
+def _queue_idle(executor: ThreadPoolExecutor, svc: RobotService) -> None:
+    with contextlib.suppress(RuntimeError):  # the executor shut down meanwhile: nothing to prepare
+        executor.submit(_idle, svc)
 
 
 def _idle(svc: RobotService) -> None:
