@@ -108,8 +108,7 @@ def p99_lateness(before: dict, after: dict) -> float:
 def page_counts(pages: list[Any]) -> list[tuple[float, float, float, float]]:
     """Per page: (WebSocket bytes, WebSocket frames, HTTP body bytes) received so far, and the page's
     own clock [s] (reading five pages one after the other takes a while on a loaded machine)."""
-    js = "(s => [s.wsBytes, s.wsFrames, s.httpBytes, s.seconds])(window.wosplanDashboard.stats())"
-    return [tuple(float(v) for v in p.evaluate(js)) for p in pages]  # type: ignore[misc]
+    return [p.stats() for p in pages]
 
 
 def per_page_rate(before: list[tuple[float, ...]], after: list[tuple[float, ...]], k: int) -> float:
@@ -164,6 +163,10 @@ class Page:
             raise RuntimeError(f"{expression}: {res['exceptionDetails']}")
         return res["result"].get("value")
 
+    def stats(self) -> tuple[float, float, float, float]:
+        js = "(s => [s.wsBytes, s.wsFrames, s.httpBytes, s.seconds])(window.wosplanDashboard.stats())"
+        return tuple(float(v) for v in self.evaluate(js))  # type: ignore[return-value]
+
     def wait_for(self, expression: str, timeout: float) -> None:
         end = time.monotonic() + timeout
         while not self.evaluate(f"!!({expression})"):
@@ -175,19 +178,26 @@ class Page:
         httpx.get(f"{self.viewer.http}/json/close/{self.id}", timeout=30)
 
 
+def _lower_priority(nice: int | str) -> Any:
+    if nice == "idle":
+        return lambda: os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    return lambda: os.nice(int(nice))
+
+
 class Viewer:
     """Headless Debian chromium with the browser tests' flags, and no automation attached: tabs
     are opened through its DevTools HTTP endpoint and read by a short DevTools connection per look,
     so between looks a page runs as in anyone's browser. (Playwright's driver, attached, received
     every WebSocket frame of the page as well: about 4 % of a core more, in its own process.)
-    ``nice``: the niceness of every chromium process."""
+    ``nice``: the niceness of every chromium process, or ``"idle"``: ``SCHED_IDLE`` (it runs only
+    on a CPU nothing else wants)."""
 
-    def __init__(self, nice: int = 0) -> None:
+    def __init__(self, nice: int | str = 0) -> None:
         self.dir = tempfile.mkdtemp(prefix="wosplan-chromium-")
         args = [CHROMIUM, "--headless", *FLAGS, "--remote-debugging-port=0", f"--user-data-dir={self.dir}",
                 "--window-size=1280,800", "about:blank"]  # fmt: skip
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)  # fmt: skip
+                                     preexec_fn=_lower_priority(nice) if nice else None)  # fmt: skip
         port_file, end = Path(self.dir) / "DevToolsActivePort", time.monotonic() + 60
         while not (port_file.exists() and port_file.read_text().strip()):
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -215,6 +225,49 @@ class Viewer:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+_LISTENER = r"""
+import json, pathlib, sys, time
+from websockets.sync.client import connect
+url, rate, out = sys.argv[1], float(sys.argv[2]), pathlib.Path(sys.argv[3])
+with connect(url, max_size=None) as ws:
+    for i, (topic, extra) in enumerate((("state", {"rate_hz": rate}), ("motion", {}))):
+        ws.send(json.dumps({"id": i, "type": "subscribe", "payload": {"topic": topic, **extra}}))
+    n = size = 0
+    t0 = last = time.monotonic()
+    while True:
+        size += len(ws.recv())
+        n += 1
+        if (now := time.monotonic()) - last > 0.2:
+            out.write_text(f"{size} {n} 0 {now - t0}")
+            last = now
+"""
+
+
+class Listener:
+    """A page's WebSocket traffic without the page: a process subscribed as the dashboard is (state
+    at ``rate`` Hz, motion) that reads every frame and draws nothing (``--listeners``)."""
+
+    def __init__(self, ws_url: str, rate: float) -> None:
+        fd, name = tempfile.mkstemp(prefix="wosplan-listener-")
+        os.close(fd)
+        self.file = Path(name)
+        self.proc = subprocess.Popen([sys.executable, "-c", _LISTENER, ws_url, str(rate), name])
+        end = time.monotonic() + 30
+        while not self.file.read_text():
+            if self.proc.poll() is not None or time.monotonic() > end:
+                self.close()
+                raise RuntimeError("the listener did not connect")
+            time.sleep(0.1)
+
+    def stats(self) -> tuple[float, float, float, float]:
+        return tuple(float(v) for v in self.file.read_text().split())  # type: ignore[return-value]
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=20)
+        self.file.unlink(missing_ok=True)
+
+
 def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str = "") -> None:
     """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
     while len(pages) > n:
@@ -228,11 +281,14 @@ def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str =
         raise RuntimeError(f"pages {hidden} are hidden: they would not draw")
 
 
-def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: str = "") -> int:
+def teleop_with_pages(
+    counts: list[int], seconds: float, nice: int | str = 0, query: str = "", listeners: float | None = None
+) -> int:
     """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
     ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
     row the CPU of the daemon (with its physics process) and of every chromium process over the
-    stream, and the load average after it."""
+    stream, and the load average after it. ``listeners``: instead of pages, :class:`Listener`
+    processes with the state topic at this rate [Hz]."""
     from wosplan.bench import echo
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
@@ -242,12 +298,17 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
     floor = echo.run(min(seconds, 3.0), 25.0)["ws"]["p50_ms"]
     rows = []
     with spawn_daemon() as daemon:
-        browser = Viewer(nice)
+        browser = Viewer(nice) if listeners is None else None
+        pages: list[Any] = []
         try:
             realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
-            pages: list[Page] = []
             for i, n in enumerate(counts):
-                open_pages(browser, daemon.url, pages, n, query)
+                if browser is not None:
+                    open_pages(browser, daemon.url, pages, n, query)
+                while len(pages) > n:
+                    pages.pop().close()
+                while len(pages) < n:
+                    pages.append(Listener(daemon.ws_url, listeners))
                 time.sleep(2.0)
                 pids, w0 = browser_pids(daemon.pid), page_counts(pages)
                 b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
@@ -260,8 +321,15 @@ def teleop_with_pages(counts: list[int], seconds: float, nice: int = 0, query: s
                 figs["load"] = os.getloadavg()[0]
                 rows.append((n, figs))
         finally:
-            browser.close()
+            for p in pages if browser is None else []:
+                p.close()
+            if browser is not None:
+                browser.close()
     prio = f", chromium at nice {nice}" if nice else ", chromium at the daemon's priority"
+    if nice == "idle":
+        prio = ", chromium at SCHED_IDLE"
+    if listeners is not None:
+        prio = f": listener processes instead (state {listeners:g} Hz + motion, no drawing)"
     print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
           f"bare echo p50 {floor:.2f} ms in the same run; {os.cpu_count()} cores; CPU over each "
           f"stream (its homing move included) in % of one core")  # fmt: skip
@@ -285,14 +353,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teleop", action="store_true",
                     help="instead: the FR3 25 Hz teleop stream's figures with each page count open, "
                     "beside the bare echo floor of the same run")  # fmt: skip
-    ap.add_argument("--nice", type=int, default=0,
-                    help="with --teleop: run chromium at this nice value (a viewer on another "
-                    "machine, roughly); default 0, the daemon's own priority")  # fmt: skip
+    ap.add_argument("--nice", type=lambda v: v if v == "idle" else int(v), default=0,
+                    help="with --teleop: run chromium at this nice value, or 'idle' for SCHED_IDLE "
+                    "(a viewer on another machine, roughly); default 0, the daemon's own "
+                    "priority")  # fmt: skip
+    ap.add_argument("--listeners", action="store_true",
+                    help="with --teleop: each page is a process subscribed as the page is (state "
+                    "topic at --rate or 10 Hz, motion) that draws nothing: the page's traffic "
+                    "without chromium")  # fmt: skip
     args = ap.parse_args(argv)
     counts = [int(c) for c in args.pages.split(",")]
     query = f"?rate={args.rate:g}" if args.rate else ""
     if args.teleop:
-        return teleop_with_pages(counts, args.seconds, args.nice, query)
+        listeners = (args.rate or 10.0) if args.listeners else None
+        return teleop_with_pages(counts, args.seconds, args.nice, query, listeners)
     rows = []
     with spawn_daemon() as daemon:
         url, pid = daemon.url, daemon.pid

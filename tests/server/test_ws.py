@@ -263,8 +263,8 @@ def test_a_stuck_client_costs_bounded_memory():
     asyncio.run(go())
 
 
-def test_motion_events_wake_the_loop_only_for_subscribers() -> None:
-    from wosplan.server.daemon import Daemon
+def test_motion_events_wake_the_loop_once_per_burst_and_never_from_a_request() -> None:
+    from wosplan.server.daemon import Daemon, _operation_on_thread
 
     class _Loop:
         def __init__(self) -> None:
@@ -282,6 +282,20 @@ def test_motion_events_wake_the_loop_only_for_subscribers() -> None:
     daemon.motion_listeners.add(lambda rid, frame: got.append(frame))
     daemon.on_motion_threadsafe("a", {"id": "a-2", "status": "active"})
     assert len(loop.calls) == 1
+    daemon.on_motion_threadsafe("a", {"id": "a-2", "status": "preempted"})
+    assert len(loop.calls) == 1  # one wake-up is pending: it will publish this one too
     fn, *args = loop.calls[0]
     fn(*args)
-    assert json.loads(got[0])["data"] == {"id": "a-2", "status": "active"}
+    assert [json.loads(f)["data"] for f in got] == [
+        {"id": "a-2", "status": "active"},
+        {"id": "a-2", "status": "preempted"},
+    ]
+    daemon.on_motion_threadsafe("a", {"id": "a-3", "status": "active"})
+    assert len(loop.calls) == 2  # published: the next event wakes the loop again
+    loop.calls[1][0]()
+    # emitted by a robot operation on its own thread: queued without a wake-up, published by the
+    # callback Daemon.submit puts on the operation's answer
+    _operation_on_thread(lambda: daemon.on_motion_threadsafe("a", {"id": "a-4", "status": "active"}))
+    assert len(loop.calls) == 2 and len(got) == 3
+    daemon._publish_motion()
+    assert json.loads(got[-1])["data"] == {"id": "a-4", "status": "active"}

@@ -8,7 +8,9 @@ import asyncio
 import contextlib
 import functools
 import logging
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -32,6 +34,8 @@ _ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
 #: Seconds after a move's answer reaches the event loop before its idle-time work is queued on the
 #: robot's planning thread (:meth:`RobotService.idle`): the loop sends the answer meanwhile.
 IDLE_AFTER_S = 0.001
+#: Marks a robot operation's own thread while it runs (its motion events wake nobody).
+_operation = threading.local()
 
 
 def dumps(obj: Any) -> bytes:
@@ -66,6 +70,9 @@ class Daemon:
         self._gripper_executors: dict[str, ThreadPoolExecutor] = {}
         self.paused = False
         self.motion_listeners: set[Callable[[str, bytes], None]] = set()
+        self._motion_queue: deque[tuple[str, dict[str, Any]]] = deque()
+        self._motion_lock = threading.Lock()
+        self._motion_wake = False  # a _publish_motion is scheduled on the loop
         self._state_cache: dict[str, tuple[float, bytes]] = {}
         self.closing = False
         self.ws_connections: set[Any] = set()  # open WebSockets (closed at shutdown)
@@ -73,20 +80,36 @@ class Daemon:
     # -- motion events (from dispatcher / planner threads) --------------------------------------
     def on_motion_threadsafe(self, robot_id: str, event: dict[str, Any]) -> None:
         """``CellService.on_motion``: hand the event to the loop without waiting (never blocks).
-        With nobody subscribed the loop is not woken: the planning thread emits ``active`` in the
-        middle of a request, and a woken loop would take the GIL from it."""
+
+        Events queue in arrival order and one loop wake-up publishes all that are queued. An
+        event a robot operation emits on its own thread (``active``, in the middle of a request)
+        wakes nobody: it goes out with that operation's answer, since a loop woken then would take
+        the GIL from the request. With nobody subscribed nothing is queued."""
         loop = self.loop
         if loop is None or self.closing or not self.motion_listeners:
             return
-        with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
-            loop.call_soon_threadsafe(self._publish_motion, robot_id, dict(event))
-
-    def _publish_motion(self, robot_id: str, event: dict[str, Any]) -> None:
-        if not self.motion_listeners:
+        self._motion_queue.append((robot_id, dict(event)))
+        if getattr(_operation, "running", False):
             return
-        frame = dumps({"topic": "motion", "robot_id": robot_id, "data": event})
-        for listener in list(self.motion_listeners):
-            listener(robot_id, frame)
+        with self._motion_lock:
+            if self._motion_wake:
+                return
+            self._motion_wake = True
+        with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
+            loop.call_soon_threadsafe(self._publish_motion)
+
+    def _publish_motion(self, *_: Any) -> None:
+        """Publish every queued motion event (on the loop)."""
+        with self._motion_lock:
+            self._motion_wake = False
+        queue = self._motion_queue
+        while queue:
+            robot_id, event = queue.popleft()
+            if not self.motion_listeners:
+                continue
+            frame = dumps({"topic": "motion", "robot_id": robot_id, "data": event})
+            for listener in list(self.motion_listeners):
+                listener(robot_id, frame)
 
     # -- state ------------------------------------------------------------------------------------
     def state_json(self, svc: RobotService, max_age: float = 0.001) -> bytes:
@@ -146,7 +169,8 @@ class Daemon:
             executor = self.gripper_executor(svc.id)
         else:  # pragma: no cover - routes only pass the kinds above
             raise ValidationError(f"unknown operation {kind!r}", field="type")
-        fut = loop.run_in_executor(executor, fn)
+        fut = loop.run_in_executor(executor, functools.partial(_operation_on_thread, fn))
+        fut.add_done_callback(self._publish_motion)  # what it emitted goes out with its answer
         if kind in ("rt-move-cartesian", "rt-move-joint"):
             fut.add_done_callback(functools.partial(_after_move, loop, executor, svc))
         return fut
@@ -202,6 +226,14 @@ class Daemon:
         """Shut the server's own executors down (joins their threads)."""
         for ex in (self.query_executor, self.sim_executor, *self._gripper_executors.values()):
             ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _operation_on_thread(fn: Callable[[], Any]) -> Any:
+    _operation.running = True
+    try:
+        return fn()
+    finally:
+        _operation.running = False
 
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
