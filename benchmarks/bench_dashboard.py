@@ -1,7 +1,8 @@
 """What an open dashboard costs the daemon: bytes per second per page, daemon CPU with 0, 1, 5 pages.
 
 Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--rate HZ]``
-or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N]``
+or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N|idle]
+[--listeners]``
 
 A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
 chromium pages (``/usr/bin/chromium`` with the flags of tests/ui: WebGL on SwiftShader, compositing
@@ -14,8 +15,10 @@ printed as a share of one core and as a ratio to that floor.
 
 ``--teleop`` instead runs the FR3 teleop stream of ``wosplan bench teleop`` with each page count
 open and prints its figures beside the bare echo floor of the same run, with the daemon's and
-chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N (roughly a viewer
-on another machine). Needs chromium.
+chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N, ``--nice idle``
+at ``SCHED_IDLE`` (roughly a viewer on another machine); ``--listeners`` opens, instead of pages,
+processes subscribed as a page is that draw nothing (the page's traffic without chromium). Needs
+chromium.
 """
 
 from __future__ import annotations
