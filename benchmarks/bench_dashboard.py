@@ -241,14 +241,17 @@ with connect(url, max_size=None) as ws:
         size += len(ws.recv())
         n += 1
         if (now := time.monotonic()) - last > 0.2:
-            out.write_text(f"{size} {n} 0 {now - t0}")
+            tmp = out.with_suffix(".tmp")
+            tmp.write_text(f"{size} {n} 0 {now - t0}")
+            tmp.replace(out)  # whole: the reader never sees a half-written file
             last = now
 """
 
 
 class Listener:
     """A page's WebSocket traffic without the page: a process subscribed as the dashboard is (state
-    at ``rate`` Hz, motion) that reads every frame and draws nothing (``--listeners``)."""
+    at ``rate`` Hz, motion) that reads every frame and draws nothing (``--listeners``; their own
+    CPU is not counted, and ``--nice`` does not apply to them)."""
 
     def __init__(self, ws_url: str, rate: float) -> None:
         fd, name = tempfile.mkstemp(prefix="wosplan-listener-")
@@ -269,6 +272,7 @@ class Listener:
         self.proc.terminate()
         self.proc.wait(timeout=20)
         self.file.unlink(missing_ok=True)
+        self.file.with_suffix(".tmp").unlink(missing_ok=True)
 
 
 def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str = "") -> None:

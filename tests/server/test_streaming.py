@@ -180,6 +180,8 @@ def test_idle_time_work_starts_only_after_the_reply_is_out(served, monkeypatch):
             events.append("reply")
         reply_now(self, rid, robot_id, kind, *args, **kw)
 
+    time.sleep(0.05)  # past the timers of earlier tests' moves; then their idle work is done
+    svc.executor.submit(lambda: None).result()
     monkeypatch.setattr(svc, "idle", recording_idle)
     monkeypatch.setattr(Connection, "_reply_now", recording_reply)
     home = np.asarray(served.state("fr3")["q"])

@@ -264,7 +264,7 @@ def test_a_stuck_client_costs_bounded_memory():
 
 
 def test_motion_events_wake_the_loop_once_per_burst_and_never_from_a_request() -> None:
-    from wosplan.server.daemon import Daemon, _operation_on_thread
+    from wosplan.server.daemon import Daemon
 
     class _Loop:
         def __init__(self) -> None:
@@ -293,9 +293,38 @@ def test_motion_events_wake_the_loop_once_per_burst_and_never_from_a_request() -
     daemon.on_motion_threadsafe("a", {"id": "a-3", "status": "active"})
     assert len(loop.calls) == 2  # published: the next event wakes the loop again
     loop.calls[1][0]()
-    # emitted by a robot operation on its own thread: queued without a wake-up, published by the
-    # callback Daemon.submit puts on the operation's answer
-    _operation_on_thread(lambda: daemon.on_motion_threadsafe("a", {"id": "a-4", "status": "active"}))
-    assert len(loop.calls) == 2 and len(got) == 3
-    daemon._publish_motion()
-    assert json.loads(got[-1])["data"] == {"id": "a-4", "status": "active"}
+    # emitted by a robot operation on its own thread: no wake-up while it runs, one as it returns
+    calls_meanwhile: list[int] = []
+
+    def operation() -> None:
+        daemon.on_motion_threadsafe("a", {"id": "a-4", "status": "active"})
+        daemon.on_motion_threadsafe("a", {"id": "a-3", "status": "preempted"})
+        calls_meanwhile.append(len(loop.calls))
+
+    daemon._run_operation(operation)
+    assert calls_meanwhile == [2] and len(loop.calls) == 3
+    loop.calls[2][0]()
+    assert [json.loads(f)["data"]["id"] for f in got[3:]] == ["a-4", "a-3"]
+    daemon._run_operation(lambda: None)
+    assert len(loop.calls) == 3  # nothing queued: no wake-up
+
+
+def test_a_request_s_active_event_arrives_without_the_clock_moving(server):
+    """The ``active`` event a move emits while it is planned reaches a motion subscriber although
+    no dispatcher tick (the clock is parked) produces another event that would publish it."""
+    with connect(server.ws_url) as ws:
+        ws.send(json.dumps({"id": "s", "type": "subscribe", "payload": {"topic": "motion"}}))
+        _recv_until(ws, lambda m: m.get("id") == "s")
+        q = server.state("fr3")["q_ref"]
+        payload = {"waypoints": [{"q": [v + 0.05 for v in q], "duration": 5.0}]}
+        ws.send(json.dumps({"id": "m", "robot_id": "fr3", "type": "rt-move-joint", "payload": payload}))
+        reply, seen = _recv_until(ws, lambda m: m.get("id") == "m")
+        want = ("fr3", reply["result"]["motion_id"], "active")
+
+        def event(m: dict) -> tuple:
+            return m.get("robot_id"), m.get("data", {}).get("id"), m.get("data", {}).get("status")
+
+        if want not in [event(m) for m in seen]:
+            _recv_until(ws, lambda m: event(m) == want, timeout=5.0)
+        ws.send(json.dumps({"id": "x", "robot_id": "fr3", "type": "stop"}))
+        _recv_until(ws, lambda m: m.get("id") == "x")

@@ -81,24 +81,30 @@ class Daemon:
     def on_motion_threadsafe(self, robot_id: str, event: dict[str, Any]) -> None:
         """``CellService.on_motion``: hand the event to the loop without waiting (never blocks).
 
-        Events queue in arrival order and one loop wake-up publishes all that are queued. An
-        event a robot operation emits on its own thread (``active``, in the middle of a request)
-        wakes nobody: it goes out with that operation's answer, since a loop woken then would take
-        the GIL from the request. With nobody subscribed nothing is queued."""
-        loop = self.loop
-        if loop is None or self.closing or not self.motion_listeners:
+        Events queue in arrival order and one loop wake-up publishes all that are queued. Events a
+        robot operation emits on its own thread (the new motion's ``active`` in the middle of a
+        request) wait until it returns: a loop woken then would take the GIL from the request. With
+        nobody subscribed nothing is queued."""
+        if self.loop is None or self.closing or not self.motion_listeners:
             return
         self._motion_queue.append((robot_id, dict(event)))
-        if getattr(_operation, "running", False):
-            return
+        if not getattr(_operation, "running", False):
+            self._wake_motion()
+
+    def _wake_motion(self) -> None:
+        """Schedule one :meth:`_publish_motion` on the loop unless one is pending (any thread)."""
         with self._motion_lock:
             if self._motion_wake:
                 return
             self._motion_wake = True
-        with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
-            loop.call_soon_threadsafe(self._publish_motion)
+        try:
+            self.loop.call_soon_threadsafe(self._publish_motion)  # type: ignore[union-attr]
+        except RuntimeError:  # the loop closed (shutdown): nobody will publish these
+            with self._motion_lock:
+                self._motion_wake = False
+            self._motion_queue.clear()
 
-    def _publish_motion(self, *_: Any) -> None:
+    def _publish_motion(self) -> None:
         """Publish every queued motion event (on the loop)."""
         with self._motion_lock:
             self._motion_wake = False
@@ -109,7 +115,21 @@ class Daemon:
                 continue
             frame = dumps({"topic": "motion", "robot_id": robot_id, "data": event})
             for listener in list(self.motion_listeners):
-                listener(robot_id, frame)
+                try:
+                    listener(robot_id, frame)
+                except Exception:  # one transport's failure must not keep events from the others
+                    log.exception("a motion listener failed")
+
+    def _run_operation(self, fn: Callable[[], Any]) -> Any:
+        """Run a robot operation on its executor's thread; what it emitted goes out as it returns
+        (also when nobody waits for its answer any more)."""
+        _operation.running = True
+        try:
+            return fn()
+        finally:
+            _operation.running = False
+            if self._motion_queue:
+                self._wake_motion()
 
     # -- state ------------------------------------------------------------------------------------
     def state_json(self, svc: RobotService, max_age: float = 0.001) -> bytes:
@@ -169,8 +189,7 @@ class Daemon:
             executor = self.gripper_executor(svc.id)
         else:  # pragma: no cover - routes only pass the kinds above
             raise ValidationError(f"unknown operation {kind!r}", field="type")
-        fut = loop.run_in_executor(executor, functools.partial(_operation_on_thread, fn))
-        fut.add_done_callback(self._publish_motion)  # what it emitted goes out with its answer
+        fut = loop.run_in_executor(executor, functools.partial(self._run_operation, fn))
         if kind in ("rt-move-cartesian", "rt-move-joint"):
             fut.add_done_callback(functools.partial(_after_move, loop, executor, svc))
         return fut
@@ -226,14 +245,6 @@ class Daemon:
         """Shut the server's own executors down (joins their threads)."""
         for ex in (self.query_executor, self.sim_executor, *self._gripper_executors.values()):
             ex.shutdown(wait=True, cancel_futures=True)
-
-
-def _operation_on_thread(fn: Callable[[], Any]) -> Any:
-    _operation.running = True
-    try:
-        return fn()
-    finally:
-        _operation.running = False
 
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
