@@ -112,8 +112,9 @@ def test_a_child_that_dies_faults_every_robot_and_stops_cleanly(default_cell, ce
     assert "exited" in d.fault
     with pytest.raises(DriverError, match="exited"):
         d.read()
-    with pytest.raises(DriverError):
+    with pytest.raises(DriverError) as info:
         d.reset()
+    assert info.value.details["robot_id"] == "lite6"  # named as the wire names robots
     s.close()
     s.close()  # idempotent
 

@@ -549,7 +549,7 @@ class RemoteDriver(Driver):
         """Clear the fault: the child holds the current position and re-initialises the motors."""
         if not self.sim.alive:
             raise DriverError(f"cannot reset: {self.sim.exit_reason or 'the physics process is gone'}",
-                              robot=self.robot_id)
+                              robot_id=self.robot_id)
         self.sim.call("reset", self.robot_id, on_ok=self._clear_fault)
         self._steps_seen_at = time.monotonic()
 

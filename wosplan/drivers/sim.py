@@ -76,7 +76,7 @@ class PybulletDriver(Driver):
         except p.error as exc:
             reason = f"pybullet read failed: {exc}"
             self.fault = reason
-            raise DriverError(reason, robot=self.robot_id) from exc
+            raise DriverError(reason, robot_id=self.robot_id) from exc
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def _brake(self) -> None:
@@ -144,7 +144,7 @@ class PybulletDriver(Driver):
             DriverError: the simulator is gone.
         """
         if self._closed or not self.world.connected:
-            raise DriverError("cannot reset: the simulator is disconnected", robot=self.robot_id)
+            raise DriverError("cannot reset: the simulator is disconnected", robot_id=self.robot_id)
         self.fault = None
         q, qd = self._state()
         self._meas = (q, qd)

@@ -224,7 +224,7 @@ class LibfrankaDriver(Driver):
             raise DriverError(
                 f"robot {self.robot_id!r}: cannot connect to the Franka arm at driver.host {self.host!r}: "
                 f"{type(exc).__name__}: {exc}",
-                robot=self.robot_id,
+                robot_id=self.robot_id,
                 field="host",
                 value=self.host,
             ) from exc
@@ -232,7 +232,7 @@ class LibfrankaDriver(Driver):
         if q.shape != (self.dof,):
             raise DriverError(
                 f"robot {self.robot_id!r}: the arm reports {q.size} joints, the config {self.dof}",
-                robot=self.robot_id,
+                robot_id=self.robot_id,
                 field="joint_names",
             )
         self._meas = (q, np.array(state.dq, dtype=float))
@@ -251,7 +251,7 @@ class LibfrankaDriver(Driver):
             raise DriverError(
                 f"robot {self.robot_id!r}: cannot read the Franka arm at {self.host!r}: "
                 f"{type(exc).__name__}: {exc}",
-                robot=self.robot_id,
+                robot_id=self.robot_id,
             ) from exc
         q = self._meas[0].copy()
         with self._lock:
@@ -373,7 +373,7 @@ class LibfrankaDriver(Driver):
         self._check()
         if self._thread is None or not self._thread.is_alive():
             raise DriverError(
-                f"robot {self.robot_id!r}: the libfranka loop is not running", robot=self.robot_id
+                f"robot {self.robot_id!r}: the libfranka loop is not running", robot_id=self.robot_id
             )
         t = self.tick_time  # when the dispatcher evaluated it (its wake-up, not the tick's deadline)
         ref = (
@@ -393,7 +393,7 @@ class LibfrankaDriver(Driver):
                 )
                 self.robot_mode = "faulted"
                 raise DriverError(
-                    f"robot {self.robot_id!r}: {self.fault}", robot=self.robot_id, lag=lag,
+                    f"robot {self.robot_id!r}: {self.fault}", robot_id=self.robot_id, lag=lag,
                     max_lag=self.max_lag,
                 )
             self._refs.append(ref)
@@ -433,7 +433,7 @@ class LibfrankaDriver(Driver):
         except Exception as exc:
             self.fault = f"libfranka: {type(exc).__name__}: {exc}"
             raise DriverError(
-                f"robot {self.robot_id!r}: error recovery failed: {self.fault}", robot=self.robot_id
+                f"robot {self.robot_id!r}: error recovery failed: {self.fault}", robot_id=self.robot_id
             ) from exc
         self._meas = (np.array(state.q, dtype=float), np.array(state.dq, dtype=float))
         self.fault = None
