@@ -225,3 +225,27 @@ def _readme_picture() -> Path | None:
 
     target = os.environ.get("WOSPLAN_DASHBOARD_PNG")
     return Path(target) if target else None
+
+
+def test_charts_follow_their_column_when_the_window_is_resized(browser, daemon):
+    """The tracking charts fill their grid cell after a resize (narrower and wider), and once the
+    layout settles nothing resizes them again (a chart that sized itself from a callback could
+    widen its own column and resize forever)."""
+    pg, log = open_page(browser, daemon.url + "/ui/", width=1400, height=900)
+    try:
+        pg.wait_for_function(READY, timeout=60_000)
+        widths = "['q', 'err', 'qd', 'qdd'].map(k => [document.querySelector(`#plot-${k}`).clientWidth, " \
+            "document.querySelector(`#plot-${k} .uplot`).offsetWidth])"  # fmt: skip
+        start = pg.evaluate(widths)[0][0]
+        seen = []
+        for w in (1100, 1500):
+            pg.set_viewport_size({"width": w, "height": 900})
+            pg.wait_for_function(f"({widths}).every(([cell, chart]) => cell === chart)", timeout=10_000)
+            first = pg.evaluate(widths)
+            pg.wait_for_timeout(500)
+            assert pg.evaluate(widths) == first  # settled: no resize after the layout's own
+            seen.append(first[0][0])
+        assert seen[0] < start < seen[1], (start, seen)  # the cells (and charts) followed the window
+        assert not log.errors, log.errors
+    finally:
+        pg.close()
