@@ -134,12 +134,15 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
         what = f"fr3 stream, {rate.removesuffix('hz')} Hz, {form} form, {timing_kind} timing"
         if floor_ws:
             timing(f"{what}: reply", f["reply"], ws, floor_ws)
+            # the target's own form (issue 19: p99 <= 5x the echo's p50)
+            pair(f"{what}: reply p99 against the echo's p50", f["reply"]["p99_ms"], f"{ws}, p50",
+                 floor_ws["p50_ms"])  # fmt: skip
         out.append(
             (
                 f"{what}: plan p50, stretched, refused, lag",
                 f"{_ms(f['plan_p50_ms'])}, {f['stretched']}/{f['requests']}, {f['refused']}, "
                 f"{f['lag_ms']:.0f} ms",
-                "targets (issue 19)",
+                "targets (issue 19; reply p50 <= 2x, p99 <= 5x the echo's p50)",
                 "0.3 ms, <= 2 %, 0, <= 220 ms",
                 "–",
             )
