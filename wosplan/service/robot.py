@@ -557,7 +557,7 @@ class RobotService:
         return W, D, first, 0
 
     def idle(self) -> bool:
-        """Idle-time work on the planning thread (the daemon queues it behind every move): build at
+        """Idle-time work on the planning thread (the daemon queues it after every move's answer): build at
         most one QP structure that a live stream's next request will likely need
         (:func:`~wosplan.service.stream.neighbours`, :meth:`Planner.warm`), so that it finds it
         cached. Returns whether it built one."""
