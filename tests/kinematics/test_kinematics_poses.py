@@ -41,6 +41,13 @@ def test_quaternion_form_is_xyzw_and_normalised():
     np.testing.assert_allclose(p, (1, 2, 3))
 
 
+@pytest.mark.parametrize("scale", [1e-8, 1e200, 1e308])
+def test_a_quaternion_of_any_finite_scale_is_normalised(scale):
+    # the norm of (0, 0, 1e200, 1e200) overflows a plain sum of squares; it is still 90° about z
+    R, _ = parse_pose({"position": [0, 0, 0], "quaternion": [0, 0, scale, scale]})
+    np.testing.assert_allclose(R, rz(math.pi / 2), atol=1e-15)
+
+
 def test_round_trip_list_and_quaternion():
     rng = np.random.default_rng(3)
     for _ in range(50):

@@ -144,7 +144,7 @@ def parse_pose(obj: Any, index: int | None = None) -> tuple[np.ndarray, np.ndarr
             raise _fail(f"pose object has unknown keys {sorted(map(str, extra))}", "pose", index)
         p = _numbers(obj["position"], 3, "pose.position", index)
         quat = _numbers(obj["quaternion"], 4, "pose.quaternion", index)
-        norm = float(np.linalg.norm(quat))
+        norm = math.hypot(*quat.tolist())  # without overflow: [1e200, 0, 0, 1e200] is a rotation too
         if norm < _QUAT_MIN_NORM:
             raise _fail(
                 f"pose.quaternion has norm {norm:.3g}, it must be non-zero", "pose.quaternion", index,
