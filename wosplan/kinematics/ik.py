@@ -78,6 +78,7 @@ class IKSolver:
         self._q_max = np.asarray(cfg.limits.q_max, dtype=float)
         self._home = np.clip(np.asarray(cfg.home, dtype=float), self._q_min, self._q_max)
         self._workspace = cfg.workspace
+        self._ws_lower, self._ws_upper = cfg.workspace.lower.tolist(), cfg.workspace.upper.tolist()
         self._names = model.joint_names
         revolute = np.array(
             [self._model.joints[i].shortname().startswith("JointModelR") for i in range(1, self.dof + 1)]
@@ -86,7 +87,6 @@ class IKSolver:
         self._wrap_idx = [int(j) for j in np.nonzero(self._wrap)[0]]
         self._q_min_l, self._q_max_l = self._q_min.tolist(), self._q_max.tolist()
         self._redundant = self.dof > 6
-        self._eye3 = np.eye(3)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.cache_hits = 0
         self.cache_misses = 0
@@ -220,17 +220,22 @@ class IKSolver:
         return R, p, self._vector(seed, "seed", index)
 
     def _check_target(self, R: np.ndarray, p: np.ndarray, index: int) -> None:
-        """A proper rotation, and a position inside the workspace box (cache misses only)."""
+        """A proper rotation, and a position inside the workspace box (cache misses only; in Python
+        floats: a few numpy calls would cost more than the arithmetic)."""
         (a, b, c), (d, e, f), (g, h, i) = R.tolist()
         det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-        if float(np.abs(R.T @ R - self._eye3).max()) > 1e-6 or det < 0:
+        # R^T R - I, entry by entry (the columns' norms and dot products)
+        off = (a * a + d * d + g * g - 1.0, b * b + e * e + h * h - 1.0, c * c + f * f + i * i - 1.0,
+               a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i)  # fmt: skip
+        if max(map(abs, off)) > 1e-6 or det < 0:
             raise ValidationError(
                 f"waypoint {index}: the target rotation is not orthonormal with det +1",
                 field="pose",
                 waypoint=index,
             )
         ws = self._workspace
-        if not ws.contains(p):
+        (x, y, z), lo, hi = p.tolist(), self._ws_lower, self._ws_upper
+        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
             axis = int(np.argmax(np.maximum(ws.lower - p, p - ws.upper)))
             raise OutOfWorkspaceError(
                 f"waypoint {index}: position {p.tolist()} m is outside the workspace box of "
