@@ -177,6 +177,7 @@ def test_a_robot_without_gripper_answers_no_gripper(server):
     ],
 )
 def test_bad_gripper_input_is_422_invalid_request_and_moves_nothing(server, body, field):
+    server.advance(0.3)  # an earlier command's fingers settle (its answer came within 1 mm)
     before = server.state("fr3")["gripper"]
     r = server.post("/v1/robots/fr3/gripper", body)  # answered at once: nothing to wait for
     assert r.status_code == 422, r.text
