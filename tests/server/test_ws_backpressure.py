@@ -41,20 +41,27 @@ def _connect(server) -> socket.socket:
     return raw_ws(int(server.url.rsplit(":", 1)[1]), sndbuf=4096)
 
 
-def _flood(s: socket.socket, frames: list[bytes]) -> int:
-    """Send until the socket blocks for 2 s (back-pressure) or all is sent; the frames sent whole."""
-    data = b"".join(frames)
+def _flood(s: socket.socket, data: bytes, start: int) -> int:
+    """Send ``data`` from byte ``start`` until the socket blocks for 2 s (back-pressure) or all is
+    sent; the bytes sent in all."""
+    sent = start
     s.settimeout(2.0)
-    sent = 0
     try:
         while sent < len(data):
             sent += s.send(data[sent : sent + 65536])
     except TimeoutError:
         pass
     s.settimeout(None)
-    size = len(frames[0])
-    assert all(len(f) == size for f in frames)
-    return sent // size
+    return sent
+
+
+def _all_slots_taken(conn: Connection, seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while not conn.in_flight.locked():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def _connection(server) -> Connection:
@@ -106,17 +113,23 @@ def test_a_client_that_never_reads_is_no_longer_read(server, kind):
             _frame(orjson.dumps({"id": 1_000_000 + i, "robot_id": "fr3", "type": "get-state"}))
             for i in range(MAX_FRAMES)
         ]
+    size = len(frames[0])
+    assert all(len(f) == size for f in frames)
+    data = b"".join(frames)
     s = _connect(server)
     try:
-        sent = _flood(s, frames)
-        # back-pressure reached the client: it could not hand over everything
-        assert sent < MAX_FRAMES
+        # Flood until the receive loop waits for a slot, every slot taken. A send blocked for 2 s
+        # while the daemon was merely slow (a loaded machine) is followed by more sending.
+        sent_bytes = _flood(s, data, 0)
         conn = _connection(server)
-        for _ in range(1000):  # the receive loop ends up waiting for a slot, every slot taken
-            if conn.in_flight.locked():
+        for _ in range(20):
+            if _all_slots_taken(conn, 2.0) or sent_bytes == len(data):
                 break
-            time.sleep(0.01)
+            sent_bytes = _flood(s, data, sent_bytes)
+        # back-pressure reached the client: it could not hand over everything
+        assert sent_bytes < len(data)
         assert conn.in_flight.locked()
+        sent = sent_bytes // size  # the frames sent whole
         assert len(conn.outbox.replies) <= MAX_IN_FLIGHT
         # a reader gets every reply to what it sent whole, in order, none dropped
         replies = _read_texts(s, sent)
