@@ -121,7 +121,11 @@ class Workspace:
     upper: np.ndarray
 
     def contains(self, p: np.ndarray) -> bool:
-        return bool((p >= self.lower).all() and (p <= self.upper).all())
+        """Whether position ``p`` (3,) [m] is inside the box (bounds included). In Python floats:
+        it runs once per new IK target, where numpy's per-call cost exceeds the comparisons."""
+        lo, hi = self.lower.tolist(), self.upper.tolist()
+        x, y, z = p.tolist()
+        return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
 
 
 @dataclass(frozen=True)

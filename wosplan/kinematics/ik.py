@@ -78,7 +78,6 @@ class IKSolver:
         self._q_max = np.asarray(cfg.limits.q_max, dtype=float)
         self._home = np.clip(np.asarray(cfg.home, dtype=float), self._q_min, self._q_max)
         self._workspace = cfg.workspace
-        self._ws_lower, self._ws_upper = cfg.workspace.lower.tolist(), cfg.workspace.upper.tolist()
         self._names = model.joint_names
         revolute = np.array(
             [self._model.joints[i].shortname().startswith("JointModelR") for i in range(1, self.dof + 1)]
@@ -221,7 +220,7 @@ class IKSolver:
 
     def _check_target(self, R: np.ndarray, p: np.ndarray, index: int) -> None:
         """A proper rotation, and a position inside the workspace box (cache misses only; in Python
-        floats: a few numpy calls would cost more than the arithmetic)."""
+        floats, as :meth:`Workspace.contains`: a few numpy calls would cost more than the arithmetic)."""
         (a, b, c), (d, e, f), (g, h, i) = R.tolist()
         det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
         # R^T R - I, entry by entry (the columns' norms and dot products)
@@ -234,8 +233,7 @@ class IKSolver:
                 waypoint=index,
             )
         ws = self._workspace
-        (x, y, z), lo, hi = p.tolist(), self._ws_lower, self._ws_upper
-        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+        if not ws.contains(p):
             axis = int(np.argmax(np.maximum(ws.lower - p, p - ws.upper)))
             raise OutOfWorkspaceError(
                 f"waypoint {index}: position {p.tolist()} m is outside the workspace box of "
