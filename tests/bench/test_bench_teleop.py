@@ -31,6 +31,10 @@ def test_best_lag_recovers_a_shifted_operator_path() -> None:
     P = np.array([operator_pose(home, x - 0.215)[:3] for x in t])
     lag, err = teleop.best_lag(t, P, home, 0.0, (2.0, 4.0))
     assert abs(lag - 0.215) < 0.003 and err < 1e-3
+    # a stream shorter than its ease-in: samples before the window only, and a window that ends
+    # before it starts (e2e --seconds 1) give no lag rather than an error
+    assert all(math.isnan(x) for x in teleop.best_lag(t, P, home, 0.0, (4.5, 5.0)))
+    assert all(math.isnan(x) for x in teleop.best_lag(t, P, home, 0.0, (3.9, 3.8)))
 
 
 def test_buffers_share_their_samples_bit_for_bit() -> None:

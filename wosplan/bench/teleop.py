@@ -76,8 +76,11 @@ def best_lag(
     t: np.ndarray, P: np.ndarray, home: list[float], t0: float, window: tuple[float, float]
 ) -> tuple[float, float]:
     """The delay d [s] that best maps the TCP path ``P`` (at robot times ``t``) onto the operator's
-    path shifted by d, and the mean distance there [m], over ``window`` (robot times)."""
+    path shifted by d, and the mean distance there [m], over ``window`` (robot times); both NaN
+    when no sample lies in the window (a stream shorter than its ease-in)."""
     m = (t >= window[0]) & (t <= window[1])
+    if not m.any():
+        return math.nan, math.nan
     best = (math.inf, math.nan)
     for d in np.arange(0.05, 0.45, 0.0025):
         ref = np.array([operator_pose(home, x - t0 - d)[:3] for x in t[m]])
@@ -109,7 +112,7 @@ def stream_figures(
     m = (trace["t"] >= window[0] - 0.5) & (trace["t"] <= window[1])
     t = trace["t"][m]
     P = np.array([fk(q) for q in trace["q_ref"][m]]) if m.any() else np.zeros((0, 3))
-    lag, err = best_lag(t, P, home, t0, window) if m.any() else (math.nan, math.nan)
+    lag, err = best_lag(t, P, home, t0, window)
     plan = np.array([r["timing"]["plan_ms"] for r in ok]) if ok else np.array([math.nan])
     return {
         "requests": len(replies),
