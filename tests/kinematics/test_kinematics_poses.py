@@ -9,7 +9,7 @@ import pytest
 
 from wosplan.errors import ValidationError
 from wosplan.kinematics import homogeneous, parse_pose, pose_to_list
-from wosplan.kinematics.poses import matrix_to_quaternion, rotation_angle
+from wosplan.kinematics.poses import PoseCache, matrix_to_quaternion, rotation_angle
 
 
 def rx(a: float) -> np.ndarray:
@@ -103,3 +103,28 @@ def test_the_plain_list_form_parses_as_the_general_one(pose):
     np.testing.assert_array_equal(R, R_ref)
     np.testing.assert_array_equal(p, p_ref)
     assert p.dtype == float and R.shape == (3, 3)
+
+
+def test_the_pose_cache_parses_a_repeated_pose_once_and_validates_the_rest():
+    cache = PoseCache()
+    a, b, c = [0.3, 0.0, 0.5, math.pi, 0.0, 0.1], [0.31, 0.0, 0.5, math.pi, 0.0, 0.1], [0.32, 0, 0.5, 3, 0, 0]
+    t1, v1 = cache.parse([a, b])
+    for (R, p), values, pose in zip(t1, v1, (a, b), strict=True):
+        R0, p0 = parse_pose(pose)
+        assert np.array_equal(R, R0) and np.array_equal(p, p0)
+        assert values == (*R0.ravel().tolist(), *p0.tolist())
+        assert not R.flags.writeable and not p.flags.writeable  # shared with later requests
+    t2, v2 = cache.parse([list(b), c])  # the same numbers in a new list: reused
+    assert t2[0][0] is t1[1][0] and v2[0] == v1[1]
+    assert t2[1][0] is not t1[0][0] and np.array_equal(t2[1][1], [0.32, 0.0, 0.5])
+    # numbers equal to a remembered pose's are still checked: a bool is not a number
+    with pytest.raises(ValidationError) as exc:
+        cache.parse([c, [0.32, False, 0.5, 3, 0, 0]])
+    assert exc.value.details["waypoint"] == 1
+    # the quaternion form is parsed every time, as is a pose after clear()
+    q = {"position": [0.3, 0.0, 0.5], "quaternion": [1.0, 0.0, 0.0, 0.0]}
+    (R1, _), (R2, _) = cache.parse([q])[0][0], cache.parse([q])[0][0]
+    assert R1 is not R2 and np.array_equal(R1, R2)
+    cache.parse([c])
+    cache.clear()
+    assert cache.parse([c])[0][0][0] is not t2[1][0]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wosplan.service.stream import MAX_AHEAD, MAX_LATE, StreamClock
+from wosplan.service.stream import MATCH_ATOL, MAX_AHEAD, MAX_LATE, StreamClock
 
 HZ = 100.0
 
@@ -150,3 +150,19 @@ def test_service_limits_refuse_an_unknown_stream_timing() -> None:
     assert ServiceLimits().stream_timing == "grid"
     with pytest.raises(ValidationError, match="stream_timing"):
         ServiceLimits(stream_timing="sometimes")
+
+
+def test_waypoints_match_within_the_tolerance_as_tuples_or_arrays() -> None:
+    for as_rows in (False, True):  # an (N, k) array (joint moves) or a tuple per waypoint (poses)
+        def keys(first: int, noise: float = 0.0, rows: bool = as_rows):
+            k = _keys(first) + noise
+            return [tuple(r) for r in k.tolist()] if rows else k
+
+        clock = StreamClock(HZ)
+        t = clock.durations(keys(0), np.full(5, 0.04), 100, None)
+        clock.commit(keys(0), t, 100, "m1")
+        assert clock.durations(keys(1, 0.5 * MATCH_ATOL), np.full(5, 0.04), 104, "m1").shift == 1
+        assert clock.durations(keys(1, 2 * MATCH_ATOL), np.full(5, 0.04), 104, "m1").shift is None
+        # waypoints of another size never match
+        wide = np.concatenate((_keys(1), np.zeros((5, 1))), axis=1)
+        assert clock.durations(wide, np.full(5, 0.04), 104, "m1").shift is None

@@ -23,6 +23,7 @@ import pinocchio as pin
 from wosplan.errors import ValidationError
 
 __all__ = [
+    "PoseCache",
     "homogeneous",
     "matrix_to_quaternion",
     "matrix_to_rpy",
@@ -153,6 +154,45 @@ def parse_pose(obj: Any, index: int | None = None) -> tuple[np.ndarray, np.ndarr
         return quaternion_to_matrix(quat / norm), p
     v = _numbers(obj, 6, "pose", index)
     return rpy_to_matrix(v[3], v[4], v[5]), v[:3].copy()
+
+
+class PoseCache:
+    """Parses a request's wire poses, reusing the previous request's parses of the same numbers.
+
+    A teleoperation buffer repeats 4 of its 5 poses from one request to the next; a repeat costs a
+    dict lookup instead of a rotation matrix and two arrays. Only the plain 6-number form is
+    remembered (by its numbers, after the checks :func:`parse_pose` makes on it), and only from the
+    last request that parsed in full. The arrays it hands out are read-only: they are shared.
+    One per robot, used from its planning thread.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray, tuple[float, ...]]] = {}
+
+    def parse(
+        self, poses: Sequence[Any]
+    ) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[tuple[float, ...]]]:
+        """``(targets, values)``: each pose as ``(R, p)`` (:func:`parse_pose`, errors naming the
+        waypoint), and its 12 numbers (``R`` row by row, then ``p``) as a tuple."""
+        last, kept = self._last, {}
+        targets, values = [], []
+        for i, obj in enumerate(poses):
+            raw = tuple(obj) if type(obj) is list and len(obj) == 6 and all(map(_plain, obj)) else None
+            entry = last.get(raw) if raw is not None else None
+            if entry is None:
+                R, p = parse_pose(obj, i)
+                R.flags.writeable = p.flags.writeable = False
+                entry = (R, p, (*R.ravel().tolist(), *p.tolist()))
+            if raw is not None:
+                kept[raw] = entry
+            targets.append(entry[:2])
+            values.append(entry[2])
+        self._last = kept
+        return targets, values
+
+    def clear(self) -> None:
+        """Forget the previous request's poses."""
+        self._last = {}
 
 
 def pose_to_list(R: np.ndarray, p: np.ndarray) -> list[float]:

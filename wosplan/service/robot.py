@@ -34,7 +34,7 @@ from wosplan.errors import (
 )
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
-from wosplan.kinematics.poses import parse_pose
+from wosplan.kinematics.poses import PoseCache
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
@@ -189,6 +189,7 @@ class RobotService:
         self._state_model = RobotModel(config)  # FK for state queries, never shared with IK
         self._state_lock = threading.Lock()
         self.ik = IKSolver(self.model)
+        self.poses = PoseCache()  # a stream's repeated poses are parsed once
         self.planner = Planner(
             config.limits,
             degree=config.degree,
@@ -198,6 +199,7 @@ class RobotService:
         )
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
+        self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
         self._ids = itertools.count(1)
         self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
@@ -351,7 +353,7 @@ class RobotService:
     def _move_cartesian(self, waypoints, on_infeasible: str, times, path=None) -> MoveResult:
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
-        targets = [parse_pose(pose, i) for i, (pose, _) in enumerate(waypoints)]
+        targets, keys = self.poses.parse([pose for pose, _ in waypoints])
         options = PathOptions.parse(path)
         self._check_fault()
         if options.mode == "linear":
@@ -361,11 +363,8 @@ class RobotService:
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
-        # the client's values identify a waypoint across requests (a stream's continuation)
-        n = len(targets)
-        keys = np.concatenate(
-            (np.array([R for R, _ in targets]).reshape(n, 9), np.array([p for _, p in targets])), axis=1
-        )
+        # the client's values (the pose's numbers) identify a waypoint across requests: a stream's
+        # continuation
         return self._plan_and_offer(
             W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None, keys=keys
         )
@@ -442,15 +441,15 @@ class RobotService:
         *,
         timed: bool = False,
         plan: Callable[..., tuple[np.ndarray, Solution, dict[str, Any]]] | None = None,
-        keys: np.ndarray | None = None,
+        keys: Sequence[Sequence[float]] | np.ndarray | None = None,
     ) -> MoveResult:
         """Reserve a switch tick, plan from the reference there, offer; retry if the tick passed.
 
         W: (N, dof) joint waypoints [rad]. D: durations [s], or with ``timed`` the waypoints'
-        robot-clock times [s], turned into durations from the reserved tick. keys: (N, k) the
-        client's waypoint values, with which a request continues the previous one
-        (:class:`~wosplan.service.stream.StreamClock`); None (a stop, a linear path): no
-        continuation.
+        robot-clock times [s], turned into durations from the reserved tick. keys: the client's
+        values of each waypoint (N sequences of numbers), with which a request continues the
+        previous one (:class:`~wosplan.service.stream.StreamClock`); None (a stop, a linear
+        path): no continuation.
         plan: instead of the planner, ``plan(reservation, W, durations) -> (W, solution, path)``
         (``linear`` mode; its ``path`` report joins the answer).
         """
@@ -465,7 +464,7 @@ class RobotService:
             if timed:
                 timing = self.stream.times(D, res.index, res.time)
             elif keys is not None:
-                slow = bool(np.all(np.abs(res.state[1]) <= SLOW * self.config.limits.v_max))
+                slow = all(abs(v) <= s for v, s in zip(res.state[1].tolist(), self._slow_v, strict=True))
                 timing = self.stream.durations(keys, D, res.index, self._active_latest(), slow=slow)
             if timing is not None:
                 W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped

@@ -25,7 +25,9 @@ timestamps as float differences, no continuation): the baseline the benchmarks c
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,10 +68,15 @@ class StreamTiming:
 
 @dataclass
 class _Sent:
-    keys: np.ndarray  # (N, k) the client's waypoint values
-    ticks: np.ndarray  # (N,) int absolute tick of each waypoint
+    keys: list[Sequence[float]]  # the client's waypoint values, a sequence of numbers each
+    ticks: list[int]  # absolute tick of each waypoint
     switch: int  # the switch tick it was planned from
     motion_id: str
+
+
+def _same(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Two waypoints' values equal within MATCH_ATOL (a stream repeats them bit for bit)."""
+    return a == b or (len(a) == len(b) and all(abs(x - y) <= MATCH_ATOL for x, y in zip(a, b, strict=True)))
 
 
 class StreamClock:
@@ -77,6 +84,10 @@ class StreamClock:
 
     control_hz: the dispatcher rate [Hz]. grid: put times on ticks and continue streams (default);
     False: the paper's form (the baseline).
+
+    A request has a handful of waypoints, so the timing is worked out in Python integers and floats:
+    numpy's per-call cost would be most of it. The durations are the same float operations either
+    way (an integer tick count times the period), so their bytes are what the structure cache saw.
     """
 
     def __init__(self, control_hz: float, *, grid: bool = True) -> None:
@@ -88,23 +99,28 @@ class StreamClock:
 
     # -- the two forms -----------------------------------------------------------------------------
     def durations(
-        self, keys: np.ndarray, D: np.ndarray, switch: int, active_id: str | None, *, slow: bool = False
+        self,
+        keys: Sequence[Sequence[float]],
+        D: np.ndarray,
+        switch: int,
+        active_id: str | None,
+        *,
+        slow: bool = False,
     ) -> StreamTiming:
-        """Duration form: ``keys`` (N, k) the client's waypoint values, ``D`` (N,) durations [s],
-        ``switch`` the reserved tick index, ``active_id`` the motion running (or about to) there,
-        ``slow`` whether the arm moves slowly there (see :data:`MAX_AHEAD`)."""
-        n = D.size
-        every = np.ones(n, dtype=bool)
+        """Duration form: ``keys`` the client's values of each waypoint (N sequences of numbers, or
+        an (N, k) array), ``D`` (N,) durations [s], ``switch`` the reserved tick index,
+        ``active_id`` the motion running (or about to) there, ``slow`` whether the arm moves
+        slowly there (see :data:`MAX_AHEAD`)."""
         if not self.grid:
-            return StreamTiming(every, D, 0, None, None)
+            return StreamTiming(np.ones(D.size, dtype=bool), D, 0, None, None)
         k = self._whole_ticks(D)
-        if k is None or k.min() < 1:
-            return StreamTiming(every, D, 0, None, None)  # off the grid: as sent
-        ticks = switch + np.cumsum(k)
+        if k is None or min(k) < 1:
+            return StreamTiming(np.ones(D.size, dtype=bool), D, 0, None, None)  # off the grid: as sent
+        ticks = list(itertools.accumulate(k, initial=switch))[1:]
         shift = None
         prev = self._last
         if prev is not None and prev.motion_id == active_id:
-            shift, anchored = self._continuation(keys, k, prev, int(ticks[-1]), slow)
+            shift, anchored = self._continuation(_rows(keys), k, prev, ticks[-1], slow)
             if shift is not None:
                 ticks = anchored
         return self._from_ticks(ticks, switch, shift)
@@ -112,8 +128,9 @@ class StreamClock:
     def times(self, T: np.ndarray, switch: int, t_switch: float) -> StreamTiming:
         """Timestamped form: ``T`` (N,) robot-clock times [s], rounded to ticks."""
         if self.grid:
-            ticks = np.rint(T * self.control_hz).astype(np.int64)
-            if (np.diff(ticks) > 0).all():
+            hz = self.control_hz
+            ticks = [round(t * hz) for t in T.tolist()]
+            if all(a < b for a, b in itertools.pairwise(ticks)):
                 return self._from_ticks(ticks, switch, None)
             # two times within one tick: left as sent, so validation names the short duration
         keep = t_switch + self.dt - 1e-9 < T
@@ -124,69 +141,75 @@ class StreamClock:
         Tk = T[keep]
         return StreamTiming(keep, np.diff(np.concatenate(([t_switch], Tk))), int((~keep).sum()), None, None)
 
-    def commit(self, keys: np.ndarray, timing: StreamTiming, switch: int, motion_id: str) -> None:
+    def commit(
+        self, keys: Sequence[Sequence[float]], timing: StreamTiming, switch: int, motion_id: str
+    ) -> None:
         """Remember a request that was installed (the next one may continue it)."""
         if timing.ticks is None:
             self._last = None
             return
         if timing.shift is not None:
             self.continued += 1
-        self._last = _Sent(np.array(keys, dtype=float), timing.ticks.copy(), switch, motion_id)
+        self._last = _Sent(_rows(keys), timing.ticks.tolist(), switch, motion_id)
 
     def forget(self) -> None:
         """Start over (a stop, a reset)."""
         self._last = None
 
     # -- internals ---------------------------------------------------------------------------------
-    def _whole_ticks(self, D: np.ndarray) -> np.ndarray | None:
-        x = D * self.control_hz
-        k = np.rint(x)
-        if np.all(np.abs(x - k) <= _TICK_RTOL * np.maximum(1.0, x)):
-            return k.astype(np.int64)
-        return None
+    def _whole_ticks(self, D: np.ndarray) -> list[int] | None:
+        hz, out = self.control_hz, []
+        for d in D.tolist():
+            x = d * hz
+            k = round(x)  # half to even, as np.rint
+            if not abs(x - k) <= _TICK_RTOL * max(1.0, x):
+                return None
+            out.append(k)
+        return out
 
     def _continuation(
-        self, keys: np.ndarray, k: np.ndarray, prev: _Sent, own_last: int, slow: bool
-    ) -> tuple[int | None, np.ndarray]:
+        self, keys: list[Sequence[float]], k: list[int], prev: _Sent, own_last: int, slow: bool
+    ) -> tuple[int | None, list[int]]:
         """The shift s whose overlap matches (the one whose schedule is nearest to the request's own,
-        within MAX_LATE / MAX_AHEAD), and the anchored ticks; ``(None, ...)`` if none."""
-        n, m_prev = keys.shape[0], prev.keys.shape[0]
-        if keys.shape[1:] != prev.keys.shape[1:]:
-            return None, np.empty(0, dtype=np.int64)
-        # which waypoint of this request equals which of the previous one, all pairs in one
-        # product; the shifts are then walked in Python (numpy's per-call cost would dominate)
-        same = (np.abs(keys[:, None, :] - prev.keys[None, :, :]).max(axis=2) <= MATCH_ATOL).tolist()
-        ticks, steps = prev.ticks.tolist(), k.tolist()
+        within MAX_LATE / MAX_AHEAD), and the anchored ticks; ``(None, [])`` if none."""
+        n, m_prev = len(keys), len(prev.keys)
+        ticks = prev.ticks
         late = math.floor(MAX_LATE * self.control_hz + 1e-9)
         ahead = 1 if slow else math.floor(MAX_AHEAD * self.control_hz + 1e-9)
         best: tuple[int, int, list[int]] | None = None
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
-            if not all(same[i][s + i] for i in range(m)):
+            if not all(_same(keys[i], prev.keys[s + i]) for i in range(m)):
                 continue
             # the shared waypoints must keep the previous request's spacing
-            if any(ticks[s + i] - ticks[s + i - 1] != steps[i] for i in range(1, m)):
+            if any(ticks[s + i] - ticks[s + i - 1] != k[i] for i in range(1, m)):
                 continue
             anchored = ticks[s : s + m]
             for i in range(m, n):
-                anchored.append(anchored[-1] + steps[i])
+                anchored.append(anchored[-1] + k[i])
             drift = anchored[-1] - own_last  # > 0: the continued schedule is the later one
             if -late <= drift <= ahead and (best is None or abs(drift) < best[0]):
                 best = (abs(drift), s, anchored)
         if best is None:
-            return None, np.empty(0, dtype=np.int64)
-        return best[1], np.array(best[2], dtype=np.int64)
+            return None, []
+        return best[1], best[2]
 
-    def _from_ticks(self, ticks: np.ndarray, switch: int, shift: int | None) -> StreamTiming:
-        keep = ticks >= switch + 1
-        if not keep.any():
-            keep = np.zeros(ticks.size, dtype=bool)
+    def _from_ticks(self, ticks: list[int], switch: int, shift: int | None) -> StreamTiming:
+        first = switch + 1
+        keep = [t >= first for t in ticks]
+        kept = [t for t in ticks if t >= first] or [first]
+        if not any(keep):
             keep[-1] = True
-            kept = np.array([switch + 1], dtype=np.int64)
-        else:
-            kept = ticks[keep]
-        D = np.diff(np.concatenate(([switch], kept))) * self.dt
-        return StreamTiming(keep, D, int(ticks.size - keep.sum()), shift, ticks)
+        dt = self.dt
+        # an integer count times the period, as numpy's int64 * float64: the same bytes
+        D = np.array([(b - a) * dt for a, b in itertools.pairwise([switch, *kept])])
+        return StreamTiming(
+            np.array(keep), D, len(ticks) - len(kept), shift, np.array(ticks, dtype=np.int64)
+        )
+
+
+def _rows(keys: Sequence[Sequence[float]] | np.ndarray) -> list[Sequence[float]]:
+    return keys.tolist() if isinstance(keys, np.ndarray) else list(keys)
 
 
 def neighbours(durations: np.ndarray, tail_extension: float, control_hz: float) -> list[np.ndarray]:
