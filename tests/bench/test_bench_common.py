@@ -145,8 +145,8 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
             "floor": {"25": ws},
             "streams": {
                 "grid 25hz times": {
-                    "reply": {**ws, "p50_ms": 3.0, "p99_ms": 7.0}, "plan_p50_ms": 0.25, "stretched": 1,
-                    "requests": 125, "refused": 0, "lag_ms": 201.0,
+                    "reply": {**ws, "p50_ms": 3.0, "p99_ms": 7.0}, "plan_p50_ms": 0.25, "plan_p99_ms": 1.5,
+                    "plan_cpu_p99_ms": 0.8, "stretched": 1, "requests": 125, "refused": 0, "lag_ms": 201.0,
                 },
             },
         },
@@ -155,7 +155,8 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
     stream = "fr3 stream, 25 Hz, times form, grid timing"
     assert table[f"{stream}: reply, p50"][4] == "3×" and table[f"{stream}: reply, p99"][4] == "3.5×"
     assert table[f"{stream}: reply p99 against the echo's p50"][3:] == ("1 ms", "7×")
-    assert table[f"{stream}: plan p50, stretched, refused, lag"][1] == "0.25 ms, 1/125, 0, 201 ms"
+    row = table[f"{stream}: plan p50 / p99 (its CPU p99), stretched, refused, lag"]
+    assert row[1] == "0.25 ms / 1.5 ms (0.8 ms), 1/125, 0, 201 ms"
     plan = table["plan, ur5, 5 waypoints at 20 Hz, durations seen before, p50"]
     assert plan[2] == "paper's method, same requests"
     ratio = q["plan"]["p50_ms"] / q["baseline"]["p50_ms"]

@@ -75,3 +75,21 @@ def test_the_qp_solver_option_reaches_every_robots_planner_and_both_settle_a_bin
             assert sol.joint_paths[2] == solver and set(sol.joint_paths) == {"fast", solver}
         finally:
             c.stop()
+
+
+def test_plan_cpu_time_counts_the_planning_thread_s_work_not_its_waits(cell, monkeypatch):
+    """``plan_cpu_ms`` is the thread's CPU time within ``plan_ms``: a plan that waits 50 ms (as a
+    thread preempted by another process does) shows in plan_ms only."""
+    import time
+
+    fr3 = cell.robot("fr3")
+    real_plan = fr3.planner.plan
+
+    def waiting_plan(*args, **kwargs):
+        time.sleep(0.05)
+        return real_plan(*args, **kwargs)
+
+    monkeypatch.setattr(fr3.planner, "plan", waiting_plan)
+    r = fr3.move_joint([((fr3.config.home + 0.01).tolist(), 0.5)], "reject")
+    assert r.plan_ms >= 50.0
+    assert 0.0 < r.plan_cpu_ms < 25.0

@@ -139,11 +139,11 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
                  floor_ws["p50_ms"])  # fmt: skip
         out.append(
             (
-                f"{what}: plan p50, stretched, refused, lag",
-                f"{_ms(f['plan_p50_ms'])}, {f['stretched']}/{f['requests']}, {f['refused']}, "
-                f"{f['lag_ms']:.0f} ms",
+                f"{what}: plan p50 / p99 (its CPU p99), stretched, refused, lag",
+                f"{_ms(f['plan_p50_ms'])} / {_ms(f.get('plan_p99_ms'))} ({_ms(f.get('plan_cpu_p99_ms'))}), "
+                f"{f['stretched']}/{f['requests']}, {f['refused']}, {f['lag_ms']:.0f} ms",
                 "targets (issue 19; reply p50 <= 2x, p99 <= 5x the echo's p50)",
-                "0.3 ms, <= 2 %, 0, <= 220 ms",
+                "0.3 / 1 ms, <= 2 %, 0, <= 220 ms",
                 "–",
             )
         )

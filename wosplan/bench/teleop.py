@@ -114,6 +114,8 @@ def stream_figures(
     P = np.array([fk(q) for q in trace["q_ref"][m]]) if m.any() else np.zeros((0, 3))
     lag, err = best_lag(t, P, home, t0, window)
     plan = np.array([r["timing"]["plan_ms"] for r in ok]) if ok else np.array([math.nan])
+    # the planning thread's own CPU: the rest of plan_ms it waited for a CPU
+    cpu = np.array([r["timing"].get("plan_cpu_ms", math.nan) for r in ok]) if ok else np.array([math.nan])
     return {
         "requests": len(replies),
         "refused": len(replies) - len(ok),
@@ -122,6 +124,8 @@ def stream_figures(
         "stretched": applied.get("stretch", 0),
         "plan_p50_ms": float(np.percentile(plan, 50)),
         "plan_p99_ms": float(np.percentile(plan, 99)),
+        "plan_cpu_p50_ms": float(np.percentile(cpu, 50)),
+        "plan_cpu_p99_ms": float(np.percentile(cpu, 99)),
         "lag_ms": lag * 1e3,
         "path_error_mm": err * 1e3,
         "qdd_step": qdd_step(trace["t"], trace["qdd_ref"], *window),
@@ -376,7 +380,7 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(f"  echo floor {rate} Hz: WS p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms")
     lines.append(
         f"  {'stream':<24s} {'reply p50':>9s} {'p99':>7s} {'x echo':>12s} {'plan p50':>8s} {'p99':>6s} "
-        f"{'stretch':>7s} {'refus':>5s} {'lag ms':>6s} {'err mm':>6s} {'qdd step':>8s} "
+        f"{'cpu p99':>7s} {'stretch':>7s} {'refus':>5s} {'lag ms':>6s} {'err mm':>6s} {'qdd step':>8s} "
         f"{'struct':>6s} {'ik':>5s}"
     )
     for key, f in r["streams"].items():
@@ -385,8 +389,9 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(
             f"  {key:<24s} {rep['p50_ms']:9.3f} {rep['p99_ms']:7.3f} "
             f"{rep['p50_ms'] / echo_p50:5.1f}/{rep['p99_ms'] / echo_p50:5.1f}x "
-            f"{f['plan_p50_ms']:8.3f} {f['plan_p99_ms']:6.3f} {f['stretched']:3d}/{f['requests']:<3d} "
-            f"{f['refused']:5d} {f['lag_ms']:6.0f} {f['path_error_mm']:6.2f} {f['qdd_step']:8.2f} "
+            f"{f['plan_p50_ms']:8.3f} {f['plan_p99_ms']:6.3f} {f['plan_cpu_p99_ms']:7.3f} "
+            f"{f['stretched']:3d}/{f['requests']:<3d} {f['refused']:5d} {f['lag_ms']:6.0f} "
+            f"{f['path_error_mm']:6.2f} {f['qdd_step']:8.2f} "
             f"{f['structure_hits']:6.3f} {f['ik_hits']:5.3f}"
         )
     for key, f in r["streams"].items():

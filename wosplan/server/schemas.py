@@ -272,6 +272,7 @@ class RobotState(BaseModel):
 class Timing(BaseModel):
     ik_ms: float
     plan_ms: float
+    plan_cpu_ms: float | None = None  # extension: the planning thread's CPU time within plan_ms
 
 
 class MoveAnswer(BaseModel):

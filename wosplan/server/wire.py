@@ -19,7 +19,7 @@ def move_answer(result: MoveResult) -> dict[str, Any]:
         "start_time": result.start_time,
         "duration": result.duration,
         "joint_waypoints": result.joint_waypoints,
-        "timing": {"ik_ms": result.ik_ms, "plan_ms": result.plan_ms},
+        "timing": {"ik_ms": result.ik_ms, "plan_ms": result.plan_ms, "plan_cpu_ms": result.plan_cpu_ms},
         # extensions of the v1 contract (documented in docs/api.md)
         "plan": {
             "path": sol.path,

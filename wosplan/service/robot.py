@@ -141,8 +141,9 @@ class MoveResult:
     """What a move (or stop) answers (its wire form is :func:`wosplan.server.wire.move_answer`).
 
     joint_waypoints: the waypoints planned through [rad], IK's answer for a Cartesian move.
-    ik_ms, plan_ms: time spent in IK and in planning [ms]. solution: the planner's answer.
-    extra: extension fields of the answer (``dropped_waypoints`` of a timed request).
+    ik_ms, plan_ms: time spent in IK and in planning [ms]. plan_cpu_ms: the planning thread's CPU
+    time while planning [ms] (plan_ms minus it: the thread waited for a CPU). solution: the
+    planner's answer. extra: extension fields of the answer (``dropped_waypoints`` of a timed request).
     """
 
     motion_id: str
@@ -153,6 +154,7 @@ class MoveResult:
     plan_ms: float
     solution: Solution
     extra: dict[str, Any] = field(default_factory=dict)
+    plan_cpu_ms: float = 0.0
 
 
 MotionEventFn = Callable[[str, dict[str, Any]], None]
@@ -453,7 +455,7 @@ class RobotService:
         plan: instead of the planner, ``plan(reservation, W, durations) -> (W, solution, path)``
         (``linear`` mode; its ``path`` report joins the answer).
         """
-        t_plan = 0.0
+        t_plan = cpu_plan = 0.0
         lead = switch_lead(self._plan_times)
         W_all = W
         dropped = 0
@@ -470,7 +472,7 @@ class RobotService:
                 W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
             else:
                 W, Dp = W_all, D
-            tp = time.perf_counter()
+            tp, cp = time.perf_counter(), time.thread_time()
             try:
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
@@ -488,6 +490,7 @@ class RobotService:
                 raise SolverError(f"planning failed: {exc}") from exc
             dt = time.perf_counter() - tp
             t_plan += dt
+            cpu_plan += time.thread_time() - cp
             motion_id = f"{self.id}-{next(self._ids)}"
             record = MotionRecord(motion_id, kind, "active", res.time, float(sol.durations.sum()))
             with self._motions_lock:
@@ -525,6 +528,7 @@ class RobotService:
             joint_waypoints=(W if timed or plan is not None else W_all).tolist(),
             ik_ms=ik_ms,
             plan_ms=t_plan * 1e3,
+            plan_cpu_ms=cpu_plan * 1e3,
             solution=sol,
             extra=extra,
         )
