@@ -93,3 +93,22 @@ def test_plan_cpu_time_counts_the_planning_thread_s_work_not_its_waits(cell, mon
     r = fr3.move_joint([((fr3.config.home + 0.01).tolist(), 0.5)], "reject")
     assert r.plan_ms >= 50.0
     assert 0.0 < r.plan_cpu_ms < 25.0
+
+
+def test_a_failure_in_the_stream_timing_releases_the_reserved_tick(cell, monkeypatch):
+    """The stream timing runs after the switch tick is reserved: its failure must release it, or
+    the next request (and in lockstep the clock) would wait on a reservation nobody offers."""
+    from wosplan.errors import SolverError
+
+    fr3 = cell.robot("fr3")
+    target = [((fr3.config.home + 0.01).tolist(), 0.5)]
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("broken timing")
+
+    with monkeypatch.context() as m:
+        m.setattr(fr3.stream, "durations", broken)
+        with pytest.raises(SolverError, match="broken timing"):
+            fr3.move_joint(target, "reject")
+    cell.runtime.runner.advance(0.05, timeout=10)  # the clock is not held
+    assert fr3.move_joint(target, "reject").motion_id

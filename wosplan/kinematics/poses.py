@@ -161,9 +161,9 @@ class PoseCache:
 
     A teleoperation buffer repeats 4 of its 5 poses from one request to the next; a repeat costs a
     dict lookup instead of a rotation matrix and two arrays. Only the plain 6-number form is
-    remembered (by its numbers, after the checks :func:`parse_pose` makes on it), and only from the
-    last request that parsed in full. The arrays it hands out are read-only: they are shared.
-    One per robot, used from its planning thread.
+    remembered (by its numbers, after the checks :func:`parse_pose` makes on it; -0.0 and 0.0 count
+    as equal, as they are), and only from the last request that parsed in full. The arrays it hands
+    out are read-only: they are shared. One per robot, used from its planning thread.
     """
 
     def __init__(self) -> None:

@@ -365,7 +365,7 @@ class RobotService:
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
-        # the client's values (the pose's numbers) identify a waypoint across requests: a stream's
+        # the poses' numbers (R row by row, then p) identify a waypoint across requests: a stream's
         # continuation
         return self._plan_and_offer(
             W, D, on_infeasible, "cartesian", ik_s * 1e3, timed=times is not None, keys=keys
@@ -463,17 +463,18 @@ class RobotService:
         timing: StreamTiming | None = None
         for _attempt in range(OFFER_ATTEMPTS):
             res: Reservation = self.box.reserve(lead)
-            if timed:
-                timing = self.stream.times(D, res.index, res.time)
-            elif keys is not None:
-                slow = all(abs(v) <= s for v, s in zip(res.state[1].tolist(), self._slow_v, strict=True))
-                timing = self.stream.durations(keys, D, res.index, self._active_latest(), slow=slow)
-            if timing is not None:
-                W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
-            else:
-                W, Dp = W_all, D
             tp, cp = time.perf_counter(), time.thread_time()
-            try:
+            try:  # from here on, a failure releases the reserved tick
+                if timed:
+                    timing = self.stream.times(D, res.index, res.time)
+                elif keys is not None:
+                    v = res.state[1].tolist()
+                    slow = all(abs(x) <= s for x, s in zip(v, self._slow_v, strict=True))
+                    timing = self.stream.durations(keys, D, res.index, self._active_latest(), slow=slow)
+                if timing is not None:
+                    W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
+                else:
+                    W, Dp = W_all, D
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
                 # a continued stream is timed like timestamps: when behind, drop its oldest first
@@ -488,9 +489,9 @@ class RobotService:
             except Exception as exc:  # a dependency's numerical failure
                 self.box.release(res)
                 raise SolverError(f"planning failed: {exc}") from exc
+            cpu_plan += time.thread_time() - cp  # read first: the CPU span lies within the wall span
             dt = time.perf_counter() - tp
             t_plan += dt
-            cpu_plan += time.thread_time() - cp
             motion_id = f"{self.id}-{next(self._ids)}"
             record = MotionRecord(motion_id, kind, "active", res.time, float(sol.durations.sum()))
             with self._motions_lock:

@@ -75,7 +75,8 @@ class _Sent:
 
 
 def _same(a: Sequence[float], b: Sequence[float]) -> bool:
-    """Two waypoints' values equal within MATCH_ATOL (a stream repeats them bit for bit)."""
+    """Two waypoints' values equal within MATCH_ATOL (a stream repeats them bit for bit). The
+    values are finite (the service validated them): ``==`` would match an infinity with itself."""
     return a == b or (len(a) == len(b) and all(abs(x - y) <= MATCH_ATOL for x, y in zip(a, b, strict=True)))
 
 
@@ -100,7 +101,7 @@ class StreamClock:
     # -- the two forms -----------------------------------------------------------------------------
     def durations(
         self,
-        keys: Sequence[Sequence[float]],
+        keys: Sequence[Sequence[float]] | np.ndarray,
         D: np.ndarray,
         switch: int,
         active_id: str | None,
@@ -142,7 +143,7 @@ class StreamClock:
         return StreamTiming(keep, np.diff(np.concatenate(([t_switch], Tk))), int((~keep).sum()), None, None)
 
     def commit(
-        self, keys: Sequence[Sequence[float]], timing: StreamTiming, switch: int, motion_id: str
+        self, keys: Sequence[Sequence[float]] | np.ndarray, timing: StreamTiming, switch: int, motion_id: str
     ) -> None:
         """Remember a request that was installed (the next one may continue it)."""
         if timing.ticks is None:
@@ -161,6 +162,8 @@ class StreamClock:
         hz, out = self.control_hz, []
         for d in D.tolist():
             x = d * hz
+            if not math.isfinite(x) or abs(x) >= 2.0**62:
+                return None  # (the service caps durations far below; as sent, as numpy's check did)
             k = round(x)  # half to even, as np.rint
             if not abs(x - k) <= _TICK_RTOL * max(1.0, x):
                 return None
