@@ -463,7 +463,6 @@ class RobotService:
         timing: StreamTiming | None = None
         for _attempt in range(OFFER_ATTEMPTS):
             res: Reservation = self.box.reserve(lead)
-            tp, cp = time.perf_counter(), time.thread_time()
             try:  # from here on, a failure releases the reserved tick
                 if timed:
                     timing = self.stream.times(D, res.index, res.time)
@@ -475,6 +474,7 @@ class RobotService:
                     W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
                 else:
                     W, Dp = W_all, D
+                tp, cp = time.perf_counter(), time.thread_time()
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
                 # a continued stream is timed like timestamps: when behind, drop its oldest first
