@@ -318,13 +318,15 @@ def teleop_with_pages(
                     pages.append(Listener(daemon.ws_url, listeners))
                 time.sleep(2.0)
                 pids, w0 = browser_pids(daemon.pid), page_counts(pages)
-                b0, (d0, _), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                b0, (d0, l0), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
                 figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
-                b1, (d1, _), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                b1, (d1, l1), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
                 w1 = page_counts(pages)
                 figs["ws_frames"] = per_page_rate(w0, w1, 1)
+                figs["ws_bytes"] = per_page_rate(w0, w1, 0)
                 figs["browser_cpu"] = cpu_share(b0, b1, t1 - t0)
                 figs["daemon_cpu"] = (d1 - d0) / (t1 - t0)
+                figs["loop_cpu"] = (l1 - l0) / (t1 - t0)
                 figs["load"] = os.getloadavg()[0]
                 rows.append((n, figs))
         finally:
@@ -342,10 +344,13 @@ def teleop_with_pages(
           f"stream (its homing move included) in % of one core")  # fmt: skip
     print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
           f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
-          f"{'chromium CPU':>12}  {'WS frames/s a page':>18}  {'load 1 min':>10}")  # fmt: skip
+          f"{'event loop':>10}  {'chromium CPU':>12}  {'WS frames/s a page':>18}  {'WS kB/s a page':>14}  "
+          f"{'load 1 min':>10}")  # fmt: skip
     for n, f in rows:
         r = f["reply"]
-        cpu = f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['browser_cpu']:>11.0f}%  {f['ws_frames']:>18.0f}"
+        cpu = (f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['loop_cpu']:>9.0f}%  "
+               f"{100 * f['browser_cpu']:>11.0f}%  {f['ws_frames']:>18.1f}  "
+               f"{f['ws_bytes'] / 1e3:>14.1f}")  # fmt: skip
         print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
               f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
               f"{f['load']:>10.2f}")  # fmt: skip

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,32 @@ def test_a_hidden_page_draws_nothing_and_fills_the_plots_from_trace_when_shown(p
     i = data["t"].index(min(data["t"], key=lambda x: abs(x - want[len(want) // 2])))
     k = int(np.argmin(np.abs(tr["t"] - data["t"][i])))
     assert abs(data["q_ref"][i] - tr["q_ref"][k, j]) <= 1e-6
+    assert page.log.errors == []
+
+
+def test_an_idle_cell_redraws_only_the_clock_once_a_second(page, daemon):
+    """Idle robots keep sending their pose (with simulation noise far below a pixel) and a new time:
+    the page redraws the time text about once a second, the 3D scene not at all and the plots of
+    the still robot every few seconds, instead of at its frame rate; a move draws again."""
+    dash = "window.wosplanDashboard"
+    page.select_option("#robot-select", "fr3")
+    t = daemon.advance(1.0)  # earlier motions finished
+    page.wait_for_function(f"({dash}.state('fr3') || {{time: 0}}).time >= {t - 0.0101}")
+    page.wait_for_timeout(1200)  # the frames owed to the last changes are drawn
+    f0, w0, n = page.evaluate(f"{dash}.frames()"), time.monotonic(), 0
+    while time.monotonic() - w0 < 4.0:  # idle robots, the clock moving: new states, new rows
+        t = daemon.advance(0.02)
+        n += 1
+        page.wait_for_timeout(50)
+    page.wait_for_function(f"({dash}.state('fr3') || {{time: 0}}).time >= {t - 0.0101}")
+    f1, wall = page.evaluate(f"{dash}.frames()"), time.monotonic() - w0
+    assert n > 20 and f1["scene"] == f0["scene"], (f0, f1)  # nothing moved: no 3D frame
+    assert 1 <= f1["page"] - f0["page"] <= wall + 2, (f0, f1, wall)  # ~1 a second, not 3
+    assert f1["plots"] - f0["plots"] <= wall / 5 + 1, (f0, f1, wall)
+    assert page.inner_text("#sim-time") != ""
+    move = jog_and_advance(page, daemon, "fr3", "+x", 0.02, 0.3)
+    page.wait_for_function(f"{dash}.lastMove().status === 'succeeded' && {dash}.sceneDrawn")
+    assert move["motion_id"] and page.evaluate(f"{dash}.frames()")["scene"] > f1["scene"]
     assert page.log.errors == []
 
 

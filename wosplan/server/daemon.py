@@ -34,6 +34,9 @@ _ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
 #: Seconds after a move's answer reaches the event loop before its idle-time work is queued on the
 #: robot's planning thread (:meth:`RobotService.idle`): the loop sends the answer meanwhile.
 IDLE_AFTER_S = 0.001
+#: Motion events queued for lazy listeners only before the loop is woken anyway (a bound, should
+#: a batched subscription's rate be very low).
+MOTION_LAZY_MAX = 256
 #: Marks a robot operation's own thread while it runs (its motion events wake nobody).
 _operation = threading.local()
 
@@ -70,9 +73,12 @@ class Daemon:
         self._gripper_executors: dict[str, ThreadPoolExecutor] = {}
         self.paused = False
         self.motion_listeners: set[Callable[[str, bytes], None]] = set()
+        # listeners that collect the queued events themselves (:meth:`publish_motion`, from a
+        # batched WebSocket subscription's period): their events wake nobody
+        self.motion_lazy: set[Callable[[str, bytes], None]] = set()
         self._motion_queue: deque[tuple[str, dict[str, Any]]] = deque()
         self._motion_lock = threading.Lock()
-        self._motion_wake = False  # a _publish_motion is scheduled on the loop
+        self._motion_wake = False  # a publish_motion is scheduled on the loop
         self._state_cache: dict[str, tuple[float, bytes]] = {}
         self.closing = False
         self.ws_connections: set[Any] = set()  # open WebSockets (closed at shutdown)
@@ -84,27 +90,31 @@ class Daemon:
         Events queue in arrival order and one loop wake-up publishes all that are queued. Events a
         robot operation emits on its own thread (the new motion's ``active`` in the middle of a
         request) wait until it returns: a loop woken then would take the GIL from the request. With
-        nobody subscribed nothing is queued."""
+        nobody subscribed nothing is queued; with only lazy listeners (:attr:`motion_lazy`) the
+        loop is not woken (unless :data:`MOTION_LAZY_MAX` wait): they publish at their own pace."""
         if self.loop is None or self.closing or not self.motion_listeners:
             return
         self._motion_queue.append((robot_id, dict(event)))
-        if not getattr(_operation, "running", False):
+        if not getattr(_operation, "running", False) and self._wake_needed():
             self._wake_motion()
 
+    def _wake_needed(self) -> bool:
+        return not self.motion_listeners <= self.motion_lazy or len(self._motion_queue) >= MOTION_LAZY_MAX
+
     def _wake_motion(self) -> None:
-        """Schedule one :meth:`_publish_motion` on the loop unless one is pending (any thread)."""
+        """Schedule one :meth:`publish_motion` on the loop unless one is pending (any thread)."""
         with self._motion_lock:
             if self._motion_wake:
                 return
             self._motion_wake = True
         try:
-            self.loop.call_soon_threadsafe(self._publish_motion)  # type: ignore[union-attr]
+            self.loop.call_soon_threadsafe(self.publish_motion)  # type: ignore[union-attr]
         except RuntimeError:  # the loop closed (shutdown): nobody will publish these
             with self._motion_lock:
                 self._motion_wake = False
             self._motion_queue.clear()
 
-    def _publish_motion(self) -> None:
+    def publish_motion(self) -> None:
         """Publish every queued motion event (on the loop)."""
         with self._motion_lock:
             self._motion_wake = False
@@ -128,7 +138,7 @@ class Daemon:
             return fn()
         finally:
             _operation.running = False
-            if self._motion_queue:
+            if self._motion_queue and self._wake_needed():
                 self._wake_motion()
 
     # -- state ------------------------------------------------------------------------------------

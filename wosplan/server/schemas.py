@@ -206,11 +206,13 @@ MAX_RATE_HZ = 500.0
 
 
 class SubscribeBody(BaseModel):
-    """``subscribe``: ``topic`` state (``rate_hz`` required, 0 < R <= 500) or motion."""
+    """``subscribe``: ``topic`` state (``rate_hz`` required, 0 < R <= 500) or motion; ``batch``
+    (state only): one frame per period with every robot's state and the motion events since."""
 
     model_config = _STRICT
     topic: Literal["state", "motion"]
     rate_hz: Annotated[float, Field(gt=0, le=MAX_RATE_HZ, allow_inf_nan=False)] | None = None
+    batch: bool = False
 
 
 class UnsubscribeBody(BaseModel):

@@ -16,7 +16,10 @@ Per connection:
   are kept up to :data:`MOTION_QUEUE` (oldest dropped and counted), ``state`` frames coalesce to the
   newest per robot, so a slow client costs a bounded amount of memory and never slows the
   dispatcher or other clients;
-* one **pusher task** per ``state`` subscription, at its rate on the wall clock.
+* one **pusher task** per ``state`` subscription, at its rate on the wall clock; a *batched*
+  subscription (``"batch": true``) has one for all its robots, and each of its periods sends one
+  ``batch`` frame: the motion events queued since the last one, then every robot's state (a page
+  then gets a few frames a second instead of one per robot per period and one per event).
 
 Auth: with a token, a handshake without ``Authorization: Bearer T`` or ``?token=T`` is refused
 before the upgrade with HTTP 401 and the contract's error body (servers without the ASGI
@@ -71,6 +74,11 @@ class Outbox:
     Replies (bounded by :data:`MAX_IN_FLIGHT`: each holds its request's slot until sent) go
     first, then motion events (a deque of at most ``motion_cap``; the oldest is dropped and
     counted), then the newest state frame per robot.
+
+    While ``batching`` (a ``state`` subscription with ``batch``), motion events wait for the next
+    batch: :meth:`put_batch` leaves the state frames of one period, and the writer then takes one
+    ``{"topic": "batch", "frames": [...]}`` frame with every motion frame queued so far, in order,
+    and those state frames (an unsent batch's state frames are replaced, as state frames are).
     """
 
     def __init__(self, motion_cap: int = MOTION_QUEUE, counters: ServerCounters | None = None) -> None:
@@ -79,6 +87,8 @@ class Outbox:
         self.motion: deque[bytes] = deque()
         self.motion_cap = motion_cap
         self.state: dict[str, bytes] = {}
+        self.batch: list[bytes] | None = None  # the state frames of the next batch
+        self.batching = False
         self.coalesced = 0
         self.dropped = 0
         self._wake = asyncio.Event()
@@ -93,7 +103,8 @@ class Outbox:
             self.dropped += 1
             self.counters.ws_motion_dropped += 1
         self.motion.append(frame)
-        self._wake.set()
+        if not self.batching:  # else it goes with the next batch: no writer wake-up per event
+            self._wake.set()
 
     def put_state(self, robot_id: str, frame: bytes) -> None:
         if self.state.pop(robot_id, None) is not None:
@@ -102,8 +113,22 @@ class Outbox:
         self.state[robot_id] = frame
         self._wake.set()
 
+    def put_batch(self, states: list[bytes]) -> None:
+        """One period of a batched subscription: these state frames and the queued motion events."""
+        if self.batch is not None:
+            self.coalesced += len(self.batch)
+            self.counters.ws_state_coalesced += len(self.batch)
+        self.batch = states
+        self._wake.set()
+
+    def set_batching(self, on: bool) -> None:
+        self.batching = on
+        if not on:
+            self.batch = None
+            self._wake.set()  # motion events held for a batch go out on their own again
+
     def __len__(self) -> int:
-        return len(self.replies) + len(self.motion) + len(self.state)
+        return len(self.replies) + len(self.motion) + len(self.state) + (self.batch is not None)
 
     def take(self) -> bytes | None:
         """The next frame to send, or None when empty."""
@@ -111,10 +136,15 @@ class Outbox:
         return None if item is None else item[0]
 
     def take_item(self) -> tuple[bytes, bool] | None:
-        """The next frame to send and whether it is a reply, or None when empty."""
+        """The next frame to send and whether it is a reply, or None when nothing is due."""
         if self.replies:
             return self.replies.popleft(), True
-        if self.motion:
+        if self.batch is not None:
+            frames = [*self.motion, *self.batch]
+            self.motion.clear()
+            self.batch = None
+            return b'{"topic":"batch","frames":[' + b",".join(frames) + b"]}", False
+        if self.motion and not self.batching:
             return self.motion.popleft(), False
         if self.state:
             robot_id = next(iter(self.state))
@@ -148,6 +178,10 @@ class Connection:
         self.tasks: set[asyncio.Task[Any]] = set()
         self.pushers: dict[str, asyncio.Task[None]] = {}
         self.motion_robots: set[str] = set()
+        self.batch_robots: list[str] = []  # of the batched state subscription, in the cell's order
+        self.batch_pusher: asyncio.Task[None] | None = None
+        self.batch_rate = 0.0
+        self._prefixes: dict[str, bytes] = {}
 
     # -- lifecycle ---------------------------------------------------------------------------
     async def run(self) -> None:
@@ -163,6 +197,9 @@ class Connection:
                     raise
         finally:
             self.daemon.motion_listeners.discard(self._on_motion)
+            self.daemon.motion_lazy.discard(self._on_motion)
+            if self.batch_pusher is not None:
+                self.pushers["*batch"] = self.batch_pusher  # cancelled and awaited with the others
             for task in [*self.pushers.values(), writer]:
                 task.cancel()
             try:
@@ -371,6 +408,12 @@ class Connection:
 
     # -- topics --------------------------------------------------------------------------------
     def _topic(self, kind: str, body: Any, robot_ids: list[str]) -> dict[str, Any]:
+        if getattr(body, "batch", False) and body.topic != "state":
+            raise ValidationError(
+                "batch applies to the state topic (its batches carry this connection's motion "
+                "events); subscribe motion without it",
+                field="batch",
+            )
         if kind == "subscribe":
             if body.topic == "state":
                 if body.rate_hz is None:
@@ -380,10 +423,11 @@ class Connection:
                         field="rate_hz",
                     )
                 rate = min(float(body.rate_hz), self.daemon.max_rate_hz)
+                self._stop_state(robot_ids)
+                if body.batch:
+                    self._batch(set(self.batch_robots) | set(robot_ids), rate)
+                    return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate, "batch": True}
                 for rid in robot_ids:
-                    old = self.pushers.pop(rid, None)
-                    if old is not None:
-                        old.cancel()
                     self.pushers[rid] = asyncio.create_task(self._push_state(rid, rate))
                 return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate}
             self.motion_robots.update(robot_ids)
@@ -391,29 +435,66 @@ class Connection:
             self.daemon.motion_listeners.add(self._on_motion)
             return {"topic": "motion", "robot_ids": robot_ids}
         if body.topic == "state":
-            for rid in robot_ids:
-                old = self.pushers.pop(rid, None)
-                if old is not None:
-                    old.cancel()
-                self.outbox.state.pop(rid, None)
+            self._stop_state(robot_ids)
         else:
             self.motion_robots.difference_update(robot_ids)
             if not self.motion_robots:
                 self.daemon.motion_listeners.discard(self._on_motion)
         return {"topic": body.topic, "robot_ids": robot_ids, "subscribed": False}
 
+    def _stop_state(self, robot_ids: list[str]) -> None:
+        """End these robots' state subscription, per-robot or batched (a new one replaces it)."""
+        for rid in robot_ids:
+            old = self.pushers.pop(rid, None)
+            if old is not None:
+                old.cancel()
+            self.outbox.state.pop(rid, None)
+        if self.batch_robots:
+            left = set(self.batch_robots) - set(robot_ids)
+            self._batch(left, self.batch_rate if left else 0.0)
+
+    def _batch(self, robots: set[str], rate_hz: float) -> None:
+        """(Re)start the batched subscription for ``robots`` at ``rate_hz``; none: stop it."""
+        if self.batch_pusher is not None:
+            self.batch_pusher.cancel()
+            self.batch_pusher = None
+        self.batch_robots = [rid for rid in self.cell.robots if rid in robots]
+        self.batch_rate = rate_hz
+        on = bool(self.batch_robots)
+        self.outbox.set_batching(on)
+        if on:
+            # the daemon then wakes the loop for no motion event of ours: each batch collects them
+            self.daemon.motion_lazy.add(self._on_motion)
+            self.batch_pusher = asyncio.create_task(self._every(rate_hz, self._put_batch))
+        else:
+            self.daemon.motion_lazy.discard(self._on_motion)
+
     def _on_motion(self, robot_id: str, frame: bytes) -> None:
         if robot_id in self.motion_robots:
             self.outbox.put_motion(frame)
 
+    def _state_frame(self, robot_id: str) -> bytes:
+        prefix = self._prefixes.get(robot_id)
+        if prefix is None:
+            prefix = b'{"topic":"state","robot_id":' + _dumps(robot_id) + b',"data":'
+            self._prefixes[robot_id] = prefix
+        return prefix + self.daemon.state_json(self.cell.robot(robot_id)) + b"}"
+
+    def _put_batch(self) -> None:
+        self.daemon.publish_motion()  # the events queued since the last batch, ours among them
+        self.outbox.put_batch([self._state_frame(rid) for rid in self.batch_robots])
+
     async def _push_state(self, robot_id: str, rate_hz: float) -> None:
-        svc = self.cell.robot(robot_id)
+        await self._every(rate_hz, lambda: self.outbox.put_state(robot_id, self._state_frame(robot_id)))
+
+    @staticmethod
+    async def _every(rate_hz: float, fn: Callable[[], None]) -> None:
+        """Call ``fn`` at ``rate_hz`` on the loop's clock (a loop that fell behind skips, no burst)."""
         period = 1.0 / rate_hz
         loop = asyncio.get_running_loop()
-        prefix = b'{"topic":"state","robot_id":' + _dumps(robot_id) + b',"data":'
         deadline = loop.time()
         while True:
-            self.outbox.put_state(robot_id, prefix + self.daemon.state_json(svc) + b"}")
+            fn()
             deadline += period
             delay = deadline - loop.time()
             if delay < -period:  # fell behind (loop busy): skip, do not burst

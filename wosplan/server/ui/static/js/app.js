@@ -9,16 +9,22 @@
 // In a headless or GPU-less browser every frame is drawn in software on the CPU, in bursts that
 // take both cores of a small machine: there the page draws 3 frames a second, with a GPU 10.
 import { Scene, COLOURS } from './scene.js';
-import { History, Plots, WINDOW } from './plots.js';
+import { History, Plots, WINDOW, ROW_NONE, ROW_MOVED } from './plots.js';
 
 const params = new URLSearchParams(location.search);
 // [Hz] of wall time: the live plots' resolution until /trace brings every tick of a finished
 // motion; more than the frame rate would buy the 3D view nothing
 const STATE_HZ = Number(params.get('rate')) || 10;
 const HIDDEN_HZ = 1; // [Hz] state rate while the tab is hidden: faults and the clock stay current
+// batched state subscription (one frame per period, motion events inside); ?batch=0: one frame per
+// robot per period and one per event, as a plain client gets them (for comparison)
+const BATCH = params.get('batch') !== '0';
 const FRAME_HZ = Number(params.get('fps')) || 0; // [1/s] page frames while something changes; 0: auto
 const frameHz = () => FRAME_HZ || (scene && !scene.software ? 10 : 3);
 const PLOT_HZ = 2; // [1/s] plot redraws at most (the data plotted is every row received)
+// [s] between redraws of what only the clock changes: the time text, and plots whose new rows repeat
+// the last values (a still robot). An idle cell then draws a frame a second, not frameHz().
+const STILL_S = 1.0, PLOT_STILL_S = 5.0;
 const PATH_QUIET_S = 0.5; // [s] the exact path of a finished motion is fetched once no new one began
 const METRICS_S = 2.0;
 const TOKEN_KEY = 'wosplan-token';
@@ -41,13 +47,14 @@ const robotStatus = {};    // robot id -> {motion: {id, status}, fault, reason, 
 const motionStatus = new Map(); // motion id -> status, the last MOTIONS_KEPT (a teleop stream makes 25/s)
 const MOTIONS_KEPT = 1000;
 let lastMove = null;       // {robot, motion_id, status}
-let selected = null, joint = 0, plotDirty = false;
+let selected = null, joint = 0, plotDirty = false, plotStill = false;
 let scene = null, plots = null, ws = null, sceneReady = false, started = false, lockstep = false;
 let stateRate = null;      // the state rate the daemon confirmed [Hz]
 const pathJobs = {};       // robot id -> {running, next, timer}
 const dirty = { poses: new Set(), status: new Set(), time: false };
 const frames = { page: 0, plots: 0 }; // drawn so far (for tests and the curious)
-let frameDue = false, lastFrame = -Infinity, lastPlot = -Infinity, hiddenAt = null;
+let frameAt = Infinity, frameTimer = null, rafDue = false;
+let lastFrame = -Infinity, lastPlot = -Infinity, hiddenAt = null;
 
 class DaemonError extends Error {
   constructor(status, err) {
@@ -168,16 +175,18 @@ function selectRobot(id) {
 }
 
 // -- one frame for everything visible ----------------------------------------------------------------
-// Ask for a frame; changes until then share it. requestAnimationFrame does not run while hidden.
-function requestFrame() {
-  if (frameDue) return;
-  frameDue = true;
-  const wait = Math.max(0, lastFrame + 1000 / frameHz() - performance.now());
-  setTimeout(() => requestAnimationFrame(frame), wait);
+// Ask for a frame no sooner than `at` (performance.now() [ms]; default: frameHz() after the last);
+// changes until then share it, and an earlier request brings it forward. requestAnimationFrame
+// does not run while hidden.
+function requestFrame(at = lastFrame + 1000 / frameHz()) {
+  if (rafDue || at >= frameAt) return;
+  clearTimeout(frameTimer);
+  frameAt = at;
+  frameTimer = setTimeout(() => { rafDue = true; requestAnimationFrame(frame); }, Math.max(0, at - performance.now()));
 }
 
 function frame(now) {
-  frameDue = false;
+  rafDue = false; frameAt = Infinity;
   if (document.hidden) return; // onVisibility asks again
   lastFrame = now;
   frames.page++;
@@ -197,8 +206,9 @@ function frame(now) {
     setText($('#sim-time'), `t = ${t.toFixed(2)} s`);
   }
   if (plotDirty) {
-    if (now - lastPlot >= 1000 / PLOT_HZ - 1) drawPlots();
-    else requestFrame(); // the plots' turn comes in a later frame
+    const due = lastPlot + (plotStill ? 1000 * PLOT_STILL_S : 1000 / PLOT_HZ) - 1;
+    if (now >= due) drawPlots();
+    else requestFrame(due); // the plots' turn comes in a later frame
   }
 }
 
@@ -221,10 +231,18 @@ function onVisibility() {
 }
 
 // -- WebSocket: state and motion topics --------------------------------------------------------------
+// Batched: one frame per period with every robot's state and the motion events since the last one
+// (a few frames a second instead of one per robot per period and one per event; each frame costs
+// the browser and the daemon's event loop a wake-up). Status from events shows up to 1/rate later.
 function subscribeState(rate) {
   if (ws && ws.readyState === WebSocket.OPEN) {
-    ws.send(JSON.stringify({ id: 'sub-state', type: 'subscribe', payload: { topic: 'state', rate_hz: rate } }));
+    ws.send(JSON.stringify({ id: 'sub-state', type: 'subscribe', payload: { topic: 'state', rate_hz: rate, batch: BATCH } }));
   }
+}
+
+function onFrame(msg) {
+  if (msg.topic === 'state') onState(msg.robot_id, msg.data);
+  else if (msg.topic === 'motion') onMotion(msg.robot_id, msg.data);
 }
 
 function connect() {
@@ -238,8 +256,8 @@ function connect() {
   ws.onmessage = ev => {
     stats.wsBytes += ev.data.length; stats.wsFrames++;
     const msg = JSON.parse(ev.data);
-    if (msg.topic === 'state') onState(msg.robot_id, msg.data);
-    else if (msg.topic === 'motion') onMotion(msg.robot_id, msg.data);
+    if (msg.topic === 'batch') msg.frames.forEach(onFrame);
+    else if (msg.topic) onFrame(msg);
     else if (msg.ok === false) showError(new DaemonError(0, msg.error));
     else if (msg.id === 'sub-state') stateRate = msg.result.rate_hz;
   };
@@ -249,17 +267,25 @@ function connect() {
   };
 }
 
-// Data only: what is visible changes in the next frame.
+// Data only: what is visible changes in the next frame; a state that changes nothing but the clock
+// (an idle robot's) asks for one only STILL_S after the last.
 function onState(id, s) {
   state[id] = s;
-  if (history[id] && history[id].push(s) && id === selected) plotDirty = true;
-  if (scene && s.motion && s.motion.status === 'active') scene.addTrailPoint(id, s.motion.id, s.pose);
-  dirty.poses.add(id);
+  let changed = false;
+  const added = history[id] ? history[id].push(s) : ROW_NONE;
+  if (added !== ROW_NONE && id === selected) {
+    if (!plotDirty) plotStill = true;
+    plotDirty = true;
+    if (added === ROW_MOVED) { plotStill = false; changed = true; }
+  }
+  if (scene && s.motion && s.motion.status === 'active' && scene.addTrailPoint(id, s.motion.id, s.pose)) changed = true;
+  if (!scene || scene.moved(id, s.q, s.gripper ? s.gripper.width : 0)) { dirty.poses.add(id); changed = true; }
   const st = robotStatus[id];
   if (st && s.motion && !motionStatus.has(s.motion.id)) setMotion(id, s.motion.id, s.motion.status);
-  if (st && s.fault !== st.fault) { st.fault = s.fault; dirty.status.add(id); }
+  const fault = s.fault == null ? null : JSON.stringify(s.fault); // a new object every frame
+  if (st && fault !== st.fault) { st.fault = fault; dirty.status.add(id); changed = true; }
   dirty.time = true;
-  requestFrame();
+  requestFrame(changed ? undefined : lastFrame + 1000 * STILL_S);
 }
 
 function onMotion(id, ev) {
@@ -295,7 +321,8 @@ function renderStatus(id) {
     m.dataset.shown = `${st.motion.id} ${st.motion.status}`;
     m.replaceChildren('motion ', el('span', { class: `status-${st.motion.status}` }, m.dataset.shown));
   }
-  const fault = st.fault ? `fault: ${typeof st.fault === 'string' ? st.fault : JSON.stringify(st.fault)}` : '';
+  const f = st.fault === null ? null : JSON.parse(st.fault);
+  const fault = f ? `fault: ${typeof f === 'string' ? f : st.fault}` : '';
   setText(li.querySelector('.fault'), [fault, st.reason ? `last abort: ${st.reason}` : ''].filter(Boolean).join(' · '));
   setText(li.querySelector('.events'), st.events.join(' · '));
 }
@@ -346,12 +373,12 @@ function advance() {
 async function refreshTrace(id, last) {
   await act(async () => {
     const tr = await request('GET', `/v1/robots/${id}/trace?last=${last}`);
-    if (history[id].merge(tr) && id === selected) { plotDirty = true; requestFrame(); }
+    if (history[id].merge(tr) && id === selected) { plotDirty = true; plotStill = false; requestFrame(); }
   });
 }
 
 function drawPlots() {
-  plotDirty = false;
+  plotDirty = false; plotStill = false;
   lastPlot = performance.now();
   frames.plots++;
   if (plots && selected) plots.draw(selected, joint, history[selected]);
@@ -386,7 +413,7 @@ function runPathJob(id, job) {
         const end = info.start_time + info.duration + 1e-9;
         const rows = tr.q_ref.filter((_, i) => tr.t[i] >= info.start_time - 1e-9 && tr.t[i] <= end);
         if (scene && sceneReady) scene.setPathFromJoints(id, m, rows);
-        if (history[id].merge(tr) && id === selected) plotDirty = true;
+        if (history[id].merge(tr) && id === selected) { plotDirty = true; plotStill = false; }
         requestFrame();
       });
     }
@@ -467,9 +494,9 @@ window.wosplanDashboard = {
   get started() { return started; },
   get sceneReady() { return sceneReady; },
   get sceneDrawn() { // no frame owed: the canvas shows the latest pose
-    return !!scene && sceneReady && !scene.dirty && !scene.pending && !frameDue && dirty.poses.size === 0;
+    return !!scene && sceneReady && !scene.dirty && !scene.pending && !rafDue && frameAt === Infinity && dirty.poses.size === 0;
   },
-  frames: () => ({ ...frames }),
+  frames: () => ({ ...frames, scene: scene ? scene.renders : 0 }),
   meshes: () => (scene ? { detailed: scene.detailed, software: scene.software, renderer: scene.rendererName } : null),
   robots: () => robots.map(r => r.id),
   state: id => state[id] || null,

@@ -4,6 +4,11 @@
 import uPlot from 'uplot';
 
 export const WINDOW = 10.0; // [s]
+// History.push: no row added (not newer), a row that repeats the last values, a row that differs
+export const ROW_NONE = 0, ROW_SAME = 1, ROW_MOVED = 2;
+const SAME_EPS = 1e-7; // [rad, rad/s, rad/s²] far below what a plot shows
+
+const same = (a, b) => a.length === b.length && a.every((v, i) => Math.abs(v - b[i]) <= SAME_EPS);
 
 // Per robot: rows {t, q_ref, q, qd_ref, qdd_ref} sorted by t, the last WINDOW seconds.
 export class History {
@@ -11,10 +16,12 @@ export class History {
 
   push(s) {
     const last = this.rows[this.rows.length - 1];
-    if (last && s.time <= last.t + 1e-9) return false;
-    this.rows.push({ t: s.time, q_ref: s.q_ref, q: s.q, qd_ref: s.qd_ref, qdd_ref: s.qdd_ref });
+    if (last && s.time <= last.t + 1e-9) return ROW_NONE;
+    const row = { t: s.time, q_ref: s.q_ref, q: s.q, qd_ref: s.qd_ref, qdd_ref: s.qdd_ref };
+    this.rows.push(row);
     this._trim();
-    return true;
+    const still = last && ['q_ref', 'q', 'qd_ref', 'qdd_ref'].every(k => same(row[k], last[k]));
+    return still ? ROW_SAME : ROW_MOVED;
   }
 
   merge(tr) {

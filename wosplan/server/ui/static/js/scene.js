@@ -23,6 +23,10 @@ import URDFLoader from 'urdf-loader';
 // short). The page's "detailed meshes" box switches to the visual meshes at full size, the
 // default with a GPU.
 const MAX_FPS = 20;
+// [rad, m] a pose change below this is not drawn: an idle arm's state repeats its pose up to
+// simulation noise (1e-10 m of finger width, 1e-55 rad), which would otherwise redraw the scene
+// at the page's frame rate forever; 1e-6 rad moves a point a metre out by a micrometre.
+const POSE_EPS = 1e-6;
 const SOFTWARE = /swiftshader|llvmpipe|softpipe|software|basic render/i;
 
 export const COLOURS = ['#2f6fde', '#e07b00', '#2e9d5b', '#b03aa8', '#c62828', '#00838f'];
@@ -51,6 +55,7 @@ export class Scene {
     this.robots = new Map();
     this.dirty = false;
     this.pending = false;
+    this.renders = 0; // drawn so far (for tests and the curious)
     this.lastRender = -Infinity;
     this.materials = [];
     const gl = this.renderer.getContext();
@@ -76,6 +81,7 @@ export class Scene {
     this.lastRender = now;
     for (const rec of this.robots.values()) if (rec.pathDirty) this._buildPath(rec);
     this.renderer.render(this.scene, this.camera);
+    this.renders++;
   }
 
   _schedule() {
@@ -167,13 +173,20 @@ export class Scene {
     this._showMeshes(rec);
   }
 
+  // Whether this pose differs from the one drawn by more than POSE_EPS (an unknown robot: no).
+  moved(id, q, fingerWidth) {
+    const rec = this.robots.get(id);
+    if (!rec) return false;
+    if (!rec.q || rec.q.length !== q.length) return true;
+    return Math.abs((fingerWidth || 0) - (rec.fingers || 0)) > POSE_EPS || q.some((v, i) => Math.abs(v - rec.q[i]) > POSE_EPS);
+  }
+
   setJoints(id, q, fingerWidth, force = false) {
     const rec = this.robots.get(id);
     if (!rec) return;
     // An idle arm keeps sending the same pose at the state rate: nothing to draw then.
-    const same = !force && rec.robot && rec.q && rec.fingers === fingerWidth && rec.q.length === q.length && rec.q.every((v, i) => v === q[i]);
+    if (!force && rec.robot && !this.moved(id, q, fingerWidth)) return;
     rec.q = q; rec.fingers = fingerWidth;
-    if (same) return;
     if (!rec.robot) return;
     rec.entry.joint_names.forEach((name, i) => rec.robot.setJointValue(name, q[i]));
     for (const name of rec.entry.gripper_joints) rec.robot.setJointValue(name, (fingerWidth || 0) / 2);
@@ -183,12 +196,13 @@ export class Scene {
   // Live trail: the TCP positions [base frame] of the running motion, restarted for each new one.
   addTrailPoint(id, motionId, pos) {
     const rec = this.robots.get(id);
-    if (!rec) return;
+    if (!rec) return false;
     if (motionId !== rec.motionId) { rec.motionId = motionId; rec.trail = []; }
     const last = rec.trail[rec.trail.length - 1];
-    if (last && Math.hypot(pos[0] - last[0], pos[1] - last[1], pos[2] - last[2]) < 1e-5) return;
+    if (last && Math.hypot(pos[0] - last[0], pos[1] - last[1], pos[2] - last[2]) < 1e-5) return false;
     rec.trail.push(pos.slice(0, 3));
     this._setPath(rec);
+    return true;
   }
 
   // The exact path of a finished motion: forward kinematics of the URDF over its q_ref rows.
