@@ -4,9 +4,12 @@ guard and a check that a dispatched stream stayed within its robot's limits."""
 from __future__ import annotations
 
 import logging
+import threading
+from typing import Any
 
 from server_util import Served
 
+from wosplan.bench.floor import bare_loop
 from wosplan.bench.soak import LIMIT_TOL, check_trace, within_limits
 
 
@@ -59,3 +62,32 @@ def assert_within_limits(
     assert fig["rows"] > 0
     assert within_limits(fig, a_tol), (robot, fig)
     return fig
+
+
+class FloorThread:
+    """A bare fixed-rate loop (:func:`wosplan.bench.floor.bare_loop`, the dispatchers' wait and
+    missed-tick rule) in a thread of this process while the block runs: the floor of a realtime
+    test's tick figures, sharing the in-process daemon's GIL and the machine. ``figures`` holds its
+    result afterwards, ``missed_share`` its missed ticks as a share of those due."""
+
+    def __init__(self, hz: float = 100.0) -> None:
+        self.hz = hz
+        self.figures: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="floor", daemon=True)
+
+    def _run(self) -> None:
+        self.figures.update(bare_loop(self.hz, stop=self._stop))
+
+    def __enter__(self) -> FloorThread:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    @property
+    def missed_share(self) -> float:
+        kept, missed = self.figures["ticks"], self.figures["missed_ticks"]
+        return missed / max(1, kept + missed)

@@ -10,7 +10,7 @@ import logging
 import time
 
 import pytest
-from rel_util import LogGuard
+from rel_util import FloorThread, LogGuard
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -28,14 +28,15 @@ def test_websocket_abuse(rt_server, log_guard):
     ticks0 = {r: s.cell.robot(r).dispatcher.ticks for r in s.cell.robots}
     rss0 = rss_bytes()
     t0 = time.monotonic()
-    out = ws_abuse(s.url)
+    with FloorThread() as probe:  # the floor: a bare 100 Hz loop sharing this process's GIL
+        out = ws_abuse(s.url)
     elapsed = time.monotonic() - t0
     rss1 = rss_bytes()
     ticks1 = {r: s.cell.robot(r).dispatcher.ticks for r in s.cell.robots}
     h = out["healthz_during"]
     print(
         f"\nabuse {elapsed:.1f} s: {out}\nRSS {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MB; ticks "
-        f"{ {r: ticks1[r] - ticks0[r] for r in ticks0} }"
+        f"{ {r: ticks1[r] - ticks0[r] for r in ticks0} }; bare 100 Hz loop {probe.figures}"
     )
     assert out["binary"] == "invalid_request" and out["big_binary"] == "invalid_request"
     assert out["big_text"] == "payload_too_large"
@@ -47,9 +48,11 @@ def test_websocket_abuse(rt_server, log_guard):
     # responsive: /healthz under 50 ms (typical during the abuse; always afterwards)
     assert h["n"] >= 10 and h["p50_ms"] < HEALTH_MS, h
     assert out["healthz_after_ms"] < HEALTH_MS
-    # the robots kept dispatching (100 Hz each; the budget allows for this shared machine)
+    # the robots kept dispatching (100 Hz each): 80 % of the ticks due, or of those the bare loop
+    # kept in the same window and process (a machine where any thread of the daemon misses them)
+    due = min(100 * elapsed, probe.figures["ticks"])
     for r in ticks0:
-        assert ticks1[r] - ticks0[r] >= 0.8 * 100 * elapsed, (r, ticks1[r] - ticks0[r], elapsed)
+        assert ticks1[r] - ticks0[r] >= 0.8 * due, (r, ticks1[r] - ticks0[r], elapsed, probe.figures)
         assert s.state(r)["fault"] is None
     assert (rss1 - rss0) / 2**20 < RSS_GROWTH_MB, (rss0, rss1)
 
