@@ -27,10 +27,7 @@ speed-up, and a plan at the FR3's acceleration limit then tripped libfranka's re
 
 libfranka's own rate limiter and low-pass filter belong to its callback ``control()`` loop, which
 pylibfranka does not expose for joint positions; the references are within the robot's limits by
-construction (the planner's QP), so the driver neither clips nor filters them. It does check each
-command against the history the robot echoes (``q_d, dq_d, ddq_d``, what the robot differences the
-next command against): where that is not the commands the driver sent (franka-sim records a late
-command over its whole gap), :class:`EchoGuard` steers back to the plan within the reflex limits.
+construction (the planner's QP), so the driver neither clips nor filters them.
 
 Measured q, dq, robot mode and ``control_command_success_rate`` are published after every cycle.
 Any libfranka exception (``ControlException`` with the reflex's errors, ``NetworkException``, a
@@ -51,19 +48,7 @@ from wosplan.dispatch.driver import Driver
 from wosplan.errors import DriverError
 from wosplan.planning.limits import JointLimits
 
-__all__ = [
-    "COAST",
-    "CYCLE",
-    "DELAY",
-    "MAX_LAG",
-    "REFLEX_ACC",
-    "REFLEX_JERK",
-    "EchoGuard",
-    "LibfrankaDriver",
-    "Stop",
-    "plan_stop",
-    "quintic",
-]
+__all__ = ["COAST", "CYCLE", "DELAY", "MAX_LAG", "LibfrankaDriver", "Stop", "plan_stop", "quintic"]
 
 CYCLE = 0.001
 """[s] libfranka's control period."""
@@ -76,13 +61,6 @@ MAX_LAG = 0.5
 """[s] how far the newest reference may run ahead of the loop's time. A simulator slower than real
 time falls behind the dispatcher during a motion and catches up while the arm holds; beyond this
 the driver faults (the references are never dropped, which would cut the path)."""
-REFLEX_ACC = 10.0 * 0.98
-"""[rad/s²] the FR3's kMaxJointAcceleration (docs/robots/FACTS.md A3) less 2 % for the float32 echo:
-the bound :class:`EchoGuard` keeps the robot's differences of the commands within."""
-REFLEX_JERK = 5000.0 * 0.98
-"""[rad/s³] the FR3's kMaxJointJerk (FACTS.md A3) less 2 %, likewise."""
-GUARD_RATE = 150.0
-"""[rad/s] how fast :class:`EchoGuard` takes the robot back to the plan (a triple pole)."""
 
 
 def quintic(
@@ -112,79 +90,6 @@ def _eval(c: np.ndarray, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray,
 _STOP_T = np.geomspace(0.002, 4.0, 48)[:, None]  # 17 % apart
 _STOP_S = np.linspace(0.0, 1.0, 33)[:, None, None]
 _STOP_MARGIN = 0.98  # the samples' peak may sit between two of them
-
-
-class EchoGuard:
-    """Keeps each 1 kHz command within the robot's acceleration and jerk limits as the robot
-    differences it: against its own history, which it echoes as ``q_d, dq_d, ddq_d``.
-
-    The robot differences a command against the last one it applied (and extrapolates at constant
-    acceleration over cycles it missed), so normally its history is the driver's own commands and
-    the plan keeps every limit. franka-sim also applies a command that arrives after the next state
-    went out, and differences it over the whole gap of k cycles back to the last one it recorded:
-    that secant velocity lags the plan's by ``a k dt/2``, so the next command reads an acceleration
-    of about ``a (k+1)/2`` and a jerk of ``a (k-1)/(2 dt)`` (17 rad/s² and 6800 rad/s³ seen on a
-    loaded machine, tripping the discontinuity reflexes). The guard keeps a model
-    of the history the plan alone gives (``M``: the plan's commands and the robot's extrapolation)
-    and the correction's (``E``, the command is ``plan + E``): differences are linear, so the robot
-    sees the plan's plus the correction's. When the echo holds the last command but other
-    derivatives than ``M + E`` (beyond float32 rounding), ``E`` takes the echo's, and is steered
-    back to zero by a triple pole at :data:`GUARD_RATE`, its jerk and acceleration clipped so that
-    plan + correction stays within ``acc``/``jerk``. An echo of another position is left alone: it
-    is a state franka-sim sent before applying the last command, not the history the next meets.
-    With the echo as expected the command is the plan, unchanged.
-    """
-
-    def __init__(self, q0: np.ndarray, acc: float = REFLEX_ACC, jerk: float = REFLEX_JERK) -> None:
-        q0 = np.asarray(q0, dtype=float)
-        z = np.zeros_like(q0)
-        self.m = [q0.copy(), z.copy(), z.copy()]  # the plan's history: q, v, a (robot's differences)
-        self.e = [z.copy(), z.copy(), z.copy()]  # the correction's history
-        self.acc, self.jerk = acc, jerk
-        self.corrections = 0  # echoes that disagreed with the model (each re-seeds E)
-
-    @staticmethod
-    def _extrapolate(h: list[np.ndarray], lost: int) -> None:
-        for _ in range(lost):  # the FCI's rule for a missed cycle: acceleration frozen
-            h[1] = h[1] + h[2] * CYCLE
-            h[0] = h[0] + h[1] * CYCLE
-
-    def command(self, p: np.ndarray, cycles: int, echo: tuple[Any, Any, Any] | None) -> np.ndarray:
-        """The command for the plan's position ``p``, ``cycles`` robot cycles after the last one,
-        given the robot's echoed history ``(q_d, dq_d, ddq_d)`` (None: not read)."""
-        m, e = self.m, self.e
-        self._extrapolate(m, cycles - 1)
-        self._extrapolate(e, cycles - 1)
-        if echo is not None:
-            r = [np.asarray(x, dtype=float) for x in echo]
-            floor = (1e-9, 1e-6, 1e-3)  # each ~1 rad/s³ of jerk at 1 kHz
-            x = [m[k] + e[k] for k in range(3)]
-            off = [bool(np.any(np.abs(r[k] - x[k]) > 2.0**-22 * np.abs(x[k]) + floor[k])) for k in range(3)]
-            # only an echo of the last command itself is the history the next one meets
-            if not off[0] and (off[1] or off[2]):
-                self.e = e = [e[0], r[1] - m[1], r[2] - m[2]]
-                self.corrections += 1
-        vp = (p - m[0]) / CYCLE
-        ap = (vp - m[1]) / CYCLE
-        jp = (ap - m[2]) / CYCLE
-        self.m = [np.array(p, dtype=float), vp, ap]
-        if not (e[0].any() or e[1].any() or e[2].any()):
-            return self.m[0].copy()
-        w = GUARD_RATE
-        u = -(w**3 * e[0] + 3 * w * w * e[1] + 3 * w * e[2])
-        # the jerk bound first (the reflex that fires on a step), then the acceleration's
-        lo, hi = -self.jerk - jp, self.jerk - jp
-        alo = np.maximum(lo, (-self.acc - ap - e[2]) / CYCLE)
-        ahi = np.minimum(hi, (self.acc - ap - e[2]) / CYCLE)
-        ok = alo <= ahi
-        u = np.where(ok, np.clip(u, alo, ahi), np.clip(u, lo, hi))
-        ea = e[2] + u * CYCLE
-        ev = e[1] + ea * CYCLE
-        eq = e[0] + ev * CYCLE
-        # back on the plan: stop correcting (the remainder is below a jerk of ~1 rad/s³)
-        done = (np.abs(eq) < 1e-10) & (np.abs(ev) < 1e-7) & (np.abs(ea) < 1e-4)
-        self.e = [np.where(done, 0.0, eq), np.where(done, 0.0, ev), np.where(done, 0.0, ea)]
-        return p + self.e[0]
 
 
 class Stop:
@@ -241,7 +146,9 @@ def plan_stop(q: np.ndarray, v: np.ndarray, a: np.ndarray, limits: Any) -> Stop:
     ok = ((share <= _STOP_MARGIN) | ((share <= own * (1 + 1e-12)) & (own <= 1.0))) & (out <= 1e-12)
     k = np.where(ok.any(0), ok.argmax(0), np.lexsort((share, out), axis=0)[0])
     cols = np.arange(q.shape[0])
-    return Stop(c[:, k, cols], T[k, 0], float(share[k, cols].max()), bool(ok[k, cols].all()))
+    return Stop(
+        c[:, k, cols], T[k, 0], float(share[k, cols].max()), bool(ok[k, cols].all())
+    )
 
 
 class LibfrankaDriver(Driver):
@@ -302,7 +209,6 @@ class LibfrankaDriver(Driver):
         self.max_time_lag = 0.0
         self.stops = 0  # stops planned after a stall
         self.dropped_in_stop = 0  # references that arrived while a stop ran (discarded)
-        self.guard_corrections = 0  # echoes the commands were corrected for (EchoGuard)
         self.connects = 0
         self._connect()
 
@@ -384,7 +290,6 @@ class LibfrankaDriver(Driver):
         target = None  # the reference the segment ends on
         stopping = False
         stop_t0 = -math.inf  # when the running stop began [s]
-        guard: EchoGuard | None = None  # from the first command on
         while True:
             state, dur = ctl.readOnce()
             d = max(dur.to_sec(), 0.0)
@@ -456,13 +361,7 @@ class LibfrankaDriver(Driver):
                     cq, cv, ca = stop.sample(tau - prev)
                 else:
                     cq, cv, ca = _eval(seg, seg_Tj)
-            if guard is None:
-                guard = EchoGuard(cq)
-                out = cq
-            else:
-                out = guard.command(cq, max(k, 1), (state.q_d, state.dq_d, state.ddq_d))
-                self.guard_corrections = guard.corrections
-            cmd = pf.JointPositions(out.tolist())
+            cmd = pf.JointPositions(cq.tolist())
             if self._stop.is_set():
                 cmd.motion_finished = True
             ctl.writeOnce(cmd)
@@ -494,9 +393,7 @@ class LibfrankaDriver(Driver):
                 )
                 self.robot_mode = "faulted"
                 raise DriverError(
-                    f"robot {self.robot_id!r}: {self.fault}",
-                    robot_id=self.robot_id,
-                    lag=lag,
+                    f"robot {self.robot_id!r}: {self.fault}", robot_id=self.robot_id, lag=lag,
                     max_lag=self.max_lag,
                 )
             self._refs.append(ref)
@@ -566,7 +463,6 @@ class LibfrankaDriver(Driver):
             "queued": len(self._refs),
             "stops": self.stops,
             "dropped_in_stop": self.dropped_in_stop,
-            "guard_corrections": self.guard_corrections,
             "connects": self.connects,
             "host": self.host,
             "realtime": self.realtime,
