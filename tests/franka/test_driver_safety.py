@@ -253,3 +253,25 @@ def test_a_hung_hand_times_out_and_close_does_not_wait(sim: FrankaSim, pf) -> No
         assert hand2.command("open")["action"] == "open"
     finally:
         hand2.close()
+
+
+def test_connecting_and_resetting_leave_the_caller_s_scheduling_alone(sim: FrankaSim, pf) -> None:
+    """libfranka's Robot() makes its calling thread SCHED_FIFO 99 where the OS allows it (root here),
+    with RealtimeConfig.kIgnore too; every thread and process that thread started afterwards
+    inherited it (a test's chromium then starved the machine). The driver restores the caller's
+    scheduling, and its loop runs as the cell chose (here: no rt_priority, normal)."""
+    import os
+
+    cfg = load_robot(ROBOT_FILE)
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    drv = LibfrankaDriver("franka", 7, sim.host, "ignore", _Clock(), 100.0, cfg.limits, pf)
+    try:
+        assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
+        drv.start()
+        while drv.cycles < 5:
+            time.sleep(0.01)
+        assert os.sched_getscheduler(drv._thread.native_id) == os.SCHED_OTHER
+        drv.reset()
+        assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
+    finally:
+        drv.close()
