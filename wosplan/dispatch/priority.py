@@ -9,10 +9,12 @@ GIL still orders the threads (see the runtime's switch interval).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator
 
-__all__ = ["RT_PRIORITY_MAX", "RT_PRIORITY_MIN", "apply_realtime_priority"]
+__all__ = ["RT_PRIORITY_MAX", "RT_PRIORITY_MIN", "apply_realtime_priority", "caller_scheduling_kept"]
 
 log = logging.getLogger("wosplan.dispatch")
 
@@ -41,3 +43,24 @@ def apply_realtime_priority(priority: int, what: str) -> str | None:
     if reason is not None:
         log.warning("%s keeps normal priority: SCHED_FIFO %d refused: %s", what, priority, reason)
     return reason
+
+
+@contextlib.contextmanager
+def caller_scheduling_kept() -> Iterator[None]:
+    """Restore the calling thread's scheduling policy and priority afterwards, for a library call
+    that changes them on its own: libfranka's ``Robot`` constructor gives its caller the highest
+    ``SCHED_FIFO`` priority whenever the OS allows it, with ``RealtimeConfig.kIgnore`` too. The
+    caller is a daemon thread (the one building the cell, or a reset's), and every thread and
+    process it started later would inherit SCHED_FIFO 99. Lowering one's own priority is always
+    allowed."""
+    get = getattr(os, "sched_getscheduler", None)
+    if get is None:  # not Linux
+        yield
+        return
+    policy, param = get(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, policy, param)

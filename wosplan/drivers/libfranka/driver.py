@@ -37,17 +37,16 @@ reconnects, runs ``automatic_error_recovery`` and starts a new loop holding the 
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import threading
 from collections import deque
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
 from wosplan.dispatch.driver import Driver
+from wosplan.dispatch.priority import apply_realtime_priority, caller_scheduling_kept
 from wosplan.errors import DriverError
 from wosplan.planning.limits import JointLimits
 
@@ -93,28 +92,6 @@ def _eval(c: np.ndarray, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray,
 _STOP_T = np.geomspace(0.002, 4.0, 48)[:, None]  # 17 % apart
 _STOP_S = np.linspace(0.0, 1.0, 33)[:, None, None]
 _STOP_MARGIN = 0.98  # the samples' peak may sit between two of them
-
-
-@contextlib.contextmanager
-def _caller_scheduling_kept() -> Iterator[None]:
-    """Restore the calling thread's scheduling policy and priority afterwards.
-
-    libfranka's ``Robot`` constructor gives the calling thread the highest ``SCHED_FIFO`` priority
-    whenever the OS allows it, with ``RealtimeConfig.kIgnore`` too. That thread is the daemon's
-    (the one building the cell, or a reset's), and every thread and process it starts later would
-    inherit SCHED_FIFO 99: the event loop, the planners, a browser a test starts. Lowering one's own
-    priority is always allowed."""
-    get = getattr(os, "sched_getscheduler", None)
-    if get is None:  # not Linux
-        yield
-        return
-    policy, param = get(0), os.sched_getparam(0)
-    try:
-        yield
-    finally:
-        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
-            with contextlib.suppress(OSError):
-                os.sched_setscheduler(0, policy, param)
 
 
 class Stop:
@@ -242,7 +219,7 @@ class LibfrankaDriver(Driver):
         pf = self.pf
         rt = pf.RealtimeConfig.kEnforce if self.realtime == "enforce" else pf.RealtimeConfig.kIgnore
         try:
-            with _caller_scheduling_kept():
+            with caller_scheduling_kept():
                 self._robot = pf.Robot(self.host, rt)
             state = self._robot.read_once()
         except Exception as exc:
@@ -296,8 +273,6 @@ class LibfrankaDriver(Driver):
         if prio is None and self.realtime == "enforce" and hasattr(os, "sched_get_priority_max"):
             prio = os.sched_get_priority_max(os.SCHED_FIFO)
         if prio is not None:
-            from wosplan.dispatch.priority import apply_realtime_priority
-
             apply_realtime_priority(prio, f"libfranka loop {self.robot_id}")
         try:
             self._loop(q0)
