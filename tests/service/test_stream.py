@@ -166,3 +166,11 @@ def test_waypoints_match_within_the_tolerance_as_tuples_or_arrays() -> None:
         # waypoints of another size never match
         wide = np.concatenate((_keys(1), np.zeros((5, 1))), axis=1)
         assert clock.durations(wide, np.full(5, 0.04), 104, "m1").shift is None
+
+
+def test_non_finite_or_huge_durations_are_off_the_grid_not_an_error() -> None:
+    """The service refuses them before; the clock itself plans them as sent, as numpy's check did."""
+    for d in (np.inf, np.nan, 1e300):
+        D = np.array([0.04, d])
+        t = StreamClock(HZ).durations(_keys(0, 2), D, 5, None)
+        assert t.ticks is None and t.durations is D and t.keep.all()
