@@ -259,7 +259,8 @@ def test_connecting_and_resetting_leave_the_caller_s_scheduling_alone(sim: Frank
     """libfranka's Robot() makes its calling thread SCHED_FIFO 99 where the OS allows it (root here),
     with RealtimeConfig.kIgnore too; every thread and process that thread started afterwards
     inherited it (a test's chromium then starved the machine). The driver restores the caller's
-    scheduling, and its loop runs as the cell chose (here: no rt_priority, normal)."""
+    scheduling; its loop keeps libfranka's priority (no rt_priority here), as it had when it inherited
+    it from the connecting thread."""
     import os
 
     cfg = load_robot(ROBOT_FILE)
@@ -270,7 +271,15 @@ def test_connecting_and_resetting_leave_the_caller_s_scheduling_alone(sim: Frank
         drv.start()
         while drv.cycles < 5:
             time.sleep(0.01)
-        assert os.sched_getscheduler(drv._thread.native_id) == os.SCHED_OTHER
+        try:  # what libfranka gives a thread on this machine
+            top = os.sched_get_priority_max(os.SCHED_FIFO)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(top))
+            expected = os.SCHED_FIFO
+        except OSError:
+            expected = before[0]
+        finally:
+            os.sched_setscheduler(0, *before)
+        assert os.sched_getscheduler(drv._thread.native_id) == expected
         drv.reset()
         assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
     finally:

@@ -37,6 +37,7 @@ reconnects, runs ``automatic_error_recovery`` and starts a new loop holding the 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
@@ -267,12 +268,15 @@ class LibfrankaDriver(Driver):
 
     # -- the 1 kHz loop (own thread) ------------------------------------------------------------------
     def _run(self, q0: np.ndarray) -> None:
-        # the loop's priority is the cell's choice (rt_priority), or with realtime = "enforce"
-        # libfranka's own (the highest SCHED_FIFO priority, which it gives the thread that connects)
+        # the loop's priority is the cell's choice (rt_priority), else libfranka's own: the highest
+        # SCHED_FIFO priority where the OS allows it, which it gives the thread that connects (the
+        # loop used to inherit it from there; the connecting thread is restored, the loop keeps it)
         prio = self.rt_priority
-        if prio is None and self.realtime == "enforce" and hasattr(os, "sched_get_priority_max"):
-            prio = os.sched_get_priority_max(os.SCHED_FIFO)
-        if prio is not None:
+        if prio is None:
+            with contextlib.suppress(OSError, AttributeError):  # refused, or not Linux: as libfranka
+                top = os.sched_get_priority_max(os.SCHED_FIFO)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(top))
+        else:
             apply_realtime_priority(prio, f"libfranka loop {self.robot_id}")
         try:
             self._loop(q0)
