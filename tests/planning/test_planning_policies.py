@@ -200,3 +200,83 @@ def test_warm_builds_a_structure_ahead_of_use_without_counting_a_lookup() -> Non
     ref = Planner(planner.limits, degree=5, control_hz=FC).attempt(init, W, Dk)
     assert att.ok == ref.ok
     np.testing.assert_allclose(att.X, ref.X, atol=1e-12)
+
+
+def _random_requests(seed: int, n: int, hz: float = FC):
+    """Random start states, waypoints and grid durations, from easy to far beyond the limits: a
+    ramp at the start's velocity, off it by noise of a random size, with a last segment long
+    enough to stop in or not."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        N = int(rng.integers(1, 6))
+        init = np.zeros((3, 6))
+        init[0] = rng.uniform(-1.0, 1.0, 6)
+        init[1] = rng.uniform(-1.0, 1.0, 6)
+        init[2] = rng.uniform(-3.0, 3.0, 6)
+        D = rng.integers(3, 10, N) * (FC / hz) * (1.0 / FC)
+        D[-1] = int(rng.choice([4, 40, 80])) / FC
+        ramp = init[0] + np.cumsum(D)[:, None] * init[1][None, :]
+        W = ramp + rng.normal(0.0, rng.choice([0.0005, 0.005, 0.05]), (N, 6))
+        yield init, W, D
+
+
+def test_the_waypoint_test_of_a_bare_trial_never_fails_what_the_sample_rows_pass() -> None:
+    """A bare fast-path trial at new durations may fail at the waypoints' speeds without sample rows
+    (QPStructure.breach); its verdict is the rows' verdict, every time."""
+    from wosplan.planning.planner import _Request
+    from wosplan.planning.policies import FAST_TRIAL, Look
+
+    limits = make_limits()
+    seen = {True: 0, False: 0, "no rows": 0}
+    # at 1 kHz, segments of a few ms: the rows' absolute slack is a larger share of a limit there
+    for hz, init, W, D in [(f, *r) for f in (FC, 1000.0) for r in _random_requests(7, 150, f)]:
+        bare, rows = Planner(limits, degree=5, control_hz=hz), Planner(limits, degree=5, control_hz=hz)
+        a = bare._attempt(_Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}), D, FAST_TRIAL)
+        # the same trial, described: it always checks the rows
+        b = rows._attempt(_Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}), D, Look(qp=False))
+        assert a.ok == b.ok, (init, W, D)
+        seen[a.ok] += 1
+        seen["no rows"] += "rows" not in bare.structure(D).__dict__  # settled at the waypoints
+    assert min(seen.values()) > 10, seen  # both verdicts, and the waypoint test, were exercised
+
+
+def test_out_of_reach_never_refuses_what_the_planner_plans_and_catches_a_buffer_far_behind() -> None:
+    from wosplan.planning.limits import out_of_reach
+
+    limits = make_limits()
+    planner = Planner(limits, degree=5, control_hz=FC)
+    found = refused = 0
+    for init, W, D in _random_requests(11, 200):
+        with planner.tail.looks("qp"):  # what the test gates: the quick looks
+            sol = planner.solve(init, W, D, policy="tail")
+        if sol.found and sol.applied != "stretch":  # as asked, or only the last segment lengthened
+            found += 1
+            assert not out_of_reach(limits, init, W, D), (init, W, D)
+        refused += out_of_reach(limits, init, W, D)
+    assert found > 10 and refused > 10
+    init = np.zeros((3, 6))
+    near = np.array([[0.004] * 6, [0.01] * 6])  # within a_max D^2 / 2 = 0.008 of the start
+    assert not out_of_reach(limits, init, near, np.array([0.04, 0.04]))
+    assert out_of_reach(limits, init, near + 0.005, np.array([0.04, 0.04]))
+    # the last segment alone: the tail can always lengthen it
+    assert not out_of_reach(limits, init, np.full((1, 6), 2.0), np.array([0.01]))
+
+
+def test_quick_looks_end_before_any_search() -> None:
+    planner, init, W, D = _stream_request()
+    W = W.copy()
+    W[0] += 0.3  # the first waypoint cannot be met: only a stretch would
+    for quick, most in (("fast", 5), ("qp", 6)):
+        trials: list[object] = []
+        attempt = planner._attempt
+        planner._attempt = lambda req, Dk, look, a=attempt, t=trials: t.append(look) or a(req, Dk, look)  # type: ignore[method-assign]
+        try:
+            with planner.tail.looks(quick):
+                sol = planner.solve(init, W, D, policy="tail")
+        finally:
+            del planner._attempt
+        assert not sol.found and sol.applied != "stretch"
+        assert len(trials) <= most
+        assert any(look.qp for look in trials) == (quick == "qp")
+    assert planner.tail.quick is None
+    assert planner.solve(init, W, D, policy="tail").applied == "stretch"  # without: the searches

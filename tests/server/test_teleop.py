@@ -28,6 +28,7 @@ SPACING, N = 0.04, 5
 TS_DELAY = 0.2  # the timestamped form's client delay [s]
 SECONDS = 3.0
 STEADY_FROM = 1.2  # [s] after the start: the ease-in is over and the caches are warm
+STALL, STALL_AT = 0.4, 20  # [s] the stall pattern's one late send, and its request
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +41,8 @@ def _send_delay(k: int, pattern: str, rng: np.random.Generator) -> float:
     """How long after its sample request ``k`` reaches the daemon [s]."""
     if pattern == "jitter":
         return 0.015 + rng.uniform(-0.015, 0.015)
+    if pattern == "stall":  # the client stalls once; the requests due meanwhile follow at once
+        return 0.002 + (STALL if k == STALL_AT else 0.0)
     periods = {"delay1": 1, "delay2": 2}[pattern]
     return 0.002 + (periods * DT if k % 5 == 3 else 0.0)
 
@@ -131,11 +134,11 @@ def _between_ticks(installed: list[Any], lim: Any) -> None:
             assert worst <= tol, f"plan {i}: {what} at {worst:.4f} x its limit between ticks"
 
 
-def _lag(served: Served, run: dict[str, Any]) -> tuple[float, float]:
+def _lag(served: Served, run: dict[str, Any], since: float = STEADY_FROM) -> tuple[float, float]:
     """The delay d [s] that best maps the dispatched TCP path onto the operator's path shifted by d,
-    and the mean distance there [m] (steady part)."""
+    and the mean distance there [m] (steady part: from ``since`` [s] after the start)."""
     tr, t0, home = run["trace"], run["t0"], run["home"]
-    m = (tr["t"] >= t0 + STEADY_FROM) & (tr["t"] <= t0 + SECONDS)
+    m = (tr["t"] >= t0 + since) & (tr["t"] <= t0 + SECONDS)
     t, P = tr["t"][m], fk_positions(served.cell, "fr3", tr["q_ref"][m])
     best = (np.inf, 0.0)
     for d in np.arange(0.1, 0.35, 0.0025):
@@ -186,3 +189,26 @@ def test_stream_on_the_grid(served: Served, form: str, pattern: str, rate: float
     tr = run["trace"]
     assert np.abs(tr["qd_ref"][-1]).max() == 0.0 and np.abs(tr["qdd_ref"][-1]).max() == 0.0
     np.testing.assert_allclose(tr["q_ref"][-1], replies[-1]["result"]["joint_waypoints"][-1], atol=1e-9)
+
+
+@pytest.mark.parametrize("form", ["durations", "times"])
+def test_a_stream_that_falls_behind_catches_up_by_dropping_not_stretching(served: Served, form: str) -> None:
+    """One send 0.4 s late, then the requests due meanwhile at once: the arm is behind the buffers
+    it gets. The oldest waypoints are dropped (cheap looks, no stretch search), and the stream is
+    back at its lag within a second."""
+    run = _stream(served, form, "stall", 25.0)
+    replies = run["replies"]
+    assert all(r["ok"] for r in replies)
+    applied = [r["result"]["plan"]["applied"] for r in replies]
+    assert "stretch" not in applied
+    planned = [len(r["result"]["plan"]["durations"]) for r in replies[STALL_AT:]]
+    assert min(planned) < N  # it did fall behind: waypoints were dropped
+    since = STALL_AT / 25.0 + STALL + 1.0
+    lag, err = _lag(served, run, since)
+    print(f"\n[{form}, stall] fewest planned {min(planned)}; lag {lag * 1e3:.1f} ms, err {err * 1e3:.2f} mm")
+    bound = (TS_DELAY if form == "times" else N * SPACING) + 2 * DT
+    assert lag <= bound + 1e-9
+    assert err < 3e-3
+    _between_ticks(run["installed"], limits_of(served.cell, "fr3"))
+    tr = run["trace"]
+    assert np.abs(tr["qd_ref"][-1]).max() == 0.0 and np.abs(tr["qdd_ref"][-1]).max() == 0.0

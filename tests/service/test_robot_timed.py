@@ -1,4 +1,5 @@
-"""RobotService's timestamped `tail` streaming: dropping stale waypoints never costs a plan."""
+"""RobotService's timestamped `tail` streaming: a buffer the arm is behind drops its oldest waypoints
+after quick looks; only when none works does the stretched buffer stand."""
 
 from __future__ import annotations
 
@@ -19,28 +20,46 @@ def cell():
     c.stop()
 
 
-def test_a_failing_drop_trial_keeps_the_first_stretched_plan(cell, monkeypatch):
-    fr3 = cell.robot("fr3")
-    home = fr3.config.home
-    now = cell.now()
-    # the first waypoint is far and due soon: only `stretch` meets it; the second is close to it
-    q1 = home + 0.4
-    q2 = q1 + 0.01
+def _far_then_near(fr3, now):
+    """A timestamped buffer the arm is behind: the first waypoint far and due soon (no plan within
+    the limits meets it), the second close to it."""
+    q1 = fr3.config.home + 0.4
+    return q1, q1 + 0.01, [now + 0.05, now + 0.09]
+
+
+def _move_recording_looks(fr3, now, monkeypatch, *, quick_looks_fail: bool = False):
+    """Move fr3 through :func:`_far_then_near`'s buffer, recording the tail policy's quick-look mode
+    of every planner solve (None: the full policy); ``quick_looks_fail``: every quick look finds
+    nothing. Returns the move's result, the modes and the two waypoints."""
+    q1, q2, times = _far_then_near(fr3, now)
     real_solve = fr3.planner.solve
-    calls = []
+    looks = []
 
     def solve(*args, **kwargs):
+        looks.append(fr3.planner.tail.quick)
         sol = real_solve(*args, **kwargs)
-        calls.append(sol.applied)
-        if len(calls) > 1:  # every trial after the first finds nothing
+        if quick_looks_fail and fr3.planner.tail.quick is not None:
             return dataclasses.replace(sol, found=False, trajectory=None)
         return sol
 
     monkeypatch.setattr(fr3.planner, "solve", solve)
-    r = fr3.move_joint(
-        [(q1.tolist(), None), (q2.tolist(), None)], "tail", times=[now + 0.05, now + 0.09]
-    )
-    assert calls[0] == "stretch" and len(calls) >= 2  # the drop trial ran, and failed
+    r = fr3.move_joint([(q1.tolist(), None), (q2.tolist(), None)], "tail", times=times)
+    return r, looks, q1, q2
+
+
+def test_a_buffer_the_arm_is_behind_is_met_by_dropping_with_quick_looks_only(cell, monkeypatch):
+    r, looks, _, q2 = _move_recording_looks(cell.robot("fr3"), cell.now(), monkeypatch)
+    assert r.solution.applied == "tail"
+    assert r.extra["dropped_waypoints"] == 1
+    np.testing.assert_allclose(r.joint_waypoints, [q2])
+    # no search ran: the whole buffer's quick looks, then the dropped buffer's
+    assert looks and None not in looks
+
+
+def test_when_every_quick_look_fails_the_stretched_buffer_stands(cell, monkeypatch):
+    fr3 = cell.robot("fr3")
+    r, looks, q1, q2 = _move_recording_looks(fr3, cell.now(), monkeypatch, quick_looks_fail=True)
+    assert looks[-1] is None and len(looks) >= 2  # the quick looks ran first, then every search
     assert r.solution.applied == "stretch"
     assert r.extra["dropped_waypoints"] == 0
     np.testing.assert_allclose(r.joint_waypoints, [q1, q2])

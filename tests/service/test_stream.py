@@ -174,3 +174,16 @@ def test_non_finite_or_huge_durations_are_off_the_grid_not_an_error() -> None:
         D = np.array([0.04, d])
         t = StreamClock(HZ).durations(_keys(0, 2), D, 5, None)
         assert t.ticks is None and t.durations is D and t.keep.all()
+
+
+def test_a_request_that_shares_the_running_one_s_waypoints_follows_it_continued_or_not() -> None:
+    clock = StreamClock(HZ)
+    _installed(clock, _keys(0), 100, "m1")
+    assert clock.durations(_keys(1), np.full(5, 0.04), 104, "m1").follows  # continued
+    late = clock.durations(_keys(1), np.full(5, 0.04), 104 + round(MAX_LATE * HZ) + 1, "m1")
+    assert late.shift is None and late.follows  # a new rhythm, but still the stream
+    D = np.array([0.04, 0.05, 0.04, 0.04, 0.04])  # another spacing: not continued, yet a stream
+    t = clock.durations(_keys(1), D, 104, "m1")
+    assert t.shift is None and t.follows
+    assert not clock.durations(_keys(10), np.full(5, 0.04), 104, "m1").follows  # other waypoints
+    assert not clock.durations(_keys(1), np.full(5, 0.04), 104, "m2").follows  # another motion runs

@@ -122,6 +122,8 @@ def stream_figures(
         "errors": errors,
         "applied": applied,
         "stretched": applied.get("stretch", 0),
+        # waypoints the daemon planned without: already due, or dropped because the arm was behind
+        "dropped": sum(N - len(r["plan"]["durations"]) for r in ok),
         "plan_p50_ms": float(np.percentile(plan, 50)),
         "plan_p99_ms": float(np.percentile(plan, 99)),
         "plan_cpu_p50_ms": float(np.percentile(cpu, 50)),
@@ -234,11 +236,14 @@ def figure(path: str, seconds: float = 4.0) -> dict[str, Any]:
 
 
 # -- realtime: the benchmark -----------------------------------------------------------------------
-def realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, index: int = 0):
+def realtime_stream(
+    d: Any, rate: float, form: str, seconds: float, model: Any, index: int = 0, stall: float = 0.0
+):
     """One FR3 stream (``rate`` Hz, ``form`` ``durations`` or ``times``) against the spawned daemon
     ``d`` (:func:`wosplan.bench._common.spawn_daemon`) from the cell's home; figures plus the cache
     counters' rates. ``model``: the FR3's RobotModel; ``index`` shifts the poses so that the IK
-    cache starts cold."""
+    cache starts cold. ``stall`` [s]: the client stalls once that long, 2 s into the stream (the
+    requests due meanwhile then follow at once)."""
     import httpx
     from websockets.sync.client import connect
 
@@ -279,6 +284,8 @@ def realtime_stream(d: Any, rate: float, form: str, seconds: float, model: Any, 
         for k, t_k in paced(rate, seconds):
             if k == round(STEADY_FROM * rate):
                 c0 = counters()
+            if stall and k == round(2.0 * rate):
+                time.sleep(stall)
             delay = TS_DELAY if form == "times" else None
             payload = stream_payload(home, k, rate, SPACING, delay=delay, t0=start + offset)
             text = json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-cartesian", "payload": payload})

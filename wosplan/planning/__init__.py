@@ -6,7 +6,7 @@ was found; :class:`Trajectory` evaluates the result at any time.
 
 from wosplan.planning.blas import limit_blas_threads
 from wosplan.planning.inputs import InfeasiblePolicy
-from wosplan.planning.limits import JointLimits
+from wosplan.planning.limits import JointLimits, out_of_reach
 from wosplan.planning.planner import Planner, Solution
 from wosplan.planning.qp import QPStructure
 from wosplan.planning.trajectory import Trajectory
@@ -19,4 +19,5 @@ __all__ = [
     "Solution",
     "Trajectory",
     "limit_blas_threads",
+    "out_of_reach",
 ]

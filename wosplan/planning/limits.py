@@ -8,7 +8,10 @@ import numpy as np
 
 from wosplan.errors import ValidationError
 
-__all__ = ["JointLimits"]
+__all__ = ["JointLimits", "out_of_reach"]
+
+#: Relative margin of :func:`out_of_reach` (it must never refuse what the planner would plan).
+REACH_RTOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -71,3 +74,28 @@ class JointLimits:
 
     def joint_name(self, j: int) -> str:
         return self.names[j] if self.names else f"joint {j}"
+
+
+def out_of_reach(limits: JointLimits, init: np.ndarray, W: np.ndarray, D: np.ndarray) -> bool:
+    """Whether no trajectory that keeps the velocity and acceleration limits at all times (widened
+    to the initial state, as the planner's bounds are) passes every waypoint but the last on time,
+    whatever the last segment's duration (which the ``tail`` policy lengthens).
+
+    init: (3, dof) q, qd, qdd at the start; W: (N, dof) waypoints; D: (N,) durations [s]. True
+    when a waypoint is further from the previous one than v_max covers in its duration, or the
+    first is further from where the start's velocity leads than a_max D^2 / 2 can bend it: a
+    necessary condition (False proves nothing), for a plan kept within limits between ticks too.
+    A stream that fell behind its buffer fails it for its oldest waypoints, so they can be dropped
+    without a trial.
+    """
+    n = W.shape[0] - 1  # the last segment is left out
+    if n < 1:
+        return False
+    q0, qd0, qdd0 = init[0], init[1], init[2]
+    slack = 1.0 + REACH_RTOL
+    v = np.maximum(limits.v_max, np.abs(qd0)) * slack
+    a = np.maximum(limits.a_max, np.abs(qdd0)) * slack
+    step = np.abs(np.diff(W[: n + 1], axis=0, prepend=q0[None, :])[:n])
+    if (step > v * D[:n, None]).any():
+        return True
+    return bool((np.abs(W[0] - q0 - qd0 * D[0]) > 0.5 * a * D[0] ** 2).any())

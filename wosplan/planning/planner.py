@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from wosplan.errors import InfeasibleError, SolverError
+from wosplan.errors import InfeasibleError
 from wosplan.planning import policies
 from wosplan.planning.budget import Budget
 from wosplan.planning.cache import ByteLRU
 from wosplan.planning.inputs import InfeasiblePolicy, PlannerOptions, validate_request
 from wosplan.planning.limits import JointLimits
-from wosplan.planning.policies import FAST_LOOK, QUICK_LOOK, REQUEST, Look, Outcome, Stop, TailPolicy
+from wosplan.planning.policies import FAST_LOOK, REQUEST, Look, Outcome, Stop, TailPolicy
 from wosplan.planning.qp import QPStructure, hull_bounds
 from wosplan.planning.solvers import (
     DEFAULT_QP_SOLVER,
@@ -52,9 +52,8 @@ class Solution:
         the QP) or ``mixed``; ``joint_paths`` gives it per joint: ``fast``, or the solver that
         produced the joint's answer (or its verdict), ``active-set`` or ``osqp``.
     durations: the segment durations used [s] (after any policy). requested_durations: as asked.
-    policy: the ``on_infeasible`` policy asked; applied: ``none``, ``stretch`` or ``tail``.
-    scale: uniform duration scale applied (1.0 unless stretched).
-    tail_extension: how much the last segment was lengthened [s] (0.0 unless tail).
+    policy: ``on_infeasible`` as asked; applied: ``none``, ``stretch`` or ``tail``; scale: the
+    uniform duration scale (1.0 unless stretched); tail_extension: the last segment's lengthening [s].
     waypoint_error: largest |q(T_i) - d_i| over joints and waypoints [rad].
     error: the :class:`InfeasibleError` when not found.
     timing: ``build_ms`` (structures), ``solve_ms`` (QP work), ``total_ms`` (and ``resolve_ms``
@@ -87,10 +86,9 @@ class Solution:
 
 @dataclass
 class Attempt:
-    """One solve at fixed durations: whether every joint is within limits, the coefficients
-    ``X`` (n, dof), the joint paths, the failure, the QP effort, the trajectory tables of the fast
-    maps (None when rebuilt from X), whether a search's QP trial settled it, and whether it failed
-    with the request's budget spent (a search then stops)."""
+    """One solve at fixed durations: whether every joint is within limits, coefficients ``X`` (n,
+    dof), joint paths, failure, QP effort, the fast maps' trajectory tables (None when rebuilt from
+    X), whether a search's QP trial settled it, whether it failed with the budget spent."""
 
     ok: bool
     X: np.ndarray | None
@@ -229,7 +227,7 @@ class Planner:
             budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
-        stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1])
+        stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1], self.limits.v_max)
         # tail looks fast-path only: a stream's buffer nearly always breaks a limit in its last
         # (stop) segment, and proving that with the QP would cost more than the tail search
         optimum = partial(self._optimum, req)
@@ -242,7 +240,7 @@ class Planner:
                 out = self.tail.run(solve_at, D, first, stop)
             else:
                 out = (policies.stretch if policy == "stretch" else policies.reject)(solve_at, D, first)
-        self._resolve_search_plan(solve_at, out, req.timing)
+        policies.resolve_search_plan(solve_at, out, req.timing, self.solvers != SEARCH_SOLVERS)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         if budget.reason is not None and not out.attempt.ok and out.attempt.error is not None:
             budget.explain(out.attempt.error, retract=policies.NO_SCALE_WORKS)
@@ -263,25 +261,6 @@ class Planner:
         init, W, D = self.validate(initial, waypoints, durations, "reject")
         solve_at = partial(self._attempt, _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}))
         return policies.search_scale(solve_at, D, refine=False, qp_fallback=False)[0]
-
-    def _resolve_search_plan(self, solve_at: policies.SolveAt, out: Outcome, timing: dict) -> None:
-        """The one rule between the searches and the configured solver: a plan that a search's QP
-        trial settled (with the search solvers, :mod:`~wosplan.planning.policies`) is solved again
-        at its durations by this planner's solvers, with a quick look's effort (the same QP, at the
-        boundary of feasibility where a stretch lands, and hard for OSQP there). If that does not
-        settle, or OSQP raises, the search's plan, exact and checked, stands."""
-        att = out.attempt
-        if not (att.ok and att.searched and self.solvers != SEARCH_SOLVERS):
-            return
-        tr = time.perf_counter()
-        try:
-            again = solve_at(out.durations, QUICK_LOOK)
-        except SolverError:
-            again = None
-        timing["resolve_ms"] = (time.perf_counter() - tr) * 1e3
-        if again is not None and again.ok:
-            again.qp_effort += att.qp_effort
-            out.attempt = again
 
     def _solution(
         self, req: _Request, D: np.ndarray, policy: str, out: Outcome, start_time: float
@@ -343,8 +322,12 @@ class Planner:
         else:
             tables = None
             X = st.rhs_optimum(b)
-            # new durations: a whole-segment hull test first, which needs no sample rows at all
+            # new durations: a whole-segment hull test, then (a bare trial) a test at the waypoints,
+            # which need no sample rows at all
             if not st.hull_within(X, *self._hull_bounds):
+                bare = not (look.qp or look.locate)
+                if bare and (j := st.breach(X, self.limits, req.init)) is not None:
+                    return Attempt(False, X, ["fast"] * self.dof, InfeasibleError("infeasible", joint=j))
                 vals = st.sample_values(X)
         if vals is None:
             within = True

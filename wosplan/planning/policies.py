@@ -14,16 +14,19 @@ solver. The planner then solves a plan a search's QP trial produced again with i
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
 import numpy as np
 
+from wosplan.errors import SolverError
 from wosplan.planning.solvers import FULL, QUICK, Effort
 
-__all__ = ["Look", "Outcome", "TailPolicy", "reject", "search_scale", "stretch"]
+__all__ = ["Look", "Outcome", "TailPolicy", "reject", "resolve_search_plan", "search_scale", "stretch"]
 
 #: Largest uniform duration scale the stretch search tries.
 MAX_SCALE = 64.0
@@ -80,6 +83,27 @@ class Outcome:
     scale: float = 1.0
     tail_extension: float = 0.0
     searches: int = 0
+
+
+def resolve_search_plan(solve_at: SolveAt, out: Outcome, timing: dict, own_solvers: bool) -> None:
+    """The one rule between the searches and the configured solver: a plan that a search's QP
+    trial settled (with the search solvers, see the module's docstring) is solved again at its
+    durations by the planner's own solvers (``own_solvers``: they differ from the search
+    solvers), with a quick look's effort (the same QP, at the boundary of feasibility where a
+    stretch lands, and hard for OSQP there). If that does not settle, or OSQP raises, the
+    search's plan, exact and checked, stands. ``timing`` gets ``resolve_ms``."""
+    att = out.attempt
+    if not (att.ok and att.searched and own_solvers):
+        return
+    tr = time.perf_counter()
+    try:
+        again = solve_at(out.durations, QUICK_LOOK)
+    except SolverError:
+        again = None
+    timing["resolve_ms"] = (time.perf_counter() - tr) * 1e3
+    if again is not None and again.ok:
+        again.qp_effort += att.qp_effort
+        out.attempt = again
 
 
 @dataclass(frozen=True)
@@ -171,12 +195,14 @@ def stretch(solve_at: SolveAt, D: np.ndarray, first) -> Outcome:
 @dataclass(frozen=True)
 class Stop:
     """What the tail search's start guess needs: the control period [s], coefficients per
-    segment, the acceleration limits and the initial velocity (a one-segment request's)."""
+    segment, the acceleration limits, the initial velocity (a one-segment request's) and the
+    velocity limits (a speed above them, an optimum far from feasible, sizes no tail)."""
 
     dt: float
     n_coef: int
     a_max: np.ndarray
     qd0: np.ndarray
+    v_max: np.ndarray | None = None
 
 
 class _Trials:
@@ -185,11 +211,14 @@ class _Trials:
     durations: k -> the durations at grid point k. ``n``: attempts actually made.
     """
 
-    def __init__(self, solve_at: SolveAt, durations: Callable[[int], np.ndarray], look: Look) -> None:
+    def __init__(
+        self, solve_at: SolveAt, durations: Callable[[int], np.ndarray], look: Look, known: dict | None = None
+    ) -> None:
         self._solve_at = solve_at
         self._durations = durations
         self._look = look
-        self._seen: dict[int, Any] = {}
+        self._seen: dict[int, Any] = dict(known or {})
+        self._known = len(self._seen)
 
     def __call__(self, k: int):
         att = self._seen.get(k)
@@ -202,7 +231,7 @@ class _Trials:
 
     @property
     def n(self) -> int:
-        return len(self._seen)
+        return len(self._seen) - self._known
 
 
 def _scaled(D: np.ndarray, step: float, k: int) -> np.ndarray:
@@ -237,6 +266,11 @@ class TailPolicy:
     4. else lengthen the last segment with QP trials, then stretch with QP trials;
     5. else the request's own attempt at full effort, whose failure is the one reported.
 
+    Within :meth:`looks`, it instead ends after 1: ``"fast"`` there, ``"qp"`` with one QP look at
+    the stopping bound's tail (a limit that binds mid-buffer; at the request's own durations a
+    stream's buffer could not stop in time), found or not. A caller with cheaper options than a
+    search, such as dropping a stream's oldest waypoints, tries those first.
+
     It remembers, per planner, where its stretch search ended (a stream's consecutive requests
     need similar scales) and what it applied last (a stream that needed a stretch is catching up).
     """
@@ -244,10 +278,22 @@ class TailPolicy:
     def __init__(self) -> None:
         self.last_stretch_k = 1
         self.last_applied = "none"
+        self._missed: tuple[np.ndarray, int, Any] | None = None  # predicted's failed trial
+        self.quick: str | None = None  # see looks()
+
+    @contextmanager
+    def looks(self, quick: str | None) -> Iterator[None]:
+        """Within it, :meth:`run` makes only its quick looks: ``"fast"`` or ``"qp"`` (see above)."""
+        prev, self.quick = self.quick, quick
+        try:
+            yield
+        finally:
+            self.quick = prev
 
     def run(self, solve_at: SolveAt, D: np.ndarray, first, stop: Stop) -> Outcome:
-        out = self._choose(solve_at, D, first, stop)
-        self.last_applied = out.applied
+        out = self._choose(solve_at, D, first, stop, self.quick)
+        if out.attempt.ok:  # (a failed look says nothing of where the stream is)
+            self.last_applied = out.applied
         return out
 
     def predicted(
@@ -261,30 +307,36 @@ class TailPolicy:
         the tail is the one that search would try first. None when the bound predicts no tail,
         while the stream is catching up (its first segments bind, see :meth:`_choose`), or when the
         trial fails: the caller then looks at the request's durations as without it."""
-        n = D.size
-        if self.last_applied == "stretch" or n < 2:
+        self._missed = None
+        if self.last_applied == "stretch" or D.size < 2:
             return None
-        X = optimum(D)
-        v = np.abs(X[(n - 1) * stop.n_coef + 1] / D[-1])
-        need = float(np.max(3.0 * v / stop.a_max))
+        need, k_guess, k_max = _tail_guess(D, optimum(D), stop)
         if need <= D[-1]:
             return None
-        k_max = max(1, min(int(MAX_TAIL / stop.dt), math.ceil(max(1.0, 4.0 * need) / stop.dt)))
-        k = tail_candidates(min(math.ceil((need - D[-1]) / stop.dt), k_max), k_max)[0]
+        k = tail_candidates(k_guess, k_max)[0]
         Dk = _with_tail(D, stop.dt, k)
         att = solve_at(Dk, FAST_TRIAL)
         if not att.ok:
+            self._missed = (D, k, att)  # the tail search's first candidate: not tried again
             return None
         self.last_applied = "tail"
         return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), 1)
 
-    def _choose(self, solve_at: SolveAt, D: np.ndarray, first, stop: Stop) -> Outcome:
+    def _choose(self, solve_at: SolveAt, D: np.ndarray, first, stop: Stop, quick: str | None) -> Outcome:
         # a stream that needed a stretch last time is catching up: its first segments bind, so the
         # longest tail is tried first (one trial when, as usual then, even that fails)
         catching_up = self.last_applied == "stretch"
-        Dk, att, total = search_tail(solve_at, D, first.X, stop, FAST_TRIAL, catching_up)
+        missed, self._missed = self._missed, None
+        known = {missed[1]: missed[2]} if missed is not None and missed[0] is D else None
+        trials = _tail_trials(solve_at, D, stop, FAST_TRIAL, known)
+        Dk, att, total = search_tail(trials, D, first.X, stop, catching_up)
         if att is not None:
             return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total)
+        if quick == "fast":
+            return Outcome(D, first, searches=total)
+        if quick == "qp":
+            Dk = _with_tail(D, stop.dt, tail_candidates(*_tail_guess(D, first.X, stop)[1:])[0])
+            return Outcome(Dk, solve_at(Dk, QUICK_LOOK), "tail", 1.0, float(Dk[-1] - D[-1]), total + 1)
         att = solve_at(D, QUICK_LOOK)  # the request's own QP
         if att.ok:
             return Outcome(D, att, searches=total)
@@ -292,7 +344,7 @@ class TailPolicy:
         total += n
         if att is not None:
             return Outcome(D * alpha, att, "stretch", alpha, searches=total)
-        Dk, att, n = search_tail(solve_at, D, first.X, stop, QUICK_TRIAL, False)
+        Dk, att, n = search_tail(_tail_trials(solve_at, D, stop, QUICK_TRIAL), D, first.X, stop, False)
         total += n
         if att is not None:
             return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total)
@@ -340,9 +392,16 @@ def tail_candidates(k_guess: int, k_max: int) -> tuple[int, ...]:
     return (first,) if second == first else (first, second)
 
 
-def search_tail(solve_at: SolveAt, D: np.ndarray, X: np.ndarray, stop: Stop, look: Look, longest_first: bool):
-    """Shortest last segment, on the control-period grid, that makes the plan feasible under
-    ``look`` (fast-path trials on the streaming hot path; the caller retries with QP trials).
+def _tail_trials(solve_at: SolveAt, D: np.ndarray, stop: Stop, look: Look, known: dict | None = None):
+    """Trials of ``D`` with its last segment k control periods longer, under ``look`` (``known``:
+    attempts already made, by k)."""
+    return _Trials(solve_at, partial(_with_tail, D, stop.dt), look, known)
+
+
+def search_tail(trials: _Trials, D: np.ndarray, X: np.ndarray, stop: Stop, longest_first: bool):
+    """Shortest last segment, on the control-period grid, that makes the plan feasible under the
+    ``trials``' look (fast-path trials on the streaming hot path; the caller retries with QP
+    trials). ``trials``: :func:`_tail_trials` of ``D``.
 
     X: the request's equality optimum (it breaks a limit). The guess comes from the
     streaming-stop bound (peak acceleration ~ 3 v / D for a stop within D from speed v) at the
@@ -352,21 +411,13 @@ def search_tail(solve_at: SolveAt, D: np.ndarray, X: np.ndarray, stop: Stop, loo
     Only when both fail does the full search run (doubling, then an integer bisection for the
     shortest extension). Returns ``(durations, attempt, trials)`` or ``(None, None, trials)``.
     """
-    dt, C, N = stop.dt, stop.n_coef, D.size
-    # velocity at the start of the last segment of the (infeasible) equality optimum
-    v = np.abs(X[(N - 1) * C + 1] / D[-1]) if N > 1 else np.abs(stop.qd0)
-    need = float(np.max(3.0 * v / stop.a_max))
-    k_guess = max(1, math.ceil(max(need - D[-1], 0.0) / dt))
-    trials = _Trials(solve_at, partial(_with_tail, D, dt), look)
+    _, k_guess, k_max = _tail_guess(D, X, stop)
     ok = trials.ok
-    # a stop that needs far more than the streaming-stop bound will not be found by lengthening
-    k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need) / dt)))
-    k_guess = min(k_guess, k_max)  # a wild speed estimate must never size a huge problem
     if longest_first and not ok(k_max):
         return None, None, trials.n
     for k in tail_candidates(k_guess, k_max):
         if ok(k):
-            return _with_tail(D, dt, k), trials(k), trials.n
+            return _with_tail(D, stop.dt, k), trials(k), trials.n
     lo, hi = 0, k_guess
     if not ok(hi):
         # the longest tail next: when even that fails (a limit that binds before the stop, as
@@ -376,4 +427,25 @@ def search_tail(solve_at: SolveAt, D: np.ndarray, X: np.ndarray, stop: Stop, loo
         while not ok(hi):
             lo, hi = hi, min(2 * hi, k_max)
     best_k = _smallest_passing(ok, lo, hi)
-    return _with_tail(D, dt, best_k), trials(best_k), trials.n
+    return _with_tail(D, stop.dt, best_k), trials(best_k), trials.n
+
+
+def _tail_guess(D: np.ndarray, X: np.ndarray, stop: Stop) -> tuple[float, int, int]:
+    """The time a stop needs [s], the stopping bound's tail and the longest tail worth a trial
+    [control periods], from the equality optimum ``X``'s speed at the start of the last segment
+    (see :func:`search_tail`), at most the velocity limits; the longest also covers twice a
+    rest-to-rest move over the last segment's distance (a buffer's last waypoint far ahead)."""
+    dt, C, N = stop.dt, stop.n_coef, D.size
+    v = np.abs(X[(N - 1) * C + 1] / D[-1]) if N > 1 else np.abs(stop.qd0)
+    reach = 0.0
+    if stop.v_max is not None:
+        v = np.minimum(v, stop.v_max)
+        # the last segment's distance: X holds its start (s = 0) and the coefficients sum to its end
+        d = np.abs(X[(N - 1) * C : N * C].sum(axis=0) - X[(N - 1) * C])
+        reach = float(np.max(np.maximum(1.875 * d / stop.v_max, np.sqrt(5.774 * d / stop.a_max))))
+    need = float(np.max(3.0 * v / stop.a_max))
+    # a stop that needs far more than the streaming-stop bound will not be found by lengthening,
+    # nor a last segment twice as long as a rest-to-rest min-jerk move over it (a far target)
+    k_max = max(1, min(int(MAX_TAIL / dt), math.ceil(max(1.0, 4.0 * need, 2.0 * reach) / dt)))
+    # (a wild speed estimate must never size a huge problem)
+    return need, min(max(1, math.ceil(max(need - D[-1], 0.0) / dt)), k_max), k_max

@@ -55,6 +55,9 @@ DENSE_MAX_REDUCED_ENTRIES = 2_000_000
 
 CostKind = Literal["exact", "sampled"]
 
+#: Slack of :meth:`QPStructure.breach`, in the rows' form ``hi + rtol (1 + |hi|)`` (scaled units)
+#: and far above the sample check's: it must never fail a trial that the rows would pass.
+JUNCTION_RTOL = 1e-6
 #: Full-problem OSQP's iterations per solve, by ``fixed_rho`` (:meth:`QPStructure.full_osqp`).
 FULL_OSQP_MAX_ITER = {False: 4000, True: 10000}
 
@@ -628,6 +631,29 @@ class QPStructure:
         Y = (B @ X.reshape(N, C, dof).transpose(1, 0, 2).reshape(C, N * dof)).reshape(B.shape[0], N, dof)
         Y *= inv
         return bool((hi[:, None, :] >= Y).all() and (lo[:, None, :] <= Y).all())
+
+    def breach(self, X: np.ndarray, limits, init: np.ndarray) -> int | None:
+        """A joint whose velocity or acceleration at a waypoint between two segments is beyond the
+        limits (widened to the initial state ``init``, (3, dof), as :meth:`bounds` widens them) by
+        more than the rows' slack with :data:`JUNCTION_RTOL` (scaled units, as the rows compare),
+        else None. With hull rows every such waypoint is a sample (a tick row, or a value row at a
+        break between ticks), so a breach here fails the rows as well: a necessary check that
+        needs no sample rows (a trial at new durations far from feasible, as when a stream is
+        behind its buffer, is settled by it without building them). None without hull rows."""
+        N, C = self.n_seg, self.n_coef
+        if N < 2 or not self.hull:
+            return None
+        dr = self.d_ref
+        v = np.maximum(limits.v_max, np.abs(init[1])) * dr
+        a = np.maximum(limits.a_max, np.abs(init[2])) * dr**2
+        Xs = X.reshape(N, C, -1)[1:]
+        r = dr / self.durations[1:, None]  # d_ref / D_k: scaled d/dt of segment k's s-coefficients
+        over = np.maximum(
+            np.abs(Xs[:, 1]) * r - (v + JUNCTION_RTOL * (1.0 + v)),
+            np.abs(2.0 * Xs[:, 2]) * r**2 - (a + JUNCTION_RTOL * (1.0 + a)),
+        ).max(axis=0)
+        j = int(over.argmax())
+        return j if over[j] > 0.0 else None
 
     @cached_property
     def _inv_dpow(self) -> np.ndarray:

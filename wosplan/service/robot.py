@@ -35,6 +35,7 @@ from wosplan.errors import (
 from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import PoseCache
+from wosplan.planning import out_of_reach
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
@@ -218,6 +219,7 @@ class RobotService:
         self.ik_time = LatencyHistogram(_TIME_BUCKETS)
         self.plan_time = LatencyHistogram(_TIME_BUCKETS)
         self.late_offers = 0
+        self._catching_up = False  # the last stream request dropped 2+ waypoints (_plan_timed_tail)
 
     # -- description ---------------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
@@ -477,8 +479,8 @@ class RobotService:
                 tp, cp = time.perf_counter(), time.thread_time()
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
-                # a continued stream is timed like timestamps: when behind, drop its oldest first
-                elif policy == "tail" and (timed or (timing is not None and timing.shift is not None)):
+                # a stream is timed like timestamps: when behind, drop its oldest first
+                elif policy == "tail" and (timed or (timing is not None and timing.follows)):
                     W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
                     dropped += extra_drop
                 else:
@@ -510,6 +512,7 @@ class RobotService:
             self.stream.commit(keys, timing, res.index, motion_id)
         else:
             self.stream.forget()
+            self._catching_up = False
         # a steady stream's next request will likely differ by a tick of phase or a tail step:
         # idle() builds those structures between requests (not while it catches up: too varied)
         on_grid = timing is not None and timing.ticks is not None
@@ -535,30 +538,61 @@ class RobotService:
         )
 
     def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
-        """The ``tail`` policy for timestamped waypoints (a teleop buffer) and continued streams, a
-        service policy on top of the planner's: rather than stretching the whole buffer when the arm
-        is behind it, drop the oldest waypoints, one at a time (history the arm can no longer meet
-        on time; the first kept segment gets their time), and take the first trial the planner
-        solves without a stretch. If none, the planner's ``tail`` answer (stretched) stands.
+        """The ``tail`` policy for timestamped waypoints (a teleop buffer) and streams (a request
+        that follows the running one), a service policy on top of the planner's: rather than
+        stretching the whole buffer when the arm is behind it, drop the oldest waypoints, one at a
+        time (history the arm can no longer meet on time; the first kept segment gets their time).
+
+        The candidates get the planner's quick looks only (``TailPolicy.looks``): the whole buffer
+        its fast-path tails from the stopping bound and one QP at that tail (the buffer as sent
+        comes first, exactly on time where it can be); then the buffer without its oldest one, two,
+        ... waypoints the fast-path tails, and then their QP looks. The first that solves stands.
+        While the stream is well behind (its last request dropped two or more), the whole buffer's
+        QP look comes after the fast-path tails of the others: a QP that cannot meet the buffer
+        costs more than every other look. A candidate that no plan within the limits can meet
+        (:func:`~wosplan.planning.out_of_reach`) gets no look; the whole buffer is tested so only
+        while the stream is well behind (a steady stream's request pays nothing for it). Only
+        when none solves is the whole buffer planned with every search. A stream that fell behind
+        so catches up by dropping at a few fast-path trials, mostly cached products, rather than
+        with a stretch search that leaves it further behind.
 
         Returns ``(W, D, solution, dropped)``.
         """
-        first = self.planner.plan(res.state[:3], W, D, start_time=res.time, policy="tail")
-        if first.applied != "stretch":
-            return W, D, first, 0
-        for drop in range(1, W.shape[0]):
-            Wd = W[drop:]
-            Dd = D[drop:].copy()
-            Dd[0] = D[: drop + 1].sum()
-            ticks = round(Dd[0] * self.config.control_hz)
-            if abs(Dd[0] * self.config.control_hz - ticks) < 1e-6:
-                Dd[0] = ticks * (1.0 / self.config.control_hz)  # on the grid: the cache's bytes
-            # solve, not plan: a later trial that finds nothing must not refuse a request the first
-            # trial already planned (stretched)
-            sol = self.planner.solve(res.state[:3], Wd, Dd, start_time=res.time, policy="tail")
-            if sol.found and sol.applied != "stretch":
-                return Wd, Dd, sol, drop
-        return W, D, first, 0
+        init = res.state[:3]
+        n = W.shape[0]
+        behind, self._catching_up = self._catching_up, False
+        order = (
+            [("fast", range(n)), ("qp", range(n))]
+            if behind
+            else [("qp", (0,)), ("fast", range(1, n)), ("qp", range(1, n))]
+        )
+        sure = self.planner.between_ticks  # (the reach test assumes limits between ticks too)
+        cands: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+        for quick, drops in order:
+            for drop in drops:
+                if drop not in cands:
+                    c = (W, D) if drop == 0 else (W[drop:], self._merged(D, drop))
+                    test = sure and (drop > 0 or behind)
+                    cands[drop] = None if test and out_of_reach(self.planner.limits, init, *c) else c
+                if cands[drop] is None:
+                    continue
+                Wd, Dd = cands[drop]
+                with self.planner.tail.looks(quick):
+                    sol = self.planner.solve(init, Wd, Dd, start_time=res.time, policy="tail")
+                if sol.found:
+                    self._catching_up = drop >= 2
+                    return Wd, Dd, sol, drop
+        return W, D, self.planner.plan(init, W, D, start_time=res.time, policy="tail"), 0
+
+    def _merged(self, D: np.ndarray, drop: int) -> np.ndarray:
+        """Durations without the first ``drop`` waypoints: the first kept one gets their time."""
+        Dd = D[drop:].copy()
+        Dd[0] = D[: drop + 1].sum()
+        hz = self.config.control_hz
+        ticks = round(Dd[0] * hz)
+        if abs(Dd[0] * hz - ticks) < 1e-6:
+            Dd[0] = ticks * (1.0 / hz)  # on the grid: the cache's bytes
+        return Dd
 
     def idle(self) -> bool:
         """Idle-time work on the planning thread (the daemon queues it after every move's answer): build at

@@ -56,14 +56,17 @@ _TICK_RTOL = 1e-6
 class StreamTiming:
     """How a request is timed: ``keep`` (bool, per sent waypoint), the ``durations`` [s] of the
     kept ones from the switch tick, ``dropped`` (waypoints already due), ``shift`` (s when the
-    request continues the previous one, else None) and ``ticks`` (absolute tick index of every
-    sent waypoint, None off the grid)."""
+    request continues the previous one, else None), ``ticks`` (absolute tick index of every
+    sent waypoint, None off the grid) and ``follows``: the request's leading waypoints (two or
+    more) are the running previous request's trailing ones (a stream), whether or not it keeps
+    that schedule."""
 
     keep: np.ndarray
     durations: np.ndarray
     dropped: int
     shift: int | None
     ticks: np.ndarray | None
+    follows: bool = False
 
 
 @dataclass
@@ -118,13 +121,13 @@ class StreamClock:
         if k is None or min(k) < 1:
             return StreamTiming(np.ones(D.size, dtype=bool), D, 0, None, None)  # off the grid: as sent
         ticks = list(itertools.accumulate(k, initial=switch))[1:]
-        shift = None
+        shift, follows = None, False
         prev = self._last
         if prev is not None and prev.motion_id == active_id:
-            shift, anchored = self._continuation(_rows(keys), k, prev, ticks[-1], slow)
+            shift, anchored, follows = self._continuation(_rows(keys), k, prev, ticks[-1], slow)
             if shift is not None:
                 ticks = anchored
-        return self._from_ticks(ticks, switch, shift)
+        return self._from_ticks(ticks, switch, shift, follows)
 
     def times(self, T: np.ndarray, switch: int, t_switch: float) -> StreamTiming:
         """Timestamped form: ``T`` (N,) robot-clock times [s], rounded to ticks."""
@@ -172,18 +175,22 @@ class StreamClock:
 
     def _continuation(
         self, keys: list[Sequence[float]], k: list[int], prev: _Sent, own_last: int, slow: bool
-    ) -> tuple[int | None, list[int]]:
+    ) -> tuple[int | None, list[int], bool]:
         """The shift s whose overlap matches (the one whose schedule is nearest to the request's own,
-        within MAX_LATE / MAX_AHEAD), and the anchored ticks; ``(None, [])`` if none."""
+        within MAX_LATE / MAX_AHEAD), the anchored ticks (``(None, [])`` if none), and whether any
+        shift's overlap of two or more waypoints has the previous request's values (spacing and
+        schedule aside)."""
         n, m_prev = len(keys), len(prev.keys)
         ticks = prev.ticks
         late = math.floor(MAX_LATE * self.control_hz + 1e-9)
         ahead = 1 if slow else math.floor(MAX_AHEAD * self.control_hz + 1e-9)
         best: tuple[int, int, list[int]] | None = None
+        follows = False
         for s in range(m_prev):
             m = min(m_prev - s, n)  # shared waypoints
             if not all(_same(keys[i], prev.keys[s + i]) for i in range(m)):
                 continue
+            follows = follows or m >= 2  # (one shared waypoint: a path that starts at the last target)
             # the shared waypoints must keep the previous request's spacing
             if any(ticks[s + i] - ticks[s + i - 1] != k[i] for i in range(1, m)):
                 continue
@@ -194,10 +201,12 @@ class StreamClock:
             if -late <= drift <= ahead and (best is None or abs(drift) < best[0]):
                 best = (abs(drift), s, anchored)
         if best is None:
-            return None, []
-        return best[1], best[2]
+            return None, [], follows
+        return best[1], best[2], True
 
-    def _from_ticks(self, ticks: list[int], switch: int, shift: int | None) -> StreamTiming:
+    def _from_ticks(
+        self, ticks: list[int], switch: int, shift: int | None, follows: bool = False
+    ) -> StreamTiming:
         first = switch + 1
         keep = [t >= first for t in ticks]
         kept = [t for t in ticks if t >= first] or [first]
@@ -207,7 +216,7 @@ class StreamClock:
         # an integer count times the period, as numpy's int64 * float64: the same bytes
         D = np.array([(b - a) * dt for a, b in itertools.pairwise([switch, *kept])])
         return StreamTiming(
-            np.array(keep), D, len(ticks) - len(kept), shift, np.array(ticks, dtype=np.int64)
+            np.array(keep), D, len(ticks) - len(kept), shift, np.array(ticks, dtype=np.int64), follows
         )
 
 
