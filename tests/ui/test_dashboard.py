@@ -205,6 +205,33 @@ def test_an_idle_cell_redraws_only_the_clock_once_a_second(page, daemon):
     assert page.log.errors == []
 
 
+def test_a_moving_arm_is_rendered_every_other_frame_with_software_webgl(page, daemon):
+    """While an arm moves, the page's frames (3 a second with software WebGL) keep the text and plots
+    current, and the 3D view renders in every other one at most (1.5 a second: a render costs
+    SwiftShader ~20 ms of CPU); the last pose is drawn once the arm stops."""
+    dash = "window.wosplanDashboard"
+    assert page.evaluate(f"{dash}.meshes()")["software"] is True
+    assert page.evaluate(f"[{dash}.sceneHz, {dash}.frameHz]") == [1.5, 3]
+    page.select_option("#robot-select", "fr3")
+    page.fill("#jog-step", "0.05")
+    page.fill("#jog-duration", "3.0")
+    before = page.evaluate(f"JSON.stringify({dash}.lastMove())")
+    page.click('[data-jog="-x"]')
+    page.wait_for_function(f"{dash}.lastMove() !== null && JSON.stringify({dash}.lastMove()) !== {before!r}")
+    f0, w0 = page.evaluate(f"{dash}.frames()"), time.monotonic()
+    while time.monotonic() - w0 < 4.0:  # the arm moves all along: new poses at the state rate
+        daemon.advance(0.04)
+        page.wait_for_timeout(50)
+    f1, wall = page.evaluate(f"{dash}.frames()"), time.monotonic() - w0
+    scenes, frames = f1["scene"] - f0["scene"], f1["page"] - f0["page"]
+    assert 3 <= scenes <= 1.5 * wall + 1, (f0, f1, wall)  # live, at half the frame rate
+    assert frames >= scenes + 3, (f0, f1, wall)  # frames between them draw the text and plots
+    daemon.advance(3.0)
+    page.wait_for_function(f"{dash}.lastMove().status === 'succeeded'")
+    page.wait_for_function(f"{dash}.sceneDrawn")
+    assert page.log.errors == []
+
+
 def test_screenshot_during_a_drawing_motion(page, daemon, tmp_path_factory):
     """A square drawn by the FR3 and a circle by the Lite 6, pictured halfway through."""
     waypoints = {}

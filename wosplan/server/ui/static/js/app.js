@@ -22,6 +22,11 @@ const BATCH = params.get('batch') !== '0';
 const FRAME_HZ = Number(params.get('fps')) || 0; // [1/s] page frames while something changes; 0: auto
 const frameHz = () => FRAME_HZ || (scene && !scene.software ? 10 : 3);
 const PLOT_HZ = 2; // [1/s] plot redraws at most (the data plotted is every row received)
+// [1/s] 3D renders at most while robots move; 0: auto. With software WebGL a render costs ~20 ms of
+// CPU on every core at once (SwiftShader's pixels and its threads, hardly its draw calls): there
+// the arms move at 1.5 frames a second while text and plots keep their rates; with a GPU at 10.
+const SCENE_FPS = Number(params.get('fps3d')) || 0;
+const sceneHz = () => SCENE_FPS || (scene && !scene.software ? 10 : 1.5);
 // [s] between redraws of what only the clock changes: the time text, and plots whose new rows repeat
 // the last values (a still robot). An idle cell then draws a frame a second, not frameHz().
 const STILL_S = 1.0, PLOT_STILL_S = 5.0;
@@ -190,14 +195,20 @@ function frame(now) {
   if (document.hidden) return; // onVisibility asks again
   lastFrame = now;
   frames.page++;
-  if (scene) {
-    for (const id of dirty.poses) {
-      const s = state[id];
-      scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+  if (scene && (dirty.poses.size || scene.dirty)) {
+    // in step with the page's frames (every other one with software WebGL), adding none of its own
+    const due = scene.lastRender + 1000 / sceneHz() - 500 / frameHz();
+    if (now >= due) {
+      for (const id of dirty.poses) {
+        const s = state[id];
+        scene.setJoints(id, s.q, s.gripper ? s.gripper.width : 0);
+      }
+      dirty.poses.clear();
+      scene.update(now);
+    } else {
+      requestFrame(Math.max(due, now + 1000 / frameHz())); // a later frame draws the latest poses
     }
-    scene.update();
   }
-  dirty.poses.clear();
   for (const id of dirty.status) renderStatus(id);
   dirty.status.clear();
   if (dirty.time) {
@@ -497,7 +508,7 @@ window.wosplanDashboard = {
     return !!scene && sceneReady && !scene.dirty && !scene.pending && !rafDue && frameAt === Infinity && dirty.poses.size === 0;
   },
   frames: () => ({ ...frames, scene: scene ? scene.renders : 0 }),
-  meshes: () => (scene ? { detailed: scene.detailed, software: scene.software, renderer: scene.rendererName } : null),
+  meshes: () => (scene ? { detailed: scene.detailed, software: scene.software, renderer: scene.rendererName, drawn: scene.drawn || null } : null),
   robots: () => robots.map(r => r.id),
   state: id => state[id] || null,
   status: id => robotStatus[id] || null,
@@ -508,6 +519,7 @@ window.wosplanDashboard = {
   stats: () => ({ ...stats, seconds: (performance.now() - stats.since) / 1000 }),
   get stateRate() { return stateRate; }, // as the daemon confirmed it
   get frameHz() { return frameHz(); },
+  get sceneHz() { return sceneHz(); },
 };
 
 start();

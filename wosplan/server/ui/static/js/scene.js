@@ -82,6 +82,7 @@ export class Scene {
     for (const rec of this.robots.values()) if (rec.pathDirty) this._buildPath(rec);
     this.renderer.render(this.scene, this.camera);
     this.renders++;
+    this.drawn = { calls: this.renderer.info.render.calls, triangles: this.renderer.info.render.triangles };
   }
 
   _schedule() {
