@@ -196,8 +196,10 @@ function frame(now) {
   lastFrame = now;
   frames.page++;
   if (scene && (dirty.poses.size || scene.dirty)) {
-    // in step with the page's frames (every other one with software WebGL), adding none of its own
-    const due = scene.lastRender + 1000 / sceneHz() - 500 / frameHz();
+    // in step with the page's frames (every other one with software WebGL), adding none of its own;
+    // an eighth of a frame early still counts (timer jitter), not more: the plots' timer adds
+    // frames between them, which must not raise the rate
+    const due = scene.lastRender + 1000 / sceneHz() - 125 / frameHz();
     if (now >= due) {
       for (const id of dirty.poses) {
         const s = state[id];
