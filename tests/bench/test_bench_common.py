@@ -151,7 +151,23 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
             },
         },
     }
+    loaded = {"reply": {**ws, "p50_ms": 4.0, "p99_ms": 9.0}, "stretched": 1, "requests": 125,
+              "path_error_mm": 2.0, "lag_ms": 199.0}  # fmt: skip
+    r["teleop_load"] = {
+        "load": {"hogs": 2, "busy_ms": 30.0, "period_ms": 50.0, "stall": 0.3},
+        "floor": {"25": {**ws, "p50_ms": 2.0}},
+        "streams": {
+            "grid 25hz durations #1": loaded,
+            "paper 25hz durations #1": {**loaded, "stretched": 90, "path_error_mm": 8.0, "lag_ms": 260.0},
+            "grid 25hz durations #2": {**loaded, "path_error_mm": 99.0},  # one row per stream: the first
+        },
+    }
     table = {row[0]: row for row in report.rows(r)}
+    load = "fr3 stream, 25 Hz, durations form, 2 CPU hogs at 60%, one 0.3 s client stall"
+    assert table[f"{load}: reply, p50"][3:] == ("2 ms", "2×") and table[f"{load}: reply, p99"][4] == "4.5×"
+    assert table[f"{load}: stretched, path error, lag"][1:] == (
+        "1/125, 2.0 mm, 199 ms", "paper's timing, same load and stall", "90/125, 8.0 mm, 260 ms", "0.25×"
+    )
     stream = "fr3 stream, 25 Hz, times form, grid timing"
     assert table[f"{stream}: reply, p50"][4] == "3×" and table[f"{stream}: reply, p99"][4] == "3.5×"
     assert table[f"{stream}: reply p99 against the echo's p50"][3:] == ("1 ms", "7×")

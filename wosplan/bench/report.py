@@ -10,10 +10,12 @@ its floor measured in the same run, as a ratio:
 * the dispatchers' tick lateness and missed ticks against a bare fixed-rate loop in a process of
   its own over the same window (:mod:`wosplan.bench.floor`);
 * the request's own steps after a stream's idle gap against the same steps back-to-back
-  (:mod:`wosplan.bench.cold`).
+  (:mod:`wosplan.bench.cold`);
+* the FR3 streams on a loaded machine with a client stall (:mod:`wosplan.bench.teleop_load`)
+  against the echo under the same load and the paper's timing under it.
 
 ``--quick`` (about a minute) runs fewer samples and shorter scenarios than the default (a few
-minutes). The table is rewritten whole; the figures of earlier runs are not kept.
+minutes), and not the loaded streams. The table is rewritten whole; the figures of earlier runs are not kept.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ SCENARIOS = ("offline", "interruptible", "teleop_ws", "teleop_http", "three_robo
 
 def run(quick: bool = False) -> dict[str, Any]:
     """Run the benches; every result in one dict (``qp``, ``echo``, ``e2e``, ``machine``, ...)."""
-    from wosplan.bench import e2e, echo, qp, teleop
+    from wosplan.bench import e2e, echo, qp, teleop, teleop_load
 
     seconds = 2.0 if quick else 5.0
     cfg = qp.QPBenchConfig(
@@ -59,6 +61,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     out["e2e"] = e2e.public(e2e.run(seconds, scenarios=SCENARIOS))
     # issue 19's streams: grid against the paper's timing, each beside its own echo floor
     out["teleop"] = teleop.run(seconds, rates=(25.0,) if quick else teleop.RATES)
+    if not quick:  # the same streams once each under CPU hogs with a client stall
+        out["teleop_load"] = teleop_load.run(teleop_load.LOAD, seconds, reps=1)
     out["loadavg_end"] = list(os.getloadavg())
     return out
 
@@ -147,6 +151,7 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
                 "–",
             )
         )
+    _load_rows(r.get("teleop_load") or {}, pair, out)
     for name in ("teleop_ws", "three_robots"):
         res = (e.get(name) or {}).get("resources") or {}
         fl = res.get("floor")
@@ -168,6 +173,39 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
                 )
             )
     return out
+
+
+def _load_rows(tl: dict[str, Any], pair: Any, out: list) -> None:
+    """Rows of :mod:`wosplan.bench.teleop_load`: each grid stream's reply beside the echo under the
+    same load, and its stretches and path error beside the paper's timing under it."""
+    ld = tl.get("load")
+    if not ld:
+        return
+    streams = tl.get("streams") or {}
+    for key, f in streams.items():
+        timing_kind, rate, form, rep = key.split()
+        paper = streams.get(f"paper {rate} {form} {rep}")
+        if timing_kind != "grid" or rep != "#1" or paper is None:
+            continue
+        hz = rate.removesuffix("hz")
+        what = (
+            f"fr3 stream, {hz} Hz, {form} form, {ld['hogs']:g} CPU hogs at "
+            f"{ld['busy_ms'] / ld['period_ms']:.0%}, one {ld['stall']:g} s client stall"
+        )
+        floor = tl["floor"][hz]
+        for k in ("p50", "p99"):
+            pair(f"{what}: reply, {k}", f["reply"][f"{k}_ms"], "bare echo under the same hogs, p50",
+                 floor["p50_ms"])  # fmt: skip
+        out.append(
+            (
+                f"{what}: stretched, path error, lag",
+                f"{f['stretched']}/{f['requests']}, {f['path_error_mm']:.1f} mm, {f['lag_ms']:.0f} ms",
+                "paper's timing, same load and stall",
+                f"{paper['stretched']}/{paper['requests']}, {paper['path_error_mm']:.1f} mm, "
+                f"{paper['lag_ms']:.0f} ms",
+                _ratio(f["path_error_mm"], paper["path_error_mm"]),
+            )
+        )
 
 
 def render(r: dict[str, Any]) -> str:
@@ -205,6 +243,9 @@ def render(r: dict[str, Any]) -> str:
         "  with nothing else, in a process of its own, over the same window as the scenario.",
         "* **back-to-back** (`python -m wosplan.bench.cold`): a streamed request arrives after an idle",
         "  gap; on a VM the first work after one runs slower than the same work back-to-back.",
+        "* **under the same hogs** (`python -m wosplan.bench.teleop_load`): CPU hog processes beside the",
+        "  daemon for the whole run and one client stall per stream; the echo is measured under them,",
+        "  and the paper's timing (`--stream-timing paper`) streams under them too, in the same run.",
         "",
         "The full figures: `wosplan bench qp`, `wosplan bench e2e`, `wosplan bench echo` (each with",
         "`--json`); `wosplan bench tail` for how much later a stopped stream comes to rest;",
