@@ -219,9 +219,10 @@ function frame(now) {
     setText($('#sim-time'), `t = ${t.toFixed(2)} s`);
   }
   if (plotDirty) {
-    const due = lastPlot + (plotStill ? 1000 * PLOT_STILL_S : 1000 / PLOT_HZ) - 1;
+    // as the 3D view: in step with the page's frames, adding none (an eighth of a frame early counts)
+    const due = lastPlot + (plotStill ? 1000 * PLOT_STILL_S : 1000 / PLOT_HZ) - 125 / frameHz();
     if (now >= due) drawPlots();
-    else requestFrame(due); // the plots' turn comes in a later frame
+    else requestFrame(Math.max(due, now + 1000 / frameHz())); // the plots' turn comes in a later frame
   }
 }
 
