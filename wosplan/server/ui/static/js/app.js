@@ -30,6 +30,9 @@ const sceneHz = () => SCENE_FPS || (scene && !scene.software ? 10 : 1.5);
 // [s] between redraws of what only the clock changes: the time text, and plots whose new rows repeat
 // the last values (a still robot). An idle cell then draws a frame a second, not frameHz().
 const STILL_S = 1.0, PLOT_STILL_S = 5.0;
+// [ms] how early the 3D view's or the plots' turn may come and still count (timer jitter), not more:
+// a turn waits for the next page frame, and a frame that came for something else must not raise its rate
+const turnSlack = () => 125 / frameHz();
 const PATH_QUIET_S = 0.5; // [s] the exact path of a finished motion is fetched once no new one began
 const METRICS_S = 2.0;
 const TOKEN_KEY = 'wosplan-token';
@@ -196,10 +199,8 @@ function frame(now) {
   lastFrame = now;
   frames.page++;
   if (scene && (dirty.poses.size || scene.dirty)) {
-    // in step with the page's frames (every other one with software WebGL), adding none of its own;
-    // an eighth of a frame early still counts (timer jitter), not more: the plots' timer adds
-    // frames between them, which must not raise the rate
-    const due = scene.lastRender + 1000 / sceneHz() - 125 / frameHz();
+    // in step with the page's frames (every other one with software WebGL), adding none of its own
+    const due = scene.lastRender + 1000 / sceneHz() - turnSlack();
     if (now >= due) {
       for (const id of dirty.poses) {
         const s = state[id];
@@ -219,8 +220,8 @@ function frame(now) {
     setText($('#sim-time'), `t = ${t.toFixed(2)} s`);
   }
   if (plotDirty) {
-    // as the 3D view: in step with the page's frames, adding none (an eighth of a frame early counts)
-    const due = lastPlot + (plotStill ? 1000 * PLOT_STILL_S : 1000 / PLOT_HZ) - 125 / frameHz();
+    // as the 3D view: in step with the page's frames, adding none
+    const due = lastPlot + (plotStill ? 1000 * PLOT_STILL_S : 1000 / PLOT_HZ) - turnSlack();
     if (now >= due) drawPlots();
     else requestFrame(Math.max(due, now + 1000 / frameHz())); // the plots' turn comes in a later frame
   }
