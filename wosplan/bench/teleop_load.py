@@ -102,7 +102,7 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(
             f"  {key:28s} {rep['p50_ms']:9.3f} {rep['p99_ms']:7.3f} "
             f"{rep['p50_ms'] / floor:5.1f}/{rep['p99_ms'] / floor:5.1f}x {f['plan_p50_ms']:8.3f} "
-            f"{f['plan_p99_ms']:7.3f} {f['stretched']:4d}/{f['requests']:<3d} {f.get('dropped', '-'):>7} "
+            f"{f['plan_p99_ms']:7.3f} {f['stretched']:4d}/{f['requests']:<3d} {f['dropped']:7d} "
             f"{f['lag_ms']:6.0f} {f['path_error_mm']:7.2f}"
         )
     return "\n".join(lines)
