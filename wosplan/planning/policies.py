@@ -215,7 +215,7 @@ class _Trials:
         self, solve_at: SolveAt, durations: Callable[[int], np.ndarray], look: Look, known: dict | None = None
     ) -> None:
         self._solve_at = solve_at
-        self._durations = durations
+        self.durations = durations
         self._look = look
         self._seen: dict[int, Any] = dict(known or {})
         self._known = len(self._seen)
@@ -223,7 +223,7 @@ class _Trials:
     def __call__(self, k: int):
         att = self._seen.get(k)
         if att is None:
-            att = self._seen[k] = self._solve_at(self._durations(k), self._look)
+            att = self._seen[k] = self._solve_at(self.durations(k), self._look)
         return att
 
     def ok(self, k: int) -> bool:
@@ -329,13 +329,14 @@ class TailPolicy:
         missed, self._missed = self._missed, None
         known = {missed[1]: missed[2]} if missed is not None and missed[0] is D else None
         trials = _tail_trials(solve_at, D, stop, FAST_TRIAL, known)
-        Dk, att, total = search_tail(trials, D, first.X, stop, catching_up)
+        _, k_guess, k_max = _tail_guess(D, first.X, stop)  # (for every tail look below)
+        Dk, att, total = search_tail(trials, k_guess, k_max, catching_up)
         if att is not None:
             return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total)
         if quick == "fast":
             return Outcome(D, first, searches=total)
         if quick == "qp":
-            Dk = _with_tail(D, stop.dt, tail_candidates(*_tail_guess(D, first.X, stop)[1:])[0])
+            Dk = _with_tail(D, stop.dt, tail_candidates(k_guess, k_max)[0])
             return Outcome(Dk, solve_at(Dk, QUICK_LOOK), "tail", 1.0, float(Dk[-1] - D[-1]), total + 1)
         att = solve_at(D, QUICK_LOOK)  # the request's own QP
         if att.ok:
@@ -344,7 +345,7 @@ class TailPolicy:
         total += n
         if att is not None:
             return Outcome(D * alpha, att, "stretch", alpha, searches=total)
-        Dk, att, n = search_tail(_tail_trials(solve_at, D, stop, QUICK_TRIAL), D, first.X, stop, False)
+        Dk, att, n = search_tail(_tail_trials(solve_at, D, stop, QUICK_TRIAL), k_guess, k_max, False)
         total += n
         if att is not None:
             return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total)
@@ -398,26 +399,26 @@ def _tail_trials(solve_at: SolveAt, D: np.ndarray, stop: Stop, look: Look, known
     return _Trials(solve_at, partial(_with_tail, D, stop.dt), look, known)
 
 
-def search_tail(trials: _Trials, D: np.ndarray, X: np.ndarray, stop: Stop, longest_first: bool):
+def search_tail(trials: _Trials, k_guess: int, k_max: int, longest_first: bool):
     """Shortest last segment, on the control-period grid, that makes the plan feasible under the
     ``trials``' look (fast-path trials on the streaming hot path; the caller retries with QP
-    trials). ``trials``: :func:`_tail_trials` of ``D``.
+    trials). ``trials``: :func:`_tail_trials` of the request's durations.
 
-    X: the request's equality optimum (it breaks a limit). The guess comes from the
-    streaming-stop bound (peak acceleration ~ 3 v / D for a stop within D from speed v) at the
-    junction before the last waypoint. The first two checks are the powers of two (in control
+    ``k_guess`` and ``k_max`` [control periods] come from :func:`_tail_guess` of the request's
+    equality optimum (it breaks a limit): the guess is the streaming-stop bound (peak
+    acceleration ~ 3 v / D for a stop within D from speed v) at the junction before the last
+    waypoint. The first two checks are the powers of two (in control
     periods) at or above it (:func:`tail_candidates`): a stream's requests then share a few tail
     lengths, whose structures are cached, and a trial is a cached product rather than a build.
     Only when both fail does the full search run (doubling, then an integer bisection for the
     shortest extension). Returns ``(durations, attempt, trials)`` or ``(None, None, trials)``.
     """
-    _, k_guess, k_max = _tail_guess(D, X, stop)
     ok = trials.ok
     if longest_first and not ok(k_max):
         return None, None, trials.n
     for k in tail_candidates(k_guess, k_max):
         if ok(k):
-            return _with_tail(D, stop.dt, k), trials(k), trials.n
+            return trials.durations(k), trials(k), trials.n
     lo, hi = 0, k_guess
     if not ok(hi):
         # the longest tail next: when even that fails (a limit that binds before the stop, as
@@ -427,7 +428,7 @@ def search_tail(trials: _Trials, D: np.ndarray, X: np.ndarray, stop: Stop, longe
         while not ok(hi):
             lo, hi = hi, min(2 * hi, k_max)
     best_k = _smallest_passing(ok, lo, hi)
-    return _with_tail(D, stop.dt, best_k), trials(best_k), trials.n
+    return trials.durations(best_k), trials(best_k), trials.n
 
 
 def _tail_guess(D: np.ndarray, X: np.ndarray, stop: Stop) -> tuple[float, int, int]:
