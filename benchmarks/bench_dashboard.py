@@ -17,8 +17,10 @@ printed as a share of one core and as a ratio to that floor.
 open and prints its figures beside the bare echo floor of the same run, with the daemon's and
 chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N, ``--nice idle``
 at ``SCHED_IDLE`` (roughly a viewer on another machine); ``--listeners`` opens, instead of pages,
-processes subscribed as a page is that draw nothing (the page's traffic without chromium). Needs
-chromium.
+processes subscribed as a page is that draw nothing (the page's traffic without chromium). A page
+count may carry the page's query (``--pages '0,1,1?fps3d=0.01'``), to compare page settings in
+alternating rows of one run; a second table splits chromium's CPU of each row by process and
+thread (:data:`SPLIT`). Needs chromium.
 """
 
 from __future__ import annotations
@@ -80,6 +82,55 @@ def browser_pids(daemon_pid: int) -> set[int]:
 
 def browser_cpu(pids: set[int]) -> dict[int, float]:
     return {p: c for p in pids if not math.isnan(c := proc_cpu(p))}
+
+
+# Where chromium's CPU goes, by process and thread (None: any): the GPU process runs WebGL on its
+# main thread and SwiftShader's workers and, compositing in software, draws each page frame on its
+# VizCompositorThread; a renderer runs the page's script, style, layout and paint on its main
+# thread, and composites and rasters on others.
+SPLIT = (("GPU main", "gpu-process", "main"), ("GPU viz", "gpu-process", "VizCompositor"),
+         ("GPU rest", "gpu-process", None), ("rend. main", "renderer", "main"),
+         ("rend. rest", "renderer", None), ("other", None, None))  # fmt: skip
+
+
+def process_type(pid: int) -> str | None:
+    """Chromium's ``--type=`` of a process (``gpu-process``, ``renderer``, ...); "" for the browser
+    process itself; None if it is gone. Chromium rewrites its command line space-separated."""
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").split()
+    except OSError:
+        return None
+    return next((a.split("=", 1)[1] for a in args if a.startswith("--type=")), "")
+
+
+def thread_cpu(pids: set[int]) -> dict[tuple[int, int], tuple[str, str, float]]:
+    """Per (process, thread) of ``pids``: the process type, the thread's name (truncated to 15
+    characters by the kernel) and its CPU [s]."""
+    out = {}
+    for p in pids:
+        kind = process_type(p)
+        try:
+            tids = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for t in tids:
+            try:  # the main thread's name is the process's: "main" instead
+                name = "main" if int(t) == p else Path(f"/proc/{p}/task/{t}/comm").read_text().strip()
+            except OSError:
+                continue
+            if kind is not None and not math.isnan(c := proc_cpu(f"{p}/task/{t}")):
+                out[(p, int(t))] = (kind, name, c)
+    return out
+
+
+def cpu_split(before: dict, after: dict, dt: float) -> dict[str, float]:
+    """:data:`SPLIT`'s shares of one core over ``dt`` [s], from two :func:`thread_cpu` looks."""
+    out = dict.fromkeys((name for name, _, _ in SPLIT), 0.0)
+    for key, (kind, thread, c) in after.items():
+        if key in before:
+            name = next(n for n, k, t in SPLIT if k in (kind, None) and (t is None or thread.startswith(t)))
+            out[name] += (c - before[key][2]) / dt
+    return out
 
 
 def cpu_share(before: dict[int, float], after: dict[int, float], dt: float) -> float:
@@ -159,6 +210,7 @@ class Page:
 
     def __init__(self, viewer: Viewer, target: dict[str, Any]) -> None:
         self.viewer, self.id, self.ws_url = viewer, target["id"], target["webSocketDebuggerUrl"]
+        self.query = ""
 
     def evaluate(self, expression: str) -> Any:
         res = devtools(self.ws_url, "Runtime.evaluate", {"expression": expression, "returnByValue": True})
@@ -276,20 +328,37 @@ class Listener:
 
 
 def open_pages(viewer: Viewer, url: str, pages: list[Page], n: int, query: str = "") -> None:
-    """Close or open dashboard pages until ``n`` are open, each with its 3D scene loaded."""
-    while len(pages) > n:
+    """Close or open dashboard pages until ``n`` are open at ``/ui/{query}``, each with its 3D
+    scene loaded (pages open at another query are closed first)."""
+    while pages and (len(pages) > n or pages[-1].query != query):
         pages.pop().close()
     while len(pages) < n:
         p = viewer.new_page(f"{url}/ui/{query}")
         p.wait_for("window.wosplanDashboard && window.wosplanDashboard.sceneReady", timeout=120)
+        p.query = query
         pages.append(p)
     hidden = [i for i, p in enumerate(pages) if p.evaluate("document.visibilityState") != "visible"]
     if hidden:
         raise RuntimeError(f"pages {hidden} are hidden: they would not draw")
 
 
+def page_rows(spec: str, rate: float | None = None) -> list[tuple[int, str]]:
+    """``--pages``: comma-separated page counts, each optionally with the page's own query, as in
+    ``0,1,1?fps3d=0.5`` (A/B of page settings in one run); ``rate``: ``?rate=`` on every page."""
+    rows = []
+    for item in spec.split(","):
+        n, _, q = item.partition("?")
+        args = [a for a in (f"rate={rate:g}" if rate else "", q) if a]
+        rows.append((int(n), "?" + "&".join(args) if args else ""))
+    return rows
+
+
+def row_label(n: int, query: str) -> str:
+    return f"{n}{query if n else ''}"
+
+
 def teleop_with_pages(
-    counts: list[int], seconds: float, nice: int | str = 0, query: str = "", listeners: float | None = None
+    counts: list[tuple[int, str]], seconds: float, nice: int | str = 0, listeners: float | None = None
 ) -> int:
     """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
     ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
@@ -309,7 +378,7 @@ def teleop_with_pages(
         pages: list[Any] = []
         try:
             realtime_stream(daemon, 25.0, "durations", 0.6, model)  # warm-up
-            for i, n in enumerate(counts):
+            for i, (n, query) in enumerate(counts):
                 if browser is not None:
                     open_pages(browser, daemon.url, pages, n, query)
                 while len(pages) > n:
@@ -318,17 +387,20 @@ def teleop_with_pages(
                     pages.append(Listener(daemon.ws_url, listeners))
                 time.sleep(2.0)
                 pids, w0 = browser_pids(daemon.pid), page_counts(pages)
-                b0, (d0, l0), t0 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                s0, b0 = thread_cpu(pids), browser_cpu(pids)
+                (d0, l0), t0 = cpu_seconds(daemon.pid), time.monotonic()
                 figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
-                b1, (d1, l1), t1 = browser_cpu(pids), cpu_seconds(daemon.pid), time.monotonic()
+                (d1, l1), t1 = cpu_seconds(daemon.pid), time.monotonic()
+                b1, s1 = browser_cpu(pids), thread_cpu(pids)
                 w1 = page_counts(pages)
+                figs["split"] = cpu_split(s0, s1, t1 - t0)
                 figs["ws_frames"] = per_page_rate(w0, w1, 1)
                 figs["ws_bytes"] = per_page_rate(w0, w1, 0)
                 figs["browser_cpu"] = cpu_share(b0, b1, t1 - t0)
                 figs["daemon_cpu"] = (d1 - d0) / (t1 - t0)
                 figs["loop_cpu"] = (l1 - l0) / (t1 - t0)
                 figs["load"] = os.getloadavg()[0]
-                rows.append((n, figs))
+                rows.append((row_label(n, query), figs))
         finally:
             for p in pages if browser is None else []:
                 p.close()
@@ -342,25 +414,40 @@ def teleop_with_pages(
     print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
           f"bare echo p50 {floor:.2f} ms in the same run; {os.cpu_count()} cores; CPU over each "
           f"stream (its homing move included) in % of one core")  # fmt: skip
-    print(f"{'pages':>5}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
+    w = max(5, *(len(n) for n, _ in rows))
+    print(f"{'pages':>{w}}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
           f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
           f"{'event loop':>10}  {'chromium CPU':>12}  {'WS frames/s a page':>18}  {'WS kB/s a page':>14}  "
           f"{'load 1 min':>10}")  # fmt: skip
     for n, f in rows:
         r = f["reply"]
         cpu = (f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['loop_cpu']:>9.0f}%  "
-               f"{100 * f['browser_cpu']:>11.0f}%  {f['ws_frames']:>18.1f}  "
+               f"{100 * f['browser_cpu']:>11.1f}%  {f['ws_frames']:>18.1f}  "
                f"{f['ws_bytes'] / 1e3:>14.1f}")  # fmt: skip
-        print(f"{n:>5}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
+        print(f"{n:>{w}}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
               f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
               f"{f['load']:>10.2f}")  # fmt: skip
+    print_split(rows, w)
     return 0
+
+
+def print_split(rows: list[tuple[str, dict[str, Any]]], w: int) -> None:
+    """Chromium's CPU of each row, by process and thread (:data:`SPLIT`)."""
+    print("\nchromium by process and thread, % of one core: GPU process main thread (WebGL "
+          "commands), its compositor (the page's frames, drawn in software) and the rest "
+          "(SwiftShader's workers, ...); the renderers' main threads (script, style, layout, paint) "
+          "and the rest (compositor, raster); other processes (browser, network)")  # fmt: skip
+    print(f"{'pages':>{w}}  " + "  ".join(f"{name:>10}" for name, _, _ in SPLIT))
+    for n, f in rows:
+        print(f"{n:>{w}}  " + "  ".join(f"{100 * f['split'][name]:>9.1f}%" for name, _, _ in SPLIT))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_dashboard.py", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measurement per page count [s]")
-    ap.add_argument("--pages", default="0,1,5", help="page counts, comma-separated (default 0,1,5)")
+    ap.add_argument("--pages", default="0,1,5",
+                    help="page counts, comma-separated (default 0,1,5); a count may carry its pages' "
+                    "query, as in 0,1,1?fps3d=0.5,0,1 (page settings A/B in one run)")  # fmt: skip
     ap.add_argument("--rate", type=float, help="state topic rate of each page [Hz] (default: the page's own)")
     ap.add_argument("--teleop", action="store_true",
                     help="instead: the FR3 25 Hz teleop stream's figures with each page count open, "
@@ -374,11 +461,10 @@ def main(argv: list[str] | None = None) -> int:
                     "topic at --rate or 10 Hz, motion) that draws nothing: the page's traffic "
                     "without chromium")  # fmt: skip
     args = ap.parse_args(argv)
-    counts = [int(c) for c in args.pages.split(",")]
-    query = f"?rate={args.rate:g}" if args.rate else ""
+    counts = page_rows(args.pages, args.rate)
     if args.teleop:
         listeners = (args.rate or 10.0) if args.listeners else None
-        return teleop_with_pages(counts, args.seconds, args.nice, query, listeners)
+        return teleop_with_pages(counts, args.seconds, args.nice, listeners)
     rows = []
     with spawn_daemon() as daemon:
         url, pid = daemon.url, daemon.pid
@@ -386,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             pages: list[Page] = []
             rate = None
-            for n in counts:
+            for n, query in counts:
                 open_pages(browser, url, pages, n, query)
                 if pages:
                     rate = pages[0].evaluate("window.wosplanDashboard.stateRate")
