@@ -205,6 +205,26 @@ def test_an_idle_cell_redraws_only_the_clock_once_a_second(page, daemon):
     assert page.log.errors == []
 
 
+def test_a_paused_clock_draws_no_frame(page, daemon):
+    """Between advances of a lockstep clock the states keep coming, each the same as the last: the
+    page draws nothing until the clock moves again."""
+    dash = "window.wosplanDashboard"
+    t = daemon.advance(0.1)
+    caught_up = f"['fr3','lite6','ur5'].every(r => ({dash}.state(r) || {{time: 0}}).time >= {t - 0.0101})"
+    page.wait_for_function(caught_up)
+    page.wait_for_timeout(1500)  # the frames owed to the last changes are drawn
+    f0, s0 = page.evaluate(f"{dash}.frames()"), page.evaluate(f"{dash}.stats()")
+    page.wait_for_timeout(2500)
+    f1, s1 = page.evaluate(f"{dash}.frames()"), page.evaluate(f"{dash}.stats()")
+    assert s1["wsFrames"] - s0["wsFrames"] >= 10, (s0, s1)  # states arrived all along
+    assert f1 == f0, (f0, f1)
+    shown = page.inner_text("#sim-time")
+    t = daemon.advance(0.1)
+    page.wait_for_function(f"document.querySelector('#sim-time').textContent !== {shown!r}")
+    assert page.evaluate(f"{dash}.frames()")["page"] > f1["page"]
+    assert page.log.errors == []
+
+
 def test_a_moving_arm_is_rendered_every_other_frame_with_software_webgl(page, daemon):
     """While an arm moves, the page's frames (3 a second with software WebGL) keep the text and plots
     current, and the 3D view renders in every other one at most (1.5 a second: a render costs

@@ -285,6 +285,7 @@ function connect() {
 // Data only: what is visible changes in the next frame; a state that changes nothing but the clock
 // (an idle robot's) asks for one only STILL_S after the last.
 function onState(id, s) {
+  const prev = state[id];
   state[id] = s;
   let changed = false;
   const added = history[id] ? history[id].push(s) : ROW_NONE;
@@ -299,8 +300,11 @@ function onState(id, s) {
   if (st && s.motion && !motionStatus.has(s.motion.id)) setMotion(id, s.motion.id, s.motion.status);
   const fault = s.fault == null ? null : JSON.stringify(s.fault); // a new object every frame
   if (st && fault !== st.fault) { st.fault = fault; dirty.status.add(id); changed = true; }
-  dirty.time = true;
-  requestFrame(changed ? undefined : lastFrame + 1000 * STILL_S);
+  // A paused clock (lockstep, between advances) repeats the same state: then nothing is drawn.
+  const ticked = !prev || s.time !== prev.time;
+  if (ticked) dirty.time = true;
+  if (changed) requestFrame();
+  else if (ticked) requestFrame(lastFrame + 1000 * STILL_S);
 }
 
 function onMotion(id, ev) {
