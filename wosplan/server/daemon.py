@@ -5,6 +5,7 @@ operations both transports submit."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import functools
 import logging
@@ -24,6 +25,7 @@ from wosplan.server.metrics import ServerCounters
 from wosplan.server.wire import move_answer
 from wosplan.service.cell import CellService
 from wosplan.service.robot import RobotService
+from wosplan.service.worker import WorkerThread
 
 __all__ = ["Daemon", "dumps", "json_response"]
 
@@ -70,7 +72,7 @@ class Daemon:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.query_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wosplan-query")
         self.sim_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wosplan-sim")
-        self._gripper_executors: dict[str, ThreadPoolExecutor] = {}
+        self._gripper_executors: dict[str, WorkerThread] = {}
         self.paused = False
         self.motion_listeners: set[Callable[[str, bytes], None]] = set()
         # listeners that collect the queued events themselves (:meth:`publish_motion`, from a
@@ -153,11 +155,11 @@ class Daemon:
         return data
 
     # -- operations shared by HTTP and WebSocket ------------------------------------------------
-    def gripper_executor(self, robot_id: str) -> ThreadPoolExecutor:
+    def gripper_executor(self, robot_id: str) -> WorkerThread:
         """The robot's gripper thread (created on first use; never the arm's planning thread)."""
         ex = self._gripper_executors.get(robot_id)
         if ex is None:
-            ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-gripper-{robot_id}")
+            ex = WorkerThread(f"wosplan-gripper-{robot_id}")
             self._gripper_executors[robot_id] = ex
         return ex
 
@@ -169,7 +171,7 @@ class Daemon:
         """
         loop = asyncio.get_running_loop()
         fn: Callable[[], dict[str, Any]]
-        executor: ThreadPoolExecutor = svc.executor
+        executor: WorkerThread = svc.executor
         if kind == "rt-move-cartesian":
             args = body.service_args()
             fn = functools.partial(
@@ -199,9 +201,11 @@ class Daemon:
             executor = self.gripper_executor(svc.id)
         else:  # pragma: no cover - routes only pass the kinds above
             raise ValidationError(f"unknown operation {kind!r}", field="type")
-        fut = loop.run_in_executor(executor, functools.partial(self._run_operation, fn))
-        if kind in ("rt-move-cartesian", "rt-move-joint"):
-            fut.add_done_callback(functools.partial(_after_move, loop, executor, svc))
+        fut: asyncio.Future[dict[str, Any]] = loop.create_future()
+        idle = svc if kind in ("rt-move-cartesian", "rt-move-joint") else None
+        # one queue put here and one call_soon_threadsafe back: the whole hand-over (WorkerThread)
+        done = functools.partial(_hand_back, loop, functools.partial(_settle, loop, fut, executor, idle))
+        executor.post(functools.partial(self._run_operation, fn), done, fut)
         return fut
 
     def record(
@@ -261,17 +265,37 @@ def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any
     return move_answer(fn(*args, **kwargs))
 
 
-def _after_move(
-    loop: asyncio.AbstractEventLoop, executor: ThreadPoolExecutor, svc: RobotService, _: Any
+def _hand_back(loop: asyncio.AbstractEventLoop, settle: Callable[..., None], result: Any, exc: Any) -> None:
+    """On the robot's thread, after its operation: ``settle(result, exc)`` on the loop."""
+    with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits any more
+        loop.call_soon_threadsafe(settle, result, exc)
+
+
+def _settle(
+    loop: asyncio.AbstractEventLoop,
+    fut: asyncio.Future[Any],
+    executor: WorkerThread,
+    idle: RobotService | None,
+    result: Any,
+    exc: BaseException | None,
 ) -> None:
-    # Idle work holds the GIL in switch-interval slices, and this loop still has to send the
-    # answer (a few loop iterations): queue it a little later, not behind the move itself.
-    loop.call_later(IDLE_AFTER_S, _queue_idle, executor, svc)
+    if idle is not None:
+        # Idle work holds the GIL in switch-interval slices, and this loop still has to send the
+        # answer (a few loop iterations): queue it a little later, not behind the move itself.
+        loop.call_later(IDLE_AFTER_S, _queue_idle, executor, idle)
+    if fut.done():  # cancelled: the client went away
+        return
+    if isinstance(exc, concurrent.futures.CancelledError):
+        fut.cancel()
+    elif exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
 
 
-def _queue_idle(executor: ThreadPoolExecutor, svc: RobotService) -> None:
+def _queue_idle(executor: WorkerThread, svc: RobotService) -> None:
     with contextlib.suppress(RuntimeError):  # the executor shut down meanwhile: nothing to prepare
-        executor.submit(_idle, svc)
+        executor.post(functools.partial(_idle, svc))
 
 
 def _idle(svc: RobotService) -> None:

@@ -2,7 +2,8 @@
 
 It sits between the server (which only parses and serialises) and the dispatch layer (which only
 samples and sends). Every public method is synchronous and blocking; the server calls the
-planning ones on :attr:`RobotService.executor`, a single worker thread per robot, so requests for
+planning ones on :attr:`RobotService.executor`, a single worker thread per robot
+(:class:`~wosplan.service.worker.WorkerThread`), so requests for
 one robot are planned one at a time in arrival order and never on the event loop.
 """
 
@@ -16,7 +17,6 @@ import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,6 +39,7 @@ from wosplan.planning import out_of_reach
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
+from wosplan.service.worker import WorkerThread
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits", "switch_lead"]
 
@@ -203,7 +204,7 @@ class RobotService:
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"wosplan-plan-{config.id}")
+        self.executor = WorkerThread(f"wosplan-plan-{config.id}")
         self._ids = itertools.count(1)
         self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
         self._motions_lock = threading.Lock()

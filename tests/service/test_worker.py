@@ -1,0 +1,119 @@
+"""WorkerThread: a robot's planning thread runs posted calls in order, hands each outcome to its
+``done`` callback, skips cancelled calls and never leaves a waiter hanging at shutdown."""
+
+import threading
+from concurrent.futures import CancelledError, Future
+
+import pytest
+
+from wosplan.service.worker import WorkerThread
+
+
+def _gate(worker: WorkerThread) -> threading.Event:
+    """Block the worker until the returned event is set (so that later posts queue up)."""
+    release, started = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        started.set()
+        release.wait(10)
+
+    worker.post(hold)
+    assert started.wait(10)
+    return release
+
+
+def test_calls_run_in_order_on_one_named_thread_and_report_to_done():
+    w = WorkerThread("wosplan-plan-test")
+    seen: list[tuple[int, str]] = []
+    outcomes: list[tuple[object, BaseException | None]] = []
+    finished = threading.Event()
+    for i in range(20):
+        w.post(lambda i=i: seen.append((i, threading.current_thread().name)) or i * i,
+               lambda r, e: outcomes.append((r, e)))  # fmt: skip
+    w.post(finished.set)
+    assert finished.wait(10)
+    assert [i for i, _ in seen] == list(range(20))
+    assert {name for _, name in seen} == {"wosplan-plan-test"}
+    assert outcomes == [(i * i, None) for i in range(20)]
+    w.shutdown()
+
+
+def test_an_exception_goes_to_done_and_the_thread_goes_on():
+    w = WorkerThread("w")
+    got: list[tuple[object, BaseException | None]] = []
+    w.post(lambda: 1 / 0, lambda r, e: got.append((r, e)))
+    assert w.submit(lambda: "still running").result(10) == "still running"
+    assert got[0][0] is None and isinstance(got[0][1], ZeroDivisionError)
+    fut = w.submit(lambda: [][1])
+    with pytest.raises(IndexError):
+        fut.result(10)
+    w.shutdown()
+
+
+def test_a_failing_done_callback_does_not_stop_the_thread():
+    w = WorkerThread("w")
+
+    def bad_done(_r: object, _e: BaseException | None) -> None:
+        raise RuntimeError("callback bug")
+
+    w.post(lambda: 1, bad_done)
+    assert w.submit(lambda: 2).result(10) == 2
+    w.shutdown()
+
+
+def test_a_call_whose_token_is_cancelled_before_its_turn_is_skipped():
+    w = WorkerThread("w")
+    release = _gate(w)
+    ran: list[str] = []
+    done: list[object] = []
+    token: Future[None] = Future()
+    w.post(lambda: ran.append("cancelled one"), lambda r, e: done.append(r), token)
+    w.post(lambda: ran.append("next"))
+    assert token.cancel()
+    release.set()
+    assert w.submit(lambda: None).result(10) is None
+    assert ran == ["next"] and done == []
+    w.shutdown()
+
+
+def test_a_cancelled_submit_future_does_not_run():
+    w = WorkerThread("w")
+    release = _gate(w)
+    ran: list[int] = []
+    fut = w.submit(ran.append, 1)
+    assert fut.cancel()
+    release.set()
+    w.submit(lambda: None).result(10)
+    assert ran == []
+    w.shutdown()
+
+
+def test_shutdown_with_cancel_tells_every_waiter_and_joins():
+    w = WorkerThread("w")
+    release = _gate(w)
+    told: list[BaseException | None] = []
+    w.post(lambda: "never", lambda r, e: told.append(e))
+    fut = w.submit(lambda: "never either")
+    stopper = threading.Thread(target=w.shutdown, kwargs={"wait": True, "cancel_futures": True})
+    stopper.start()
+    # the queued calls are dropped while the running one still holds the thread
+    for _ in range(1000):
+        if told:
+            break
+        threading.Event().wait(0.005)
+    release.set()
+    stopper.join(10)
+    assert not stopper.is_alive()
+    assert len(told) == 1 and isinstance(told[0], CancelledError)
+    assert fut.cancelled()
+    with pytest.raises(RuntimeError, match="shut down"):
+        w.post(lambda: None)
+    w.shutdown(cancel_futures=True)  # idempotent
+
+
+def test_a_worker_never_used_shuts_down_without_a_thread():
+    w = WorkerThread("w")
+    w.shutdown()
+    with pytest.raises(RuntimeError, match="shut down"):
+        w.submit(lambda: None)
+
