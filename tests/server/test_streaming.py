@@ -7,6 +7,7 @@ streamed as the paper's buffer: the last 5 operator samples, 0.04 s apart, sent 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -161,17 +162,22 @@ def test_clock_route_and_timing_form_validation(served: Served) -> None:
 
 
 def test_idle_time_work_starts_only_after_the_reply_is_out(served, monkeypatch):
-    """A move's idle-time work (``RobotService.idle``, a structure build that holds the GIL) is
-    queued on the planning thread only after the event loop has put that move's reply out."""
+    """A move's idle-time work (``RobotService.idle``, structure builds that hold the GIL) is
+    queued on the planning thread only after the event loop has put that move's reply out; it
+    goes on (one build per turn) until nothing is left to build."""
     from wosplan.server.ws import Connection
 
     events: list[str] = []
+    finished = threading.Event()
     svc = served.cell.robot("fr3")
     idle = svc.idle
 
     def recording_idle() -> bool:
         events.append("idle")
-        return idle()
+        more = idle()
+        if not more:
+            finished.set()
+        return more
 
     reply_now = Connection._reply_now
 
@@ -187,11 +193,15 @@ def test_idle_time_work_starts_only_after_the_reply_is_out(served, monkeypatch):
     home = np.asarray(served.state("fr3")["q"])
     with connect(served.ws_url) as ws:
         for k in range(4):
+            finished.clear()
+            events.append("send")
             q = (home + 0.02 * (k + 1)).tolist()
             payload = {"waypoints": [{"q": q, "duration": 0.3}], "on_infeasible": "tail"}
             ws.send(json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-joint", "payload": payload}))
             assert json.loads(ws.recv())["ok"]
-            deadline = time.monotonic() + 5.0
-            while len(events) < 2 * (k + 1) and time.monotonic() < deadline:
-                time.sleep(0.001)
-    assert events == ["reply", "idle"] * 4
+            assert finished.wait(10)
+    moves = " ".join(events).split("send")[1:]
+    assert len(moves) == 4
+    for move in moves:
+        seen = move.split()
+        assert seen[0] == "reply" and len(seen) >= 2 and set(seen[1:]) == {"idle"}, events

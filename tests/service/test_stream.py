@@ -128,6 +128,11 @@ def test_neighbours_are_the_bytes_the_next_request_looks_up() -> None:
         t = clock.durations(_keys(1), np.full(5, 0.04), switch, "m1")
         assert _with_tail(t.durations, 1.0 / HZ, k).tobytes() in near, (switch, k)
     assert neighbours(np.array([0.0401, 0.04]), 0.0, HZ) == []  # off the grid: nothing to guess
+    # no tail yet (a stream speeding up from rest): the tail policy's first lengths, 1, 2 and 4
+    # periods, are among the guesses, each as the very bytes the tail policy looks up
+    rest = {d.tobytes() for d in neighbours(now.durations, 0.0, HZ)}
+    for k in (1, 2, 4):
+        assert _with_tail(now.durations, 1.0 / HZ, k).tobytes() in rest, k
 
 
 def test_switch_lead_follows_the_plan_times_but_not_one_stall() -> None:

@@ -117,3 +117,35 @@ def test_a_worker_never_used_shuts_down_without_a_thread():
     with pytest.raises(RuntimeError, match="shut down"):
         w.submit(lambda: None)
 
+
+def test_idle_work_is_queued_again_behind_requests_until_it_is_done():
+    """The daemon's idle-time chain (``_queue_idle``): while ``RobotService.idle()`` says it built
+    one and may build more, it is queued again, behind whatever was posted meanwhile, so a request
+    waits for one build at most and the rest is built in the same gap."""
+    from wosplan.server.daemon import _queue_idle
+
+    w = WorkerThread("w")
+    events: list[str] = []
+    request_posted = threading.Event()
+
+    class Svc:
+        id = "fake"
+        left = 3
+
+        def idle(self) -> bool:
+            events.append("build")
+            if len(events) == 1:  # a request arrives while the first build runs
+                w.post(lambda: events.append("request"))
+                request_posted.set()
+            self.left -= 1
+            return self.left > 0
+
+    _queue_idle(w, Svc())  # type: ignore[arg-type]
+    assert request_posted.wait(10)
+    for _ in range(1000):
+        if events.count("build") == 3:
+            break
+        threading.Event().wait(0.005)
+    w.submit(lambda: None).result(10)
+    assert events == ["build", "request", "build", "build"]
+    w.shutdown()

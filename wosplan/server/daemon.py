@@ -295,11 +295,14 @@ def _settle(
 
 def _queue_idle(executor: WorkerThread, svc: RobotService) -> None:
     with contextlib.suppress(RuntimeError):  # the executor shut down meanwhile: nothing to prepare
-        executor.post(functools.partial(_idle, svc))
+        executor.post(functools.partial(_idle, executor, svc))
 
 
-def _idle(svc: RobotService) -> None:
+def _idle(executor: WorkerThread, svc: RobotService) -> None:
     try:
-        svc.idle()
+        more = svc.idle()
     except Exception:  # preparation only: a failure must not reach anyone's request
         log.exception("idle-time preparation failed for %s", svc.id)
+        return
+    if more:  # one build per turn: a request that arrives meanwhile waits for one build at most
+        _queue_idle(executor, svc)

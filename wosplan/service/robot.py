@@ -596,10 +596,10 @@ class RobotService:
         return Dd
 
     def idle(self) -> bool:
-        """Idle-time work on the planning thread (the daemon queues it after every move's answer): build at
-        most one QP structure that a live stream's next request will likely need
+        """Idle-time work on the planning thread (the daemon queues it after every move's answer): build
+        one QP structure that a live stream's next request will likely need
         (:func:`~wosplan.service.stream.neighbours`, :meth:`Planner.warm`), so that it finds it
-        cached. Returns whether it built one."""
+        cached. Returns whether it built one (the daemon then queues it again, behind any request)."""
         seed = self._warm_seed
         self._warm_seed = None
         if seed is None or seed[0].tobytes() in self._warm_done:

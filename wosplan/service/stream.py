@@ -228,7 +228,8 @@ def neighbours(durations: np.ndarray, tail_extension: float, control_hz: float) 
     """The duration vectors a stream's next request will most likely plan with, given this one's
     (on the grid, ``tail_extension`` [s] added to the last segment by the ``tail`` policy): the
     first segment a tick shorter or longer (the switch tick's phase moves with reply delays), and
-    the tail one power-of-two step longer or shorter (the operator speeds up or slows down). Built
+    the tail one power-of-two step longer or shorter (the operator speeds up or slows down); with
+    no tail yet, tails of 1, 2 and 4 periods (the stopping bound's first steps from rest). Built
     with the same float operations as the stream timing and the tail policy, so that they are the
     very bytes those will look up. Empty off the grid."""
     dt = 1.0 / control_hz
@@ -239,7 +240,9 @@ def neighbours(durations: np.ndarray, tail_extension: float, control_hz: float) 
     base = ticks.copy()
     base[-1] -= ext
     out = []
-    for first, k in ((-1, ext), (1, ext), (0, 2 * ext if ext else 1), (0, ext // 2)):
+    # without a tail (a stream speeding up from rest) the next tails are the ladder's first steps
+    grow = ((0, 2 * ext),) if ext else ((0, 1), (0, 2), (0, 4))
+    for first, k in ((-1, ext), (1, ext), *grow, (0, ext // 2)):
         t = base.copy()
         t[0] += first
         if t[0] < 1 or (first == 0 and k == ext):
