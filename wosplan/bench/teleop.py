@@ -266,7 +266,16 @@ def realtime_stream(
             raise WosplanError(f"moving fr3 home: {r.status_code} {r.text[:300]}")
         time.sleep(r.json()["duration"] + 0.3)
         home = model.pose_list(np.asarray(http.get("/v1/robots/fr3/state").json()["q_ref"]))
-        home[0] += 1e-3 * index  # no pose of an earlier stream: the IK cache starts cold
+        if index:
+            # no pose of an earlier stream (the IK cache starts cold), and the stream still starts
+            # where the arm stands, as an operator's does: a first pose millimetres away from a
+            # resting arm would be a jump, not teleoperation
+            home[0] += 1e-3 * index
+            there = {"waypoints": [{"pose": home, "duration": 0.5}], "on_infeasible": "stretch"}
+            r = http.post("/v1/robots/fr3/rt-move-cartesian", json=there)
+            if r.status_code != 200:
+                raise WosplanError(f"moving fr3 to the stream's start: {r.status_code} {r.text[:300]}")
+            time.sleep(r.json()["duration"] + 0.3)
         # the robot clock against this process's perf_counter: the midpoint of the quickest of a
         # few round trips (docs/api.md, clock mapping)
         trips = []
