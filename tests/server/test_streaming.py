@@ -186,7 +186,10 @@ def test_idle_time_work_starts_only_after_the_reply_is_out(served, monkeypatch):
             events.append("reply")
         reply_now(self, rid, robot_id, kind, *args, **kw)
 
-    time.sleep(0.05)  # past the timers of earlier tests' moves; then their idle work is done
+    time.sleep(0.05)  # past the timers of earlier tests' moves
+    # an earlier move's idle chain may still be queued: end it (nothing left to build), then let
+    # its last step run before the recording starts
+    svc.executor.submit(lambda: setattr(svc, "_warm_seed", None)).result()
     svc.executor.submit(lambda: None).result()
     monkeypatch.setattr(svc, "idle", recording_idle)
     monkeypatch.setattr(Connection, "_reply_now", recording_reply)

@@ -149,3 +149,58 @@ def test_idle_work_is_queued_again_behind_requests_until_it_is_done():
     w.submit(lambda: None).result(10)
     assert events == ["build", "request", "build", "build"]
     w.shutdown()
+
+
+def test_one_idle_step_is_queued_at_a_time():
+    """Every move's answer queues an idle step; while one is queued, another is not (it reads the
+    newest timing when it runs), so requests never wait behind a pile of them."""
+    from wosplan.server.daemon import _queue_idle
+
+    w = WorkerThread("w")
+    release = _gate(w)
+    calls: list[str] = []
+
+    class Svc:
+        id = "fake"
+
+        def idle(self) -> bool:
+            calls.append("idle")
+            return False
+
+    svc = Svc()
+    for _ in range(5):
+        _queue_idle(w, svc)  # type: ignore[arg-type]
+    release.set()
+    w.submit(lambda: None).result(10)
+    assert calls == ["idle"]
+    _queue_idle(w, svc)  # type: ignore[arg-type]  # the step ran: the next answer queues a new one
+    w.submit(lambda: None).result(10)
+    assert calls == ["idle", "idle"]
+    w.shutdown()
+
+
+def test_idle_looks_at_each_neighbour_once_per_timing_even_if_builds_are_evicted():
+    """A structure cache that evicts what idle time built (warm() always builds) must not keep
+    the planning thread building forever: a timing's neighbours are each built once."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from wosplan.service.robot import RobotService
+    from wosplan.service.stream import neighbours
+
+    built: list[bytes] = []
+    hz = 100.0
+    D = np.array([4, 4, 4, 4, 8]) / hz
+    svc = SimpleNamespace(
+        _warm_seed=(D, 4 / hz), _warm_done=set(), _warm_next=(b"", 0), config=SimpleNamespace(control_hz=hz),
+        planner=SimpleNamespace(warm=lambda d: built.append(d.tobytes()) or True),
+    )  # fmt: skip
+    steps = 0
+    while RobotService.idle(svc):  # type: ignore[arg-type]
+        steps += 1
+        assert steps < 50
+    assert built == [d.tobytes() for d in neighbours(D, 4 / hz, hz)]
+    svc._warm_seed = (D, 4 / hz)  # the same timing again: nothing left to build
+    assert RobotService.idle(svc) is False  # type: ignore[arg-type]
+    assert len(built) == steps

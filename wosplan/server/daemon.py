@@ -11,6 +11,7 @@ import functools
 import logging
 import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -293,12 +294,23 @@ def _settle(
         fut.set_result(result)
 
 
+#: Services with an idle step queued: one at a time each (every move's answer queues one; a step
+#: that built something queues the next), so a request waits behind one build at most.
+_idle_queued: weakref.WeakSet[RobotService] = weakref.WeakSet()
+
+
 def _queue_idle(executor: WorkerThread, svc: RobotService) -> None:
-    with contextlib.suppress(RuntimeError):  # the executor shut down meanwhile: nothing to prepare
+    if svc in _idle_queued:
+        return  # the queued step reads the newest timing when it runs
+    _idle_queued.add(svc)
+    try:
         executor.post(functools.partial(_idle, executor, svc))
+    except RuntimeError:  # the executor shut down meanwhile: nothing to prepare
+        _idle_queued.discard(svc)
 
 
 def _idle(executor: WorkerThread, svc: RobotService) -> None:
+    _idle_queued.discard(svc)
     try:
         more = svc.idle()
     except Exception:  # preparation only: a failure must not reach anyone's request

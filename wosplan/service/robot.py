@@ -212,6 +212,7 @@ class RobotService:
         self._latest: str | None = None
         self._warm_seed: tuple[np.ndarray, float] | None = None  # the last stream request's timing
         self._warm_done: set[bytes] = set()  # durations whose neighbours are all built
+        self._warm_next: tuple[bytes, int] = (b"", 0)  # the timing idle() builds for, its next neighbour
         # recent plan times [s]: the realtime switch lead follows them (switch_lead)
         self._plan_times: deque[float] = deque(maxlen=SWITCH_LEAD_WINDOW)
         # metrics
@@ -602,15 +603,21 @@ class RobotService:
         cached. Returns whether it built one (the daemon then queues it again, behind any request)."""
         seed = self._warm_seed
         self._warm_seed = None
-        if seed is None or seed[0].tobytes() in self._warm_done:
+        if seed is None:
+            return False
+        key = seed[0].tobytes()
+        if key in self._warm_done:
             return False  # (a steady stream: answered here without touching numpy)
-        for D in neighbours(seed[0], seed[1], self.config.control_hz):
-            if self.planner.warm(D):
-                self._warm_seed = seed  # the rest next time
+        # each neighbour is looked at once per timing, so an evicted one is not rebuilt endlessly
+        start = self._warm_next[1] if self._warm_next[0] == key else 0
+        near = neighbours(seed[0], seed[1], self.config.control_hz)
+        for i in range(start, len(near)):
+            if self.planner.warm(near[i]):
+                self._warm_seed, self._warm_next = seed, (key, i + 1)  # the rest next time
                 return True
         if len(self._warm_done) >= WARM_DONE_MAX:
             self._warm_done.clear()  # (structures may have been evicted since)
-        self._warm_done.add(seed[0].tobytes())
+        self._warm_done.add(key)
         return False
 
     def _active_latest(self) -> str | None:

@@ -41,7 +41,9 @@ class WorkerThread:
     """One thread (started on the first call) running posted calls in order.
 
     name: the thread's name. A call whose ``token`` is cancelled when its turn comes is skipped, as
-    an executor skips a cancelled future (a client that left before its request started).
+    an executor skips a cancelled future (a client that left before its request started). The
+    thread is a daemon thread: :meth:`shutdown` (``RobotService.close()``) ends it after the calls
+    already posted; at interpreter exit without it, calls not yet run are abandoned.
     """
 
     def __init__(self, name: str) -> None:
@@ -114,21 +116,31 @@ class WorkerThread:
         while True:
             item = get()
             if item is None:
+                break
+            self._call(item)
+            del item
+        # a post that raced shutdown may sit behind the stop mark: its waiter is told
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
                 return
-            token = item.token
-            if token is not None and token.cancelled():
-                continue
-            try:
-                result, exc = item.fn(), None
-            except BaseException as e:
-                result, exc = None, e
-            done = item.done
-            if done is None:
-                if exc is not None and not isinstance(exc, Exception):
-                    log.error("%s: a posted call raised %r", self.name, exc)
-                continue
-            try:
-                done(result, exc)
-            except Exception:
-                log.exception("%s: a done callback failed", self.name)
-            del result, exc, item
+            if item is not None and item.done is not None:
+                item.done(None, CancelledError())
+
+    def _call(self, item: _Item) -> None:
+        token = item.token
+        if token is not None and token.cancelled():
+            return
+        try:
+            result, exc = item.fn(), None
+        except BaseException as e:
+            result, exc = None, e
+        if item.done is None:
+            if exc is not None:  # nobody else will see it
+                log.error("%s: a posted call raised", self.name, exc_info=exc)
+            return
+        try:
+            item.done(result, exc)
+        except Exception:
+            log.exception("%s: a done callback failed", self.name)
