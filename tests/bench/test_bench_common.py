@@ -186,3 +186,32 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
     text = report.render(r)
     assert "2026-01-01 00:00 UTC" in text and r["machine"]["cpu"] in text and "osqp" in text
     assert text.count("\n| ") == len(table) + 1  # the header and one line per figure
+
+
+
+def test_every_timed_step_of_the_request_path_bench_exists_and_is_timed() -> None:
+    """A renamed or moved step breaks this test, not the bench's table (a step left untimed would
+    drop out of it silently); a wrapped step still returns what it returned."""
+    from collections import defaultdict
+
+    import wosplan.server.ws as ws
+    from wosplan.bench import request_path
+
+    labels = [label for label, *_ in request_path.STEPS]
+    assert len(set(labels)) == len(labels)
+    originals = []
+    for _, where, module, path in request_path.STEPS:
+        assert where in ("loop", "robot")
+        owner, name, fn = request_path._target(module, path)
+        assert callable(fn), (module, path)
+        originals.append((owner, name, fn))
+    acc: dict[str, list[float]] = defaultdict(list)
+    try:
+        request_path._install_timers(acc)
+        assert ws.load_object('{"a": 1}', "frame", "{}") == {"a": 1}
+        assert [x >= 0.0 for x in acc["  JSON parse of the frame"]] == [True]
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+    assert ws.load_object('{"b": 2}', "frame", "{}") == {"b": 2}
+    assert len(acc["  JSON parse of the frame"]) == 1  # restored: no longer timed

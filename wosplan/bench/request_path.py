@@ -1,0 +1,167 @@
+"""Where a streamed request's reply time goes: wall time of each step, on the real code path.
+
+A realtime daemon (``wosplan serve``, the default cell) runs as a child process with wall-clock
+timers wrapped around the steps of a WebSocket ``rt-move-cartesian``: on the event loop the frame's
+parse and checks, the payload's validation and the hand-over to the robot's planning thread; on
+that thread the pose parse, the IK, the stream timing, the reservation, the plan and the offer. An
+FR3 stream of :mod:`wosplan.bench.teleop` (the figure-eight, 5 poses 0.04 s apart, ``tail``) runs
+against it, and the bare FastAPI/uvicorn WebSocket echo (:mod:`wosplan.bench.echo`) of the same
+frame at the same rate is measured in the same run. Per step: p50 and p90 [ms] over the stream's
+requests, beside the client's reply time and the echo's. The timers cost a few microseconds each,
+so the steps add up to a little more than without them.
+
+Usage: ``python -m wosplan.bench.request_path [--rate 25] [--form durations|times] [--seconds 5]
+[--json]`` (also ``python benchmarks/bench_request_path.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+__all__ = ["STEPS", "format_text", "main", "run"]
+
+#: The timed steps: (label, where, module, attribute path). "loop": the event loop; "robot": the
+#: robot's planning thread.
+STEPS: tuple[tuple[str, str, str, str], ...] = (
+    ("frame: parse, checks, hand-over (total)", "loop", "wosplan.server.ws", "Connection._handle"),
+    ("  JSON parse of the frame", "loop", "wosplan.server.ws", "load_object"),
+    ("  payload validation (pydantic)", "loop", "wosplan.server.ws", "parse"),
+    ("  hand-over to the planning thread", "loop", "wosplan.server.daemon", "Daemon.submit"),
+    ("move_cartesian (total)", "robot", "wosplan.service.robot", "RobotService.move_cartesian"),
+    ("  pose parse", "robot", "wosplan.kinematics.poses", "PoseCache.parse"),
+    ("  IK", "robot", "wosplan.kinematics.ik", "IKSolver.solve_path"),
+    ("  stream timing", "robot", "wosplan.service.stream", "StreamClock.durations"),
+    ("  stream timing (timestamps)", "robot", "wosplan.service.stream", "StreamClock.times"),
+    ("  switch tick reservation", "robot", "wosplan.dispatch.box", "TrajectoryBox.reserve"),
+    ("  plan", "robot", "wosplan.service.robot", "RobotService._plan_timed_tail"),
+    ("  offer", "robot", "wosplan.dispatch.box", "TrajectoryBox.offer"),
+    ("answer to wire dict", "robot", "wosplan.server.daemon", "move_answer"),
+)
+
+
+def _target(module: str, path: str) -> tuple[Any, str, Callable[..., Any]]:
+    """``(owner, name, function)`` of a step: the module or class holding it."""
+    import importlib
+
+    owner: Any = importlib.import_module(module)
+    *outer, name = path.split(".")
+    for part in outer:
+        owner = getattr(owner, part)
+    return owner, name, getattr(owner, name)
+
+
+def _install_timers(acc: dict[str, list[float]]) -> None:
+    for label, _, module, path in STEPS:
+        owner, name, fn = _target(module, path)
+
+        def timed(*a: Any, _fn: Callable[..., Any] = fn, _label: str = label, **k: Any) -> Any:
+            t = time.perf_counter()
+            try:
+                return _fn(*a, **k)
+            finally:
+                acc[_label].append(time.perf_counter() - t)
+
+        setattr(owner, name, timed)
+
+
+def _serve_traced(out: str, argv: list[str]) -> int:
+    """The child: ``wosplan serve argv`` with the timers; their samples go to ``out`` at exit."""
+    acc: dict[str, list[float]] = defaultdict(list)
+    _install_timers(acc)
+
+    def dump() -> None:
+        with open(out, "w") as f:
+            json.dump(acc, f)
+
+    atexit.register(dump)
+    from wosplan.cli.main import main as cli_main
+
+    sys.argv = ["wosplan", "serve", *argv]
+    return int(cli_main() or 0)
+
+
+def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> dict[str, Any]:
+    """The echo floor, then one traced FR3 stream; ``{"steps", "reply", "echo", ...}`` [ms]."""
+    from wosplan.bench import echo
+    from wosplan.bench._common import Daemon, free_port, serve_child
+    from wosplan.bench.teleop import realtime_stream
+    from wosplan.config import load_cell
+    from wosplan.errors import ValidationError
+    from wosplan.kinematics.model import RobotModel
+
+    if form not in ("durations", "times"):
+        raise ValidationError(f"form must be durations or times, got {form!r}", field="form")
+    model = RobotModel(load_cell().robot("fr3"))
+    floor = echo.run(max(2.0, seconds / 2), rate)["ws"]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "steps.json")
+        port = free_port()
+        serve = ["--host", "127.0.0.1", "--port", str(port), "--clock", "realtime", "--log-level", "warning"]
+        args = ["-m", "wosplan.bench.request_path", "--serve-traced", out, "--", *serve]
+        url = f"http://127.0.0.1:{port}"
+        with serve_child(args, url, name="the traced daemon") as pid:
+            d = Daemon(url, f"ws://127.0.0.1:{port}/v1/ws", pid)
+            realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up, as wosplan bench teleop
+            figs = realtime_stream(d, rate, form, seconds, model, 1)
+            n_stream = figs["reply"]["n"]
+        with open(out) as f:
+            acc = json.load(f)
+    steps = {}
+    for label, where, _, _ in STEPS:
+        v = np.asarray(acc.get(label, [])[-n_stream:]) * 1e3  # the stream's requests, not the warm-up's
+        if v.size:
+            steps[label] = {"where": where, "n": int(v.size), "p50_ms": float(np.median(v)),
+                            "p90_ms": float(np.percentile(v, 90))}  # fmt: skip
+    return {"rate_hz": rate, "form": form, "seconds": seconds, "steps": steps, "reply": figs["reply"],
+            "echo": floor, "plan_p50_ms": figs["plan_p50_ms"]}  # fmt: skip
+
+
+def format_text(r: dict[str, Any]) -> str:
+    """The table of :func:`run`'s result."""
+    echo_p50 = r["echo"]["p50_ms"]
+    lines = [
+        f"FR3 stream, {r['rate_hz']:g} Hz, {r['form']} form, {r['seconds']:g} s: wall time per step [ms]",
+        f"  {'step':<44} {'where':<6} {'p50':>7} {'p90':>7}",
+    ]
+    for label, s in r["steps"].items():
+        lines.append(f"  {label:<44} {s['where']:<6} {s['p50_ms']:7.3f} {s['p90_ms']:7.3f}")
+    rep = r["reply"]
+    lines.append(f"  {'reply at the client':<44} {'':<6} {rep['p50_ms']:7.3f} {rep['p90_ms']:7.3f}")
+    lines.append(
+        f"  {'bare FastAPI/uvicorn echo, same frame and rate':<44} {'':<6} {echo_p50:7.3f} "
+        f"{r['echo']['p90_ms']:7.3f}   (reply p50 = {rep['p50_ms'] / echo_p50:.2f}x the echo's)"
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--serve-traced"]:
+        rest = argv[2:]
+        return _serve_traced(argv[1], rest[1:] if rest[:1] == ["--"] else rest)
+    ap = argparse.ArgumentParser(
+        prog="python -m wosplan.bench.request_path", description=(__doc__ or "").splitlines()[0]
+    )
+    ap.add_argument("--rate", type=float, default=25.0)
+    ap.add_argument("--form", choices=("durations", "times"), default="durations")
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    r = run(args.rate, args.form, args.seconds)
+    print(json.dumps(r, indent=2) if args.json else format_text(r))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
