@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -205,13 +206,28 @@ def test_every_timed_step_of_the_request_path_bench_exists_and_is_timed() -> Non
         owner, name, fn = request_path._target(module, path)
         assert callable(fn), (module, path)
         originals.append((owner, name, fn))
-    acc: dict[str, list[float]] = defaultdict(list)
+    acc: dict[str, list[tuple[float, float]]] = defaultdict(list)
     try:
+        t0 = time.perf_counter()
         request_path._install_timers(acc)
         assert ws.load_object('{"a": 1}', "frame", "{}") == {"a": 1}
-        assert [x >= 0.0 for x in acc["  JSON parse of the frame"]] == [True]
+        ((end, dt),) = acc["  JSON parse of the frame"]
+        assert t0 <= end <= time.perf_counter() and 0.0 <= dt <= end - t0
     finally:
         for owner, name, fn in originals:
             setattr(owner, name, fn)
     assert ws.load_object('{"b": 2}', "frame", "{}") == {"b": 2}
     assert len(acc["  JSON parse of the frame"]) == 1  # restored: no longer timed
+
+
+def test_request_path_table_puts_the_reply_beside_the_echo() -> None:
+    from wosplan.bench.request_path import format_text
+
+    step = {"where": "robot", "n": 3, "p50_ms": 0.2, "p90_ms": 0.3}
+    r = {
+        "rate_hz": 25.0, "form": "durations", "seconds": 5.0, "steps": {"  IK": step},
+        "reply": {"n": 125, "p50_ms": 2.0, "p90_ms": 3.0}, "echo": {"n": 75, "p50_ms": 0.8, "p90_ms": 0.9},
+    }  # fmt: skip
+    text = format_text(r)
+    assert "  IK" in text and "robot" in text
+    assert "reply p50 = 2.50x the echo's" in text

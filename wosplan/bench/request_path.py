@@ -6,9 +6,10 @@ parse and checks, the payload's validation and the hand-over to the robot's plan
 that thread the pose parse, the IK, the stream timing, the reservation, the plan and the offer. An
 FR3 stream of :mod:`wosplan.bench.teleop` (the figure-eight, 5 poses 0.04 s apart, ``tail``) runs
 against it, and the bare FastAPI/uvicorn WebSocket echo (:mod:`wosplan.bench.echo`) of the same
-frame at the same rate is measured in the same run. Per step: p50 and p90 [ms] over the stream's
-requests, beside the client's reply time and the echo's. The timers cost a few microseconds each,
-so the steps add up to a little more than without them.
+frame at the same rate is measured in the same run. Per step: the samples in the stream's window
+(its two moves to the start included), p50 and p90 [ms], beside the client's reply time and the
+echo's. The timers cost a few microseconds each, so the steps add up to a little more than without
+them.
 
 Usage: ``python -m wosplan.bench.request_path [--rate 25] [--form durations|times] [--seconds 5]
 [--json]`` (also ``python benchmarks/bench_request_path.py``).
@@ -61,7 +62,7 @@ def _target(module: str, path: str) -> tuple[Any, str, Callable[..., Any]]:
     return owner, name, getattr(owner, name)
 
 
-def _install_timers(acc: dict[str, list[float]]) -> None:
+def _install_timers(acc: dict[str, list[tuple[float, float]]]) -> None:
     for label, _, module, path in STEPS:
         owner, name, fn = _target(module, path)
 
@@ -70,14 +71,15 @@ def _install_timers(acc: dict[str, list[float]]) -> None:
             try:
                 return _fn(*a, **k)
             finally:
-                acc[_label].append(time.perf_counter() - t)
+                end = time.perf_counter()
+                acc[_label].append((end, end - t))  # (when, how long): the stream's window is cut out
 
         setattr(owner, name, timed)
 
 
 def _serve_traced(out: str, argv: list[str]) -> int:
     """The child: ``wosplan serve argv`` with the timers; their samples go to ``out`` at exit."""
-    acc: dict[str, list[float]] = defaultdict(list)
+    acc: dict[str, list[tuple[float, float]]] = defaultdict(list)
     _install_timers(acc)
 
     def dump() -> None:
@@ -113,13 +115,15 @@ def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> di
         with serve_child(args, url, name="the traced daemon") as pid:
             d = Daemon(url, f"ws://127.0.0.1:{port}/v1/ws", pid)
             realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up, as wosplan bench teleop
+            t0 = time.perf_counter()  # (CLOCK_MONOTONIC: the child's readings are on the same clock)
             figs = realtime_stream(d, rate, form, seconds, model, 1)
-            n_stream = figs["reply"]["n"]
+            t1 = time.perf_counter()
         with open(out) as f:
             acc = json.load(f)
     steps = {}
     for label, where, _, _ in STEPS:
-        v = np.asarray(acc.get(label, [])[-n_stream:]) * 1e3  # the stream's requests, not the warm-up's
+        # the stream's requests only: not the warm-up's, nor the move to the stream's start
+        v = np.asarray([dt for end, dt in acc.get(label, []) if t0 <= end <= t1]) * 1e3
         if v.size:
             steps[label] = {"where": where, "n": int(v.size), "p50_ms": float(np.median(v)),
                             "p90_ms": float(np.percentile(v, 90))}  # fmt: skip
@@ -132,15 +136,17 @@ def format_text(r: dict[str, Any]) -> str:
     echo_p50 = r["echo"]["p50_ms"]
     lines = [
         f"FR3 stream, {r['rate_hz']:g} Hz, {r['form']} form, {r['seconds']:g} s: wall time per step [ms]",
-        f"  {'step':<44} {'where':<6} {'p50':>7} {'p90':>7}",
+        f"  {'step':<44} {'where':<6} {'n':>5} {'p50':>7} {'p90':>7}",
     ]
-    for label, s in r["steps"].items():
-        lines.append(f"  {label:<44} {s['where']:<6} {s['p50_ms']:7.3f} {s['p90_ms']:7.3f}")
+    def row(label: str, where: str, s: dict[str, Any]) -> str:
+        return f"  {label:<44} {where:<6} {s['n']:5d} {s['p50_ms']:7.3f} {s['p90_ms']:7.3f}"
+
+    lines += [row(label, s["where"], s) for label, s in r["steps"].items()]
     rep = r["reply"]
-    lines.append(f"  {'reply at the client':<44} {'':<6} {rep['p50_ms']:7.3f} {rep['p90_ms']:7.3f}")
+    lines.append(row("reply at the client", "", rep))
     lines.append(
-        f"  {'bare FastAPI/uvicorn echo, same frame and rate':<44} {'':<6} {echo_p50:7.3f} "
-        f"{r['echo']['p90_ms']:7.3f}   (reply p50 = {rep['p50_ms'] / echo_p50:.2f}x the echo's)"
+        row("bare FastAPI/uvicorn echo, same frame and rate", "", r["echo"])
+        + f"   (reply p50 = {rep['p50_ms'] / echo_p50:.2f}x the echo's)"
     )
     return "\n".join(lines)
 
