@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from wosplan.config import load_cell
+from wosplan.errors import ValidationError
 from wosplan.service import CellService
 
 
@@ -131,3 +132,55 @@ def test_a_failure_in_the_stream_timing_releases_the_reserved_tick(cell, monkeyp
             fr3.move_joint(target, "reject")
     cell.runtime.runner.advance(0.05, timeout=10)  # the clock is not held
     assert fr3.move_joint(target, "reject").motion_id
+
+
+@pytest.mark.parametrize(
+    ("durations", "culprit", "words"),
+    [
+        ([0.1, 0.2, True], 2, "finite number > 0"),
+        ([0.1, float("nan"), 0.2], 1, "finite number > 0"),
+        ([0.1, 0.2, float("inf")], 2, "finite number > 0"),
+        ([0.1, -0.1, 0.2], 1, "finite number > 0"),
+        ([0.0, 0.1, 0.2], 0, "finite number > 0"),
+        ([0.1, "0.2", 0.2], 1, "finite number > 0"),
+        ([0.1, 0.2, 1e9], 2, "above the cap"),
+    ],
+)
+def test_bad_durations_name_the_first_culprit_and_change_nothing(cell, durations, culprit, words):
+    fr3 = cell.robot("fr3")
+    before = fr3.latest_motion()
+    q = fr3.config.home
+    wps = [(list(q + 0.01 * (i + 1)), d) for i, d in enumerate(durations)]
+    with pytest.raises(ValidationError) as ei:
+        fr3.move_joint(wps, "reject")
+    assert ei.value.details["field"] == f"waypoints[{culprit}].duration" and words in str(ei.value)
+    assert fr3.latest_motion() == before
+
+
+def test_durations_as_ints_or_numpy_floats_are_accepted(cell):
+    fr3 = cell.robot("fr3")
+    q = fr3.config.home
+    r = fr3.move_joint([(list(q + 0.01), 1), (list(q + 0.02), np.float64(0.5))], "stretch")
+    assert r.solution.durations.sum() >= 1.5 - 1e-9
+
+
+@pytest.mark.parametrize(
+    ("offsets", "culprit", "words"),
+    [
+        ([0.5, 0.5, 0.9], 1, "increase strictly"),
+        ([0.5, 0.4, 0.9], 1, "increase strictly"),
+        ([0.5, float("nan"), 0.9], 1, "finite robot-clock time"),
+        ([0.5, 0.7, False], 2, "finite robot-clock time"),
+    ],
+)
+def test_bad_times_name_the_first_culprit_and_change_nothing(cell, offsets, culprit, words):
+    fr3 = cell.robot("fr3")
+    before = fr3.latest_motion()
+    now = cell.now()
+    q = fr3.config.home
+    times = [t if isinstance(t, bool) else now + t for t in offsets]
+    wps = [(list(q + 0.01 * (i + 1)), 0.1) for i in range(len(times))]
+    with pytest.raises(ValidationError) as ei:
+        fr3.move_joint(wps, "reject", times=times)
+    assert ei.value.details["field"] == f"waypoints[{culprit}].time" and words in str(ei.value)
+    assert fr3.latest_motion() == before
