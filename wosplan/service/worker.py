@@ -57,11 +57,13 @@ class WorkerThread:
         """Run ``fn()`` on the thread after every call posted before it, then ``done(result, exc)``
         there (exceptions of ``fn`` go to ``done``, never up the thread). Raises RuntimeError after
         :meth:`shutdown`."""
-        if self._thread is None:
-            self._start()
-        elif self._shutdown:
-            raise RuntimeError(f"{self.name} was shut down")
-        self._queue.put(_Item(fn, done, token))
+        with self._lock:  # (so that no call lands behind the stop mark, where nothing runs it)
+            if self._shutdown:
+                raise RuntimeError(f"{self.name} was shut down")
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+                self._thread.start()
+            self._queue.put(_Item(fn, done, token))
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
         """``fn(*args, **kwargs)`` on the thread, as :meth:`ThreadPoolExecutor.submit` runs it."""
@@ -103,30 +105,11 @@ class WorkerThread:
             thread.join()
 
     # -- internals --------------------------------------------------------------------------------
-    def _start(self) -> None:
-        with self._lock:
-            if self._shutdown:
-                raise RuntimeError(f"{self.name} was shut down")
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-                self._thread.start()
-
     def _run(self) -> None:
         get = self._queue.get
-        while True:
-            item = get()
-            if item is None:
-                break
+        while (item := get()) is not None:
             self._call(item)
             del item
-        # a post that raced shutdown may sit behind the stop mark: its waiter is told
-        while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if item is not None and item.done is not None:
-                item.done(None, CancelledError())
 
     def _call(self, item: _Item) -> None:
         token = item.token
