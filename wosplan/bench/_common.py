@@ -281,11 +281,16 @@ class Daemon:
 
 
 @contextlib.contextmanager
-def spawn_daemon(token: str | None = None, extra_args: Sequence[str] = ()) -> Iterator[Daemon]:
+def spawn_daemon(
+    token: str | None = None,
+    extra_args: Sequence[str] = (),
+    serve: Sequence[str] = ("-m", "wosplan.cli.main", "serve"),
+) -> Iterator[Daemon]:
     """``wosplan serve`` (realtime clock, the default cell) as a child process on a free loopback
-    port, so clients in this process never share its GIL; stopped with SIGINT on exit."""
+    port, so clients in this process never share its GIL; stopped with SIGINT on exit. ``serve``:
+    the python arguments that run ``wosplan serve`` with the options that follow them."""
     port = free_port()
-    args = ["-m", "wosplan.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port),
+    args = [*serve, "--host", "127.0.0.1", "--port", str(port),
             "--clock", "realtime", "--log-level", "warning", *extra_args]  # fmt: skip
     if token:
         args += ["--token", token]

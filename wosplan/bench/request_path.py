@@ -96,7 +96,7 @@ def _serve_traced(out: str, argv: list[str]) -> int:
 def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> dict[str, Any]:
     """The echo floor, then one traced FR3 stream; ``{"steps", "reply", "echo", ...}`` [ms]."""
     from wosplan.bench import echo
-    from wosplan.bench._common import Daemon, free_port, serve_child
+    from wosplan.bench._common import spawn_daemon
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
     from wosplan.errors import ValidationError
@@ -108,12 +108,7 @@ def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> di
     floor = echo.run(max(2.0, seconds / 2), rate)["ws"]
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "steps.json")
-        port = free_port()
-        serve = ["--host", "127.0.0.1", "--port", str(port), "--clock", "realtime", "--log-level", "warning"]
-        args = ["-m", "wosplan.bench.request_path", "--serve-traced", out, "--", *serve]
-        url = f"http://127.0.0.1:{port}"
-        with serve_child(args, url, name="the traced daemon") as pid:
-            d = Daemon(url, f"ws://127.0.0.1:{port}/v1/ws", pid)
+        with spawn_daemon(serve=("-m", "wosplan.bench.request_path", "--serve-traced", out, "--")) as d:
             realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up, as wosplan bench teleop
             t0 = time.perf_counter()  # (CLOCK_MONOTONIC: the child's readings are on the same clock)
             figs = realtime_stream(d, rate, form, seconds, model, 1)

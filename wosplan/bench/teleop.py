@@ -258,24 +258,23 @@ def realtime_stream(
         return out
 
     with httpx.Client(base_url=d.url, timeout=30) as http:
+
+        def move_to(kind: str, waypoint: dict[str, Any], what: str) -> None:
+            body = {"waypoints": [waypoint], "on_infeasible": "stretch"}
+            r = http.post(f"/v1/robots/fr3/rt-move-{kind}", json=body)
+            if r.status_code != 200:
+                raise WosplanError(f"moving fr3 {what}: {r.status_code} {r.text[:300]}")
+            time.sleep(r.json()["duration"] + 0.3)
+
         # every stream from the cell's home: where one ends, the next would start further out
-        q_home = [float(v) for v in model.config.home]
-        back = {"waypoints": [{"q": q_home, "duration": 1.5}], "on_infeasible": "stretch"}
-        r = http.post("/v1/robots/fr3/rt-move-joint", json=back)
-        if r.status_code != 200:
-            raise WosplanError(f"moving fr3 home: {r.status_code} {r.text[:300]}")
-        time.sleep(r.json()["duration"] + 0.3)
+        move_to("joint", {"q": [float(v) for v in model.config.home], "duration": 1.5}, "home")
         home = model.pose_list(np.asarray(http.get("/v1/robots/fr3/state").json()["q_ref"]))
         if index:
             # no pose of an earlier stream (the IK cache starts cold), and the stream still starts
             # where the arm stands, as an operator's does: a first pose millimetres away from a
             # resting arm would be a jump, not teleoperation
             home[0] += 1e-3 * index
-            there = {"waypoints": [{"pose": home, "duration": 0.5}], "on_infeasible": "stretch"}
-            r = http.post("/v1/robots/fr3/rt-move-cartesian", json=there)
-            if r.status_code != 200:
-                raise WosplanError(f"moving fr3 to the stream's start: {r.status_code} {r.text[:300]}")
-            time.sleep(r.json()["duration"] + 0.3)
+            move_to("cartesian", {"pose": home, "duration": 0.5}, "to the stream's start")
         # the robot clock against this process's perf_counter: the midpoint of the quickest of a
         # few round trips (docs/api.md, clock mapping)
         trips = []
