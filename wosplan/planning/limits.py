@@ -75,6 +75,12 @@ class JointLimits:
     def joint_name(self, j: int) -> str:
         return self.names[j] if self.names else f"joint {j}"
 
+    def widened(self, qd0: np.ndarray, qdd0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(v, a)``: v_max and a_max widened to an initial velocity and acceleration beyond them,
+        as the planner's bounds are (a robot that starts marginally out of a limit can be brought
+        back); the reach and breach tests widen the same way, so they never refuse what it plans."""
+        return np.maximum(self.v_max, np.abs(qd0)), np.maximum(self.a_max, np.abs(qdd0))
+
 
 def out_of_reach(limits: JointLimits, init: np.ndarray, W: np.ndarray, D: np.ndarray) -> bool:
     """Whether no trajectory that keeps the velocity and acceleration limits at all times (widened
@@ -93,8 +99,8 @@ def out_of_reach(limits: JointLimits, init: np.ndarray, W: np.ndarray, D: np.nda
         return False
     q0, qd0, qdd0 = init[0], init[1], init[2]
     slack = 1.0 + REACH_RTOL
-    v = np.maximum(limits.v_max, np.abs(qd0)) * slack
-    a = np.maximum(limits.a_max, np.abs(qdd0)) * slack
+    v, a = limits.widened(qd0, qdd0)
+    v, a = v * slack, a * slack
     step = np.abs(np.diff(W[: n + 1], axis=0, prepend=q0[None, :])[:n])
     if (step > v * D[:n, None]).any():
         return True

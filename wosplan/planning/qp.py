@@ -644,8 +644,8 @@ class QPStructure:
         if N < 2 or not self.hull:
             return None
         dr = self.d_ref
-        v = np.maximum(limits.v_max, np.abs(init[1])) * dr
-        a = np.maximum(limits.a_max, np.abs(init[2])) * dr**2
+        v, a = limits.widened(init[1], init[2])
+        v, a = v * dr, a * dr**2
         Xs = X.reshape(N, C, -1)[1:]
         r = dr / self.durations[1:, None]  # d_ref / D_k: scaled d/dt of segment k's s-coefficients
         over = np.maximum(
@@ -739,8 +739,8 @@ class QPStructure:
         else:
             lo_parts = [np.minimum(limits.q_min, q0)]
             hi_parts = [np.maximum(limits.q_max, q0)]
-            v = np.maximum(limits.v_max, np.abs(qd0)) * dr
-            a = np.maximum(limits.a_max, np.abs(qdd0)) * dr**2
+            v, a = limits.widened(qd0, qdd0)
+            v, a = v * dr, a * dr**2
         lo_parts += [-v, -a]
         hi_parts += [v, a]
         if self.with_jerk:
