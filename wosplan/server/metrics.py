@@ -9,6 +9,7 @@ the state frames coalesced / motion events dropped for slow clients.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Iterable, Mapping
@@ -38,10 +39,15 @@ def _esc(value: Any) -> str:
     return str(value).replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
 
 
-def _labels(labels: Mapping[str, Any]) -> str:
-    if not labels:
-        return ""
-    return "{" + ",".join(f'{k}="{_esc(v)}"' for k, v in labels.items()) + "}"
+@functools.lru_cache(maxsize=4096)
+def _label_body(items: tuple[tuple[str, Any], ...]) -> str:
+    """``k="v",...`` of the labels, escaped (the same few label sets recur in every render)."""
+    return ",".join(f'{k}="{_esc(v)}"' for k, v in items)
+
+
+@functools.lru_cache(maxsize=1024)
+def _le(bound: float) -> str:
+    return "+Inf" if math.isinf(bound) else repr(float(bound))
 
 
 def _num(v: float) -> str:
@@ -55,6 +61,10 @@ def _num(v: float) -> str:
 
 
 class _Writer:
+    """The exposition lines. A page polls ``/metrics`` every 2 s on the event loop that serves the
+    robots' requests, so each line is one format of cached label text (a render of the default
+    cell took ~1 ms when every sample escaped its labels)."""
+
     def __init__(self) -> None:
         self.lines: list[str] = []
         self._declared: set[str] = set()
@@ -66,12 +76,16 @@ class _Writer:
             self.lines.append(f"# TYPE {name} {kind}")
 
     def sample(self, name: str, labels: Mapping[str, Any], value: float) -> None:
-        self.lines.append(f"{name}{_labels(labels)} {_num(value)}")
+        body = _label_body(tuple(labels.items())) if labels else ""
+        self.lines.append(f"{name}{{{body}}} {_num(value)}" if body else f"{name} {_num(value)}")
 
     def histogram(self, name: str, labels: Mapping[str, Any], snap: Mapping[str, Any]) -> None:
-        for bound, count in zip(snap["buckets"], snap["counts"], strict=True):
-            le = "+Inf" if math.isinf(bound) else repr(float(bound))
-            self.sample(f"{name}_bucket", {**labels, "le": le}, count)
+        body = _label_body(tuple(labels.items()))
+        head = f"{name}_bucket{{{body}," if body else f"{name}_bucket{{"
+        self.lines.extend(
+            f'{head}le="{_le(bound)}"}} {_num(count)}'
+            for bound, count in zip(snap["buckets"], snap["counts"], strict=True)
+        )
         self.sample(f"{name}_sum", labels, float(snap["sum"]))
         self.sample(f"{name}_count", labels, snap["count"])
 
