@@ -1,11 +1,13 @@
 """WorkerThread: a robot's planning thread runs posted calls in order, hands each outcome to its
 ``done`` callback, skips cancelled calls and never leaves a waiter hanging at shutdown."""
 
+import os
 import threading
 from concurrent.futures import CancelledError, Future
 
 import pytest
 
+from wosplan.dispatch.priority import request_priority
 from wosplan.service.worker import WorkerThread
 
 
@@ -204,3 +206,38 @@ def test_idle_looks_at_each_neighbour_once_per_timing_even_if_builds_are_evicted
     svc._warm_seed = (D, 4 / hz)  # the same timing again: nothing left to build
     assert RobotService.idle(svc) is False  # type: ignore[arg-type]
     assert len(built) == steps
+
+
+def _scheduling() -> tuple[int, int]:
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling")
+def test_a_worker_with_a_priority_runs_fifo_and_what_it_starts_runs_normally() -> None:
+    w = WorkerThread("prio-test", rt_priority=3)
+    try:
+        policy, prio = w.submit(_scheduling).result(timeout=5)
+
+        def child() -> tuple[int, int]:
+            out: list[tuple[int, int]] = []
+            t = threading.Thread(target=lambda: out.append(_scheduling()))
+            t.start()
+            t.join()
+            return out[0]
+
+        child_policy, child_prio = w.submit(child).result(timeout=5)
+    finally:
+        w.shutdown()
+    if policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO:
+        assert prio == 3 and policy & os.SCHED_RESET_ON_FORK
+        assert (child_policy, child_prio) == (os.SCHED_OTHER, 0)
+    else:  # refused by the OS (no CAP_SYS_NICE): normal, as every thread
+        assert (policy, prio) == (os.SCHED_OTHER, 0)
+    assert _scheduling() == (os.SCHED_OTHER, 0)  # the caller's own thread is untouched
+
+
+def test_the_request_path_runs_two_below_the_dispatchers_or_normally() -> None:
+    # (below 3 there is no priority under the physics, one below the dispatchers)
+    assert [request_priority(p) for p in (None, 1, 2, 3, 50, 99)] == [None, None, None, 1, 48, 97]
+    w = WorkerThread("normal")
+    assert w.rt_priority is None

@@ -44,7 +44,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--rt-priority",
         metavar="N",
         type=int,
-        help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads (Linux, needs CAP_SYS_NICE)",
+        help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads; the physics runs at N-1, "
+        "the event loop and planning threads at N-2 (Linux, needs CAP_SYS_NICE)",
     )
     p.add_argument(
         "--cpu-latency",

@@ -5,6 +5,11 @@ loaded machine a normal-priority thread waits behind other processes for millise
 ``SCHED_FIFO`` it preempts them. It needs ``CAP_SYS_NICE`` (or an ``rtprio`` limit): without it the
 request is refused, logged once, and the thread runs at normal priority. Within the process the
 GIL still orders the threads (see the runtime's switch interval).
+
+With ``--rt-priority N`` the dispatchers run at N, a family's own timing thread (the physics, the
+libfranka loop) at N - 1 and the request path (the event loop and each robot's planning thread) at
+:func:`request_priority` (N - 2, from N = 3): a request waits for no other process (a browser showing the
+dashboard on the same cores, a build), but never delays a tick.
 """
 
 from __future__ import annotations
@@ -14,7 +19,13 @@ import logging
 import os
 from collections.abc import Iterator
 
-__all__ = ["RT_PRIORITY_MAX", "RT_PRIORITY_MIN", "apply_realtime_priority", "caller_scheduling_kept"]
+__all__ = [
+    "RT_PRIORITY_MAX",
+    "RT_PRIORITY_MIN",
+    "apply_realtime_priority",
+    "caller_scheduling_kept",
+    "request_priority",
+]
 
 log = logging.getLogger("wosplan.dispatch")
 
@@ -22,11 +33,26 @@ log = logging.getLogger("wosplan.dispatch")
 RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99
 
 
-def apply_realtime_priority(priority: int, what: str) -> str | None:
+#: How far below the dispatchers the request path runs.
+REQUEST_BELOW = 2
+
+
+def request_priority(rt_priority: int | None) -> int | None:
+    """The request path's SCHED_FIFO priority for the cell's ``rt_priority``; None (normal) without
+    one, or when there is no room below the timing threads (N < 3: at an equal FIFO priority a
+    planning thread would hold its core against a waking dispatcher)."""
+    if rt_priority is None or rt_priority - REQUEST_BELOW < RT_PRIORITY_MIN:
+        return None
+    return rt_priority - REQUEST_BELOW
+
+
+def apply_realtime_priority(priority: int, what: str, *, reset_on_fork: bool = False) -> str | None:
     """Give the calling thread ``SCHED_FIFO`` at ``priority`` (1..99).
 
-    what: the thread's role, for the log. Returns None when applied, else why it was not (the
-    thread keeps its normal priority; a warning is logged).
+    what: the thread's role, for the log. reset_on_fork: threads and processes the thread starts
+    later begin at normal priority (``SCHED_RESET_ON_FORK``), for a thread that starts helpers
+    that must not inherit it. Returns None when applied, else why it was not (the thread keeps its
+    normal priority; a warning is logged).
     """
     reason: str | None = None
     if not hasattr(os, "sched_setscheduler"):
@@ -35,7 +61,8 @@ def apply_realtime_priority(priority: int, what: str) -> str | None:
         reason = f"priority {priority} is outside {RT_PRIORITY_MIN}..{RT_PRIORITY_MAX}"
     else:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            flags = os.SCHED_RESET_ON_FORK if reset_on_fork else 0
+            os.sched_setscheduler(0, os.SCHED_FIFO | flags, os.sched_param(priority))
         except PermissionError:
             reason = "permission denied (needs CAP_SYS_NICE or an rtprio limit)"
         except OSError as exc:

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import uvicorn
 
+from wosplan.dispatch.priority import apply_realtime_priority, request_priority
 from wosplan.errors import ServeRefusedError
 from wosplan.server.config import ServerSettings
 
@@ -303,6 +304,9 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             install(app, bridge)
         server = uvicorn.Server(uvicorn_config(app, settings))
         latency = _cpu_latency(settings.cpu_latency)
+        loop_priority = request_priority(settings.rt_priority)
+        if loop_priority is not None:  # this thread runs the event loop: the request path
+            apply_realtime_priority(loop_priority, "event loop", reset_on_fork=True)
         try:
             with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
                 server.run()

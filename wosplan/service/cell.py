@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.driver import Gripper
+from wosplan.dispatch.priority import request_priority
 from wosplan.errors import UnknownRobotError
 from wosplan.planning.blas import limit_blas_threads
 from wosplan.runtime.cell import CellRuntime
@@ -30,7 +31,8 @@ class CellService:
     Args:
         cell: the cell config. clock_mode: ``realtime`` or ``lockstep``. gui: pybullet GUI.
         limits: request caps, shared by all robots. trace_seconds: trace history [s].
-        rt_priority: opt-in SCHED_FIFO priority of the dispatchers. physics: where the pybullet
+        rt_priority: opt-in SCHED_FIFO priority of the dispatchers (the planning threads run
+            below it, :func:`~wosplan.dispatch.priority.request_priority`). physics: where the pybullet
             family's realtime physics runs (``process`` by default, or ``thread``; see CellRuntime).
         runtime_factory: builds the runtime (default :class:`wosplan.runtime.CellRuntime`, whose
             driver families come from the registry); the service never names a driver.
@@ -74,6 +76,7 @@ class CellService:
                     limits=limits,
                     on_motion=self._publish,
                     gripper=self._make_gripper(cfg),
+                    rt_priority=request_priority(rt_priority),
                 )
         except BaseException:
             self.runtime.stop()

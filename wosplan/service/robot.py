@@ -169,7 +169,8 @@ class RobotService:
     Args:
         config: the robot's config. dispatcher, box: its dispatch pair (from the runtime).
         limits: request caps. on_motion: status-change callback (the server's ``motion`` topic).
-        gripper: the robot's gripper controller, or None.
+        gripper: the robot's gripper controller, or None. rt_priority: SCHED_FIFO priority of its
+        planning thread (None: normal; :func:`~wosplan.dispatch.priority.request_priority`).
     """
 
     def __init__(
@@ -181,6 +182,7 @@ class RobotService:
         limits: ServiceLimits | None = None,
         on_motion: MotionEventFn | None = None,
         gripper: Any = None,
+        rt_priority: int | None = None,
     ) -> None:
         self.config = config
         self.id = config.id
@@ -204,7 +206,7 @@ class RobotService:
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
-        self.executor = WorkerThread(f"wosplan-plan-{config.id}")
+        self.executor = WorkerThread(f"wosplan-plan-{config.id}", rt_priority)
         self._ids = itertools.count(1)
         self._motions: OrderedDict[str, MotionRecord] = OrderedDict()
         self._motions_lock = threading.Lock()

@@ -18,6 +18,8 @@ from collections.abc import Callable
 from concurrent.futures import CancelledError, Future
 from typing import Any, Protocol
 
+from wosplan.dispatch.priority import apply_realtime_priority
+
 __all__ = ["DoneFn", "WorkerThread"]
 
 log = logging.getLogger("wosplan.service")
@@ -40,14 +42,17 @@ class _Item:
 class WorkerThread:
     """One thread (started on the first call) running posted calls in order.
 
-    name: the thread's name. A call whose ``token`` is cancelled when its turn comes is skipped, as
-    an executor skips a cancelled future (a client that left before its request started). The
-    thread is a daemon thread: :meth:`shutdown` (``RobotService.close()``) ends it after the calls
-    already posted; at interpreter exit without it, calls not yet run are abandoned.
+    name: the thread's name. rt_priority: its SCHED_FIFO priority (None: normal;
+    :mod:`wosplan.dispatch.priority`), taken when it starts. A call whose ``token`` is cancelled
+    when its turn comes is skipped, as an executor skips a cancelled future (a client that left
+    before its request started). The thread is a daemon thread: :meth:`shutdown`
+    (``RobotService.close()``) ends it after the calls already posted; at interpreter exit without
+    it, calls not yet run are abandoned.
     """
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, rt_priority: int | None = None) -> None:
         self.name = name
+        self.rt_priority = rt_priority
         self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -106,6 +111,8 @@ class WorkerThread:
 
     # -- internals --------------------------------------------------------------------------------
     def _run(self) -> None:
+        if self.rt_priority is not None:
+            apply_realtime_priority(self.rt_priority, self.name, reset_on_fork=True)
         get = self._queue.get
         while (item := get()) is not None:
             self._call(item)
