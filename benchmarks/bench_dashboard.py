@@ -1,8 +1,8 @@
 """What an open dashboard costs the daemon: bytes per second per page, daemon CPU with 0, 1, 5 pages.
 
 Run: ``python benchmarks/bench_dashboard.py [--seconds 10] [--pages 0,1,5] [--rate HZ]``
-or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--nice N|idle]
-[--listeners]``
+or ``python benchmarks/bench_dashboard.py --teleop [--pages 0,1,0,1] [--seconds 5] [--rt-priority N]
+[--nice N|idle] [--listeners]``
 
 A real ``wosplan serve`` (realtime clock, its physics process included) and headless Debian
 chromium pages (``/usr/bin/chromium`` with the flags of tests/ui: WebGL on SwiftShader, compositing
@@ -14,13 +14,15 @@ the same ``--seconds``. The floor is the daemon with no page open, measured in t
 printed as a share of one core and as a ratio to that floor.
 
 ``--teleop`` instead runs the FR3 teleop stream of ``wosplan bench teleop`` with each page count
-open and prints its figures beside the bare echo floor of the same run, with the daemon's and
-chromium's CPU and the load average per row; ``--nice N`` runs chromium at nice N, ``--nice idle``
-at ``SCHED_IDLE`` (roughly a viewer on another machine); ``--listeners`` opens, instead of pages,
-processes subscribed as a page is that draw nothing (the page's traffic without chromium). A page
-count may carry the page's query (``--pages '0,1,1?fps3d=0.01'``), to compare page settings in
-alternating rows of one run; a second table splits chromium's CPU of each row by process and
-thread (:data:`SPLIT`). Needs chromium.
+open and prints its figures beside the bare echo floor of the same run (before any page opens,
+and in each row with its pages open), with the daemon's and chromium's CPU and the load average per
+row; ``--rt-priority N`` runs the daemon with it and the stream's client and the echo server at its
+request path's SCHED_FIFO priority (chromium at normal priority); ``--nice N`` runs chromium at
+nice N, ``--nice idle`` at ``SCHED_IDLE`` (roughly a viewer on another machine); ``--listeners``
+opens, instead of pages, processes subscribed as a page is that draw nothing (the page's traffic
+without chromium). A page count may carry the page's query (``--pages '0,1,1?fps3d=0.01'``), to
+compare page settings in alternating rows of one run; a second table splits chromium's CPU of each
+row by process and thread (:data:`SPLIT`). Needs chromium.
 """
 
 from __future__ import annotations
@@ -39,7 +41,15 @@ from typing import Any
 
 import httpx
 
-from wosplan.bench._common import child_pids, dispatch_metrics, proc_cpu, spawn_daemon, stat_fields
+from wosplan.bench._common import (
+    child_pids,
+    dispatch_metrics,
+    normal_scheduling,
+    proc_cpu,
+    realtime_clients,
+    spawn_daemon,
+    stat_fields,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "ui"))
 from ui_util import CHROMIUM, FLAGS  # the browser tests' chromium and flags
@@ -234,9 +244,11 @@ class Page:
 
 
 def _lower_priority(nice: int | str) -> Any:
+    """The browser's ``preexec_fn``: normal priority (under ``--rt-priority`` this process's threads
+    run at SCHED_FIFO), then ``nice``."""
     if nice == "idle":
         return lambda: os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    return lambda: os.nice(int(nice))
+    return lambda: (normal_scheduling(), os.nice(int(nice)))
 
 
 class Viewer:
@@ -252,7 +264,7 @@ class Viewer:
         args = [CHROMIUM, "--headless", *FLAGS, "--remote-debugging-port=0", f"--user-data-dir={self.dir}",
                 "--window-size=1280,800", "about:blank"]  # fmt: skip
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     preexec_fn=_lower_priority(nice) if nice else None)  # fmt: skip
+                                     preexec_fn=_lower_priority(nice))  # fmt: skip
         port_file, end = Path(self.dir) / "DevToolsActivePort", time.monotonic() + 60
         while not (port_file.exists() and port_file.read_text().strip()):
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -309,7 +321,8 @@ class Listener:
         fd, name = tempfile.mkstemp(prefix="wosplan-listener-")
         os.close(fd)
         self.file = Path(name)
-        self.proc = subprocess.Popen([sys.executable, "-c", _LISTENER, ws_url, str(rate), name])
+        self.proc = subprocess.Popen([sys.executable, "-c", _LISTENER, ws_url, str(rate), name],
+                                     preexec_fn=normal_scheduling)  # fmt: skip
         end = time.monotonic() + 30
         while not self.file.read_text():
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -358,22 +371,37 @@ def row_label(n: int, query: str) -> str:
 
 
 def teleop_with_pages(
-    counts: list[tuple[int, str]], seconds: float, nice: int | str = 0, listeners: float | None = None
+    counts: list[tuple[int, str]],
+    seconds: float,
+    nice: int | str = 0,
+    listeners: float | None = None,
+    rt_priority: int | None = None,
 ) -> int:
     """The teleop stream of ``wosplan bench teleop`` (grid timing, 25 Hz, duration form) with 0, 1,
     ... pages open on the same daemon, beside the bare FastAPI/uvicorn echo of the same run; per
     row the CPU of the daemon (with its physics process) and of every chromium process over the
     stream, and the load average after it. ``listeners``: instead of pages, :class:`Listener`
-    processes with the state topic at this rate [Hz]."""
+    processes with the state topic at this rate [Hz]. ``rt_priority``: the daemon at
+    ``--rt-priority``, the clients and the echo server at its request path's priority, as ``wosplan
+    bench teleop --rt-priority`` (the browser and the listeners at normal priority)."""
+    with realtime_clients(rt_priority) as prio:
+        return _teleop_with_pages(counts, seconds, nice, listeners, (rt_priority, prio))
+
+
+def _teleop_with_pages(
+    counts: list[tuple[int, str]], seconds: float, nice: int | str, listeners: float | None,
+    rt: tuple[int | None, int | None],
+) -> int:  # fmt: skip
     from wosplan.bench import echo
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
     from wosplan.kinematics.model import RobotModel
 
     model = RobotModel(load_cell().robot("fr3"))
-    floor = echo.run(min(seconds, 3.0), 25.0)["ws"]["p50_ms"]
+    echo_s = min(seconds, 3.0)
+    floor = echo.run(echo_s, 25.0, rt[1])["ws"]["p50_ms"]
     rows = []
-    with spawn_daemon() as daemon:
+    with spawn_daemon(extra_args=() if rt[0] is None else ("--rt-priority", str(rt[0]))) as daemon:
         browser = Viewer(nice) if listeners is None else None
         pages: list[Any] = []
         try:
@@ -391,6 +419,8 @@ def teleop_with_pages(
                 (d0, l0), t0 = cpu_seconds(daemon.pid), time.monotonic()
                 figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
                 (d1, l1), t1 = cpu_seconds(daemon.pid), time.monotonic()
+                # the floor under the same load: the pages slow every process, the echo's too
+                figs["echo_p50"] = echo.run(echo_s, 25.0, rt[1])["ws"]["p50_ms"]
                 b1, s1 = browser_cpu(pids), thread_cpu(pids)
                 w1 = page_counts(pages)
                 figs["split"] = cpu_split(s0, s1, t1 - t0)
@@ -411,11 +441,17 @@ def teleop_with_pages(
         prio = ", chromium at SCHED_IDLE"
     if listeners is not None:
         prio = f": listener processes instead (state {listeners:g} Hz + motion, no drawing)"
+    if rt[0] is not None:
+        prio += (f"; daemon at --rt-priority {rt[0]}, the stream's client and the echo server at "
+                 f"SCHED_FIFO {rt[1]}")  # fmt: skip
     print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
-          f"bare echo p50 {floor:.2f} ms in the same run; {os.cpu_count()} cores; CPU over each "
-          f"stream (its homing move included) in % of one core")  # fmt: skip
+          f"bare echo p50 {floor:.2f} ms in the same run before any page opened, and in each row "
+          f"with its pages open (x row echo: the reply's p50 and p99 over that echo's p50); "
+          f"{os.cpu_count()} cores; CPU over each stream (its homing move included) in % of one "
+          f"core")  # fmt: skip
     w = max(5, *(len(n) for n, _ in rows))
-    print(f"{'pages':>{w}}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'reply p99 [ms]':>14}  "
+    print(f"{'pages':>{w}}  {'reply p50 [ms]':>14}  {'x echo':>6}  {'row echo p50':>12}  "
+          f"{'x row echo':>10}  {'reply p99 [ms]':>14}  {'x row echo':>10}  "
           f"{'plan p50 [ms]':>13}  {'stretched':>9}  {'lag [ms]':>8}  {'daemon CPU':>10}  "
           f"{'event loop':>10}  {'chromium CPU':>12}  {'WS frames/s a page':>18}  {'WS kB/s a page':>14}  "
           f"{'load 1 min':>10}")  # fmt: skip
@@ -424,7 +460,9 @@ def teleop_with_pages(
         cpu = (f"{100 * f['daemon_cpu']:>9.0f}%  {100 * f['loop_cpu']:>9.0f}%  "
                f"{100 * f['browser_cpu']:>11.1f}%  {f['ws_frames']:>18.1f}  "
                f"{f['ws_bytes'] / 1e3:>14.1f}")  # fmt: skip
-        print(f"{n:>{w}}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {r['p99_ms']:>14.2f}  "
+        e = f["echo_p50"]
+        print(f"{n:>{w}}  {r['p50_ms']:>14.2f}  {r['p50_ms'] / floor:>6.2f}  {e:>9.2f} ms  "
+              f"{r['p50_ms'] / e:>10.2f}  {r['p99_ms']:>14.2f}  {r['p99_ms'] / e:>10.2f}  "
               f"{f['plan_p50_ms']:>13.2f}  {f['stretched']:>9}  {f['lag_ms']:>8.0f}  {cpu}  "
               f"{f['load']:>10.2f}")  # fmt: skip
     print_split(rows, w)
@@ -456,6 +494,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --teleop: run chromium at this nice value, or 'idle' for SCHED_IDLE "
                     "(a viewer on another machine, roughly); default 0, the daemon's own "
                     "priority")  # fmt: skip
+    ap.add_argument("--rt-priority", type=int, metavar="N",
+                    help="with --teleop: the daemon at --rt-priority N, the stream's client and the "
+                    "echo server at its request path's SCHED_FIFO priority (N - 2), chromium at "
+                    "normal priority (needs CAP_SYS_NICE)")  # fmt: skip
     ap.add_argument("--listeners", action="store_true",
                     help="with --teleop: each page is a process subscribed as the page is (state "
                     "topic at --rate or 10 Hz, motion) that draws nothing: the page's traffic "
@@ -464,7 +506,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = page_rows(args.pages, args.rate)
     if args.teleop:
         listeners = (args.rate or 10.0) if args.listeners else None
-        return teleop_with_pages(counts, args.seconds, args.nice, listeners)
+        return teleop_with_pages(counts, args.seconds, args.nice, listeners, args.rt_priority)
     rows = []
     with spawn_daemon() as daemon:
         url, pid = daemon.url, daemon.pid

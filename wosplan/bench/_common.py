@@ -50,9 +50,11 @@ __all__ = [
     "histogram_text",
     "lateness_delta",
     "machine_info",
+    "normal_scheduling",
     "paced",
     "parse_metrics",
     "proc_cpu",
+    "realtime_clients",
     "robot_config",
     "rss_bytes",
     "script_main",
@@ -224,6 +226,39 @@ SCRUB_ENV = ("WOSPLAN_TOKEN", "WOSPLAN_CLOCK", "WOSPLAN_GUI", "WOSPLAN_HOST", "W
 
 
 @contextlib.contextmanager
+def realtime_clients(rt_priority: int | None) -> Iterator[int | None]:
+    """For a bench of ``wosplan serve --rt-priority N``: this thread, and the threads it starts
+    (the clients' sockets), at ``SCHED_FIFO`` with the daemon's request path
+    (:func:`~wosplan.dispatch.priority.request_priority`), which it yields; restored on exit. The
+    children of :func:`serve_child` start at normal priority and take their own (the daemon from
+    ``--rt-priority``, the echo server from its own option). A no-op that yields None when the
+    request path has no priority (None, or N < 3).
+
+    Raises :class:`WosplanError` when the OS refuses it (no ``CAP_SYS_NICE``)."""
+    from wosplan.dispatch.priority import request_priority
+
+    prio = request_priority(rt_priority)
+    if prio is None:
+        yield None
+        return
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, ValueError) as exc:
+        raise WosplanError(f"--rt-priority {rt_priority}: SCHED_FIFO {prio} refused: {exc}") from exc
+    try:
+        yield prio
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+
+
+def normal_scheduling() -> None:
+    """A child's ``preexec_fn``: start at normal priority, whatever the parent thread's (Linux)."""
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+@contextlib.contextmanager
 def serve_child(
     args: Sequence[str],
     url: str,
@@ -233,13 +268,15 @@ def serve_child(
     timeout: float = 60.0,
 ) -> Iterator[int]:
     """Run ``python args...`` (a server that will listen at ``url``) until ``GET url + health``
-    answers 200; yields its pid. On exit: SIGINT, then kill after 10 s.
+    answers 200; yields its pid. On exit: SIGINT, then kill after 10 s. The child starts at normal
+    priority also under :func:`realtime_clients`.
 
     Raises :class:`WosplanError` with the tail of its stderr if it exits or times out first.
     """
     import httpx
 
     env = {k: v for k, v in os.environ.items() if k not in SCRUB_ENV}
+    raised = hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER
     with tempfile.TemporaryFile(mode="w+b") as errlog:
         proc = subprocess.Popen(
             [sys.executable, *args],
@@ -247,6 +284,7 @@ def serve_child(
             stdout=subprocess.DEVNULL,
             stderr=errlog,
             env=env,
+            preexec_fn=normal_scheduling if raised else None,
         )
         try:
             deadline = time.monotonic() + timeout

@@ -68,9 +68,11 @@ def create_app() -> Any:
     return app
 
 
-def run(seconds: float = 3.0, rate: float = RATE_HZ) -> dict[str, Any]:
+def run(seconds: float = 3.0, rate: float = RATE_HZ, rt_priority: int | None = None) -> dict[str, Any]:
     """Serve the echo app in a child process; time ``seconds`` of WebSocket, then HTTP requests at
-    ``rate`` [Hz]. ``{"ws": summary, "http": summary, "rate_hz", "seconds"}`` (timings [ms])."""
+    ``rate`` [Hz]. ``{"ws": summary, "http": summary, "rate_hz", "seconds"}`` (timings [ms]).
+    rt_priority: the server's event loop at SCHED_FIFO, as a daemon's under ``--rt-priority``
+    (the floor of a bench whose clients run under ``realtime_clients``)."""
     import httpx
     from websockets.sync.client import connect
 
@@ -79,7 +81,10 @@ def run(seconds: float = 3.0, rate: float = RATE_HZ) -> dict[str, Any]:
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     out: dict[str, Any] = {"rate_hz": rate, "seconds": seconds}
-    with serve_child(["-m", "wosplan.bench.echo", "--port", str(port)], url, name="the echo server"):
+    args = ["-m", "wosplan.bench.echo", "--port", str(port)]
+    if rt_priority is not None:
+        args += ["--rt-priority", str(rt_priority)]
+    with serve_child(args, url, name="the echo server"):
         with connect(f"ws://127.0.0.1:{port}/ws", max_size=None) as ws:
             for k in range(10):  # warm-up
                 ws.send(json.dumps(frame(k)))
@@ -152,7 +157,12 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m wosplan.bench.echo", description=__doc__.splitlines()[0])
     p.add_argument("--port", type=int, required=True)
+    p.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority of the event loop")
     args = p.parse_args(argv)
+    if args.rt_priority is not None:
+        from wosplan.dispatch.priority import apply_realtime_priority
+
+        apply_realtime_priority(args.rt_priority, "echo event loop", reset_on_fork=True)
     uvicorn.run(
         create_app(),
         host="127.0.0.1",

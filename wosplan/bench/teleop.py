@@ -322,21 +322,30 @@ def realtime_stream(
 
 
 def run(
-    seconds: float = 5.0, rates: tuple[float, ...] = RATES, cpu_latency: int | None = None
+    seconds: float = 5.0,
+    rates: tuple[float, ...] = RATES,
+    cpu_latency: int | None = None,
+    rt_priority: int | None = None,
 ) -> dict[str, Any]:
     """The echo floor, then both daemons' streams; one JSON-ready dict. ``cpu_latency`` [us]:
-    hold that PM QoS request over the whole run (machine-wide: floor and daemons alike)."""
+    hold that PM QoS request over the whole run (machine-wide: floor and daemons alike).
+    ``rt_priority``: the daemons run with ``--rt-priority`` N, and this process's clients and the
+    echo server's event loop at the daemon's request-path priority (N - 2)."""
+    from wosplan.bench._common import realtime_clients
     from wosplan.runtime.latency import CpuLatencyRequest
 
-    if cpu_latency is None:
-        return _run(seconds, rates, None)
-    with CpuLatencyRequest(cpu_latency) as req:
-        if not req.active:
-            raise WosplanError(f"--cpu-latency {cpu_latency}: {req.reason}")
-        return _run(seconds, rates, cpu_latency)
+    with realtime_clients(rt_priority) as prio:
+        if cpu_latency is None:
+            return _run(seconds, rates, None, rt_priority, prio)
+        with CpuLatencyRequest(cpu_latency) as req:
+            if not req.active:
+                raise WosplanError(f"--cpu-latency {cpu_latency}: {req.reason}")
+            return _run(seconds, rates, cpu_latency, rt_priority, prio)
 
 
-def _run(seconds: float, rates: tuple[float, ...], cpu_latency: int | None) -> dict[str, Any]:
+def _run(
+    seconds: float, rates: tuple[float, ...], cpu_latency: int | None, rt: int | None, client_prio: int | None
+) -> dict[str, Any]:
     from wosplan.bench import echo
     from wosplan.bench._common import machine_info, spawn_daemon
     from wosplan.config import load_cell
@@ -345,10 +354,12 @@ def _run(seconds: float, rates: tuple[float, ...], cpu_latency: int | None) -> d
     model = RobotModel(load_cell().robot("fr3"))
     out: dict[str, Any] = {"machine": machine_info(), "seconds": seconds, "floor": {}, "streams": {}}
     out["cpu_latency_us"] = cpu_latency
+    out["rt_priority"] = rt
     for rate in rates:
-        out["floor"][f"{rate:g}"] = echo.run(min(seconds, 3.0), rate)["ws"]
+        out["floor"][f"{rate:g}"] = echo.run(min(seconds, 3.0), rate, client_prio)["ws"]
+    rt_args = () if rt is None else ("--rt-priority", str(rt))
     for timing in ("grid", "paper"):
-        with spawn_daemon(extra_args=("--stream-timing", timing)) as d:
+        with spawn_daemon(extra_args=("--stream-timing", timing, *rt_args)) as d:
             realtime_stream(d, 25.0, "durations", 0.6, model)  # warm-up
             for rate in rates:
                 for form in ("durations", "times"):
@@ -385,11 +396,16 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 def format_text(r: dict[str, Any]) -> str:
     """One line per stream, beside the echo floor of its rate."""
+    from wosplan.dispatch.priority import request_priority
+
     lines = [
         f"wosplan bench teleop: FR3 rt-move-cartesian streams, {N} x {SPACING:g} s buffer, "
         f"{r['seconds']:g} s each; machine {r['machine']['cpu']} ({r['machine']['cores']} cores); "
         + ("no CPU latency request" if r.get("cpu_latency_us") is None
-           else f"CPU latency request {r['cpu_latency_us']} us held over floor and streams"),
+           else f"CPU latency request {r['cpu_latency_us']} us held over floor and streams")
+        + ("" if r.get("rt_priority") is None
+           else f"; daemons at --rt-priority {r['rt_priority']}, clients and the echo server's "
+           f"loop at SCHED_FIFO {request_priority(r['rt_priority'])}"),
     ]
     for rate, f in r["floor"].items():
         lines.append(f"  echo floor {rate} Hz: WS p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms")
@@ -436,6 +452,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
         help="hold a PM QoS CPU wake-up latency request of US microseconds over the whole run, echo "
         "floor included (what `wosplan serve --cpu-latency` holds; needs /dev/cpu_dma_latency)",
     )
+    p.add_argument(
+        "--rt-priority",
+        metavar="N",
+        type=int,
+        help="run the daemons with --rt-priority N, and the clients and the echo floor's server at "
+        "their request path's SCHED_FIFO priority (N - 2; needs CAP_SYS_NICE)",
+    )
     p.set_defaults(func=run_cli)
     return p
 
@@ -447,7 +470,7 @@ def run_cli(args: argparse.Namespace) -> int:
             figs = figure(args.figure, max(args.seconds, 3.0))
             print(json.dumps(figs, indent=2) if args.json else _figure_text(args.figure, figs))
             return 0
-        r = run(args.seconds, cpu_latency=args.cpu_latency)
+        r = run(args.seconds, cpu_latency=args.cpu_latency, rt_priority=args.rt_priority)
     except WosplanError as exc:
         print(f"wosplan bench teleop: {exc.message}", file=sys.stderr)
         return 2
