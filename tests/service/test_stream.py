@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wosplan.service.stream import MATCH_ATOL, MAX_AHEAD, MAX_LATE, StreamClock
+from wosplan.service.stream import MATCH_ATOL, MAX_AHEAD, MAX_LATE, StreamClock, tick_count
 
 HZ = 100.0
 
@@ -192,3 +192,15 @@ def test_a_request_that_shares_the_running_one_s_waypoints_follows_it_continued_
     assert t.shift is None and t.follows
     assert not clock.durations(_keys(10), np.full(5, 0.04), 104, "m1").follows  # other waypoints
     assert not clock.durations(_keys(1), np.full(5, 0.04), 104, "m2").follows  # another motion runs
+
+
+def test_tick_count_is_the_one_rule_for_what_lies_on_the_grid() -> None:
+    assert tick_count(0.04, 100.0) == 4
+    assert tick_count(0.12, 100.0) == 12  # 0.12 * 100 = 12.000000000000002
+    assert tick_count(0.08 + 4e-9, 100.0) == 8  # within the relative tolerance (x 8 ticks)
+    assert tick_count(0.045, 100.0) is None
+    assert tick_count(0.04 + 2e-7, 100.0) is None
+    assert tick_count(float("nan"), 100.0) is None and tick_count(float("inf"), 100.0) is None
+    clock = StreamClock(100.0)
+    assert clock._whole_ticks(np.array([0.04, 0.12])) == [4, 12]
+    assert clock._whole_ticks(np.array([0.04, 0.045])) is None

@@ -38,7 +38,7 @@ from wosplan.kinematics.poses import PoseCache
 from wosplan.planning import out_of_reach
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
-from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours
+from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours, tick_count
 from wosplan.service.worker import WorkerThread
 
 __all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits", "switch_lead"]
@@ -593,8 +593,8 @@ class RobotService:
         Dd = D[drop:].copy()
         Dd[0] = D[: drop + 1].sum()
         hz = self.config.control_hz
-        ticks = round(Dd[0] * hz)
-        if abs(Dd[0] * hz - ticks) < 1e-6:
+        ticks = tick_count(float(Dd[0]), hz)
+        if ticks is not None:
             Dd[0] = ticks * (1.0 / hz)  # on the grid: the cache's bytes
         return Dd
 

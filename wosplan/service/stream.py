@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MAX_AHEAD", "MAX_LATE", "SLOW", "StreamClock", "StreamTiming", "neighbours"]
+__all__ = ["MAX_AHEAD", "MAX_LATE", "SLOW", "StreamClock", "StreamTiming", "neighbours", "tick_count"]
 
 #: How much later [s] than the continued schedule a request's own durations may put its last
 #: waypoint (counted from its switch tick: the request arrived late). The shared waypoints keep
@@ -50,6 +50,16 @@ SLOW = 0.05
 MATCH_ATOL = 1e-9
 #: Relative tolerance for a duration or time to count as a whole number of ticks.
 _TICK_RTOL = 1e-6
+
+
+def tick_count(d: float, hz: float) -> int | None:
+    """``d`` [s] as whole control periods at ``hz`` [Hz], or None when it is not a whole number of
+    them (to a relative ``_TICK_RTOL``): the one rule for what lies on the control grid."""
+    x = d * hz
+    if not math.isfinite(x) or abs(x) >= 2.0**62:
+        return None  # (the service caps durations far below; as sent, as numpy's check did)
+    k = round(x)  # half to even, as np.rint
+    return k if abs(x - k) <= _TICK_RTOL * max(1.0, x) else None
 
 
 @dataclass(frozen=True)
@@ -164,11 +174,8 @@ class StreamClock:
     def _whole_ticks(self, D: np.ndarray) -> list[int] | None:
         hz, out = self.control_hz, []
         for d in D.tolist():
-            x = d * hz
-            if not math.isfinite(x) or abs(x) >= 2.0**62:
-                return None  # (the service caps durations far below; as sent, as numpy's check did)
-            k = round(x)  # half to even, as np.rint
-            if not abs(x - k) <= _TICK_RTOL * max(1.0, x):
+            k = tick_count(d, hz)
+            if k is None:
                 return None
             out.append(k)
         return out
