@@ -49,3 +49,14 @@ def test_label_values_are_escaped_and_samples_without_labels_have_no_braces() ->
     assert "wosplan_ws_connections 2" in lines
     # rendered twice (cached label text): the same answer
     assert _lines(render([], counters)) == lines
+
+
+def test_equal_keys_of_other_types_keep_their_own_text() -> None:
+    counters = ServerCounters()
+    for robot in (1, 1.0, True):  # one dict key, three label values
+        counters.count(robot, "stop", "ws", "ok")  # type: ignore[arg-type]
+    text = render([], counters)
+    assert 'robot="1",' in text and 'robot="1.0",' not in text  # counted under one key, as before
+    counters = ServerCounters()
+    counters.count(True, "stop", "ws", "ok")  # type: ignore[arg-type]
+    assert 'robot="True",' in render([], counters)

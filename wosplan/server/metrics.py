@@ -39,8 +39,13 @@ def _esc(value: Any) -> str:
     return str(value).replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
 
 
+def _key(labels: Mapping[str, Any]) -> tuple[tuple[str, str], ...]:
+    # the values as text: 1, 1.0 and True are one dict key but three label values
+    return tuple((k, str(v)) for k, v in labels.items())
+
+
 @functools.lru_cache(maxsize=4096)
-def _label_body(items: tuple[tuple[str, Any], ...]) -> str:
+def _label_body(items: tuple[tuple[str, str], ...]) -> str:
     """``k="v",...`` of the labels, escaped (the same few label sets recur in every render)."""
     return ",".join(f'{k}="{_esc(v)}"' for k, v in items)
 
@@ -76,11 +81,11 @@ class _Writer:
             self.lines.append(f"# TYPE {name} {kind}")
 
     def sample(self, name: str, labels: Mapping[str, Any], value: float) -> None:
-        body = _label_body(tuple(labels.items())) if labels else ""
+        body = _label_body(_key(labels)) if labels else ""
         self.lines.append(f"{name}{{{body}}} {_num(value)}" if body else f"{name} {_num(value)}")
 
     def histogram(self, name: str, labels: Mapping[str, Any], snap: Mapping[str, Any]) -> None:
-        body = _label_body(tuple(labels.items()))
+        body = _label_body(_key(labels))
         head = f"{name}_bucket{{{body}," if body else f"{name}_bucket{{"
         self.lines.extend(
             f'{head}le="{_le(bound)}"}} {_num(count)}'
