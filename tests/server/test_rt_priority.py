@@ -1,16 +1,16 @@
-"""``wosplan serve --rt-priority N``: the dispatchers at N, the physics at N - 1, the event loop and
-the planning threads at N - 2, everything else at normal priority (read from /proc for each thread
-of the daemon and its physics process)."""
+"""``wosplan serve --rt-priority N``: the dispatchers at N, the physics at N - 1, the event loop at
+N - 2, the planning threads at N - 3, everything else at normal priority (read from /proc for each
+thread of the daemon and its physics process)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import httpx
 import pytest
 
 from wosplan.bench._common import spawn_daemon
+from wosplan.dispatch.priority import realtime_allowed
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="Linux /proc")
 
@@ -43,13 +43,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _fifo_allowed() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except (PermissionError, OSError, AttributeError):
-        return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return True
 
 
 def test_the_request_path_runs_fifo_below_the_dispatchers() -> None:
@@ -62,13 +55,13 @@ def test_the_request_path_runs_fifo_below_the_dispatchers() -> None:
         threads = _threads(d.pid)
         physics = [t for child in _children(d.pid) for t in _threads(child).values()]
     prios = sorted((policy, prio) for _, policy, prio in threads.values())
-    if not _fifo_allowed():  # no CAP_SYS_NICE: every thread stays normal, the daemon still serves
+    if not realtime_allowed(5):  # refused (no CAP_SYS_NICE, an rtprio limit below 5): all normal
         assert set(prios) == {(SCHED_OTHER, 0)}
         return
     assert threads[d.pid][1:] == (SCHED_FIFO, 3)  # the main thread runs uvicorn's event loop
     fifo = [p for p in prios if p[0] == SCHED_FIFO]
-    # the event loop and fr3's planning thread (the others start on their robot's first request),
-    # one dispatcher thread per robot; every other thread (uvicorn's, libuv's, the grippers', ...)
+    # fr3's planning thread (the others start on their robot's first request), the event loop,
+    # one dispatcher thread per robot; every other thread (asyncio's, libuv's, the grippers', ...)
     # stays normal
-    assert fifo == [(SCHED_FIFO, 3)] * 2 + [(SCHED_FIFO, 5)] * 3, prios
+    assert fifo == [(SCHED_FIFO, 2), (SCHED_FIFO, 3)] + [(SCHED_FIFO, 5)] * 3, prios
     assert (SCHED_FIFO, 4) in {(p, q) for _, p, q in physics}  # the physics process, one below

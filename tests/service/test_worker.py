@@ -7,7 +7,8 @@ from concurrent.futures import CancelledError, Future
 
 import pytest
 
-from wosplan.dispatch.priority import request_priority
+from wosplan.dispatch import priority
+from wosplan.dispatch.priority import realtime_allowed, request_priorities
 from wosplan.service.worker import WorkerThread
 
 
@@ -228,16 +229,28 @@ def test_a_worker_with_a_priority_runs_fifo_and_what_it_starts_runs_normally() -
         child_policy, child_prio = w.submit(child).result(timeout=5)
     finally:
         w.shutdown()
-    if policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO:
-        assert prio == 3 and policy & os.SCHED_RESET_ON_FORK
+    if realtime_allowed(3):
+        assert (policy & ~os.SCHED_RESET_ON_FORK, prio) == (os.SCHED_FIFO, 3)
+        assert policy & os.SCHED_RESET_ON_FORK
         assert (child_policy, child_prio) == (os.SCHED_OTHER, 0)
     else:  # refused by the OS (no CAP_SYS_NICE): normal, as every thread
         assert (policy, prio) == (os.SCHED_OTHER, 0)
     assert _scheduling() == (os.SCHED_OTHER, 0)  # the caller's own thread is untouched
 
 
-def test_the_request_path_runs_two_below_the_dispatchers_or_normally() -> None:
-    # (below 3 there is no priority under the physics, one below the dispatchers)
-    assert [request_priority(p) for p in (None, 1, 2, 3, 50, 99)] == [None, None, None, 1, 48, 97]
-    w = WorkerThread("normal")
-    assert w.rt_priority is None
+def test_the_event_loop_runs_two_and_planning_three_below_the_dispatchers(monkeypatch) -> None:
+    monkeypatch.setattr(priority, "realtime_allowed", lambda p: True)
+    got = [request_priorities(p) for p in (None, 1, 2, 3, 4, 50)]
+    assert got == [(None, None), (None, None), (None, None), (1, None), (2, 1), (48, 47)]
+    # an OS that refuses the dispatchers' own priority: nothing of the request path above them
+    monkeypatch.setattr(priority, "realtime_allowed", lambda p: False)
+    assert request_priorities(50) == (None, None)
+    assert WorkerThread("normal").rt_priority is None
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling")
+def test_the_probe_changes_no_thread() -> None:
+    before = _scheduling()
+    realtime_allowed(5)
+    assert _scheduling() == before
+    assert realtime_allowed(0) is False and realtime_allowed(100) is False

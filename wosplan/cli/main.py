@@ -45,7 +45,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="N",
         type=int,
         help="opt-in SCHED_FIFO priority 1..99 of the dispatcher threads; the physics runs at N-1, "
-        "the event loop and planning threads at N-2 (Linux, needs CAP_SYS_NICE)",
+        "the event loop at N-2 and the planning threads at N-3, where those are 1 or more (Linux, "
+        "needs CAP_SYS_NICE)",
     )
     p.add_argument(
         "--cpu-latency",

@@ -7,9 +7,11 @@ request is refused, logged once, and the thread runs at normal priority. Within 
 GIL still orders the threads (see the runtime's switch interval).
 
 With ``--rt-priority N`` the dispatchers run at N, a family's own timing thread (the physics, the
-libfranka loop) at N - 1 and the request path (the event loop and each robot's planning thread) at
-:func:`request_priority` (N - 2, from N = 3): a request waits for no other process (a browser showing the
-dashboard on the same cores, a build), but never delays a tick.
+libfranka loop) at N - 1, the event loop at N - 2 and each robot's planning thread at N - 3
+(:func:`request_priorities`): a request's work gets a CPU before any normal process (a browser
+showing the dashboard on the same cores, a build) and after every timing thread. The event loop
+is above the planning threads because FIFO threads of one priority never take turns on a core:
+a long plan would hold the loop off the core until it ends.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
 from collections.abc import Iterator
 
 __all__ = [
@@ -24,7 +27,8 @@ __all__ = [
     "RT_PRIORITY_MIN",
     "apply_realtime_priority",
     "caller_scheduling_kept",
-    "request_priority",
+    "realtime_allowed",
+    "request_priorities",
 ]
 
 log = logging.getLogger("wosplan.dispatch")
@@ -33,17 +37,40 @@ log = logging.getLogger("wosplan.dispatch")
 RT_PRIORITY_MIN, RT_PRIORITY_MAX = 1, 99
 
 
-#: How far below the dispatchers the request path runs.
-REQUEST_BELOW = 2
+#: How far below the dispatchers the event loop and the planning threads run.
+LOOP_BELOW, PLANNING_BELOW = 2, 3
 
 
-def request_priority(rt_priority: int | None) -> int | None:
-    """The request path's SCHED_FIFO priority for the cell's ``rt_priority``; None (normal) without
-    one, or when there is no room below the timing threads (N < 3: at an equal FIFO priority a
-    planning thread would hold its core against a waking dispatcher)."""
-    if rt_priority is None or rt_priority - REQUEST_BELOW < RT_PRIORITY_MIN:
-        return None
-    return rt_priority - REQUEST_BELOW
+def realtime_allowed(priority: int) -> bool:
+    """Whether this process may take ``SCHED_FIFO`` at ``priority`` (tried on a thread of its own,
+    which then ends: nothing else changes)."""
+    if not hasattr(os, "sched_setscheduler") or not RT_PRIORITY_MIN <= priority <= RT_PRIORITY_MAX:
+        return False
+    granted: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError:
+            granted.append(False)
+        else:
+            granted.append(True)
+
+    t = threading.Thread(target=probe, name="wosplan-rt-probe")
+    t.start()
+    t.join()
+    return granted[0]
+
+
+def request_priorities(rt_priority: int | None) -> tuple[int | None, int | None]:
+    """``(event loop, planning threads)`` SCHED_FIFO priorities for the cell's ``rt_priority``:
+    N - 2 and N - 3, each None (normal) below 1. Both None without ``rt_priority``, or when the
+    OS would refuse N itself (an ``rtprio`` limit below N): the timing threads then run at normal
+    priority, and the request path must not run above them."""
+    if rt_priority is None or not realtime_allowed(rt_priority):
+        return None, None
+    loop, planning = rt_priority - LOOP_BELOW, rt_priority - PLANNING_BELOW
+    return (loop if loop >= RT_PRIORITY_MIN else None), (planning if planning >= RT_PRIORITY_MIN else None)
 
 
 def apply_realtime_priority(priority: int, what: str, *, reset_on_fork: bool = False) -> str | None:

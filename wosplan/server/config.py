@@ -18,8 +18,8 @@ class ServerSettings(BaseSettings):
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. log_level: Python
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
-    threads (physics one below, the event loop and planning threads two below; Linux, needs
-    CAP_SYS_NICE; refused → normal priority and a warning).
+    threads (physics one below, the event loop two below, the planning threads three below;
+    Linux, needs CAP_SYS_NICE; refused → normal priority and a warning).
     cpu_latency: opt-in Linux PM QoS CPU wake-up latency [us] held while serving (0: CPUs poll
     when idle; :mod:`wosplan.runtime.latency`; needs write access to /dev/cpu_dma_latency, else a
     warning and nothing changes).

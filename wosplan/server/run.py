@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import uvicorn
 
-from wosplan.dispatch.priority import apply_realtime_priority, request_priority
+from wosplan.dispatch.priority import apply_realtime_priority, request_priorities
 from wosplan.errors import ServeRefusedError
 from wosplan.server.config import ServerSettings
 
@@ -192,6 +192,15 @@ class BackgroundServer:
         return f"ws://127.0.0.1:{self.port}/v1/ws"
 
 
+def _raise_event_loop(settings: ServerSettings) -> None:
+    """The calling thread, which is about to run the event loop, at SCHED_FIFO N - 2 under
+    ``rt_priority`` N (:func:`~wosplan.dispatch.priority.request_priorities`). What it starts
+    begins at normal priority."""
+    loop_priority = request_priorities(settings.rt_priority)[0]
+    if loop_priority is not None:
+        apply_realtime_priority(loop_priority, "event loop", reset_on_fork=True)
+
+
 @contextlib.contextmanager
 def serve_in_thread(
     app: object,
@@ -217,6 +226,7 @@ def serve_in_thread(
     exit_code: list[object] = []
 
     def run() -> None:
+        _raise_event_loop(settings)
         # uvicorn ends a failed start-up (the app's lifespan raised, the socket is unusable) with
         # sys.exit(3); in a thread that would be an unhandled exception. Keep the code for the error.
         try:
@@ -304,9 +314,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             install(app, bridge)
         server = uvicorn.Server(uvicorn_config(app, settings))
         latency = _cpu_latency(settings.cpu_latency)
-        loop_priority = request_priority(settings.rt_priority)
-        if loop_priority is not None:  # this thread runs the event loop: the request path
-            apply_realtime_priority(loop_priority, "event loop", reset_on_fork=True)
+        _raise_event_loop(settings)  # this thread runs the event loop
         try:
             with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
                 server.run()

@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.driver import Gripper
-from wosplan.dispatch.priority import request_priority
+from wosplan.dispatch.priority import request_priorities
 from wosplan.errors import UnknownRobotError
 from wosplan.planning.blas import limit_blas_threads
 from wosplan.runtime.cell import CellRuntime
@@ -32,7 +32,7 @@ class CellService:
         cell: the cell config. clock_mode: ``realtime`` or ``lockstep``. gui: pybullet GUI.
         limits: request caps, shared by all robots. trace_seconds: trace history [s].
         rt_priority: opt-in SCHED_FIFO priority of the dispatchers (the planning threads run
-            below it, :func:`~wosplan.dispatch.priority.request_priority`). physics: where the pybullet
+            below it, :func:`~wosplan.dispatch.priority.request_priorities`). physics: where the pybullet
             family's realtime physics runs (``process`` by default, or ``thread``; see CellRuntime).
         runtime_factory: builds the runtime (default :class:`wosplan.runtime.CellRuntime`, whose
             driver families come from the registry); the service never names a driver.
@@ -67,6 +67,7 @@ class CellService:
             physics=physics,
         )
         self.robots: dict[str, RobotService] = {}
+        planning_priority = request_priorities(rt_priority)[1]
         try:
             for cfg in cell.robots:
                 self.robots[cfg.id] = RobotService(
@@ -76,7 +77,7 @@ class CellService:
                     limits=limits,
                     on_motion=self._publish,
                     gripper=self._make_gripper(cfg),
-                    rt_priority=request_priority(rt_priority),
+                    rt_priority=planning_priority,
                 )
         except BaseException:
             self.runtime.stop()

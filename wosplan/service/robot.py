@@ -170,7 +170,7 @@ class RobotService:
         config: the robot's config. dispatcher, box: its dispatch pair (from the runtime).
         limits: request caps. on_motion: status-change callback (the server's ``motion`` topic).
         gripper: the robot's gripper controller, or None. rt_priority: SCHED_FIFO priority of its
-        planning thread (None: normal; :func:`~wosplan.dispatch.priority.request_priority`).
+        planning thread (None: normal; :func:`~wosplan.dispatch.priority.request_priorities`).
     """
 
     def __init__(
