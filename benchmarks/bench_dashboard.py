@@ -17,7 +17,7 @@ printed as a share of one core and as a ratio to that floor.
 open and prints its figures beside the bare echo floor of the same run (before any page opens,
 and in each row with its pages open), with the daemon's and chromium's CPU and the load average per
 row; ``--rt-priority N`` runs the daemon with it and the stream's client and the echo server at its
-request path's SCHED_FIFO priority (chromium at normal priority); ``--nice N`` runs chromium at
+event loop's SCHED_FIFO priority (chromium at normal priority); ``--nice N`` runs chromium at
 nice N, ``--nice idle`` at ``SCHED_IDLE`` (roughly a viewer on another machine); ``--listeners``
 opens, instead of pages, processes subscribed as a page is that draw nothing (the page's traffic
 without chromium). A page count may carry the page's query (``--pages '0,1,1?fps3d=0.01'``), to
@@ -44,7 +44,7 @@ import httpx
 from wosplan.bench._common import (
     child_pids,
     dispatch_metrics,
-    normal_scheduling,
+    normal_priority_here,
     proc_cpu,
     realtime_clients,
     spawn_daemon,
@@ -244,11 +244,9 @@ class Page:
 
 
 def _lower_priority(nice: int | str) -> Any:
-    """The browser's ``preexec_fn``: normal priority (under ``--rt-priority`` this process's threads
-    run at SCHED_FIFO), then ``nice``."""
     if nice == "idle":
         return lambda: os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    return lambda: (normal_scheduling(), os.nice(int(nice)))
+    return lambda: os.nice(int(nice))
 
 
 class Viewer:
@@ -263,8 +261,9 @@ class Viewer:
         self.dir = tempfile.mkdtemp(prefix="wosplan-chromium-")
         args = [CHROMIUM, "--headless", *FLAGS, "--remote-debugging-port=0", f"--user-data-dir={self.dir}",
                 "--window-size=1280,800", "about:blank"]  # fmt: skip
-        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     preexec_fn=_lower_priority(nice))  # fmt: skip
+        with normal_priority_here():  # (under --rt-priority this thread runs at SCHED_FIFO)
+            self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                         preexec_fn=_lower_priority(nice) if nice else None)  # fmt: skip
         port_file, end = Path(self.dir) / "DevToolsActivePort", time.monotonic() + 60
         while not (port_file.exists() and port_file.read_text().strip()):
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -321,8 +320,8 @@ class Listener:
         fd, name = tempfile.mkstemp(prefix="wosplan-listener-")
         os.close(fd)
         self.file = Path(name)
-        self.proc = subprocess.Popen([sys.executable, "-c", _LISTENER, ws_url, str(rate), name],
-                                     preexec_fn=normal_scheduling)  # fmt: skip
+        with normal_priority_here():
+            self.proc = subprocess.Popen([sys.executable, "-c", _LISTENER, ws_url, str(rate), name])
         end = time.monotonic() + 30
         while not self.file.read_text():
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -382,7 +381,7 @@ def teleop_with_pages(
     row the CPU of the daemon (with its physics process) and of every chromium process over the
     stream, and the load average after it. ``listeners``: instead of pages, :class:`Listener`
     processes with the state topic at this rate [Hz]. ``rt_priority``: the daemon at
-    ``--rt-priority``, the clients and the echo server at its request path's priority, as ``wosplan
+    ``--rt-priority``, the clients and the echo server at its event loop's priority, as ``wosplan
     bench teleop --rt-priority`` (the browser and the listeners at normal priority)."""
     with realtime_clients(rt_priority) as prio:
         return _teleop_with_pages(counts, seconds, nice, listeners, (rt_priority, prio))
@@ -419,10 +418,11 @@ def _teleop_with_pages(
                 (d0, l0), t0 = cpu_seconds(daemon.pid), time.monotonic()
                 figs = realtime_stream(daemon, 25.0, "durations", seconds, model, i + 1)
                 (d1, l1), t1 = cpu_seconds(daemon.pid), time.monotonic()
-                # the floor under the same load: the pages slow every process, the echo's too
-                figs["echo_p50"] = echo.run(echo_s, 25.0, rt[1])["ws"]["p50_ms"]
                 b1, s1 = browser_cpu(pids), thread_cpu(pids)
                 w1 = page_counts(pages)
+                # the floor under the same load (the pages slow every process, the echo's too),
+                # after the stream's readings
+                figs["echo_p50"] = echo.run(echo_s, 25.0, rt[1])["ws"]["p50_ms"]
                 figs["split"] = cpu_split(s0, s1, t1 - t0)
                 figs["ws_frames"] = per_page_rate(w0, w1, 1)
                 figs["ws_bytes"] = per_page_rate(w0, w1, 0)
@@ -442,8 +442,8 @@ def _teleop_with_pages(
     if listeners is not None:
         prio = f": listener processes instead (state {listeners:g} Hz + motion, no drawing)"
     if rt[0] is not None:
-        prio += (f"; daemon at --rt-priority {rt[0]}, the stream's client and the echo server at "
-                 f"SCHED_FIFO {rt[1]}")  # fmt: skip
+        clients = "normal priority" if rt[1] is None else f"SCHED_FIFO {rt[1]}"
+        prio += f"; daemon at --rt-priority {rt[0]}, the stream's client and the echo server at {clients}"
     print(f"\nFR3 teleop stream (25 Hz, 5 x 0.04 s, grid timing) with dashboard pages open{prio}; "
           f"bare echo p50 {floor:.2f} ms in the same run before any page opened, and in each row "
           f"with its pages open (x row echo: the reply's p50 and p99 over that echo's p50); "
@@ -496,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
                     "priority")  # fmt: skip
     ap.add_argument("--rt-priority", type=int, metavar="N",
                     help="with --teleop: the daemon at --rt-priority N, the stream's client and the "
-                    "echo server at its request path's SCHED_FIFO priority (N - 2), chromium at "
+                    "echo server at its event loop's SCHED_FIFO priority (N - 2), chromium at "
                     "normal priority (needs CAP_SYS_NICE)")  # fmt: skip
     ap.add_argument("--listeners", action="store_true",
                     help="with --teleop: each page is a process subscribed as the page is (state "

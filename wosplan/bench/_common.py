@@ -50,7 +50,7 @@ __all__ = [
     "histogram_text",
     "lateness_delta",
     "machine_info",
-    "normal_scheduling",
+    "normal_priority_here",
     "paced",
     "parse_metrics",
     "proc_cpu",
@@ -228,16 +228,17 @@ SCRUB_ENV = ("WOSPLAN_TOKEN", "WOSPLAN_CLOCK", "WOSPLAN_GUI", "WOSPLAN_HOST", "W
 @contextlib.contextmanager
 def realtime_clients(rt_priority: int | None) -> Iterator[int | None]:
     """For a bench of ``wosplan serve --rt-priority N``: this thread, and the threads it starts
-    (the clients' sockets), at ``SCHED_FIFO`` with the daemon's request path
-    (:func:`~wosplan.dispatch.priority.request_priority`), which it yields; restored on exit. The
-    children of :func:`serve_child` start at normal priority and take their own (the daemon from
-    ``--rt-priority``, the echo server from its own option). A no-op that yields None when the
-    request path has no priority (None, or N < 3).
+    (the clients' sockets), at ``SCHED_FIFO`` with the daemon's event loop
+    (:func:`~wosplan.dispatch.priority.request_priorities`), which it yields; restored on exit.
+    Children started under :func:`normal_priority_here` (:func:`serve_child` does) begin at
+    normal priority and take their own (the daemon from ``--rt-priority``, the echo server from
+    its own option). A no-op that yields None when the event loop gets no priority (None, N < 3,
+    or N refused by the OS).
 
     Raises :class:`WosplanError` when the OS refuses it (no ``CAP_SYS_NICE``)."""
-    from wosplan.dispatch.priority import request_priority
+    from wosplan.dispatch.priority import request_priorities
 
-    prio = request_priority(rt_priority)
+    prio = request_priorities(rt_priority)[0]
     if prio is None:
         yield None
         return
@@ -252,10 +253,22 @@ def realtime_clients(rt_priority: int | None) -> Iterator[int | None]:
         os.sched_setscheduler(0, before[0], before[1])
 
 
-def normal_scheduling() -> None:
-    """A child's ``preexec_fn``: start at normal priority, whatever the parent thread's (Linux)."""
-    if hasattr(os, "sched_setscheduler"):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+@contextlib.contextmanager
+def normal_priority_here() -> Iterator[None]:
+    """The calling thread at normal priority while the block runs, when it runs at ``SCHED_FIFO``
+    or ``SCHED_RR`` (under :func:`realtime_clients`), so that a process started in the block begins
+    at normal priority; the thread's own scheduling back afterwards."""
+    get = getattr(os, "sched_getscheduler", None)
+    policy = get(0) if get is not None else None
+    if policy is None or policy & ~os.SCHED_RESET_ON_FORK not in (os.SCHED_FIFO, os.SCHED_RR):
+        yield
+        return
+    param = os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
 
 
 @contextlib.contextmanager
@@ -276,16 +289,15 @@ def serve_child(
     import httpx
 
     env = {k: v for k, v in os.environ.items() if k not in SCRUB_ENV}
-    raised = hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER
     with tempfile.TemporaryFile(mode="w+b") as errlog:
-        proc = subprocess.Popen(
-            [sys.executable, *args],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=errlog,
-            env=env,
-            preexec_fn=normal_scheduling if raised else None,
-        )
+        with normal_priority_here():
+            proc = subprocess.Popen(
+                [sys.executable, *args],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=errlog,
+                env=env,
+            )
         try:
             deadline = time.monotonic() + timeout
             while True:

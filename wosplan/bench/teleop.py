@@ -330,7 +330,7 @@ def run(
     """The echo floor, then both daemons' streams; one JSON-ready dict. ``cpu_latency`` [us]:
     hold that PM QoS request over the whole run (machine-wide: floor and daemons alike).
     ``rt_priority``: the daemons run with ``--rt-priority`` N, and this process's clients and the
-    echo server's event loop at the daemon's request-path priority (N - 2)."""
+    echo server's event loop at the daemon's event-loop priority (N - 2)."""
     from wosplan.bench._common import realtime_clients
     from wosplan.runtime.latency import CpuLatencyRequest
 
@@ -354,7 +354,7 @@ def _run(
     model = RobotModel(load_cell().robot("fr3"))
     out: dict[str, Any] = {"machine": machine_info(), "seconds": seconds, "floor": {}, "streams": {}}
     out["cpu_latency_us"] = cpu_latency
-    out["rt_priority"] = rt
+    out["rt_priority"], out["client_priority"] = rt, client_prio
     for rate in rates:
         out["floor"][f"{rate:g}"] = echo.run(min(seconds, 3.0), rate, client_prio)["ws"]
     rt_args = () if rt is None else ("--rt-priority", str(rt))
@@ -396,8 +396,6 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
 
 def format_text(r: dict[str, Any]) -> str:
     """One line per stream, beside the echo floor of its rate."""
-    from wosplan.dispatch.priority import request_priority
-
     lines = [
         f"wosplan bench teleop: FR3 rt-move-cartesian streams, {N} x {SPACING:g} s buffer, "
         f"{r['seconds']:g} s each; machine {r['machine']['cpu']} ({r['machine']['cores']} cores); "
@@ -405,7 +403,8 @@ def format_text(r: dict[str, Any]) -> str:
            else f"CPU latency request {r['cpu_latency_us']} us held over floor and streams")
         + ("" if r.get("rt_priority") is None
            else f"; daemons at --rt-priority {r['rt_priority']}, clients and the echo server's "
-           f"loop at SCHED_FIFO {request_priority(r['rt_priority'])}"),
+           f"loop at " + ("normal priority" if r.get("client_priority") is None
+                          else f"SCHED_FIFO {r['client_priority']}")),
     ]
     for rate, f in r["floor"].items():
         lines.append(f"  echo floor {rate} Hz: WS p50 {f['p50_ms']:.3f} ms, p99 {f['p99_ms']:.3f} ms")
@@ -457,7 +456,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:  # t
         metavar="N",
         type=int,
         help="run the daemons with --rt-priority N, and the clients and the echo floor's server at "
-        "their request path's SCHED_FIFO priority (N - 2; needs CAP_SYS_NICE)",
+        "the daemon's event-loop priority (SCHED_FIFO N - 2; needs CAP_SYS_NICE)",
     )
     p.set_defaults(func=run_cli)
     return p
