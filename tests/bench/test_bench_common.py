@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import ast
 import math
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -231,3 +234,29 @@ def test_request_path_table_puts_the_reply_beside_the_echo() -> None:
     text = format_text(r)
     assert "  IK" in text and "robot" in text
     assert "reply p50 = 2.50x the echo's" in text
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling")
+def test_realtime_clients_raise_this_thread_and_children_start_normal() -> None:
+    from wosplan.bench._common import normal_priority_here, realtime_clients
+    from wosplan.dispatch.priority import request_priorities
+
+    def sched() -> tuple[int, int]:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+    before = sched()
+    want = request_priorities(20)[0]
+    with realtime_clients(20) as prio:
+        assert prio == want
+        inside = sched()
+        with normal_priority_here():
+            lowered = sched()
+            child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                                   capture_output=True, text=True, check=True)  # fmt: skip
+        after_child = sched()
+    assert sched() == before  # restored on exit
+    if want is None:  # the OS refuses SCHED_FIFO here: a no-op
+        assert inside == before
+        return
+    assert inside == (os.SCHED_FIFO, want) and after_child == inside
+    assert lowered == (os.SCHED_OTHER, 0) and int(child.stdout) == os.SCHED_OTHER

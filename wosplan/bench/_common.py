@@ -236,21 +236,17 @@ def realtime_clients(rt_priority: int | None) -> Iterator[int | None]:
     or N refused by the OS).
 
     Raises :class:`WosplanError` when the OS refuses it (no ``CAP_SYS_NICE``)."""
-    from wosplan.dispatch.priority import request_priorities
+    from wosplan.dispatch.priority import apply_realtime_priority, caller_scheduling_kept, request_priorities
 
     prio = request_priorities(rt_priority)[0]
     if prio is None:
         yield None
         return
-    before = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except (OSError, ValueError) as exc:
-        raise WosplanError(f"--rt-priority {rt_priority}: SCHED_FIFO {prio} refused: {exc}") from exc
-    try:
+    with caller_scheduling_kept():
+        why = apply_realtime_priority(prio, "the bench's clients")
+        if why is not None:
+            raise WosplanError(f"--rt-priority {rt_priority}: SCHED_FIFO {prio} refused: {why}")
         yield prio
-    finally:
-        os.sched_setscheduler(0, before[0], before[1])
 
 
 @contextlib.contextmanager
@@ -263,12 +259,11 @@ def normal_priority_here() -> Iterator[None]:
     if policy is None or policy & ~os.SCHED_RESET_ON_FORK not in (os.SCHED_FIFO, os.SCHED_RR):
         yield
         return
-    param = os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    try:
+    from wosplan.dispatch.priority import caller_scheduling_kept
+
+    with caller_scheduling_kept():
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         yield
-    finally:
-        os.sched_setscheduler(0, policy, param)
 
 
 @contextlib.contextmanager
