@@ -275,7 +275,8 @@ def test_quick_looks_end_before_any_search() -> None:
                 sol = planner.solve(init, W, D, policy="tail")
         finally:
             del planner._attempt
-        assert not sol.found and sol.applied != "stretch"
+        assert not sol.found and sol.applied == "none" and sol.tail_extension == 0.0
+        assert np.array_equal(sol.durations, D)  # a failed look reports the request's durations
         assert len(trials) <= most
         assert any(look.qp for look in trials) == (quick == "qp")
     assert planner.tail.quick is None

@@ -337,7 +337,10 @@ class TailPolicy:
             return Outcome(D, first, searches=total)
         if quick == "qp":
             Dk = _with_tail(D, stop.dt, tail_candidates(k_guess, k_max)[0])
-            return Outcome(Dk, solve_at(Dk, QUICK_LOOK), "tail", 1.0, float(Dk[-1] - D[-1]), total + 1)
+            att = solve_at(Dk, QUICK_LOOK)
+            if att.ok:
+                return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total + 1)
+            return Outcome(D, att, searches=total + 1)  # a failed look applied nothing
         att = solve_at(D, QUICK_LOOK)  # the request's own QP
         if att.ok:
             return Outcome(D, att, searches=total)
