@@ -146,6 +146,18 @@ def test_switch_lead_follows_the_plan_times_but_not_one_stall() -> None:
     assert switch_lead([1.0] * 16) == SWITCH_LEAD_MAX
 
 
+def test_retry_lead_doubles_up_to_the_cap_but_always_covers_the_replan() -> None:
+    from wosplan.service.robot import LATE_RETRY_MARGIN, SWITCH_LEAD_MAX, retry_lead
+
+    assert retry_lead(0.004, 0.001) == 0.008  # doubled: more than twice the plan time needs
+    assert retry_lead(0.004, 0.005) == 2 * 0.005 + LATE_RETRY_MARGIN  # the replan's own need
+    lead = 0.004
+    for _ in range(10):
+        lead = retry_lead(lead, 0.001)
+    assert lead == SWITCH_LEAD_MAX  # capped: a retry never starts the motion far later than asked
+    assert retry_lead(SWITCH_LEAD_MAX, 0.04) == 2 * 0.04 + LATE_RETRY_MARGIN  # a slow plan's need wins
+
+
 def test_service_limits_refuse_an_unknown_stream_timing() -> None:
     import pytest
 

@@ -41,7 +41,15 @@ from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours, tick_count
 from wosplan.service.worker import WorkerThread
 
-__all__ = ["MOTION_STATUSES", "MotionRecord", "MoveResult", "RobotService", "ServiceLimits", "switch_lead"]
+__all__ = [
+    "MOTION_STATUSES",
+    "MotionRecord",
+    "MoveResult",
+    "RobotService",
+    "ServiceLimits",
+    "retry_lead",
+    "switch_lead",
+]
 
 log = logging.getLogger("wosplan.service")
 
@@ -54,9 +62,9 @@ _TERMINAL = frozenset(MOTION_STATUSES[1:])
 # SWITCH_LEAD_WINDOW plan times, plus SWITCH_LEAD_MARGIN, within [SWITCH_LEAD_MIN, SWITCH_LEAD_MAX]:
 # a quantile rather than an average, so that one stalled plan (a CPU hiccup) does not push the
 # switch ticks of the next requests far ahead, which would make their first segments short and
-# their plans hard. A plan that missed its tick is retried with max(2 * lead, 2 * dt +
-# LATE_RETRY_MARGIN), at most OFFER_ATTEMPTS times. In lockstep the tick is held while planning,
-# so the lead never matters.
+# their plans hard. A plan that missed its tick is retried with a longer lead (retry_lead), at
+# most OFFER_ATTEMPTS times. In lockstep the tick is held while planning, so the lead never
+# matters.
 SWITCH_LEAD_INITIAL = 0.003
 """[s] lead of the first request."""
 SWITCH_LEAD_MIN = 0.002
@@ -87,6 +95,15 @@ def switch_lead(plan_times: Sequence[float]) -> float:
         return SWITCH_LEAD_INITIAL
     high = recent[int(SWITCH_LEAD_QUANTILE * (len(recent) - 1))]
     return min(SWITCH_LEAD_MAX, max(SWITCH_LEAD_MIN, SWITCH_LEAD_PLANS * high + SWITCH_LEAD_MARGIN))
+
+
+def retry_lead(lead: float, plan_time: float) -> float:
+    """The lead [s] of a retry after a plan of ``plan_time`` [s] missed the tick ``lead`` [s]
+    ahead: doubled, and at least twice the plan time plus LATE_RETRY_MARGIN (the replan and the
+    offer must both fit). The doubling stops at SWITCH_LEAD_MAX, what the plan time needs never."""
+    need = 2.0 * plan_time + LATE_RETRY_MARGIN
+    return max(min(2.0 * lead, SWITCH_LEAD_MAX), need)
+
 
 #: Histogram buckets for IK and planning times [s].
 _TIME_BUCKETS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2, 0.5, 1.0, 5.0)
@@ -509,7 +526,7 @@ class RobotService:
             with self._motions_lock:
                 self._motions.pop(motion_id, None)
             self.late_offers += 1
-            lead = max(2 * lead, 2 * dt + LATE_RETRY_MARGIN)
+            lead = retry_lead(lead, dt)
         else:
             raise SolverError("could not install the plan before its switch tick; the daemon is overloaded")
         if timing is not None and keys is not None:
