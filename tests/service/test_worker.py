@@ -12,6 +12,13 @@ from wosplan.dispatch.priority import realtime_allowed, request_priorities
 from wosplan.service.worker import WorkerThread
 
 
+def _queue_idle():
+    """A daemon's ``_queue_idle`` (it reads nothing of the cell)."""
+    from wosplan.server.daemon import Daemon
+
+    return Daemon(None, token=None, max_body_bytes=1 << 20, max_rate_hz=100.0)._queue_idle  # type: ignore[arg-type]
+
+
 def _gate(worker: WorkerThread) -> threading.Event:
     """Block the worker until the returned event is set (so that later posts queue up)."""
     release, started = threading.Event(), threading.Event()
@@ -125,8 +132,7 @@ def test_idle_work_is_queued_again_behind_requests_until_it_is_done():
     """The daemon's idle-time chain (``_queue_idle``): while ``RobotService.idle()`` says it built
     one and may build more, it is queued again, behind whatever was posted meanwhile, so a request
     waits for one build at most and the rest is built in the same gap."""
-    from wosplan.server.daemon import _queue_idle
-
+    queue_idle = _queue_idle()
     w = WorkerThread("w")
     events: list[str] = []
     request_posted = threading.Event()
@@ -143,7 +149,7 @@ def test_idle_work_is_queued_again_behind_requests_until_it_is_done():
             self.left -= 1
             return self.left > 0
 
-    _queue_idle(w, Svc())  # type: ignore[arg-type]
+    queue_idle(w, Svc())
     assert request_posted.wait(10)
     for _ in range(1000):
         if events.count("build") == 3:
@@ -157,29 +163,32 @@ def test_idle_work_is_queued_again_behind_requests_until_it_is_done():
 def test_one_idle_step_is_queued_at_a_time():
     """Every move's answer queues an idle step; while one is queued, another is not (it reads the
     newest timing when it runs), so requests never wait behind a pile of them."""
-    from wosplan.server.daemon import _queue_idle
-
+    queue_idle = _queue_idle()
     w = WorkerThread("w")
     release = _gate(w)
     calls: list[str] = []
 
     class Svc:
-        id = "fake"
+        def __init__(self, rid: str) -> None:
+            self.id = rid
 
         def idle(self) -> bool:
-            calls.append("idle")
+            calls.append(self.id)
             return False
 
-    svc = Svc()
+    svc, other = Svc("fake"), Svc("other")
     for _ in range(5):
-        _queue_idle(w, svc)  # type: ignore[arg-type]
+        queue_idle(w, svc)
+    queue_idle(w, other)  # another robot's step is its own
     release.set()
     w.submit(lambda: None).result(10)
-    assert calls == ["idle"]
-    _queue_idle(w, svc)  # type: ignore[arg-type]  # the step ran: the next answer queues a new one
+    assert calls == ["fake", "other"]
+    queue_idle(w, svc)  # the step ran: the next answer queues a new one
     w.submit(lambda: None).result(10)
-    assert calls == ["idle", "idle"]
+    assert calls == ["fake", "other", "fake"]
     w.shutdown()
+    queue_idle(w, svc)  # a thread that shut down takes none, and the robot is not left marked
+    assert calls == ["fake", "other", "fake"] and queue_idle.__self__._idle_queued == set()
 
 
 def test_idle_looks_at_each_neighbour_once_per_timing_even_if_builds_are_evicted():

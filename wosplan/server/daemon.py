@@ -11,7 +11,6 @@ import functools
 import logging
 import threading
 import time
-import weakref
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -83,6 +82,10 @@ class Daemon:
         self._motion_lock = threading.Lock()
         self._motion_wake = False  # a publish_motion is scheduled on the loop
         self._state_cache: dict[str, tuple[float, bytes]] = {}
+        # robots with an idle step queued: one at a time each (every move's answer queues one; a
+        # step that built something queues the next), so a request waits behind one build at most
+        self._idle_queued: set[str] = set()
+        self._idle_lock = threading.Lock()
         self.closing = False
         self.ws_connections: set[Any] = set()  # open WebSockets (closed at shutdown)
 
@@ -203,11 +206,35 @@ class Daemon:
         else:  # pragma: no cover - routes only pass the kinds above
             raise ValidationError(f"unknown operation {kind!r}", field="type")
         fut: asyncio.Future[dict[str, Any]] = loop.create_future()
-        idle = svc if kind in ("rt-move-cartesian", "rt-move-joint") else None
+        moves = kind in ("rt-move-cartesian", "rt-move-joint")
+        idle = functools.partial(self._queue_idle, executor, svc) if moves else None
         # one queue put here and one call_soon_threadsafe back: the whole hand-over (WorkerThread)
-        done = functools.partial(_hand_back, loop, functools.partial(_settle, loop, fut, executor, idle))
+        done = functools.partial(_hand_back, loop, functools.partial(_settle, loop, fut, idle))
         executor.post(functools.partial(self._run_operation, fn), done, fut)
         return fut
+
+    def _queue_idle(self, executor: WorkerThread, svc: RobotService) -> None:
+        """Queue one idle-time step of ``svc`` on its thread unless one is queued (loop or thread)."""
+        with self._idle_lock:
+            if svc.id in self._idle_queued:
+                return  # the queued step reads the newest timing when it runs
+            self._idle_queued.add(svc.id)
+        try:
+            executor.post(functools.partial(self._idle, executor, svc))
+        except RuntimeError:  # the executor shut down meanwhile: nothing to prepare
+            with self._idle_lock:
+                self._idle_queued.discard(svc.id)
+
+    def _idle(self, executor: WorkerThread, svc: RobotService) -> None:
+        with self._idle_lock:
+            self._idle_queued.discard(svc.id)
+        try:
+            more = svc.idle()
+        except Exception:  # preparation only: a failure must not reach anyone's request
+            log.exception("idle-time preparation failed for %s", svc.id)
+            return
+        if more:  # one build per turn: a request that arrives meanwhile waits for one build at most
+            self._queue_idle(executor, svc)
 
     def record(
         self,
@@ -275,15 +302,14 @@ def _hand_back(loop: asyncio.AbstractEventLoop, settle: Callable[..., None], res
 def _settle(
     loop: asyncio.AbstractEventLoop,
     fut: asyncio.Future[Any],
-    executor: WorkerThread,
-    idle: RobotService | None,
+    idle: Callable[[], None] | None,
     result: Any,
     exc: BaseException | None,
 ) -> None:
     if idle is not None:
         # Idle work holds the GIL in switch-interval slices, and this loop still has to send the
         # answer (a few loop iterations): queue it a little later, not behind the move itself.
-        loop.call_later(IDLE_AFTER_S, _queue_idle, executor, idle)
+        loop.call_later(IDLE_AFTER_S, idle)
     if fut.done():  # cancelled: the client went away
         return
     if isinstance(exc, concurrent.futures.CancelledError):
@@ -292,29 +318,3 @@ def _settle(
         fut.set_exception(exc)
     else:
         fut.set_result(result)
-
-
-#: Services with an idle step queued: one at a time each (every move's answer queues one; a step
-#: that built something queues the next), so a request waits behind one build at most.
-_idle_queued: weakref.WeakSet[RobotService] = weakref.WeakSet()
-
-
-def _queue_idle(executor: WorkerThread, svc: RobotService) -> None:
-    if svc in _idle_queued:
-        return  # the queued step reads the newest timing when it runs
-    _idle_queued.add(svc)
-    try:
-        executor.post(functools.partial(_idle, executor, svc))
-    except RuntimeError:  # the executor shut down meanwhile: nothing to prepare
-        _idle_queued.discard(svc)
-
-
-def _idle(executor: WorkerThread, svc: RobotService) -> None:
-    _idle_queued.discard(svc)
-    try:
-        more = svc.idle()
-    except Exception:  # preparation only: a failure must not reach anyone's request
-        log.exception("idle-time preparation failed for %s", svc.id)
-        return
-    if more:  # one build per turn: a request that arrives meanwhile waits for one build at most
-        _queue_idle(executor, svc)
