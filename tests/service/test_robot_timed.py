@@ -184,3 +184,28 @@ def test_bad_times_name_the_first_culprit_and_change_nothing(cell, offsets, culp
         fr3.move_joint(wps, "reject", times=times)
     assert ei.value.details["field"] == f"waypoints[{culprit}].time" and words in str(ei.value)
     assert fr3.latest_motion() == before
+
+
+def test_finished_motion_records_beyond_the_cap_are_forgotten_oldest_first():
+    """``ServiceLimits.motions_kept``: past the cap, each new motion forgets the oldest finished
+    record; the active motion is never forgotten, and the newest records stay queryable."""
+    from wosplan.service.robot import ServiceLimits
+
+    c = CellService(load_cell(), clock_mode="lockstep", limits=ServiceLimits(motions_kept=4))
+    try:
+        c.start(paused=True)
+        fr3 = c.robot("fr3")
+        home = np.asarray(fr3.config.home)
+        ids = []
+        for k in range(7):  # each preempts the one before (the clock is paused: none finishes)
+            q = (home + 0.01 * (k + 1)).tolist()
+            ids.append(fr3.move_joint([(q, 0.5)], "stretch").motion_id)
+        assert [fr3.motion(m) is None for m in ids] == [True] * 3 + [False] * 4
+        assert fr3.motion(ids[-1]).status == "active"
+        assert all(fr3.motion(m).status == "preempted" for m in ids[3:-1])
+        with fr3._motions_lock:
+            fr3._motions[ids[3]].status = "active"  # (a record not finished yet is kept)
+        ids.append(fr3.move_joint([(home.tolist(), 0.5)], "stretch").motion_id)
+        assert fr3.motion(ids[3]) is not None and fr3.motion(ids[4]) is None
+    finally:
+        c.stop()

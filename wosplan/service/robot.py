@@ -649,9 +649,13 @@ class RobotService:
             return mid if rec is not None and rec.status == "active" else None
 
     def _trim(self) -> None:
+        """Forget the oldest finished records beyond ``motions_kept`` (under the motions lock)."""
         excess = len(self._motions) - self.limits.motions_kept
         if excess > 0:
-            for mid in [m.id for m in self._motions.values() if m.status in _TERMINAL][:excess]:
+            # oldest first, and the scan stops at the excess: a stream past the cap would otherwise
+            # walk every kept record on each request
+            done = (mid for mid, m in self._motions.items() if m.status in _TERMINAL)
+            for mid in list(itertools.islice(done, excess)):
                 del self._motions[mid]
 
     # -- dispatcher events ---------------------------------------------------------------------
