@@ -310,3 +310,40 @@ def test_rejected_requests_leave_the_active_motion_untouched(server):
     assert rec["status"] == "succeeded"  # never preempted by a rejected request
     assert server.state()["motion"]["id"] == ans["motion_id"]
     assert server.ok("GET", "/healthz") == {"status": "ok"}
+
+
+def test_what_clients_choose_never_becomes_a_metrics_label(server, caplog):
+    """Unknown robot ids (HTTP path, WebSocket frame) and paths no route matches are counted
+    under fixed labels: however many different ones clients send, /metrics does not grow, and
+    the access log still names what was sent."""
+    import logging
+
+    def request_lines() -> list[str]:
+        text = server.get("/metrics").text
+        names = ("wosplan_requests_total", "wosplan_errors_total")
+        return [ln for ln in text.splitlines() if ln.startswith(names)]
+
+    def burst(tag: str) -> None:
+        for i in range(20):
+            assert server.get(f"/nope/{tag}{i}").status_code == 404
+            assert server.get(f"/v1/robots/{tag}{i}/state").status_code == 404
+        with connect(server.ws_url) as ws:
+            for i in range(20):
+                ws.send(json.dumps({"id": i, "robot_id": f"{tag}{i}", "type": "get-state"}))
+                assert json.loads(ws.recv())["error"]["code"] == "unknown_robot"
+
+    request_lines()  # (the /metrics route's own counter exists from here on)
+    burst("a")
+    before = request_lines()
+    with caplog.at_level(logging.INFO, logger="wosplan.access"):
+        burst("b")
+    after = request_lines()
+    assert len(after) == len(before)  # the same counters, counted up: no label per id or path
+    assert not any("b1" in ln or "/nope" in ln for ln in after)
+    assert any('type="no_route"' in ln and 'outcome="not_found"' in ln for ln in after)
+    def total(lines: list[str]) -> float:
+        return sum(float(ln.rsplit(" ", 1)[1]) for ln in lines)
+
+    assert total(after) > total(before)
+    logged = caplog.text
+    assert "path=/nope/b3" in logged and "robot=b7" in logged  # the log keeps what was sent

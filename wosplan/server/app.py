@@ -90,6 +90,7 @@ class AccessLogMiddleware:
         t0 = time.perf_counter()
         info: dict[str, Any] = {}
         scope["wosplan"] = info
+        root = scope.get("root_path", "")
         tracker = ResponseTracker(send)
         try:
             await self.app(scope, receive, tracker)
@@ -97,13 +98,20 @@ class AccessLogMiddleware:
             status = tracker.status or 500
             path = scope.get("path", "")
             if path != "/healthz":
-                route = scope.get("route")
-                kind = getattr(route, "name", None) or f"{scope.get('method')} {path}"
+                # the counter's type: the route's name, the mount a file came from, else no_route
+                # (never the client's path: each new one would be a new counter, kept forever)
+                kind = getattr(scope.get("route"), "name", None)
+                mount = scope.get("root_path", "")
+                if kind is None and mount != root:
+                    kind = f"static {mount[len(root):]}"
                 robot = (scope.get("path_params") or {}).get("robot_id")
                 outcome = info.get("outcome") or (
                     "ok" if status < 400 else self._STATUS_CODES.get(status, f"http_{status}")
                 )
-                self.daemon.record(robot, kind, "http", outcome, t0, info.get("result"), status)
+                self.daemon.record(
+                    robot, kind or "no_route", "http", outcome, t0, info.get("result"), status,
+                    path=None if kind and mount == root else path,
+                )  # fmt: skip
 
 
 def _mark(request: Request, outcome: str, result: dict[str, Any] | None = None) -> None:

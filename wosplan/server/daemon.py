@@ -245,12 +245,22 @@ class Daemon:
         t0: float,
         result: dict[str, Any] | None = None,
         status: int | None = None,
+        path: str | None = None,
     ) -> None:
-        """Count and log one request (one structured ``key=value`` line on ``wosplan.access``)."""
-        self.counters.count(robot_id, kind, transport, outcome)
+        """Count and log one request (one structured ``key=value`` line on ``wosplan.access``).
+
+        ``kind`` must come from a fixed set (a route's name, a message type); what a client chose
+        freely goes to the log only (``path``: an HTTP path no route matched). A robot id the cell
+        does not know is counted without a robot: every counter label stays within what the
+        daemon serves, however many different ids or paths clients send."""
+        known = robot_id if robot_id is not None and robot_id in self.cell.robots else None
+        self.counters.count(known, kind, transport, outcome)
         if not access_log.isEnabledFor(logging.INFO):
             return
-        parts = [f"robot={robot_id or '-'}", f"type={kind}", f"transport={transport}", f"outcome={outcome}"]
+        parts = [f"robot={_loggable(robot_id)}", f"type={kind}", f"transport={transport}"]
+        parts.append(f"outcome={outcome}")
+        if path is not None:
+            parts.append(f"path={_loggable(path)}")
         if status is not None:
             parts.append(f"status={status}")
         parts.append(f"ms={(time.perf_counter() - t0) * 1e3:.3f}")
@@ -287,6 +297,15 @@ class Daemon:
         """Shut the server's own executors down (joins their threads)."""
         for ex in (self.query_executor, self.sim_executor, *self._gripper_executors.values()):
             ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _loggable(value: str | None, cap: int = 80) -> str:
+    """A client's string for one log field: ``-`` for none, its repr when it is not plain text,
+    cut at ``cap`` characters (a frame may carry a megabyte of robot id)."""
+    if value is None:
+        return "-"
+    text = value if value.isprintable() and " " not in value else repr(value)
+    return text if len(text) <= cap else text[:cap] + "..."
 
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
