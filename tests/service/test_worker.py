@@ -8,7 +8,7 @@ from concurrent.futures import CancelledError, Future
 import pytest
 
 from wosplan.dispatch import priority
-from wosplan.dispatch.priority import realtime_allowed, request_priorities
+from wosplan.dispatch.priority import realtime_allowed, request_priorities, timing_priority
 from wosplan.service.worker import WorkerThread
 
 
@@ -255,6 +255,10 @@ def test_the_event_loop_runs_two_and_planning_three_below_the_dispatchers(monkey
     monkeypatch.setattr(priority, "realtime_allowed", lambda p: False)
     assert request_priorities(50) == (None, None)
     assert WorkerThread("normal").rt_priority is None
+
+
+def test_a_family_timing_thread_runs_one_below_the_dispatchers_and_never_normal() -> None:
+    assert [timing_priority(p) for p in (None, 1, 2, 50)] == [None, 1, 1, 49]
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling")

@@ -29,6 +29,7 @@ __all__ = [
     "caller_scheduling_kept",
     "realtime_allowed",
     "request_priorities",
+    "timing_priority",
 ]
 
 log = logging.getLogger("wosplan.dispatch")
@@ -60,6 +61,13 @@ def realtime_allowed(priority: int) -> bool:
     t.start()
     t.join()
     return granted[0]
+
+
+def timing_priority(rt_priority: int | None) -> int | None:
+    """A driver family's own timing thread (the physics, the libfranka loop) for the cell's
+    ``rt_priority``: N - 1, but never below 1, so with N = 1 it shares the dispatchers' level
+    rather than drop to normal (a 1 kHz loop at normal priority misses its cycles under load)."""
+    return None if rt_priority is None else max(RT_PRIORITY_MIN, rt_priority - 1)
 
 
 def request_priorities(rt_priority: int | None) -> tuple[int | None, int | None]:

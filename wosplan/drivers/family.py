@@ -15,6 +15,7 @@ import numpy as np
 from wosplan.config.loader import ConfigTable
 from wosplan.config.schema import CellConfig, DriverConfig, PIDGains, RobotConfig
 from wosplan.dispatch.driver import DriverFamily, DriverGroup, FamilyContext, Gripper
+from wosplan.dispatch.priority import timing_priority
 from wosplan.errors import ValidationError
 
 __all__ = ["PhysicsMode", "PybulletFamily", "PybulletGroup", "resolve_physics"]
@@ -77,7 +78,7 @@ class PybulletGroup(DriverGroup):
         self.cell = cell
         self.world = None
         self.sim = None
-        prio = None if context.rt_priority is None else max(1, context.rt_priority - 1)  # physics one below
+        prio = timing_priority(context.rt_priority)
         try:
             if self.physics == "process":
                 from wosplan.drivers.process import SimProcess

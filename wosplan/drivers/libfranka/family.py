@@ -26,6 +26,7 @@ from typing import Any
 from wosplan.config.loader import ConfigTable
 from wosplan.config.schema import DriverConfig, RobotConfig
 from wosplan.dispatch.driver import DriverFamily, DriverGroup, FamilyContext, Gripper
+from wosplan.dispatch.priority import timing_priority
 from wosplan.drivers.libfranka.driver import MAX_LAG
 from wosplan.errors import ConfigError, DriverError
 
@@ -56,7 +57,7 @@ class LibfrankaGroup(DriverGroup):
 
         self.pf = pf
         self.configs = {cfg.id: cfg for cfg in context.robots}
-        prio = None if context.rt_priority is None else max(1, context.rt_priority - 1)
+        prio = timing_priority(context.rt_priority)
         try:
             for cfg in context.robots:
                 opts = cfg.driver.options
