@@ -327,10 +327,16 @@ def test_what_clients_choose_never_becomes_a_metrics_label(server, caplog):
         for i in range(20):
             assert server.get(f"/nope/{tag}{i}").status_code == 404
             assert server.get(f"/v1/robots/{tag}{i}/state").status_code == 404
+            assert server.get(f"/ui/{tag}{i}.js").status_code == 404  # under the dashboard's mount
         with connect(server.ws_url) as ws:
             for i in range(20):
                 ws.send(json.dumps({"id": i, "robot_id": f"{tag}{i}", "type": "get-state"}))
                 assert json.loads(ws.recv())["error"]["code"] == "unknown_robot"
+            ws.send(json.dumps({"id": 0, "robot_id": f"{tag} spaced " + "x" * 200, "type": "get-state"}))
+            assert json.loads(ws.recv())["error"]["code"] == "unknown_robot"
+
+    def total(lines: list[str]) -> float:
+        return sum(float(ln.rsplit(" ", 1)[1]) for ln in lines)
 
     request_lines()  # (the /metrics route's own counter exists from here on)
     burst("a")
@@ -339,11 +345,12 @@ def test_what_clients_choose_never_becomes_a_metrics_label(server, caplog):
         burst("b")
     after = request_lines()
     assert len(after) == len(before)  # the same counters, counted up: no label per id or path
-    assert not any("b1" in ln or "/nope" in ln for ln in after)
+    assert not any("b1" in ln or "/nope" in ln or "spaced" in ln for ln in after)
     assert any('type="no_route"' in ln and 'outcome="not_found"' in ln for ln in after)
-    def total(lines: list[str]) -> float:
-        return sum(float(ln.rsplit(" ", 1)[1]) for ln in lines)
-
+    assert any('type="static:/ui"' in ln and 'outcome="not_found"' in ln for ln in after)
     assert total(after) > total(before)
     logged = caplog.text
-    assert "path=/nope/b3" in logged and "robot=b7" in logged  # the log keeps what was sent
+    # the log keeps what was sent: a value with a space as its repr, one field, cut at 80 characters
+    assert "path=/nope/b3" in logged and "path=/ui/b4.js" in logged and "robot=b7" in logged
+    line = next(ln for ln in logged.splitlines() if "spaced" in ln)
+    assert "robot='b spaced xxx" in line and "x" * 90 not in line and "type=get-state" in line

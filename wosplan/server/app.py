@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 
 from fastapi import APIRouter, FastAPI, Query, Request
 from starlette.responses import Response
+from starlette.routing import Mount
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from wosplan.errors import ClockModeError, UnknownMotionError
@@ -97,21 +98,26 @@ class AccessLogMiddleware:
         finally:
             status = tracker.status or 500
             path = scope.get("path", "")
-            if path != "/healthz":
-                # the counter's type: the route's name, the mount a file came from, else no_route
-                # (never the client's path: each new one would be a new counter, kept forever)
-                kind = getattr(scope.get("route"), "name", None)
-                mount = scope.get("root_path", "")
-                if kind is None and mount != root:
-                    kind = f"static {mount[len(root):]}"
+            if path[len(root) :] != "/healthz":
+                kind, logged = self._kind(scope, root)
                 robot = (scope.get("path_params") or {}).get("robot_id")
                 outcome = info.get("outcome") or (
                     "ok" if status < 400 else self._STATUS_CODES.get(status, f"http_{status}")
                 )
-                self.daemon.record(
-                    robot, kind or "no_route", "http", outcome, t0, info.get("result"), status,
-                    path=None if kind and mount == root else path,
-                )  # fmt: skip
+                result = info.get("result")
+                self.daemon.record(robot, kind, "http", outcome, t0, result, status, path if logged else None)
+
+    @staticmethod
+    def _kind(scope: Scope, root: str) -> tuple[str, bool]:
+        """The counter's type of a request, and whether the log should name its path: the route's
+        name, ``static:<mount>`` for a file under a mount, else ``no_route``. Never the client's
+        path: each new one would be a new counter, kept for the daemon's life."""
+        route = scope.get("route")
+        mount = route.path if isinstance(route, Mount) else scope.get("root_path", "")[len(root) :]
+        if mount:
+            return f"static:{mount}", True
+        name = getattr(route, "name", None)
+        return (name, False) if name else ("no_route", True)
 
 
 def _mark(request: Request, outcome: str, result: dict[str, Any] | None = None) -> None:

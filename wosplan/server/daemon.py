@@ -253,7 +253,7 @@ class Daemon:
         freely goes to the log only (``path``: an HTTP path no route matched). A robot id the cell
         does not know is counted without a robot: every counter label stays within what the
         daemon serves, however many different ids or paths clients send."""
-        known = robot_id if robot_id is not None and robot_id in self.cell.robots else None
+        known = robot_id if isinstance(robot_id, str) and robot_id in self.cell.robots else None
         self.counters.count(known, kind, transport, outcome)
         if not access_log.isEnabledFor(logging.INFO):
             return
@@ -299,11 +299,13 @@ class Daemon:
             ex.shutdown(wait=True, cancel_futures=True)
 
 
-def _loggable(value: str | None, cap: int = 80) -> str:
+def _loggable(value: object, cap: int = 80) -> str:
     """A client's string for one log field: ``-`` for none, its repr when it is not plain text,
     cut at ``cap`` characters (a frame may carry a megabyte of robot id)."""
     if value is None:
         return "-"
+    if not isinstance(value, str):
+        value = repr(value)
     text = value if value.isprintable() and " " not in value else repr(value)
     return text if len(text) <= cap else text[:cap] + "..."
 

@@ -573,13 +573,12 @@ class MqttBridge:
                 if reply is None:
                     raise _DroppedError(exc) from None
                 self._publish_reply(reply, corr, err_frame(rid, exc))
-                known = robot_id if robot_id in daemon.cell.robots else None
-                daemon.record(known, kind, "mqtt", exc.code, t0)
+                daemon.record(robot_id, kind, "mqtt", exc.code, t0)  # (an unknown id: no robot label)
                 return
         except _DroppedError as dropped:
             exc = dropped.args[0]
             self._drop(topic, exc)
-            daemon.record(None, kind, "mqtt", exc.code, t0)
+            daemon.record(robot_id, kind, "mqtt", exc.code, t0)
             return
         if entry is not None:  # a redelivered request: answer it, never run it again
             self.duplicates += 1
