@@ -156,6 +156,7 @@ def test_retry_lead_doubles_up_to_the_cap_but_always_covers_the_replan() -> None
         lead = retry_lead(lead, 0.001)
     assert lead == SWITCH_LEAD_MAX  # capped: a retry never starts the motion far later than asked
     assert retry_lead(SWITCH_LEAD_MAX, 0.04) == 2 * 0.04 + LATE_RETRY_MARGIN  # a slow plan's need wins
+    assert retry_lead(0.082, 0.001) == 0.082  # a retry after one never starts sooner
 
 
 def test_service_limits_refuse_an_unknown_stream_timing() -> None:

@@ -340,7 +340,7 @@ class TailPolicy:
             att = solve_at(Dk, QUICK_LOOK)
             if att.ok:
                 return Outcome(Dk, att, "tail", 1.0, float(Dk[-1] - D[-1]), total + 1)
-            return Outcome(D, att, searches=total + 1)  # a failed look applied nothing
+            return Outcome(D, first, searches=total + 1)  # a failed look applied nothing
         att = solve_at(D, QUICK_LOOK)  # the request's own QP
         if att.ok:
             return Outcome(D, att, searches=total)

@@ -99,10 +99,10 @@ def switch_lead(plan_times: Sequence[float]) -> float:
 
 def retry_lead(lead: float, plan_time: float) -> float:
     """The lead [s] of a retry after a plan of ``plan_time`` [s] missed the tick ``lead`` [s]
-    ahead: doubled, and at least twice the plan time plus LATE_RETRY_MARGIN (the replan and the
-    offer must both fit). The doubling stops at SWITCH_LEAD_MAX, what the plan time needs never."""
+    ahead: never shorter than ``lead``, doubled up to SWITCH_LEAD_MAX, and at least twice the plan
+    time plus LATE_RETRY_MARGIN (the replan and the offer must both fit; that need has no cap)."""
     need = 2.0 * plan_time + LATE_RETRY_MARGIN
-    return max(min(2.0 * lead, SWITCH_LEAD_MAX), need)
+    return max(lead, min(2.0 * lead, SWITCH_LEAD_MAX), need)
 
 
 #: Histogram buckets for IK and planning times [s].
