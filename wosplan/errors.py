@@ -52,6 +52,7 @@ __all__ = [
     "RobotFaultError",
     "ServeRefusedError",
     "SolverError",
+    "TooManyConnectionsError",
     "UnauthorizedError",
     "UnknownMotionError",
     "UnknownRobotError",
@@ -215,6 +216,13 @@ class UnauthorizedError(WosplanError):
     """A token is configured and the request carried none or a wrong one."""
 
     code = "unauthorized"
+
+
+class TooManyConnectionsError(WosplanError):
+    """The daemon holds as many WebSocket connections as it takes (``details.cap``); close one or
+    try again later."""
+
+    code = "too_many_connections"
 
 
 class DriverError(WosplanError):

@@ -43,6 +43,7 @@ def test_websocket_token(secured):
         connect(secured.ws_url)
     assert info.value.response.status_code == 401
     assert json.loads(info.value.response.body)["error"]["code"] == "unauthorized"
+    assert info.value.response.headers["www-authenticate"] == 'Bearer realm="wosplan"'
     with pytest.raises(InvalidStatus):
         connect(secured.ws_url + "?token=wrong")
     for ws in (

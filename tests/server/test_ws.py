@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import socket
 import time
 
+import pytest
 from server_util import raw_ws, running_server
 from websockets.sync.client import connect
 
@@ -328,3 +330,50 @@ def test_a_request_s_active_event_arrives_without_the_clock_moving(server):
             _recv_until(ws, lambda m: event(m) == want, timeout=5.0)
         ws.send(json.dumps({"id": "x", "robot_id": "fr3", "type": "stop"}))
         _recv_until(ws, lambda m: m.get("id") == "x")
+
+
+def test_a_handshake_beyond_the_connection_cap_is_refused_and_the_open_ones_carry_on():
+    """``max_ws_connections``: the next handshake gets HTTP 503 ``too_many_connections`` (with the
+    cap), the open connections and HTTP answer as before, and a closed one frees its place."""
+    import httpx
+    from websockets.exceptions import InvalidStatus
+
+    from wosplan.config import load_cell
+    from wosplan.server.app import create_app
+    from wosplan.server.config import ServerSettings
+    from wosplan.server.run import serve_in_thread
+    from wosplan.service import CellService
+
+    cell = CellService(load_cell(), clock_mode="lockstep")
+    app = create_app(cell, owns_cell=True, start_paused=True, max_ws_connections=2)
+    with serve_in_thread(app, ServerSettings(log_level="warning"), thread_name="test-cap") as srv:
+
+        def state(ws) -> dict:
+            ws.send(json.dumps({"id": 1, "robot_id": "fr3", "type": "get-state"}))
+            return json.loads(ws.recv(timeout=10))
+
+        with contextlib.ExitStack() as stack:
+            first, second = (stack.enter_context(connect(srv.ws_url)) for _ in range(2))
+            for _ in range(3):  # refused every time while full
+                with pytest.raises(InvalidStatus) as info:
+                    connect(srv.ws_url)
+                assert info.value.response.status_code == 503
+                error = json.loads(info.value.response.body)["error"]
+                assert error["code"] == "too_many_connections" and error["details"]["cap"] == 2
+            assert state(first)["ok"] and state(second)["ok"]
+            assert httpx.get(srv.url + "/v1/robots", timeout=10).status_code == 200
+            second.close()
+            deadline = time.monotonic() + 10
+            while True:  # the daemon sees the close a moment later
+                try:
+                    third = stack.enter_context(connect(srv.ws_url))
+                    break
+                except InvalidStatus:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.02)
+            assert state(third)["ok"]
+            metrics = httpx.get(srv.url + "/metrics", timeout=10).text
+            want = {"type": "ws-connect", "outcome": "too_many_connections"}.items()
+            rows = parse_metrics(metrics)
+            refused = [v for n, lab, v in rows if n == "wosplan_requests_total" and want <= lab.items()]
+            assert refused and refused[0] >= 3

@@ -41,6 +41,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument("--max-waypoints", metavar="N", type=int, help="waypoints per request (default 10000)")
     p.add_argument(
+        "--max-ws-connections", metavar="N", type=int, help="WebSockets open at once (default 256)"
+    )
+    p.add_argument(
         "--rt-priority",
         metavar="N",
         type=int,
@@ -126,6 +129,7 @@ def _serve(args: argparse.Namespace) -> int:
             "log_level": args.log_level,
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
+            "max_ws_connections": args.max_ws_connections,
             "rt_priority": args.rt_priority,
             "cpu_latency": args.cpu_latency,
             "physics": args.physics,

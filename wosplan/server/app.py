@@ -139,6 +139,7 @@ def create_app(
     owns_cell: bool = False,
     start_paused: bool = False,
     max_rate_hz: float = 500.0,
+    max_ws_connections: int = 256,
 ) -> FastAPI:
     """Build the daemon's ASGI app around ``cell_service``.
 
@@ -146,9 +147,13 @@ def create_app(
         cell_service: the cell to serve. token: bearer token (None: no auth; bind to loopback only).
         max_body_bytes: cap on HTTP bodies and WebSocket frames [bytes]. owns_cell: the lifespan
             starts the cell at start-up (``start_paused`` for a lockstep cell) and stops it at
-            shutdown. max_rate_hz: largest ``state`` subscription rate [Hz].
+            shutdown. max_rate_hz: largest ``state`` subscription rate [Hz]. max_ws_connections:
+            WebSockets open at once; a handshake beyond them is refused (``too_many_connections``).
     """
-    daemon = Daemon(cell_service, token=token, max_body_bytes=max_body_bytes, max_rate_hz=max_rate_hz)
+    daemon = Daemon(
+        cell_service, token=token, max_body_bytes=max_body_bytes, max_rate_hz=max_rate_hz,
+        max_ws_connections=max_ws_connections,
+    )  # fmt: skip
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

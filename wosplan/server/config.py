@@ -15,7 +15,8 @@ class ServerSettings(BaseSettings):
 
     host / port: where to listen (default loopback 127.0.0.1:8080). token: the bearer token
     (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
-    body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. log_level: Python
+    body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. max_ws_connections:
+    WebSockets open at once (a handshake beyond it is refused). log_level: Python
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
     threads (physics one below, the event loop two below, the planning threads three below;
@@ -47,6 +48,7 @@ class ServerSettings(BaseSettings):
     token: str | None = None
     max_body_bytes: int = Field(1_000_000, gt=0)
     max_waypoints: int = Field(10_000, gt=0)
+    max_ws_connections: int = Field(256, gt=0)
     log_level: str = "info"
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False

@@ -58,16 +58,24 @@ class Daemon:
 
     Attributes:
         cell: the cell service. token: bearer token or None. max_body_bytes: body/frame cap [bytes].
-        counters: request and WebSocket counters. loop: the event loop (set in the lifespan).
+        max_ws_connections: WebSockets open at once. counters: request and WebSocket counters.
+        loop: the event loop (set in the lifespan).
     """
 
     def __init__(
-        self, cell: CellService, *, token: str | None, max_body_bytes: int, max_rate_hz: float
+        self,
+        cell: CellService,
+        *,
+        token: str | None,
+        max_body_bytes: int,
+        max_rate_hz: float,
+        max_ws_connections: int = 256,
     ) -> None:
         self.cell = cell
         self.token = token
         self.max_body_bytes = int(max_body_bytes)
         self.max_rate_hz = float(max_rate_hz)
+        self.max_ws_connections = int(max_ws_connections)
         self.counters = ServerCounters()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.query_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wosplan-query")

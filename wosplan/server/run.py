@@ -305,6 +305,7 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
             cell,
             token=settings.token,
             max_body_bytes=settings.max_body_bytes,
+            max_ws_connections=settings.max_ws_connections,
             owns_cell=True,
             start_paused=settings.clock == "lockstep",
         )

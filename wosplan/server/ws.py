@@ -42,7 +42,7 @@ from fastapi import FastAPI
 from starlette.responses import Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from wosplan.errors import PayloadTooLargeError, ValidationError, WosplanError
+from wosplan.errors import PayloadTooLargeError, TooManyConnectionsError, ValidationError, WosplanError
 from wosplan.server.auth import unauthorized, websocket_authorized
 from wosplan.server.daemon import Daemon
 from wosplan.server.envelope import BODIES as _BODIES
@@ -507,27 +507,33 @@ def install(app: FastAPI, daemon: Daemon) -> None:
     """Mount ``/v1/ws`` on ``app``."""
     connections = daemon.ws_connections
 
+    async def refuse(ws: WebSocket, exc: WosplanError, status: int, close_code: int, **headers: str) -> None:
+        daemon.record(None, "ws-connect", "ws", exc.code, time.perf_counter())
+        if "websocket.http.response" in ws.scope.get("extensions", {}):
+            body = error_body(exc)
+            await ws.send_denial_response(Response(body, status, headers, media_type="application/json"))
+        else:
+            await ws.close(code=close_code, reason=exc.code)
+
     @app.websocket("/v1/ws")
     async def websocket(ws: WebSocket) -> None:
         if not websocket_authorized(ws.scope, daemon.token):
-            daemon.record(None, "ws-connect", "ws", "unauthorized", time.perf_counter())
-            if "websocket.http.response" in ws.scope.get("extensions", {}):
-                await ws.send_denial_response(
-                    Response(
-                        error_body(unauthorized()),
-                        status_code=401,
-                        media_type="application/json",
-                        headers={"www-authenticate": 'Bearer realm="wosplan"'},
-                    )
-                )
-            else:
-                await ws.close(code=4401, reason="unauthorized")
+            await refuse(ws, unauthorized(), 401, 4401, **{"www-authenticate": 'Bearer realm="wosplan"'})
             return
-        await ws.accept()
-        connections.add(ws)
+        cap = daemon.max_ws_connections
+        if daemon.counters.ws_connections >= cap:  # (counted before the accept's await: no race)
+            full = TooManyConnectionsError(
+                f"the daemon has {cap} WebSocket connections open, its cap (--max-ws-connections); "
+                "close one or try again later",
+                cap=cap,
+            )
+            await refuse(ws, full, 503, 1013)  # 1013: try again later
+            return
         daemon.counters.ws_connections += 1
         daemon.counters.ws_connections_total += 1
         try:
+            await ws.accept()
+            connections.add(ws)
             await Connection(ws, daemon).run()
         except WebSocketDisconnect:
             pass
