@@ -26,6 +26,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from wosplan.errors import ClockModeError, UnknownMotionError
 from wosplan.server import ws as ws_module
 from wosplan.server.auth import AuthMiddleware
+from wosplan.server.config import MAX_WS_CONNECTIONS
 from wosplan.server.daemon import Daemon, dumps, json_response
 from wosplan.server.docs import install_docs
 from wosplan.server.errors import (
@@ -139,7 +140,7 @@ def create_app(
     owns_cell: bool = False,
     start_paused: bool = False,
     max_rate_hz: float = 500.0,
-    max_ws_connections: int = 256,
+    max_ws_connections: int = MAX_WS_CONNECTIONS,
 ) -> FastAPI:
     """Build the daemon's ASGI app around ``cell_service``.
 

@@ -7,7 +7,10 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["ServerSettings"]
+__all__ = ["MAX_WS_CONNECTIONS", "ServerSettings"]
+
+#: WebSockets open at once unless ``--max-ws-connections`` says otherwise.
+MAX_WS_CONNECTIONS = 256
 
 
 class ServerSettings(BaseSettings):
@@ -48,7 +51,7 @@ class ServerSettings(BaseSettings):
     token: str | None = None
     max_body_bytes: int = Field(1_000_000, gt=0)
     max_waypoints: int = Field(10_000, gt=0)
-    max_ws_connections: int = Field(256, gt=0)
+    max_ws_connections: int = Field(MAX_WS_CONNECTIONS, gt=0)
     log_level: str = "info"
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False

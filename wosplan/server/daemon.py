@@ -20,6 +20,7 @@ import orjson
 from starlette.responses import Response
 
 from wosplan.errors import ClockModeError, NoGripperError, ValidationError
+from wosplan.server.config import MAX_WS_CONNECTIONS
 from wosplan.server.errors import JSON_TYPE
 from wosplan.server.metrics import ServerCounters
 from wosplan.server.wire import move_answer
@@ -69,7 +70,7 @@ class Daemon:
         token: str | None,
         max_body_bytes: int,
         max_rate_hz: float,
-        max_ws_connections: int = 256,
+        max_ws_connections: int = MAX_WS_CONNECTIONS,
     ) -> None:
         self.cell = cell
         self.token = token
