@@ -311,12 +311,13 @@ class Daemon:
 def _loggable(value: object, cap: int = 80) -> str:
     """A client's string for one log field: ``-`` for none, its repr when it is not plain text,
     cut at ``cap`` characters (a frame may carry a megabyte of robot id)."""
-    if value is None:
+    if value is None or value == "":
         return "-"
     if not isinstance(value, str):
         value = repr(value)
+    cut, value = len(value) > cap, value[:cap]
     text = value if value.isprintable() and " " not in value else repr(value)
-    return text if len(text) <= cap else text[:cap] + "..."
+    return text + "..." if cut else text
 
 
 def _as_dict(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
