@@ -22,6 +22,7 @@ and what would be accepted, and structured ``details`` (joint, value, bounds, wa
     ├── RobotFaultError               robot_fault       the robot's driver is faulted
     ├── NoGripperError                no_gripper        the robot has no gripper
     ├── UnauthorizedError             unauthorized      missing or wrong token
+    ├── TooManyConnectionsError       too_many_connections  the WebSocket connection cap is reached
     ├── DriverError                   robot_fault       a driver failed (simulator gone, ...)
     ├── LockstepFailedError           lockstep_failed   the lockstep clock's loop ended with an error
     ├── LockstepTimeoutError          lockstep_timeout  the lockstep clock did not park in time

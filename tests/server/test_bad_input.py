@@ -354,3 +354,46 @@ def test_what_clients_choose_never_becomes_a_metrics_label(server, caplog):
     assert "path=/nope/b3" in logged and "path=/ui/b4.js" in logged and "robot=b7" in logged
     line = next(ln for ln in logged.splitlines() if "spaced" in ln)
     assert "robot='b spaced xxx" in line and "x" * 90 not in line and "type=get-state" in line
+
+
+def test_client_strings_are_logged_as_one_short_field():
+    from wosplan.server.daemon import _loggable
+
+    assert _loggable(None) == "-" and _loggable("") == "-" and _loggable("fr3") == "fr3"
+    assert _loggable("a b") == "'a b'" and _loggable("a\nb") == "'a\\nb'"
+    long = _loggable("x" * 10_000)
+    assert long == "x" * 80 + "..."  # the first 80 characters, then a mark
+    assert _loggable(" " + "y" * 500) == repr(" " + "y" * 79) + "..."  # cut, then quoted
+    assert _loggable(12) == "12"
+
+
+def test_health_probes_stay_out_of_the_counters_under_a_root_path(server):
+    """Behind a proxy that mounts the daemon under a prefix, ``/healthz`` is still not a request
+    to count, and a path no route matches is still ``no_route``."""
+    import asyncio
+
+    import httpx
+
+    from wosplan.server.app import AccessLogMiddleware
+
+    seen: list[tuple] = []
+
+    class Recorder:
+        def record(self, robot, kind, transport, outcome, t0, result=None, status=None, path=None):
+            seen.append((kind, outcome, path))
+
+    async def app(scope, receive, send):
+        status = 200 if scope["path"].endswith("/api/healthz") else 404
+        await send({"type": "http.response.start", "status": status})
+        await send({"type": "http.response.body", "body": b"{}"})
+
+    async def main() -> None:
+        mw = AccessLogMiddleware(app, Recorder())  # type: ignore[arg-type]
+        transport = httpx.ASGITransport(mw, root_path="/api")
+        async with httpx.AsyncClient(transport=transport, base_url="http://t") as client:
+            await client.get("/api/healthz")
+            await client.get("/api/nope")
+            await client.get("/xyz/healthz")  # (not the probe: it only ends like it)
+
+    asyncio.run(main())
+    assert seen == [("no_route", "not_found", "/api/nope"), ("no_route", "not_found", "/xyz/healthz")]

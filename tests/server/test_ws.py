@@ -358,9 +358,12 @@ def test_a_handshake_beyond_the_connection_cap_is_refused_and_the_open_ones_carr
                 with pytest.raises(InvalidStatus) as info:
                     connect(srv.ws_url)
                 assert info.value.response.status_code == 503
+                assert info.value.response.headers["retry-after"] == "1"
                 error = json.loads(info.value.response.body)["error"]
                 assert error["code"] == "too_many_connections" and error["details"]["cap"] == 2
             assert state(first)["ok"] and state(second)["ok"]
+            gauge = {n: v for n, lab, v in parse_metrics(httpx.get(srv.url + "/metrics", timeout=10).text)}
+            assert gauge["wosplan_ws_connections"] == 2 and gauge["wosplan_ws_connections_total"] == 2
             assert httpx.get(srv.url + "/v1/robots", timeout=10).status_code == 200
             second.close()
             deadline = time.monotonic() + 10

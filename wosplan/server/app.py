@@ -99,7 +99,7 @@ class AccessLogMiddleware:
         finally:
             status = tracker.status or 500
             path = scope.get("path", "")
-            if path[len(root) :] != "/healthz":
+            if path.removeprefix(root) != "/healthz":
                 kind, logged = self._kind(scope, root)
                 robot = (scope.get("path_params") or {}).get("robot_id")
                 outcome = info.get("outcome") or (
@@ -152,9 +152,12 @@ def create_app(
             WebSockets open at once; a handshake beyond them is refused (``too_many_connections``).
     """
     daemon = Daemon(
-        cell_service, token=token, max_body_bytes=max_body_bytes, max_rate_hz=max_rate_hz,
+        cell_service,
+        token=token,
+        max_body_bytes=max_body_bytes,
+        max_rate_hz=max_rate_hz,
         max_ws_connections=max_ws_connections,
-    )  # fmt: skip
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -309,12 +309,12 @@ class Daemon:
 
 
 def _loggable(value: object, cap: int = 80) -> str:
-    """A client's string for one log field: ``-`` for none, its repr when it is not plain text,
-    cut at ``cap`` characters (a frame may carry a megabyte of robot id)."""
-    if value is None or value == "":
+    """A client's string for one log field: ``-`` for none, else its first ``cap`` characters (a
+    frame may carry a megabyte of robot id), as their repr when they are not plain text."""
+    if value is None or (isinstance(value, str) and not value):
         return "-"
     if not isinstance(value, str):
-        value = repr(value)
+        value = repr(value)[: cap + 1]
     cut, value = len(value) > cap, value[:cap]
     text = value if value.isprintable() and " " not in value else repr(value)
     return text + "..." if cut else text

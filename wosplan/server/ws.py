@@ -22,9 +22,11 @@ Per connection:
   then gets a few frames a second instead of one per robot per period and one per event).
 
 Auth: with a token, a handshake without ``Authorization: Bearer T`` or ``?token=T`` is refused
-before the upgrade with HTTP 401 and the contract's error body (servers without the ASGI
-``websocket.http.response`` extension close with code 4401 instead). Nothing about the robots is
-revealed before that check.
+before the upgrade with HTTP 401 and the contract's error body. Nothing about the robots is
+revealed before that check. At most ``max_ws_connections`` are open at once: a handshake beyond
+them is refused with HTTP 503 ``too_many_connections``. (On a server without the ASGI
+``websocket.http.response`` extension, both refusals become a bare HTTP 403, as the ASGI spec
+makes of a close before the accept.)
 """
 
 from __future__ import annotations
@@ -39,7 +41,6 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import FastAPI
-from starlette.responses import Response
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from wosplan.errors import PayloadTooLargeError, TooManyConnectionsError, ValidationError, WosplanError
@@ -50,7 +51,7 @@ from wosplan.server.envelope import after_lane, load_object
 from wosplan.server.envelope import dumps as _dumps
 from wosplan.server.envelope import err_frame as _err
 from wosplan.server.envelope import ok_frame as _ok
-from wosplan.server.errors import error_body
+from wosplan.server.errors import error_response
 from wosplan.server.metrics import ServerCounters
 from wosplan.server.schemas import WS_TYPES, parse
 
@@ -507,32 +508,31 @@ def install(app: FastAPI, daemon: Daemon) -> None:
     """Mount ``/v1/ws`` on ``app``."""
     connections = daemon.ws_connections
 
-    async def refuse(ws: WebSocket, exc: WosplanError, status: int, close_code: int, **headers: str) -> None:
+    async def refuse(ws: WebSocket, exc: WosplanError, headers: dict[str, str] | None = None) -> None:
         daemon.record(None, "ws-connect", "ws", exc.code, time.perf_counter())
         if "websocket.http.response" in ws.scope.get("extensions", {}):
-            body = error_body(exc)
-            await ws.send_denial_response(Response(body, status, headers, media_type="application/json"))
+            await ws.send_denial_response(error_response(exc, headers=headers))
         else:
-            await ws.close(code=close_code, reason=exc.code)
+            await ws.close(code=1008, reason=exc.code)  # (the server answers HTTP 403)
 
     @app.websocket("/v1/ws")
     async def websocket(ws: WebSocket) -> None:
         if not websocket_authorized(ws.scope, daemon.token):
-            await refuse(ws, unauthorized(), 401, 4401, **{"www-authenticate": 'Bearer realm="wosplan"'})
+            await refuse(ws, unauthorized(), {"www-authenticate": 'Bearer realm="wosplan"'})
             return
         cap = daemon.max_ws_connections
-        if daemon.counters.ws_connections >= cap:  # (counted before the accept's await: no race)
+        if daemon.counters.ws_connections >= cap:
             full = TooManyConnectionsError(
                 f"the daemon has {cap} WebSocket connections open, its cap (--max-ws-connections); "
                 "close one or try again later",
                 cap=cap,
             )
-            await refuse(ws, full, 503, 1013)  # 1013: try again later
+            await refuse(ws, full, {"retry-after": "1"})
             return
-        daemon.counters.ws_connections += 1
-        daemon.counters.ws_connections_total += 1
+        daemon.counters.ws_connections += 1  # (taken before the first await: the check holds)
         try:
             await ws.accept()
+            daemon.counters.ws_connections_total += 1
             connections.add(ws)
             await Connection(ws, daemon).run()
         except WebSocketDisconnect:
