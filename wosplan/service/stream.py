@@ -62,6 +62,18 @@ def tick_count(d: float, hz: float) -> int | None:
     return k if abs(x - k) <= _TICK_RTOL * max(1.0, x) else None
 
 
+def _whole_ticks(D: np.ndarray, hz: float) -> list[int] | None:
+    """Each of the durations ``D`` [s] in control periods (:func:`tick_count`), or None when one is
+    off the grid."""
+    out = []
+    for d in D.tolist():
+        k = tick_count(d, hz)
+        if k is None:
+            return None
+        out.append(k)
+    return out
+
+
 @dataclass(frozen=True)
 class StreamTiming:
     """How a request is timed: ``keep`` (bool, per sent waypoint), the ``durations`` [s] of the
@@ -172,13 +184,7 @@ class StreamClock:
 
     # -- internals ---------------------------------------------------------------------------------
     def _whole_ticks(self, D: np.ndarray) -> list[int] | None:
-        hz, out = self.control_hz, []
-        for d in D.tolist():
-            k = tick_count(d, hz)
-            if k is None:
-                return None
-            out.append(k)
-        return out
+        return _whole_ticks(D, self.control_hz)
 
     def _continuation(
         self, keys: list[Sequence[float]], k: list[int], prev: _Sent, own_last: int, slow: bool
@@ -240,11 +246,11 @@ def neighbours(durations: np.ndarray, tail_extension: float, control_hz: float) 
     with the same float operations as the stream timing and the tail policy, so that they are the
     very bytes those will look up. Empty off the grid."""
     dt = 1.0 / control_hz
-    ticks = np.rint(np.asarray(durations) * control_hz).astype(np.int64)
+    whole = _whole_ticks(np.asarray(durations), control_hz)
     ext = round(tail_extension * control_hz)
-    if not np.allclose(ticks * dt, durations, rtol=_TICK_RTOL, atol=0.0) or ext < 0 or ticks[-1] - ext < 1:
+    if whole is None or ext < 0 or whole[-1] - ext < 1:
         return []
-    base = ticks.copy()
+    base = np.asarray(whole, dtype=np.int64)
     base[-1] -= ext
     out = []
     # without a tail (a stream speeding up from rest) the next tails are the ladder's first steps
