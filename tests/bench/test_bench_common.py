@@ -166,7 +166,12 @@ def test_report_puts_each_figure_beside_its_floor(tmp_path: Path) -> None:
             "grid 25hz durations #2": {**loaded, "path_error_mm": 99.0},  # one row per stream: the first
         },
     }
+    r["heap"] = {"stream_seconds": 4.0, "tracked": 90000, "tracked_frozen": 4000, "unfrozen_ms": 80.0,
+                 "frozen_ms": 0.5}  # fmt: skip
     table = {row[0]: row for row in report.rows(r)}
+    gc_row = table["full garbage collection (every thread paused), start-up heap frozen, after a 4 s stream: "
+                   "4000 objects walked"]  # fmt: skip
+    assert gc_row[1:] == ("0.5 ms", "the same collection unfrozen: 90000 objects", "80 ms", "1/160")
     load = "fr3 stream, 25 Hz, durations form, 2 CPU hogs at 60%, one 0.3 s client stall"
     assert table[f"{load}: reply, p50"][3:] == ("2 ms", "2×") and table[f"{load}: reply, p99"][4] == "4.5×"
     assert table[f"{load}: stretched, path error, lag"][1:] == (

@@ -97,6 +97,10 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock):
             assert time.monotonic() < deadline
             time.sleep(0.2)
         assert httpx.get(f"http://127.0.0.1:{port}/v1/robots").status_code == 200
+        # start-up froze its heap out of the collector's walks (wosplan.runtime.heap)
+        metrics = httpx.get(f"http://127.0.0.1:{port}/metrics").text
+        frozen = [ln for ln in metrics.splitlines() if ln.startswith("wosplan_gc_frozen_objects ")]
+        assert len(frozen) == 1 and float(frozen[0].split()[1]) > 10_000, frozen
         children = _children(proc.pid) if os.path.isdir("/proc") else []
         if clock == "realtime" and os.path.isdir("/proc"):
             assert len(children) == 1  # the physics process
@@ -108,6 +112,7 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock):
     assert proc.returncode == 0, out
     assert "Traceback" not in out
     assert "no thread left" in out, out
+    assert "start-up heap frozen" in out, out
     for child in children:
         assert not os.path.exists(f"/proc/{child}"), f"physics process {child} left behind"
 

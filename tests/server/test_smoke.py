@@ -45,3 +45,22 @@ def test_docs_pages_load_everything_from_the_daemon(server):
         for url in loads:
             a = server.get(url)
             assert a.status_code == 200 and a.content, (page, url, a.status_code)
+
+
+def test_metrics_time_the_collectors_pauses(server):
+    """Every collection while the daemon serves is timed, by generation, on /metrics."""
+    import gc
+
+    def count(gen: int) -> float:
+        text = server.get("/metrics").text
+        line = f'wosplan_gc_pause_seconds_count{{generation="{gen}"}} '
+        return float(next(ln for ln in text.splitlines() if ln.startswith(line)).split()[1])
+
+    before = count(2)
+    gc.collect()  # (the test shares the daemon's process, and so its collector)
+    gc.collect()
+    assert count(2) == before + 2
+    text = server.get("/metrics").text
+    assert "# TYPE wosplan_gc_pause_seconds histogram" in text
+    assert 'wosplan_gc_pause_seconds_bucket{generation="0",le="+Inf"}' in text
+    assert any(ln.startswith("wosplan_gc_frozen_objects ") for ln in text.splitlines())

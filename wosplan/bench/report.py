@@ -12,7 +12,9 @@ its floor measured in the same run, as a ratio:
 * the request's own steps after a stream's idle gap against the same steps back-to-back
   (:mod:`wosplan.bench.cold`);
 * the FR3 streams on a loaded machine with a client stall (:mod:`wosplan.bench.teleop_load`)
-  against the echo under the same load and the paper's timing under it.
+  against the echo under the same load and the paper's timing under it;
+* a full garbage collection of the daemon's heap once its start-up heap is frozen, after a
+  stream, against the same collection unfrozen (:mod:`wosplan.bench.heap`, in a child process).
 
 ``--quick`` (about a minute) runs fewer samples and shorter scenarios than the default (a few
 minutes), and not the loaded streams. The table is rewritten whole; the figures of earlier runs are not kept.
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -63,8 +66,18 @@ def run(quick: bool = False) -> dict[str, Any]:
     out["teleop"] = teleop.run(seconds, rates=(25.0,) if quick else teleop.RATES)
     if not quick:  # the same streams once each under CPU hogs with a client stall
         out["teleop_load"] = teleop_load.run(teleop_load.LOAD, seconds, reps=1)
+    out["heap"] = _heap(seconds)
     out["loadavg_end"] = list(os.getloadavg())
     return out
+
+
+def _heap(seconds: float) -> dict[str, Any]:
+    """:mod:`wosplan.bench.heap` in a process of its own: the heap it measures is its process's."""
+    cmd = [sys.executable, "-m", "wosplan.bench.heap", "--json", "--seconds", f"{2 * seconds:g}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+    if done.returncode != 0:
+        raise WosplanError(f"python -m wosplan.bench.heap failed: {done.stderr[-500:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def _ms(x: float | None) -> str:
@@ -152,6 +165,14 @@ def rows(r: dict[str, Any]) -> list[tuple[str, str, str, str, str]]:
             )
         )
     _load_rows(r.get("teleop_load") or {}, pair, out)
+    hp = r.get("heap")
+    if hp:
+        what = (
+            f"full garbage collection (every thread paused), start-up heap frozen, after a "
+            f"{hp['stream_seconds']:g} s stream: {hp['tracked_frozen']} objects walked"
+        )
+        floor = f"the same collection unfrozen: {hp['tracked']} objects"
+        pair(what, hp["frozen_ms"], floor, hp["unfrozen_ms"])
     for name in ("teleop_ws", "three_robots"):
         res = (e.get(name) or {}).get("resources") or {}
         fl = res.get("floor")
@@ -243,6 +264,8 @@ def render(r: dict[str, Any]) -> str:
         "  with nothing else, in a process of its own, over the same window as the scenario.",
         "* **back-to-back** (`python -m wosplan.bench.cold`): a streamed request arrives after an idle",
         "  gap; on a VM the first work after one runs slower than the same work back-to-back.",
+        "* **unfrozen** (`python -m wosplan.bench.heap`): a full collection of what the daemon builds",
+        "  at start-up, before `gc.freeze()` moves it out of the collector's walks, in the same process.",
         "* **under the same hogs** (`python -m wosplan.bench.teleop_load`): CPU hog processes beside the",
         "  daemon for the whole run and one client stall per stream; the echo is measured under them,",
         "  and the paper's timing (`--stream-timing paper`) streams under them too, in the same run.",

@@ -17,6 +17,7 @@ from wosplan.config.families import (
 from wosplan.dispatch.driver import Driver, DriverFamily, DriverGroup, FamilyContext, Gripper
 from wosplan.drivers.family import PhysicsMode, resolve_physics
 from wosplan.runtime.cell import DEFAULT_SWITCH_INTERVAL, CellEventFn, CellRuntime, SimRuntime
+from wosplan.runtime.heap import FrozenHeap, GcPauses, freeze_startup_heap
 from wosplan.runtime.latency import CpuLatencyRequest
 from wosplan.runtime.lockstep import LockstepRunner
 
@@ -30,12 +31,15 @@ __all__ = [
     "DriverFamily",
     "DriverGroup",
     "FamilyContext",
+    "FrozenHeap",
+    "GcPauses",
     "Gripper",
     "LockstepRunner",
     "PhysicsMode",
     "SimRuntime",
     "families",
     "family_for_kind",
+    "freeze_startup_heap",
     "rediscover_families",
     "register_family",
     "registered_kinds",

@@ -162,6 +162,7 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         daemon.loop = asyncio.get_running_loop()
+        daemon.gc_pauses.install()
         cell_service.on_motion = daemon.on_motion_threadsafe
         if owns_cell:
             daemon.paused = bool(start_paused and cell_service.is_lockstep)
@@ -180,6 +181,7 @@ def create_app(
             if owns_cell:
                 cell_service.stop()  # joins the dispatcher/physics threads, closes pybullet
             daemon.close()
+            daemon.gc_pauses.uninstall()
             log.info("stopped")
 
     app = FastAPI(
@@ -218,7 +220,7 @@ def create_app(
     async def metrics() -> Response:
         """Prometheus text format: IK/plan time, tick lateness, missed ticks, requests and errors."""
         robots = [(rid, svc.metrics()) for rid, svc in cell_service.robots.items()]
-        return Response(render(robots, daemon.counters), media_type=CONTENT_TYPE)
+        return Response(render(robots, daemon.counters, daemon.gc_pauses.snapshot()), media_type=CONTENT_TYPE)
 
     v1 = APIRouter(prefix="/v1", responses=_ERRORS)
 

@@ -20,6 +20,7 @@ import orjson
 from starlette.responses import Response
 
 from wosplan.errors import ClockModeError, NoGripperError, ValidationError
+from wosplan.runtime.heap import GcPauses
 from wosplan.server.config import MAX_WS_CONNECTIONS
 from wosplan.server.errors import JSON_TYPE
 from wosplan.server.metrics import ServerCounters
@@ -78,6 +79,7 @@ class Daemon:
         self.max_rate_hz = float(max_rate_hz)
         self.max_ws_connections = int(max_ws_connections)
         self.counters = ServerCounters()
+        self.gc_pauses = GcPauses()  # timing while the app's lifespan runs
         self.loop: asyncio.AbstractEventLoop | None = None
         self.query_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wosplan-query")
         self.sim_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wosplan-sim")

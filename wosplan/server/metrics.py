@@ -95,8 +95,13 @@ class _Writer:
         self.sample(f"{name}_count", labels, snap["count"])
 
 
-def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCounters) -> str:
-    """The exposition text for ``(robot_id, svc.metrics())`` pairs and the server counters."""
+def render(
+    robots: Iterable[tuple[str, Mapping[str, Any]]],
+    counters: ServerCounters,
+    gc_pauses: Mapping[str, Any] | None = None,
+) -> str:
+    """The exposition text for ``(robot_id, svc.metrics())`` pairs, the server counters and the
+    collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`)."""
     w = _Writer()
     robots = list(robots)
     hists = (
@@ -228,4 +233,14 @@ def render(robots: Iterable[tuple[str, Mapping[str, Any]]], counters: ServerCoun
         "Motion events dropped (oldest first) for clients whose queue was full.",
     )
     w.sample("wosplan_ws_motion_events_dropped_total", {}, counters.ws_motion_dropped)
+    if gc_pauses is not None:
+        w.declare(
+            "wosplan_gc_pause_seconds",
+            "histogram",
+            "Garbage-collector pauses, by generation: every Python thread waits them out [s].",
+        )
+        for gen, snap in sorted(gc_pauses["pauses"].items()):
+            w.histogram("wosplan_gc_pause_seconds", {"generation": gen}, snap)
+        w.declare("wosplan_gc_frozen_objects", "gauge", "Objects in the collector's permanent generation.")
+        w.sample("wosplan_gc_frozen_objects", {}, gc_pauses["frozen"])
     return "\n".join(w.lines) + "\n"

@@ -22,6 +22,7 @@ import uvicorn
 
 from wosplan.dispatch.priority import apply_realtime_priority, request_priorities
 from wosplan.errors import ServeRefusedError
+from wosplan.runtime.heap import freeze_startup_heap
 from wosplan.server.config import ServerSettings
 
 if TYPE_CHECKING:
@@ -314,6 +315,14 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
 
             install(app, bridge)
         server = uvicorn.Server(uvicorn_config(app, settings))
+        # start-up is done (the protocol modules uvicorn imports on load included): its objects out
+        # of every later collection's walk (wosplan.runtime.heap)
+        server.config.load()
+        heap = freeze_startup_heap()
+        log.info(
+            "start-up heap frozen: %d objects (the full collection before it: %.1f ms, %d freed)",
+            heap.frozen, heap.pause_s * 1e3, heap.collected,
+        )  # fmt: skip
         latency = _cpu_latency(settings.cpu_latency)
         _raise_event_loop(settings)  # this thread runs the event loop
         try:
