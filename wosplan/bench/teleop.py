@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -287,11 +288,15 @@ def realtime_stream(
     lat: list[float] = []
     replies: list[dict[str, Any]] = []
     c0: dict[str, float] = {}
+    # the steady part's first counters come from a thread of their own: a scrape inline (a new
+    # connection, the text, its parsing) would hold the stream's next request back and start the
+    # measured window with a hiccup of the bench's own making
+    scrape = threading.Thread(target=lambda: c0.update(counters()), name="counters", daemon=True)
     start = time.perf_counter() + 0.05
     with connect(d.ws_url, max_size=None) as ws:
         for k, t_k in paced(rate, seconds):
             if k == round(STEADY_FROM * rate):
-                c0 = counters()
+                scrape.start()
             if stall and k == round(2.0 * rate):
                 time.sleep(stall)
             delay = TS_DELAY if form == "times" else None
@@ -304,6 +309,8 @@ def realtime_stream(
             replies.append(reply)
             del t_k
     t_end = time.perf_counter() + offset
+    if scrape.ident is not None:  # (started: the stream reached its steady part)
+        scrape.join(30)
     c1 = counters()
     time.sleep(0.3)
     data = httpx.get(d.url + f"/v1/robots/fr3/trace?last={seconds + 2.0:.3f}", timeout=30).json()
