@@ -162,3 +162,40 @@ def test_serve_flag_and_env_reach_the_settings(monkeypatch, flag, field, default
     monkeypatch.setenv(env, bad)
     assert main(["serve", "--port", "1"]) != 0
     assert len(seen) == len(expected)
+
+
+def test_a_daemon_whose_stderr_nobody_reads_keeps_answering():
+    """A full stderr pipe (64 KiB, some 500 access-log lines) must not stop the event loop: the log's
+    records wait on its queue (dropped and counted once that is full: tests/server/test_logs.py),
+    and every request is still answered."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k != "WOSPLAN_TOKEN"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", "lockstep"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,  # never read
+        env=env,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        with httpx.Client(base_url=url, timeout=5) as client:
+            for _ in range(2000):  # each one logged; the pipe is full long before the end
+                assert client.get("/v1/robots/nope/state").status_code == 404
+            text = client.get("/metrics").text
+        dropped = [ln for ln in text.splitlines() if ln.startswith("wosplan_log_records_dropped_total ")]
+        assert len(dropped) == 1, text  # (0 here: 2000 lines fit the queue)
+    finally:
+        proc.kill()
+        proc.wait(10)

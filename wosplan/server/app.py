@@ -36,6 +36,7 @@ from wosplan.server.errors import (
     ResponseTracker,
     install_handlers,
 )
+from wosplan.server.logs import dropped_records
 from wosplan.server.metrics import CONTENT_TYPE, render
 from wosplan.server.schemas import (
     AdvanceBody,
@@ -220,7 +221,8 @@ def create_app(
     async def metrics() -> Response:
         """Prometheus text format: IK/plan time, tick lateness, missed ticks, requests and errors."""
         robots = [(rid, svc.metrics()) for rid, svc in cell_service.robots.items()]
-        return Response(render(robots, daemon.counters, daemon.gc_pauses.snapshot()), media_type=CONTENT_TYPE)
+        text = render(robots, daemon.counters, daemon.gc_pauses.snapshot(), dropped_records())
+        return Response(text, media_type=CONTENT_TYPE)
 
     v1 = APIRouter(prefix="/v1", responses=_ERRORS)
 

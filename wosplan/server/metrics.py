@@ -99,9 +99,11 @@ def render(
     robots: Iterable[tuple[str, Mapping[str, Any]]],
     counters: ServerCounters,
     gc_pauses: Mapping[str, Any] | None = None,
+    log_records_dropped: int = 0,
 ) -> str:
-    """The exposition text for ``(robot_id, svc.metrics())`` pairs, the server counters and the
-    collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`)."""
+    """The exposition text for ``(robot_id, svc.metrics())`` pairs, the server counters, the
+    collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`) and the log records
+    dropped (:func:`~wosplan.server.logs.dropped_records`)."""
     w = _Writer()
     robots = list(robots)
     hists = (
@@ -243,4 +245,10 @@ def render(
             w.histogram("wosplan_gc_pause_seconds", {"generation": gen}, snap)
         w.declare("wosplan_gc_frozen_objects", "gauge", "Objects in the collector's permanent generation.")
         w.sample("wosplan_gc_frozen_objects", {}, gc_pauses["frozen"])
+    w.declare(
+        "wosplan_log_records_dropped_total",
+        "counter",
+        "Log records dropped because the log's queue was full (stderr not drained).",
+    )
+    w.sample("wosplan_log_records_dropped_total", {}, log_records_dropped)
     return "\n".join(w.lines) + "\n"

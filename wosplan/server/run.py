@@ -24,6 +24,7 @@ from wosplan.dispatch.priority import apply_realtime_priority, request_prioritie
 from wosplan.errors import ServeRefusedError
 from wosplan.runtime.heap import freeze_startup_heap
 from wosplan.server.config import ServerSettings
+from wosplan.server.logs import configure_logging
 
 if TYPE_CHECKING:
     from wosplan.server.mqtt import BrokerOptions, MqttBridge
@@ -124,15 +125,6 @@ def check_physics(settings: ServerSettings) -> None:
         resolve_physics(settings.physics, settings.clock, settings.gui)
     except ValidationError as exc:
         raise ServeRefusedError(str(exc)) from exc
-
-
-def configure_logging(level: str) -> None:
-    """Log to stderr at ``level`` (name like ``info`` or ``debug``) for wosplan and uvicorn."""
-    numeric = logging.getLevelName(level.upper())
-    if not isinstance(numeric, int):
-        raise ServeRefusedError(f"unknown log level {level!r}; use debug, info, warning, error or critical")
-    logging.basicConfig(level=numeric, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    logging.getLogger("wosplan").setLevel(numeric)
 
 
 class _ClientFrameErrorFilter(logging.Filter):
@@ -275,7 +267,16 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     check_bind(settings)
     mqtt_options = check_mqtt(settings)
     check_physics(settings)
-    configure_logging(settings.log_level)
+    pipe = configure_logging(settings.log_level)
+    try:
+        _serve(settings, mqtt_options, cell_path)
+    finally:
+        pipe.close()  # what is still queued is written (a blocked stderr is waited for 2 s at most)
+
+
+def _serve(
+    settings: ServerSettings, mqtt_options: BrokerOptions | None, cell_path: str | Path | None
+) -> None:
     from wosplan.config import load_cell
     from wosplan.server.app import create_app
     from wosplan.service.cell import CellService
