@@ -69,10 +69,14 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_serve_and_ctrl_c_shut_down_cleanly(clock):
-    """Ctrl-C (SIGINT to the daemon) stops it cleanly; in real time the physics process, which
-    ignores SIGINT itself, is stopped by the daemon and leaves nothing behind."""
+@pytest.mark.parametrize(
+    ("clock", "stop_signal"),
+    [("lockstep", signal.SIGINT), ("realtime", signal.SIGINT), ("realtime", signal.SIGTERM)],
+)
+def test_serve_and_ctrl_c_shut_down_cleanly(clock, stop_signal):
+    """Ctrl-C (SIGINT to the daemon) and SIGTERM (a service manager's stop) stop it cleanly, to the
+    log's last line; in real time the physics process, which ignores SIGINT itself, is stopped by
+    the daemon and leaves nothing behind."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -104,7 +108,7 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock):
         children = _children(proc.pid) if os.path.isdir("/proc") else []
         if clock == "realtime" and os.path.isdir("/proc"):
             assert len(children) == 1  # the physics process
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(stop_signal)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -113,6 +117,7 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock):
     assert "Traceback" not in out
     assert "no thread left" in out, out
     assert "start-up heap frozen" in out, out
+    assert " INFO wosplan.server stopped" in out, out  # the lifespan's last line
     for child in children:
         assert not os.path.exists(f"/proc/{child}"), f"physics process {child} left behind"
 
@@ -199,3 +204,4 @@ def test_a_daemon_whose_stderr_nobody_reads_keeps_answering():
     finally:
         proc.kill()
         proc.wait(10)
+        proc.stderr.close()  # type: ignore[union-attr]

@@ -8,6 +8,7 @@ import logging
 import queue
 import threading
 import time
+import warnings
 
 import pytest
 
@@ -43,24 +44,38 @@ class _BlockedStream(io.StringIO):
         return super().write(s)
 
 
+def _wait_for(cond, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+
+
 def test_a_blocked_stderr_holds_back_no_thread_that_logs():
     stream = _BlockedStream()
-    root_before = list(logging.getLogger().handlers), logging.getLogger().level
+    root = logging.getLogger()
+    before = (list(root.handlers), root.level, logging.getLogger("wosplan").level)
     pipe = configure_logging("info", stream=stream, queue_size=10)
     try:
         log = logging.getLogger("wosplan.test")
+        log.info("first")
+        _wait_for(lambda: stream.writes == 1)  # the writer is stuck on it now
         t0 = time.perf_counter()
-        for i in range(100):  # the writer is stuck on the first; the queue holds 10
+        for i in range(100):
             log.info("line %d", i)
         assert time.perf_counter() - t0 < 1.0
-        assert 80 <= dropped_records() <= 90  # (the writer took one or none off the queue)
+        assert dropped_records() == 90  # 10 wait on the queue
         t0 = time.perf_counter()
         pipe.close(timeout=0.2)  # gives up on the stuck writer
         assert time.perf_counter() - t0 < 1.0
-        assert (logging.getLogger().handlers, logging.getLogger().level) == root_before
+        assert (list(root.handlers), root.level, logging.getLogger("wosplan").level) == before
+        assert pipe.writer.is_alive()
     finally:
         stream.release.set()
-        pipe.close()
+    # unblocked, the writer writes what waited and ends: the stop needed no room on the queue
+    pipe.writer.join(10)
+    assert not pipe.writer.is_alive()
+    assert stream.getvalue().count("\n") == 11 and "line 9\n" in stream.getvalue()
     assert dropped_records() == 0  # nothing installed any more
 
 
@@ -71,6 +86,7 @@ def test_lines_are_written_by_the_writer_thread_and_flushed_on_close():
     try:
         log = logging.getLogger("wosplan.test")
         log.info("not at this level")
+        warnings.warn("through the queue", UserWarning, stacklevel=1)
         try:
             raise ValueError("boom")
         except ValueError:
@@ -81,6 +97,7 @@ def test_lines_are_written_by_the_writer_thread_and_flushed_on_close():
     out = stream.getvalue()
     assert "wosplan-log" in threads
     assert "not at this level" not in out
+    assert "UserWarning: through the queue" in out  # Python's warnings as log records
     assert " ERROR wosplan.test failed here" in out and "ValueError: boom" in out  # the traceback too
     assert "wosplan-log" not in [t.name for t in threading.enumerate()]
 

@@ -5,74 +5,99 @@ supervisor's log reader that stopped, a pager left open) fills at 64 KiB, about 
 lines, and the event loop that wrote the next line would then answer no client again, a stop
 included. So ``wosplan serve`` logs through a :class:`DroppingQueueHandler`: the calling thread
 formats the record and puts it on a bounded queue without waiting; when the queue is full the
-record is dropped and counted (``wosplan_log_records_dropped_total`` on ``/metrics``). A
-:class:`logging.handlers.QueueListener` thread takes the records off and writes them to stderr,
-and waits there when stderr does.
+record is dropped and counted (``wosplan_log_records_dropped_total`` on ``/metrics``). One writer
+thread takes the records off and writes them to stderr, and waits there when stderr does.
+Python's warnings go the same way (:func:`logging.captureWarnings`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import logging.handlers
 import queue
 import sys
 import threading
+from typing import TextIO
 
 from wosplan.errors import ServeRefusedError
 
-__all__ = ["LOG_QUEUE_SIZE", "DroppingQueueHandler", "LogPipe", "configure_logging", "dropped_records"]
+__all__ = [
+    "LOG_FORMAT",
+    "LOG_QUEUE_SIZE",
+    "DroppingQueueHandler",
+    "LogPipe",
+    "configure_logging",
+    "dropped_records",
+]
 
 #: Records waiting for the writer thread at most (a few MB of lines); beyond, they are dropped.
 LOG_QUEUE_SIZE = 10_000
 #: The log line's layout.
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"
+#: How often an idle writer looks whether it was asked to stop [s].
+_POLL_S = 0.1
 
 
 class DroppingQueueHandler(logging.handlers.QueueHandler):
     """A :class:`~logging.handlers.QueueHandler` that never waits: a record that finds the queue
-    full is dropped and counted in :attr:`dropped`."""
+    full is dropped and counted in :attr:`dropped` (``Handler.handle`` holds the handler's lock
+    around this, so the count is exact)."""
 
     def __init__(self, q: queue.Queue) -> None:  # type: ignore[type-arg]
         super().__init__(q)
         self.dropped = 0
-        self._lock = threading.Lock()  # (only taken on a drop)
 
     def enqueue(self, record: logging.LogRecord) -> None:
         try:
             self.queue.put_nowait(record)
         except queue.Full:
-            with self._lock:
-                self.dropped += 1
+            self.dropped += 1
+
+
+class _Writer(threading.Thread):
+    """Takes records off the queue and hands them to ``handler`` until asked to stop and the queue
+    is empty. It polls for the request, so a stop needs no room on a full queue."""
+
+    def __init__(self, q: queue.Queue, handler: logging.Handler) -> None:  # type: ignore[type-arg]
+        super().__init__(name="wosplan-log", daemon=True)  # (one stuck on stderr must not hold the exit)
+        self.q = q
+        self.handler = handler
+        self.stopping = threading.Event()
+
+    def run(self) -> None:
+        while True:
+            try:
+                record = self.q.get(timeout=_POLL_S)
+            except queue.Empty:
+                if self.stopping.is_set():
+                    return
+                continue
+            self.handler.handle(record)
 
 
 class LogPipe:
-    """The installed handler and its writer thread; :meth:`close` writes what is queued (waiting at
-    most ``timeout`` for a blocked stderr) and restores the root logger's previous handlers."""
+    """The installed handler and its writer thread. :meth:`close` waits at most ``timeout`` for the
+    writer to write what is queued (a stderr that stays blocked keeps it stuck: it is a daemon
+    thread) and restores the loggers' previous handlers and levels and the warnings' capture."""
 
-    def __init__(self, handler: DroppingQueueHandler, listener: logging.handlers.QueueListener,
-                 previous: list[logging.Handler], previous_level: int) -> None:  # fmt: skip
+    def __init__(self, handler: DroppingQueueHandler, writer: _Writer, restore: tuple) -> None:  # type: ignore[type-arg]
         self.handler = handler
-        self.listener = listener
-        self._previous = previous
-        self._previous_level = previous_level
+        self.writer = writer
+        self._restore = restore
 
     def close(self, timeout: float = 2.0) -> None:
         global _installed
         root = logging.getLogger()
         if self.handler in root.handlers:
+            handlers, root_level, wosplan_level = self._restore
+            logging.captureWarnings(False)
             root.removeHandler(self.handler)
-            for h in self._previous:
+            for h in handlers:
                 root.addHandler(h)
-            root.setLevel(self._previous_level)
-        thread = self.listener._thread  # (QueueListener.stop joins without a timeout)
-        if thread is not None:
-            # (a full queue: the writer is stuck on stderr; it is a daemon thread, left to the exit)
-            with contextlib.suppress(queue.Full):
-                self.listener.queue.put_nowait(self.listener._sentinel)
-            thread.join(timeout)
-            if not thread.is_alive():  # (else a later close waits for it again)
-                self.listener._thread = None
+            root.setLevel(root_level)
+            logging.getLogger("wosplan").setLevel(wosplan_level)
+        self.writer.stopping.set()
+        self.writer.join(timeout)
         if _installed is self.handler:
             _installed = None
 
@@ -87,7 +112,7 @@ def dropped_records() -> int:
     return 0 if h is None else h.dropped
 
 
-def configure_logging(level: str, stream=None, queue_size: int = LOG_QUEUE_SIZE) -> LogPipe:  # type: ignore[no-untyped-def]
+def configure_logging(level: str, stream: TextIO | None = None, queue_size: int = LOG_QUEUE_SIZE) -> LogPipe:
     """Log at ``level`` (a name like ``info`` or ``debug``) for wosplan and uvicorn, through the
     queue to ``stream`` (stderr). The root logger's handlers and level are replaced until
     :meth:`LogPipe.close`.
@@ -97,19 +122,19 @@ def configure_logging(level: str, stream=None, queue_size: int = LOG_QUEUE_SIZE)
     numeric = logging.getLevelName(level.upper())
     if not isinstance(numeric, int):
         raise ServeRefusedError(f"unknown log level {level!r}; use debug, info, warning, error or critical")
-    writer = logging.StreamHandler(sys.stderr if stream is None else stream)
-    writer.setFormatter(logging.Formatter(LOG_FORMAT))
+    out = logging.StreamHandler(sys.stderr if stream is None else stream)
+    out.setFormatter(logging.Formatter(LOG_FORMAT))
     q: queue.Queue = queue.Queue(queue_size)  # type: ignore[type-arg]
     handler = DroppingQueueHandler(q)
-    listener = logging.handlers.QueueListener(q, writer)
-    root = logging.getLogger()
-    previous, previous_level = list(root.handlers), root.level
-    for h in previous:
+    writer = _Writer(q, out)
+    root, wosplan_log = logging.getLogger(), logging.getLogger("wosplan")
+    restore = (list(root.handlers), root.level, wosplan_log.level)
+    for h in restore[0]:
         root.removeHandler(h)
     root.addHandler(handler)
     root.setLevel(numeric)
-    logging.getLogger("wosplan").setLevel(numeric)
-    listener.start()
-    listener._thread.name = "wosplan-log"  # type: ignore[union-attr]
+    wosplan_log.setLevel(numeric)
+    logging.captureWarnings(True)
+    writer.start()
     _installed = handler
-    return LogPipe(handler, listener, previous, previous_level)
+    return LogPipe(handler, writer, restore)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import ipaddress
 import logging
+import signal
 import socket
 import threading
 import time
@@ -268,10 +269,26 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     mqtt_options = check_mqtt(settings)
     check_physics(settings)
     pipe = configure_logging(settings.log_level)
+    main = threading.current_thread() is threading.main_thread()  # (signal handlers: main only)
+    previous = signal.signal(signal.SIGTERM, _terminate) if main else None
     try:
         _serve(settings, mqtt_options, cell_path)
+    except _TerminatedError:  # (outside uvicorn's run: what was built is stopped already)
+        log.info("stopped by SIGTERM")
     finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
         pipe.close()  # what is still queued is written (a blocked stderr is waited for 2 s at most)
+
+
+class _TerminatedError(Exception):
+    """SIGTERM: the daemon shuts down as after Ctrl-C."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    # with the default action the process would die where uvicorn re-raises the signal after its
+    # clean shutdown, before the cell's last steps and the log's last lines
+    raise _TerminatedError
 
 
 def _serve(
@@ -327,7 +344,8 @@ def _serve(
         latency = _cpu_latency(settings.cpu_latency)
         _raise_event_loop(settings)  # this thread runs the event loop
         try:
-            with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
+            # uvicorn re-raises Ctrl-C and SIGTERM after its clean shutdown
+            with contextlib.suppress(KeyboardInterrupt, _TerminatedError):
                 server.run()
         finally:
             if latency is not None:
