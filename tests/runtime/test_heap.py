@@ -39,7 +39,7 @@ def test_pauses_are_timed_by_generation_while_installed():
         gc.collect(2)
         gc.collect(2)
         snap = p.snapshot()
-        assert snap["pauses"][2]["count"] == 2
+        assert snap["pauses"][2]["count"] >= 2  # (and any the process ran meanwhile)
         assert snap["pauses"][0]["count"] >= 1
         assert 0.0 < snap["pauses"][2]["max"] < 10.0
         assert snap["pauses"][2]["sum"] >= snap["pauses"][2]["max"]
@@ -47,5 +47,18 @@ def test_pauses_are_timed_by_generation_while_installed():
         p.uninstall()
     p.uninstall()
     assert p._callback not in gc.callbacks
+    n = p.snapshot()["pauses"][2]["count"]
     gc.collect(2)
-    assert p.snapshot()["pauses"][2]["count"] == 2  # not timed once uninstalled
+    assert p.snapshot()["pauses"][2]["count"] == n  # not timed once uninstalled
+
+
+def test_a_stop_without_its_start_is_not_timed():
+    """Installed during a collection (another thread's, between its callbacks): no bogus pause."""
+    p = GcPauses()
+    p._callback("stop", {"generation": 2})
+    assert p.snapshot()["pauses"][2]["count"] == 0
+    p._callback("start", {"generation": 1})
+    p._callback("stop", {"generation": 1})
+    p._callback("stop", {"generation": 1})  # (a second stop: no start before it)
+    snap = p.snapshot()["pauses"][1]
+    assert snap["count"] == 1 and snap["max"] < 1.0

@@ -59,7 +59,7 @@ def test_metrics_time_the_collectors_pauses(server):
     before = count(2)
     gc.collect()  # (the test shares the daemon's process, and so its collector)
     gc.collect()
-    assert count(2) == before + 2
+    assert count(2) >= before + 2  # (and any the process ran meanwhile)
     text = server.get("/metrics").text
     assert "# TYPE wosplan_gc_pause_seconds histogram" in text
     assert 'wosplan_gc_pause_seconds_bucket{generation="0",le="+Inf"}' in text

@@ -5,12 +5,13 @@ dispatchers and a driver's own control loop included (:mod:`wosplan.runtime.heap
 builds what ``wosplan serve`` builds before it serves (the default cell on the realtime clock, its
 services, the app and the server's protocol modules) and times ``repeats`` full collections
 (``gc.collect()``) of that heap. It then calls :func:`~wosplan.runtime.heap.freeze_startup_heap`
-as ``serve`` does, serves the app under uvicorn (its lifespan starts the cell), streams
-``seconds`` of FR3 teleoperation at 25 Hz through the HTTP route (the bench's operator path,
-``tail``), and times ``repeats`` more: what a collection walks once the daemon has worked (motion
-records, trajectories, caches, the trace). The floor is the
-unfrozen collection, before any of that work (so the ratio, what the freeze leaves of the pause,
-errs against the freeze). Figures are medians [ms], with the objects the collector tracks.
+as ``serve`` does, serves the app under uvicorn (its lifespan starts the cell), lets a client in a
+child process stream ``seconds`` of FR3 teleoperation at 25 Hz through the HTTP route (the
+bench's operator path, ``tail``), and times ``repeats`` more while the daemon still serves: what a
+collection walks once the daemon has worked (its threads, the server, motion records,
+trajectories, caches, the trace). The floor is the unfrozen collection, before any of that work
+existed (so the ratio, what the freeze leaves of the pause, errs against the freeze). Figures are
+medians [ms], with the objects the collector tracks.
 
 Usage: ``python -m wosplan.bench.heap [--repeats 5] [--seconds 10] [--json]``, in a process of
 its own (``wosplan bench report`` runs it so), since the heap measured is the process's.
@@ -22,10 +23,12 @@ import argparse
 import gc
 import json
 import statistics
+import subprocess
+import sys
 import time
 from typing import Any
 
-__all__ = ["format_text", "run"]
+__all__ = ["format_text", "main", "run"]
 
 
 def _collections(repeats: int) -> list[float]:
@@ -37,61 +40,55 @@ def _collections(repeats: int) -> list[float]:
     return out
 
 
-def _stream(app: Any, seconds: float) -> int:
-    """Serve ``app`` under uvicorn (its lifespan starts the cell) and stream FR3 requests at 25 Hz
-    for ``seconds``; the requests answered."""
+def _client(url: str, seconds: float) -> int:
+    """Stream FR3 requests at 25 Hz for ``seconds`` to the daemon at ``url`` (the bench's child
+    process: a daemon's clients are none of its heap); the requests answered."""
     import httpx
 
     from wosplan.bench.teleop import SPACING
     from wosplan.bench.teleop_path import stream_payload
-    from wosplan.server.config import ServerSettings
-    from wosplan.server.run import serve_in_thread
 
     rate = 25.0
-    with (
-        serve_in_thread(app, ServerSettings(log_level="warning")) as srv,
-        httpx.Client(base_url=srv.url, timeout=30) as client,
-    ):
+    with httpx.Client(base_url=url, timeout=30) as client:
         home = client.get("/v1/robots/fr3/state").json()["pose"]
         n = 0
         start = time.perf_counter()
         for k in range(round(seconds * rate)):
             time.sleep(max(0.0, start + k / rate - time.perf_counter()))
             body = stream_payload(home, k, rate, SPACING, delay=None)
-            r = client.post("/v1/robots/fr3/rt-move-cartesian", json=body)
-            n += r.status_code == 200
+            n += client.post("/v1/robots/fr3/rt-move-cartesian", json=body).status_code == 200
         return n
 
 
 def run(repeats: int = 5, seconds: float = 10.0) -> dict[str, Any]:
-    """Build the daemon's start-up objects, time full collections, freeze, stream, time them again."""
+    """Build the daemon's start-up objects, time full collections, freeze, serve a stream, time
+    them again while the daemon still runs."""
     from wosplan.config import load_cell
     from wosplan.runtime.heap import freeze_startup_heap
     from wosplan.server.app import create_app
+    from wosplan.server.config import ServerSettings
+    from wosplan.server.run import serve_in_thread, uvicorn_config
     from wosplan.service.cell import CellService
     from wosplan.service.robot import ServiceLimits
 
     if gc.get_freeze_count():
         raise RuntimeError("the heap is frozen already: run this bench in a process of its own")
-    # the client's modules before the freeze (httpx loads its connection layer on first use): a
-    # daemon's clients run in other processes, so their objects are none of its heap
-    import httpcore._sync.connection  # noqa: F401
-    import httpx  # noqa: F401
-
-    from wosplan.server.config import ServerSettings
-    from wosplan.server.run import uvicorn_config
-
     cell = CellService(load_cell(), clock_mode="realtime", limits=ServiceLimits())
     try:
         app = create_app(cell, owns_cell=True)
-        uvicorn_config(app, ServerSettings()).load()  # as serve loads its server's before the freeze
+        settings = ServerSettings(log_level="warning")
+        uvicorn_config(app, settings).load()  # as serve loads its server's before the freeze
         gc.collect()  # what building left unreachable: not part of a steady heap's pause
         tracked = len(gc.get_objects())
         unfrozen = _collections(repeats)
         heap = freeze_startup_heap()
-        answered = _stream(app, seconds)
-        tracked_after = len(gc.get_objects())
-        frozen = _collections(repeats)
+        with serve_in_thread(app, settings) as srv:
+            cmd = [sys.executable, "-m", "wosplan.bench.heap", "--client", srv.url]
+            cmd += ["--seconds", f"{seconds:g}"]
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 120, check=True)
+            answered = int(done.stdout.strip().splitlines()[-1])
+            tracked_after = len(gc.get_objects())
+            frozen = _collections(repeats)  # (the daemon still serving: its threads and server too)
         del app
     finally:
         gc.unfreeze()
@@ -129,7 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=10.0, help="stream length after the freeze [s]")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--client", metavar="URL", help=argparse.SUPPRESS)  # (the stream's child process)
     args = ap.parse_args(argv)
+    if args.client:
+        print(_client(args.client, args.seconds))
+        return 0
     r = run(args.repeats, args.seconds)
     print(json.dumps(r) if args.json else format_text(r))
     return 0

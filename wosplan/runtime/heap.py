@@ -2,7 +2,7 @@
 
 A collection holds the GIL from start to end, so it stalls every Python thread at once: the
 dispatchers, a driver's own control loop (libfranka's 1 kHz), the event loop. A full collection
-walks every tracked object, and a daemon's start-up leaves several hundred thousand of them (the
+walks every tracked object, and a daemon's start-up leaves about a hundred thousand of them (the
 imports, the robot models, the QP structures it builds, the app). :func:`freeze_startup_heap`
 moves them into the collector's permanent generation (:func:`gc.freeze`), so a later full
 collection walks only what was made since. :class:`GcPauses` times every collection, by
@@ -48,21 +48,23 @@ def freeze_startup_heap() -> FrozenHeap:
 class GcPauses:
     """Every collection's pause [s], by generation (0, 1, 2), from :data:`gc.callbacks`.
 
-    The callback runs in whichever thread triggered the collection, with the GIL held and no other
-    collection possible until it returns, so one start time suffices. It allocates nothing
-    sizeable (:meth:`LatencyHistogram.observe`).
+    The callback runs in whichever thread triggered the collection; no other collection starts
+    until that one's callbacks have run, so one start time suffices. A pause is timed from the
+    first callback to the last: other callbacks (which may let other threads run) count in it. It
+    allocates nothing sizeable (:meth:`LatencyHistogram.observe`).
     """
 
     def __init__(self) -> None:
         self.pauses = tuple(LatencyHistogram(GC_PAUSE_BUCKETS) for _ in range(3))
-        self._t0 = 0.0
+        self._t0: float | None = None
         self._installed = False
 
     def _callback(self, phase: str, info: dict[str, Any]) -> None:
         if phase == "start":
             self._t0 = time.perf_counter()
-        else:
+        elif self._t0 is not None:  # (installed between a collection's start and stop: not timed)
             self.pauses[info["generation"]].observe(time.perf_counter() - self._t0)
+            self._t0 = None
 
     def install(self) -> None:
         """Start timing (idempotent)."""

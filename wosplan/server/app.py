@@ -163,11 +163,11 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         daemon.loop = asyncio.get_running_loop()
-        daemon.gc_pauses.install()
         cell_service.on_motion = daemon.on_motion_threadsafe
         if owns_cell:
             daemon.paused = bool(start_paused and cell_service.is_lockstep)
             cell_service.start(paused=daemon.paused)
+        daemon.gc_pauses.install()
         log.info(
             "serving robots %s on the %s clock",
             ", ".join(cell_service.robots),
@@ -176,13 +176,15 @@ def create_app(
         try:
             yield
         finally:
-            daemon.closing = True
-            cell_service.on_motion = None
-            await ws_module.close_all(daemon)
-            if owns_cell:
-                cell_service.stop()  # joins the dispatcher/physics threads, closes pybullet
-            daemon.close()
-            daemon.gc_pauses.uninstall()
+            try:
+                daemon.closing = True
+                cell_service.on_motion = None
+                await ws_module.close_all(daemon)
+                if owns_cell:
+                    cell_service.stop()  # joins the dispatcher/physics threads, closes pybullet
+                daemon.close()
+            finally:
+                daemon.gc_pauses.uninstall()  # (process-wide: never left behind)
             log.info("stopped")
 
     app = FastAPI(
