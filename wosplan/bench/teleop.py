@@ -25,9 +25,9 @@ import argparse
 import json
 import math
 import sys
-import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -287,16 +287,17 @@ def realtime_stream(
         offset = min(trips)[1]
     lat: list[float] = []
     replies: list[dict[str, Any]] = []
-    c0: dict[str, float] = {}
     # the steady part's first counters come from a thread of their own: a scrape inline (a new
-    # connection, the text, its parsing) would hold the stream's next request back and start the
-    # measured window with a hiccup of the bench's own making
-    scrape = threading.Thread(target=lambda: c0.update(counters()), name="counters", daemon=True)
+    # connection, the text, its parsing) would hold the stream's next request back, and the daemon
+    # would then drop its oldest waypoints. (The daemon still renders /metrics on its event loop,
+    # and the parsing shares this process's GIL, as any monitoring scrape would.)
+    pool = ThreadPoolExecutor(1, thread_name_prefix="counters")
+    scrape: Future[dict[str, float]] | None = None
     start = time.perf_counter() + 0.05
     with connect(d.ws_url, max_size=None) as ws:
         for k, t_k in paced(rate, seconds):
             if k == round(STEADY_FROM * rate):
-                scrape.start()
+                scrape = pool.submit(counters)
             if stall and k == round(2.0 * rate):
                 time.sleep(stall)
             delay = TS_DELAY if form == "times" else None
@@ -309,8 +310,9 @@ def realtime_stream(
             replies.append(reply)
             del t_k
     t_end = time.perf_counter() + offset
-    if scrape.ident is not None:  # (started: the stream reached its steady part)
-        scrape.join(30)
+    # (a failed or stuck scrape raises: rates over the daemon's whole life would pass for the stream's)
+    c0 = {} if scrape is None else scrape.result(timeout=30)
+    pool.shutdown()
     c1 = counters()
     time.sleep(0.3)
     data = httpx.get(d.url + f"/v1/robots/fr3/trace?last={seconds + 2.0:.3f}", timeout=30).json()
