@@ -24,7 +24,8 @@ def test_freeze_moves_the_live_heap_out_of_later_collections(unfrozen):
     heap = freeze_startup_heap()
     assert heap.collected >= 1  # the collection ran before the freeze: garbage is not frozen
     assert heap.pause_s > 0.0
-    assert heap.frozen == gc.get_freeze_count() > 1000
+    assert heap.frozen > 1000
+    assert 0 < gc.get_freeze_count() <= heap.frozen  # (frozen objects can still die by refcount)
     # a full collection now walks only what came after the freeze: far fewer objects
     assert len(gc.get_objects()) < heap.frozen
 
