@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from wosplan.dispatch.clock import RealtimeClock
-from wosplan.drivers.process import SimProcess, supported
+from wosplan.drivers.process import PHYSICS_NICE, SimProcess, supported
 from wosplan.errors import ConfigError, DriverError, ValidationError
 from wosplan.runtime import SimRuntime
 
@@ -68,6 +68,16 @@ def test_references_reach_the_child_and_states_come_back(sim) -> None:
     # the torque-controlled arm in the same child holds its home under gravity
     qu, _ = s.drivers["ur5"].read()
     np.testing.assert_allclose(qu, s.cell.robot("ur5").home, atol=5e-3)
+
+
+def test_the_child_yields_the_cores_to_the_daemon(sim) -> None:
+    """Without rt_priority every thread of the physics process runs at PHYSICS_NICE above the
+    daemon's nice value (the physics thread included: it inherits it)."""
+    s, _clock = sim
+    tids = [int(t) for t in os.listdir(f"/proc/{s.pid}/task")]
+    assert len(tids) >= 2  # the main thread and the physics thread at least
+    ours = os.getpriority(os.PRIO_PROCESS, 0)
+    assert {os.getpriority(os.PRIO_PROCESS, t) for t in tids} == {min(19, ours + PHYSICS_NICE)}
 
 
 def test_a_fault_drill_blocks_read_and_write_until_reset(sim) -> None:

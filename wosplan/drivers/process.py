@@ -52,7 +52,7 @@ from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.driver import Driver
 from wosplan.errors import DriverError, WosplanError
 
-__all__ = ["RemoteDriver", "RemoteGripper", "SimProcess"]
+__all__ = ["PHYSICS_NICE", "RemoteDriver", "RemoteGripper", "SimProcess"]
 
 log = logging.getLogger("wosplan.sim")
 
@@ -64,6 +64,11 @@ CALL_TIMEOUT = 15.0
 STOP_TIMEOUT = 5.0
 #: [s] of wall time without a physics step after which a RemoteDriver faults (a hung child)
 STALL_TIMEOUT = 1.0
+#: The child's nice value without ``rt_priority``. The simulated arms stand in for arms with
+#: hardware of their own; on the daemon's cores the physics yields to the request path when both
+#: are runnable. A delayed step is caught up (none is dropped until 50 behind); a request that
+#: waits for a core shows in its reply (docs/design/physics-process.md).
+PHYSICS_NICE = 10
 
 
 def supported() -> bool:
@@ -212,9 +217,25 @@ def _child_entry(sock_fd: int, shm_fd: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     conn = Connection(sock_fd)
     _, cell, origin, rt_priority = conn.recv()
+    if rt_priority is None:
+        _yield_cores(PHYSICS_NICE)
     buf = mmap.mmap(shm_fd, _Layout(cell).nbytes)
     os.close(shm_fd)
     _child_main(cell, origin, buf, conn, rt_priority)
+
+
+def _yield_cores(nice: int) -> None:
+    """This process's threads ``nice`` steps nicer: the calling one (the physics thread it starts
+    inherits that) and, on Linux, those already running (a BLAS pool started at import)."""
+    with contextlib.suppress(OSError):
+        os.nice(nice)
+    me = threading.get_native_id()
+    with contextlib.suppress(OSError):
+        for entry in os.listdir("/proc/self/task"):
+            tid = int(entry)
+            if tid != me:
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
 
 
 def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | None) -> None:
