@@ -64,10 +64,10 @@ CALL_TIMEOUT = 15.0
 STOP_TIMEOUT = 5.0
 #: [s] of wall time without a physics step after which a RemoteDriver faults (a hung child)
 STALL_TIMEOUT = 1.0
-#: The child's nice value without ``rt_priority``. The simulated arms stand in for arms with
-#: hardware of their own; on the daemon's cores the physics yields to the request path when both
-#: are runnable. A delayed step is caught up (none is dropped until 50 behind); a request that
-#: waits for a core shows in its reply (docs/design/physics-process.md).
+#: How many steps nicer than the daemon the child runs without ``rt_priority``. The simulated
+#: arms stand in for arms with hardware of their own; on the daemon's cores the physics yields to
+#: the request path when both are runnable. A delayed step is caught up (none is dropped until
+#: 50 behind); a request that waits for a core shows in its reply (docs/design/physics-process.md).
 PHYSICS_NICE = 10
 
 
