@@ -214,6 +214,7 @@ def test_tick_count_is_the_one_rule_for_what_lies_on_the_grid() -> None:
     assert tick_count(0.045, 100.0) is None
     assert tick_count(0.04 + 2e-7, 100.0) is None
     assert tick_count(float("nan"), 100.0) is None and tick_count(float("inf"), 100.0) is None
-    clock = StreamClock(100.0)
-    assert clock._whole_ticks(np.array([0.04, 0.12])) == [4, 12]
-    assert clock._whole_ticks(np.array([0.04, 0.045])) is None
+    from wosplan.service.stream import _whole_ticks  # (the stream clock's and neighbours' one reading)
+
+    assert _whole_ticks(np.array([0.04, 0.12]), 100.0) == [4, 12]
+    assert _whole_ticks(np.array([0.04, 0.045]), 100.0) is None

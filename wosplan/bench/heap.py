@@ -45,6 +45,7 @@ def _client(url: str, seconds: float) -> int:
     process: a daemon's clients are none of its heap); the requests answered."""
     import httpx
 
+    from wosplan.bench._common import paced
     from wosplan.bench.teleop import SPACING
     from wosplan.bench.teleop_path import stream_payload
 
@@ -52,9 +53,7 @@ def _client(url: str, seconds: float) -> int:
     with httpx.Client(base_url=url, timeout=30) as client:
         home = client.get("/v1/robots/fr3/state").json()["pose"]
         n = 0
-        start = time.perf_counter()
-        for k in range(round(seconds * rate)):
-            time.sleep(max(0.0, start + k / rate - time.perf_counter()))
+        for k, _t in paced(rate, seconds):
             body = stream_payload(home, k, rate, SPACING, delay=None)
             n += client.post("/v1/robots/fr3/rt-move-cartesian", json=body).status_code == 200
         return n

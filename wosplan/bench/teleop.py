@@ -291,28 +291,28 @@ def realtime_stream(
     # connection, the text, its parsing) would hold the stream's next request back, and the daemon
     # would then drop its oldest waypoints. (The daemon still renders /metrics on its event loop,
     # and the parsing shares this process's GIL, as any monitoring scrape would.)
-    pool = ThreadPoolExecutor(1, thread_name_prefix="counters")
     scrape: Future[dict[str, float]] | None = None
     start = time.perf_counter() + 0.05
-    with connect(d.ws_url, max_size=None) as ws:
-        for k, t_k in paced(rate, seconds):
-            if k == round(STEADY_FROM * rate):
-                scrape = pool.submit(counters)
-            if stall and k == round(2.0 * rate):
-                time.sleep(stall)
-            delay = TS_DELAY if form == "times" else None
-            payload = stream_payload(home, k, rate, SPACING, delay=delay, t0=start + offset)
-            text = json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-cartesian", "payload": payload})
-            s = time.perf_counter()
-            ws.send(text)
-            reply = json.loads(ws.recv(timeout=30))
-            lat.append((time.perf_counter() - s) * 1e3)
-            replies.append(reply)
-            del t_k
-    t_end = time.perf_counter() + offset
-    # (a failed or stuck scrape raises: rates over the daemon's whole life would pass for the stream's)
-    c0 = {} if scrape is None else scrape.result(timeout=30)
-    pool.shutdown()
+    with ThreadPoolExecutor(1, thread_name_prefix="counters") as pool:
+        with connect(d.ws_url, max_size=None) as ws:
+            for k, t_k in paced(rate, seconds):
+                if k == round(STEADY_FROM * rate):
+                    scrape = pool.submit(counters)
+                if stall and k == round(2.0 * rate):
+                    time.sleep(stall)
+                delay = TS_DELAY if form == "times" else None
+                payload = stream_payload(home, k, rate, SPACING, delay=delay, t0=start + offset)
+                msg = {"id": k, "robot_id": "fr3", "type": "rt-move-cartesian", "payload": payload}
+                text = json.dumps(msg)
+                s = time.perf_counter()
+                ws.send(text)
+                reply = json.loads(ws.recv(timeout=30))
+                lat.append((time.perf_counter() - s) * 1e3)
+                replies.append(reply)
+                del t_k
+        t_end = time.perf_counter() + offset
+        # (a failed or stuck scrape raises: rates over the daemon's whole life would pass for the stream's)
+        c0 = {} if scrape is None else scrape.result(timeout=30)
     c1 = counters()
     time.sleep(0.3)
     data = httpx.get(d.url + f"/v1/robots/fr3/trace?last={seconds + 2.0:.3f}", timeout=30).json()

@@ -139,7 +139,7 @@ class StreamClock:
         slowly there (see :data:`MAX_AHEAD`)."""
         if not self.grid:
             return StreamTiming(np.ones(D.size, dtype=bool), D, 0, None, None)
-        k = self._whole_ticks(D)
+        k = _whole_ticks(D, self.control_hz)
         if k is None or min(k) < 1:
             return StreamTiming(np.ones(D.size, dtype=bool), D, 0, None, None)  # off the grid: as sent
         ticks = list(itertools.accumulate(k, initial=switch))[1:]
@@ -183,9 +183,6 @@ class StreamClock:
         self._last = None
 
     # -- internals ---------------------------------------------------------------------------------
-    def _whole_ticks(self, D: np.ndarray) -> list[int] | None:
-        return _whole_ticks(D, self.control_hz)
-
     def _continuation(
         self, keys: list[Sequence[float]], k: list[int], prev: _Sent, own_last: int, slow: bool
     ) -> tuple[int | None, list[int], bool]:
