@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from typing import Any
 
 import httpx
 import pytest
@@ -69,6 +70,35 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _start_serve(clock: str, **popen: Any) -> tuple[subprocess.Popen, str]:
+    """``wosplan serve`` on a free loopback port, without a token (``popen``: its output streams),
+    once ``/healthz`` answers: the process and its URL. Killed if it does not get that far."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k != "WOSPLAN_TOKEN"}
+    cmd = [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", clock]
+    proc = subprocess.Popen(cmd, env=env, **popen)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if proc.poll() is not None:
+                out = proc.stdout or proc.stderr
+                raise AssertionError(out.read() if out else f"wosplan serve exited with {proc.returncode}")
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    return proc, url
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    except BaseException:
+        proc.kill()
+        proc.wait(10)
+        raise
+
+
 @pytest.mark.parametrize(
     ("clock", "stop_signal"),
     [("lockstep", signal.SIGINT), ("realtime", signal.SIGINT), ("realtime", signal.SIGTERM)],
@@ -77,32 +107,11 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock, stop_signal):
     """Ctrl-C (SIGINT to the daemon) and SIGTERM (a service manager's stop) stop it cleanly, to the
     log's last line; in real time the physics process, which ignores SIGINT itself, is stopped by
     the daemon and leaves nothing behind."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "WOSPLAN_TOKEN": ""}
-    env.pop("WOSPLAN_TOKEN")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", clock],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-    )
+    proc, url = _start_serve(clock, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
-        assert httpx.get(f"http://127.0.0.1:{port}/v1/robots").status_code == 200
+        assert httpx.get(f"{url}/v1/robots").status_code == 200
         # start-up froze its heap out of the collector's walks (wosplan.runtime.heap)
-        metrics = httpx.get(f"http://127.0.0.1:{port}/metrics").text
+        metrics = httpx.get(f"{url}/metrics").text
         frozen = [ln for ln in metrics.splitlines() if ln.startswith("wosplan_gc_frozen_objects ")]
         assert len(frozen) == 1 and float(frozen[0].split()[1]) > 10_000, frozen
         children = _children(proc.pid) if os.path.isdir("/proc") else []
@@ -173,28 +182,8 @@ def test_a_daemon_whose_stderr_nobody_reads_keeps_answering():
     """A full stderr pipe (64 KiB, some 500 access-log lines) must not stop the event loop: the log's
     records wait on its queue (dropped and counted once that is full: tests/server/test_logs.py),
     and every request is still answered."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if k != "WOSPLAN_TOKEN"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port), "--clock", "lockstep"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,  # never read
-        env=env,
-    )
+    proc, url = _start_serve("lockstep", stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # never read
     try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
         with httpx.Client(base_url=url, timeout=5) as client:
             for _ in range(2000):  # each one logged; the pipe is full long before the end
                 assert client.get("/v1/robots/nope/state").status_code == 404
