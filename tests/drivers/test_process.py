@@ -214,3 +214,15 @@ def test_a_hung_child_faults_its_robots_and_sigterm_to_it_is_ignored(default_cel
     finally:
         s.close()
     assert not s.alive
+
+
+def test_the_groups_metrics_read_the_childs_step_counters(default_cell, cell_of) -> None:
+    """In real time with the physics in a child, the pybullet family's counters are the child's
+    (they only grow: each is read again after the group's reading)."""
+    with SimRuntime(cell_of(default_cell, "fr3"), physics="process") as rt:
+        assert rt.group_metrics() == {"pybullet": {"physics_steps": 0, "physics_missed_steps": 0}}
+        rt.start()
+        assert _wait(lambda: rt.group_metrics()["pybullet"]["physics_steps"] > 100)
+        m = rt.group_metrics()["pybullet"]
+        assert 100 < m["physics_steps"] <= rt.sim.steps
+        assert 0 <= m["physics_missed_steps"] <= rt.sim.missed_steps

@@ -64,3 +64,22 @@ def test_metrics_time_the_collectors_pauses(server):
     assert "# TYPE wosplan_gc_pause_seconds histogram" in text
     assert 'wosplan_gc_pause_seconds_bucket{generation="0",le="+Inf"}' in text
     assert any(ln.startswith("wosplan_gc_frozen_objects ") for ln in text.splitlines())
+
+
+def test_metrics_count_the_physics_steps(server):
+    """The simulator's steps are on /metrics, one per physics_dt the clock advances, and none is
+    dropped on the lockstep clock."""
+
+    def counters() -> dict[str, float]:
+        out = {}
+        for ln in server.get("/metrics").text.splitlines():
+            for name in ("wosplan_physics_steps_total", "wosplan_physics_missed_steps_total"):
+                if ln.startswith(name + '{family="pybullet"} '):
+                    out[name] = float(ln.split()[1])
+        return out
+
+    before = counters()
+    server.advance(0.25)
+    after = counters()
+    assert after["wosplan_physics_steps_total"] - before["wosplan_physics_steps_total"] == 250  # 1 ms steps
+    assert after["wosplan_physics_missed_steps_total"] == 0

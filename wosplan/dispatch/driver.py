@@ -152,6 +152,12 @@ class DriverGroup:
     def stop(self, timeout: float = 5.0) -> None:
         """Stop and join what :meth:`start` started (the dispatchers are stopped already)."""
 
+    def metrics(self) -> Mapping[str, float]:
+        """Counters of what the family's robots share, for ``/metrics``: ``physics_steps`` and
+        ``physics_missed_steps`` (real-time steps a simulator dropped); ``/metrics`` shows those
+        names only. Default: none."""
+        return {}
+
     def close(self) -> None:
         """Close every driver, then release what they share (idempotent)."""
         for drv in self.drivers.values():

@@ -121,6 +121,12 @@ class PybulletGroup(DriverGroup):
         if self.world is not None:
             self.world.stop(timeout)
 
+    def metrics(self) -> dict[str, float]:
+        physics = self.sim if self.sim is not None else self.world
+        if physics is None:
+            return {}
+        return {"physics_steps": physics.steps, "physics_missed_steps": physics.missed_steps}
+
     def close(self, timeout: float = 5.0) -> None:
         super().close()
         if self.world is not None:

@@ -11,7 +11,7 @@ A cell may mix families (pybullet arms beside a real arm, in real time).
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any, Literal
 
@@ -185,6 +185,16 @@ class CellRuntime:
     def sim(self) -> Any:
         """The physics process (pybullet ``physics="process"``), or None."""
         return self._shared("sim")
+
+    def group_metrics(self) -> dict[str, Mapping[str, float]]:
+        """Each family's shared counters (:meth:`DriverGroup.metrics`), by family name; families
+        without any are left out."""
+        out = {}
+        for name, g in self.groups.items():
+            m = g.metrics()
+            if m:
+                out[name] = m
+        return out
 
     def gripper(self, robot_id: str) -> Gripper | None:
         """The robot's gripper from its family (built on the first call), or None without one."""

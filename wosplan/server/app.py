@@ -223,7 +223,8 @@ def create_app(
     async def metrics() -> Response:
         """Prometheus text format: IK/plan time, tick lateness, missed ticks, requests and errors."""
         robots = [(rid, svc.metrics()) for rid, svc in cell_service.robots.items()]
-        text = render(robots, daemon.counters, daemon.gc_pauses.snapshot(), dropped_records())
+        text = render(robots, daemon.counters, daemon.gc_pauses.snapshot(), dropped_records(),
+                      cell_service.group_metrics())
         return Response(text, media_type=CONTENT_TYPE)
 
     v1 = APIRouter(prefix="/v1", responses=_ERRORS)

@@ -95,15 +95,25 @@ class _Writer:
         self.sample(f"{name}_count", labels, snap["count"])
 
 
+#: A driver family's shared counters that ``/metrics`` shows: (key, metric name, help).
+_GROUP_COUNTERS = (
+    ("physics_steps", "wosplan_physics_steps_total", "Steps the family's physics simulator took."),
+    ("physics_missed_steps", "wosplan_physics_missed_steps_total",
+     "Real-time physics steps the simulator dropped, too far behind the clock (its arms stood still)."),
+)  # fmt: skip
+
+
 def render(
     robots: Iterable[tuple[str, Mapping[str, Any]]],
     counters: ServerCounters,
     gc_pauses: Mapping[str, Any] | None = None,
     log_records_dropped: int = 0,
+    groups: Mapping[str, Mapping[str, float]] | None = None,
 ) -> str:
     """The exposition text for ``(robot_id, svc.metrics())`` pairs, the server counters, the
-    collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`) and the log records
-    dropped (:func:`~wosplan.server.logs.dropped_records`)."""
+    collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`), the log records
+    dropped (:func:`~wosplan.server.logs.dropped_records`) and the driver families' shared
+    counters (:meth:`~wosplan.service.cell.CellService.group_metrics`)."""
     w = _Writer()
     robots = list(robots)
     hists = (
@@ -191,6 +201,12 @@ def render(
             w.declare(name, kind, text)
         for rid, d in looped:
             w.sample(name, {"robot": rid}, float(d[key]))
+    for key, name, text in _GROUP_COUNTERS:
+        shown = [(fam, m[key]) for fam, m in sorted((groups or {}).items()) if key in m]
+        if shown:
+            w.declare(name, "counter", text)
+        for fam, value in shown:
+            w.sample(name, {"family": fam}, float(value))
     w.declare(
         "wosplan_service_requests_total", "counter", "Requests that reached the motion service, by type."
     )

@@ -128,6 +128,11 @@ class CellService:
         """Robot-clock time [s]."""
         return self.runtime.clock.now()
 
+    def group_metrics(self) -> dict[str, Any]:
+        """Each driver family's shared counters, by family name (a runtime without them: none)."""
+        fn = getattr(self.runtime, "group_metrics", None)
+        return {} if fn is None else fn()
+
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, *, paused: bool = False) -> None:
         """Start dispatching (lockstep: ``paused`` parks the simulated clock at 0 until advanced)."""
