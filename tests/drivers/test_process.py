@@ -226,3 +226,35 @@ def test_the_groups_metrics_read_the_childs_step_counters(default_cell, cell_of)
         m = rt.group_metrics()["pybullet"]
         assert 100 < m["physics_steps"] <= rt.sim.steps
         assert 0 <= m["physics_missed_steps"] <= rt.sim.missed_steps
+
+
+def test_the_childs_output_goes_to_the_daemons_log_and_never_blocks_it(sim, caplog) -> None:
+    """The child's stdout and stderr are one pipe the daemon drains into its log: what the child
+    prints (here written into that pipe from outside) arrives line by line, and more than a pipe's
+    buffer of it does not stop the child stepping."""
+    import logging
+
+    s, _clock = sim
+    out, err = (os.readlink(f"/proc/{s.pid}/fd/{n}") for n in (1, 2))
+    assert out == err and out.startswith("pipe:")
+    caplog.set_level(logging.INFO, logger="wosplan.sim")
+    line = "x" * 1000
+    with open(f"/proc/{s.pid}/fd/2", "w") as pipe:  # the write end of the child's own pipe
+
+        def write() -> None:
+            for i in range(300):
+                pipe.write(f"{i} {line}\n")
+            pipe.flush()
+
+        writer = threading.Thread(target=write)
+        writer.start()
+        writer.join(10.0)
+        assert not writer.is_alive()  # 300 kB: more than a pipe holds, so it was drained meanwhile
+    def forwarded() -> list[logging.LogRecord]:
+        return [r for r in list(caplog.records) if line in r.message]
+
+    assert _wait(lambda: len(forwarded()) == 300)
+    got = forwarded()
+    assert got[0].levelno == logging.WARNING and got[0].message == f"physics process {s.pid}: 0 {line}"
+    steps = s.steps
+    assert _wait(lambda: s.steps > steps + 10)

@@ -328,6 +328,21 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
 
 
 # -- the daemon's side --------------------------------------------------------------------------
+#: The longest line of the child's output logged as one record [bytes]; a longer one is split.
+OUTPUT_LINE_BYTES = 16384
+
+
+def _forward_output(stream: Any, pid: int) -> None:
+    """The child's output, a log record per line (pybullet's start-up banner at INFO, the rest at
+    WARNING: the child prints nothing else unless something went wrong), until the pipe ends."""
+    with stream:
+        for raw in iter(lambda: stream.readline(OUTPUT_LINE_BYTES), b""):
+            line = raw.decode(errors="replace").rstrip()
+            if line:
+                level = logging.INFO if line.startswith("pybullet build time") else logging.WARNING
+                log.log(level, "physics process %d: %s", pid, line)
+
+
 class SimProcess:
     """The physics of ``cell`` in a child process (module docstring).
 
@@ -367,10 +382,16 @@ class SimProcess:
             os.ftruncate(fd, layout.nbytes)
             self._mm = mmap.mmap(fd, layout.nbytes)
             self.floats, self.seqs = layout.views(self._mm)
+            # its stdout and stderr (pybullet's prints, a traceback if it dies) come to a pipe this
+            # process drains into its log: a child blocked on a full stderr would stop stepping
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "wosplan.drivers.process", str(theirs.fileno()), str(fd)],
                 pass_fds=(theirs.fileno(), fd), stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             )
+            self._output = threading.Thread(target=_forward_output, args=(self._proc.stdout, self._proc.pid),
+                                            name="wosplan-sim-output", daemon=True)
+            self._output.start()
         except OSError as exc:
             ours.close()
             raise DriverError(f"cannot start the physics process: {exc}") from exc
@@ -509,12 +530,14 @@ class SimProcess:
             self._conn.close()
 
     def _kill(self) -> None:
+        """Stop the child if it still runs, then log the rest of its output."""
         for stop in (self._proc.terminate, self._proc.kill):
             if self._proc.poll() is not None:
-                return
+                break
             stop()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self._proc.wait(2.0)
+        self._output.join(2.0)  # its pipe ends with it (a grandchild holding it: not waited for)
 
 
 class RemoteDriver(Driver):
