@@ -107,3 +107,30 @@ def test_an_unknown_level_is_refused_before_anything_changes():
     with pytest.raises(ServeRefusedError, match="unknown log level 'loud'"):
         configure_logging("loud")
     assert logging.getLogger().handlers == before
+
+
+def test_an_exception_that_ends_a_thread_is_logged_not_printed(capfd):
+    """While the pipe is installed, a thread's uncaught exception goes through the queue like any
+    record (the default hook would print it to stderr from that thread); close restores the hook."""
+    stream = io.StringIO()
+    hook = threading.excepthook
+    pipe = configure_logging("warning", stream=stream)
+    try:
+
+        def fail() -> None:
+            raise RuntimeError("thread boom")
+
+        t = threading.Thread(target=fail, name="wosplan-test-thread")
+        t.start()
+        t.join()
+        quiet = threading.Thread(target=lambda: (_ for _ in ()).throw(SystemExit(3)))
+        quiet.start()
+        quiet.join()
+    finally:
+        pipe.close()
+    out = stream.getvalue()
+    assert " ERROR wosplan uncaught exception in thread wosplan-test-thread" in out
+    assert "RuntimeError: thread boom" in out and "Traceback" in out
+    assert "SystemExit" not in out  # as the default hook: a thread's SystemExit is silent
+    assert "thread boom" not in capfd.readouterr().err
+    assert threading.excepthook is hook

@@ -7,7 +7,9 @@ included. So ``wosplan serve`` logs through a :class:`DroppingQueueHandler`: the
 formats the record and puts it on a bounded queue without waiting; when the queue is full the
 record is dropped and counted (``wosplan_log_records_dropped_total`` on ``/metrics``). One writer
 thread takes the records off and writes them to stderr, and waits there when stderr does.
-Python's warnings go the same way (:func:`logging.captureWarnings`).
+Python's warnings go the same way (:func:`logging.captureWarnings`), and so does an exception
+that ends a thread (:data:`threading.excepthook`, which would otherwise print it to stderr from
+that thread).
 """
 
 from __future__ import annotations
@@ -75,10 +77,21 @@ class _Writer(threading.Thread):
             self.handler.handle(record)
 
 
+def _log_thread_exception(args: threading.ExceptHookArgs) -> None:
+    """:data:`threading.excepthook` that logs, as the default one prints (SystemExit: nothing)."""
+    if args.exc_type is SystemExit:
+        return
+    name = args.thread.name if args.thread is not None else "?"
+    logging.getLogger("wosplan").error(
+        "uncaught exception in thread %s", name, exc_info=(args.exc_type, args.exc_value, args.exc_traceback)
+    )
+
+
 class LogPipe:
     """The installed handler and its writer thread. :meth:`close` waits at most ``timeout`` for the
     writer to write what is queued (a stderr that stays blocked keeps it stuck: it is a daemon
-    thread) and restores the loggers' previous handlers and levels and the warnings' capture."""
+    thread) and restores the loggers' previous handlers and levels, the warnings' capture and
+    the thread exception hook."""
 
     def __init__(self, handler: DroppingQueueHandler, writer: _Writer, restore: tuple) -> None:  # type: ignore[type-arg]
         self.handler = handler
@@ -89,8 +102,10 @@ class LogPipe:
         global _installed
         root = logging.getLogger()
         if self.handler in root.handlers:
-            handlers, root_level, wosplan_level = self._restore
+            handlers, root_level, wosplan_level, excepthook = self._restore
             logging.captureWarnings(False)
+            if threading.excepthook is _log_thread_exception:
+                threading.excepthook = excepthook
             root.removeHandler(self.handler)
             for h in handlers:
                 root.addHandler(h)
@@ -128,13 +143,14 @@ def configure_logging(level: str, stream: TextIO | None = None, queue_size: int 
     handler = DroppingQueueHandler(q)
     writer = _Writer(q, out)
     root, wosplan_log = logging.getLogger(), logging.getLogger("wosplan")
-    restore = (list(root.handlers), root.level, wosplan_log.level)
+    restore = (list(root.handlers), root.level, wosplan_log.level, threading.excepthook)
     for h in restore[0]:
         root.removeHandler(h)
     root.addHandler(handler)
     root.setLevel(numeric)
     wosplan_log.setLevel(numeric)
     logging.captureWarnings(True)
+    threading.excepthook = _log_thread_exception
     writer.start()
     _installed = handler
     return LogPipe(handler, writer, restore)
