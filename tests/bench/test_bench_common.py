@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 import wosplan.bench
@@ -226,6 +227,25 @@ def test_every_timed_step_of_the_request_path_bench_exists_and_is_timed() -> Non
             setattr(owner, name, fn)
     assert ws.load_object('{"b": 2}', "frame", "{}") == {"b": 2}
     assert len(acc["  JSON parse of the frame"]) == 1  # restored: no longer timed
+
+
+def test_request_path_gaps_run_from_each_mark_to_the_next_one_after_it() -> None:
+    """A wait is measured from a step's end (or start) to the first start (or end) of the next
+    step at or after it; marks outside the stream's window are left out."""
+    from wosplan.bench import request_path
+
+    steps = {label for label, *_ in request_path.STEPS}
+    for _, _where, src, dst in request_path.GAPS:
+        for step, side in (src, dst):
+            assert step in steps and side in ("start", "end")
+    hand, work = "  hand-over to the planning thread", "move_cartesian (total)"
+    acc = {hand: [(1.0, 0.1), (2.0, 0.1), (9.0, 0.1)],  # (end, duration)
+           work: [(1.5, 0.4), (2.9, 0.5), (9.5, 0.2)]}  # starts 1.1, 2.4, 9.3  # fmt: skip
+    out = request_path.gaps(acc, 0.0, 5.0)
+    np.testing.assert_allclose(out["wait for the planning thread to start"], [0.1, 0.4])
+    frame, send = "frame: parse, checks, hand-over (total)", "frame send (starlette, uvicorn, websockets)"
+    out = request_path.gaps({frame: [(1.2, 0.2)], send: [(0.5, 0.1), (3.0, 0.5)]}, 0.0, 5.0)
+    np.testing.assert_allclose(out["in the daemon: frame parse to reply sent"], [2.0])  # 1.0 to 3.0
 
 
 def test_request_path_table_puts_the_reply_beside_the_echo() -> None:

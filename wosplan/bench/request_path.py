@@ -3,7 +3,8 @@
 A realtime daemon (``wosplan serve``, the default cell) runs as a child process with wall-clock
 timers wrapped around the steps of a WebSocket ``rt-move-cartesian``: on the event loop the frame's
 parse and checks, the payload's validation and the hand-over to the robot's planning thread; on
-that thread the pose parse, the IK, the stream timing, the reservation, the plan and the offer. An
+that thread the pose parse, the IK, the stream timing, the reservation, the plan and the offer;
+then the hand-back to the loop and the reply frame's send, and the waits between those steps. An
 FR3 stream of :mod:`wosplan.bench.teleop` (the figure-eight, 5 poses 0.04 s apart, ``tail``) runs
 against it, and the bare FastAPI/uvicorn WebSocket echo (:mod:`wosplan.bench.echo`) of the same
 frame at the same rate is measured in the same run. Per step: the samples in the stream's window
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import inspect
 import json
 import os
 import sys
@@ -30,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["STEPS", "format_text", "main", "run"]
+__all__ = ["GAPS", "STEPS", "format_text", "gaps", "main", "run"]
 
 #: The timed steps: (label, where, module, attribute path). "loop": the event loop; "robot": the
 #: robot's planning thread.
@@ -48,7 +50,24 @@ STEPS: tuple[tuple[str, str, str, str], ...] = (
     ("  plan", "robot", "wosplan.service.robot", "RobotService._plan_timed_tail"),
     ("  offer", "robot", "wosplan.dispatch.box", "TrajectoryBox.offer"),
     ("answer to wire dict", "robot", "wosplan.server.daemon", "move_answer"),
+    ("hand-back call (call_soon_threadsafe)", "robot", "wosplan.server.daemon", "_hand_back"),
+    ("future settled on the loop", "loop", "wosplan.server.daemon", "_settle"),
+    ("frame send (starlette, uvicorn, websockets)", "loop", "starlette.websockets", "WebSocket.send"),
 )
+
+#: The waits between steps: (label, where, (from step, "end" or "start"), (to step, "start" or
+#: "end")), each from a mark of one step to the first mark of the other at or after it. The
+#: stream's client subscribes to no state or motion events, so every frame sent is a reply.
+_SEND = "frame send (starlette, uvicorn, websockets)"
+GAPS: tuple[tuple[str, str, tuple[str, str], tuple[str, str]], ...] = (
+    ("wait for the planning thread to start", "robot",
+     ("  hand-over to the planning thread", "end"), ("move_cartesian (total)", "start")),
+    ("wait for the loop to run the hand-back", "loop",
+     ("hand-back call (call_soon_threadsafe)", "start"), ("future settled on the loop", "start")),
+    ("settled to the reply's send", "loop", ("future settled on the loop", "start"), (_SEND, "start")),
+    ("in the daemon: frame parse to reply sent", "",
+     ("frame: parse, checks, hand-over (total)", "start"), (_SEND, "end")),
+)  # fmt: skip
 
 
 def _target(module: str, path: str) -> tuple[Any, str, Callable[..., Any]]:
@@ -74,7 +93,32 @@ def _install_timers(acc: dict[str, list[tuple[float, float]]]) -> None:
                 end = time.perf_counter()
                 acc[_label].append((end, end - t))  # (when, how long): the stream's window is cut out
 
-        setattr(owner, name, timed)
+        async def timed_async(*a: Any, _fn: Callable[..., Any] = fn, _label: str = label, **k: Any) -> Any:
+            t = time.perf_counter()
+            try:
+                return await _fn(*a, **k)
+            finally:
+                end = time.perf_counter()
+                acc[_label].append((end, end - t))
+
+        setattr(owner, name, timed_async if inspect.iscoroutinefunction(fn) else timed)
+
+
+def gaps(acc: dict[str, list[tuple[float, float]]], t0: float, t1: float) -> dict[str, np.ndarray]:
+    """Each of :data:`GAPS` [s], for its ``from`` marks within ``[t0, t1]``."""
+    out = {}
+    def marks(step: str, side: str) -> np.ndarray:
+        return np.sort([end - (0.0 if side == "end" else dt) for end, dt in acc.get(step, [])])
+
+    for label, _, src, dst in GAPS:
+        a, b = marks(*src), marks(*dst)
+        a = a[(a >= t0) & (a <= t1)]
+        if a.size == 0 or b.size == 0:
+            continue
+        i = np.searchsorted(b, a)
+        keep = i < b.size
+        out[label] = b[i[keep]] - a[keep]
+    return out
 
 
 def _serve_traced(out: str, argv: list[str]) -> int:
@@ -116,12 +160,14 @@ def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> di
         with open(out) as f:
             acc = json.load(f)
     steps = {}
-    for label, where, _, _ in STEPS:
-        # the stream's requests only: not the warm-up's, nor the move to the stream's start
-        v = np.asarray([dt for end, dt in acc.get(label, []) if t0 <= end <= t1]) * 1e3
+    rows = [(label, where, np.asarray([dt for end, dt in acc.get(label, []) if t0 <= end <= t1]))
+            for label, where, _, _ in STEPS]  # the stream's requests only: not the warm-up's moves
+    waits = gaps(acc, t0, t1)
+    rows += [(label, where, waits[label]) for label, where, _, _ in GAPS if label in waits]
+    for label, where, v in rows:
         if v.size:
-            steps[label] = {"where": where, "n": int(v.size), "p50_ms": float(np.median(v)),
-                            "p90_ms": float(np.percentile(v, 90))}  # fmt: skip
+            steps[label] = {"where": where, "n": int(v.size), "p50_ms": float(np.median(v) * 1e3),
+                            "p90_ms": float(np.percentile(v, 90) * 1e3)}  # fmt: skip
     return {"rate_hz": rate, "form": form, "seconds": seconds, "steps": steps, "reply": figs["reply"],
             "echo": floor, "plan_p50_ms": figs["plan_p50_ms"]}  # fmt: skip
 
