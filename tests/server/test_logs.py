@@ -129,8 +129,28 @@ def test_an_exception_that_ends_a_thread_is_logged_not_printed(capfd):
     finally:
         pipe.close()
     out = stream.getvalue()
-    assert " ERROR wosplan uncaught exception in thread wosplan-test-thread" in out
+    assert " CRITICAL wosplan uncaught exception in thread wosplan-test-thread" in out
     assert "RuntimeError: thread boom" in out and "Traceback" in out
     assert "SystemExit" not in out  # as the default hook: a thread's SystemExit is silent
     assert "thread boom" not in capfd.readouterr().err
     assert threading.excepthook is hook
+
+
+def test_the_log_writers_own_death_goes_to_the_hook_found_before():
+    """The writer thread's exception cannot wait on the queue it drains: the hook that was
+    installed before the pipe gets it."""
+    seen = []
+    before = threading.excepthook
+    threading.excepthook = seen.append
+    try:
+        pipe = configure_logging("warning", stream=io.StringIO())
+        try:
+            exc = RuntimeError("writer boom")
+            threading.excepthook(threading.ExceptHookArgs((RuntimeError, exc, None, pipe.writer)))
+            other = threading.Thread(target=lambda: None)
+            threading.excepthook(threading.ExceptHookArgs((RuntimeError, exc, None, other)))
+        finally:
+            pipe.close()
+    finally:
+        threading.excepthook = before
+    assert [a.thread for a in seen] == [pipe.writer]  # the other thread's went to the log

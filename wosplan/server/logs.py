@@ -19,8 +19,10 @@ import logging.handlers
 import queue
 import sys
 import threading
+from collections.abc import Callable
 from typing import TextIO
 
+from wosplan.dispatch.threads import log_uncaught
 from wosplan.errors import ServeRefusedError
 
 __all__ = [
@@ -78,13 +80,13 @@ class _Writer(threading.Thread):
 
 
 def _log_thread_exception(args: threading.ExceptHookArgs) -> None:
-    """:data:`threading.excepthook` that logs, as the default one prints (SystemExit: nothing)."""
-    if args.exc_type is SystemExit:
+    """The installed :data:`threading.excepthook`: the thread's death as a log record, except for
+    the writer thread's own (its record would wait on the queue it no longer drains), which goes
+    to the hook found at installation."""
+    if args.thread is not None and args.thread is _writer:
+        (_hook_before or threading.__excepthook__)(args)
         return
-    name = args.thread.name if args.thread is not None else "?"
-    logging.getLogger("wosplan").error(
-        "uncaught exception in thread %s", name, exc_info=(args.exc_type, args.exc_value, args.exc_traceback)
-    )
+    log_uncaught(logging.getLogger("wosplan"), args)
 
 
 class LogPipe:
@@ -118,6 +120,8 @@ class LogPipe:
 
 
 _installed: DroppingQueueHandler | None = None
+_writer: threading.Thread | None = None
+_hook_before: Callable[[threading.ExceptHookArgs], object] | None = None
 
 
 def dropped_records() -> int:
@@ -133,7 +137,7 @@ def configure_logging(level: str, stream: TextIO | None = None, queue_size: int 
     :meth:`LogPipe.close`.
 
     Raises :class:`ServeRefusedError` for an unknown level name."""
-    global _installed
+    global _installed, _writer, _hook_before
     numeric = logging.getLevelName(level.upper())
     if not isinstance(numeric, int):
         raise ServeRefusedError(f"unknown log level {level!r}; use debug, info, warning, error or critical")
@@ -150,6 +154,7 @@ def configure_logging(level: str, stream: TextIO | None = None, queue_size: int 
     root.setLevel(numeric)
     wosplan_log.setLevel(numeric)
     logging.captureWarnings(True)
+    _writer, _hook_before = writer, restore[3]
     threading.excepthook = _log_thread_exception
     writer.start()
     _installed = handler
