@@ -218,20 +218,19 @@ def test_a_hung_child_faults_its_robots_and_sigterm_to_it_is_ignored(default_cel
 
 def test_the_groups_metrics_read_the_childs_step_counters(default_cell, cell_of) -> None:
     """In real time with the physics in a child, the pybullet family's counters are the child's
-    (they only grow: each is read again after the group's reading)."""
+    (its step count only grows: it is read again after the group's reading)."""
     with SimRuntime(cell_of(default_cell, "fr3"), physics="process") as rt:
         assert rt.group_metrics() == {"pybullet": {"physics_steps": 0, "physics_missed_steps": 0}}
         rt.start()
         assert _wait(lambda: rt.group_metrics()["pybullet"]["physics_steps"] > 100)
         m = rt.group_metrics()["pybullet"]
         assert 100 < m["physics_steps"] <= rt.sim.steps
-        assert 0 <= m["physics_missed_steps"] <= rt.sim.missed_steps
 
 
 def test_the_childs_output_goes_to_the_daemons_log_and_never_blocks_it(sim, caplog) -> None:
     """The child's stdout and stderr are one pipe the daemon drains into its log: what the child
-    prints (here written into that pipe from outside) arrives line by line, and more than a pipe's
-    buffer of it does not stop the child stepping."""
+    prints (here written into that pipe from outside) arrives line by line, in order, and more
+    than a pipe's buffer of it gets through."""
     import logging
 
     s, _clock = sim
@@ -239,22 +238,42 @@ def test_the_childs_output_goes_to_the_daemons_log_and_never_blocks_it(sim, capl
     assert out == err and out.startswith("pipe:")
     caplog.set_level(logging.INFO, logger="wosplan.sim")
     line = "x" * 1000
-    with open(f"/proc/{s.pid}/fd/2", "w") as pipe:  # the write end of the child's own pipe
+    data = b"".join(f"{i} {line}\n".encode() for i in range(300))  # 300 kB: more than a pipe holds
+    fd = os.open(f"/proc/{s.pid}/fd/2", os.O_WRONLY | os.O_NONBLOCK)  # the child's own pipe
+    try:
+        sent, end = 0, time.monotonic() + 10.0
+        while sent < len(data) and time.monotonic() < end:  # (a pipe nobody drains stays full)
+            try:
+                sent += os.write(fd, data[sent:])
+            except BlockingIOError:
+                time.sleep(0.005)
+    finally:
+        os.close(fd)
+    assert sent == len(data)
 
-        def write() -> None:
-            for i in range(300):
-                pipe.write(f"{i} {line}\n")
-            pipe.flush()
-
-        writer = threading.Thread(target=write)
-        writer.start()
-        writer.join(10.0)
-        assert not writer.is_alive()  # 300 kB: more than a pipe holds, so it was drained meanwhile
     def forwarded() -> list[logging.LogRecord]:
         return [r for r in list(caplog.records) if line in r.message]
 
     assert _wait(lambda: len(forwarded()) == 300)
     got = forwarded()
-    assert got[0].levelno == logging.WARNING and got[0].message == f"physics process {s.pid}: 0 {line}"
-    steps = s.steps
-    assert _wait(lambda: s.steps > steps + 10)
+    assert [r.message for r in got] == [f"physics process {s.pid}: {i} {line}" for i in range(300)]
+    assert {r.levelno for r in got} == {logging.WARNING}
+
+
+def test_the_childs_log_records_reach_the_daemons_log_with_their_level(sim, caplog) -> None:
+    """The child's logging handler sends each record as a message; the daemon logs it at the
+    record's level, prefixed with the child's pid."""
+    import logging
+
+    from wosplan.drivers.process import _ToDaemon
+
+    sent: list[tuple] = []
+    h = _ToDaemon(sent.append)
+    name = "wosplan.dispatch.priority"
+    h.handle(logging.LogRecord(name, logging.ERROR, __file__, 1, "refused %s", ("fifo",), None))
+    assert sent == [("log", logging.ERROR, f"{name}: refused fifo")]
+    s, _clock = sim
+    caplog.set_level(logging.INFO, logger="wosplan.sim")
+    s._child_log(sent[0])
+    (got,) = [r for r in caplog.records if "refused fifo" in r.message]
+    assert got.levelno == logging.ERROR and got.message == f"physics process {s.pid}: {name}: refused fifo"

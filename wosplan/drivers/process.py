@@ -30,6 +30,7 @@ it, and so does code that reaches into the pybullet world (the dynamic-grasp exa
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import logging
 import mmap
@@ -50,6 +51,7 @@ import numpy as np
 from wosplan import errors as _errors
 from wosplan.config.schema import CellConfig, RobotConfig
 from wosplan.dispatch.driver import Driver
+from wosplan.dispatch.threads import log_uncaught
 from wosplan.errors import DriverError, WosplanError
 
 __all__ = ["PHYSICS_NICE", "RemoteDriver", "RemoteGripper", "SimProcess"]
@@ -238,6 +240,23 @@ def _yield_cores(nice: int) -> None:
                     os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
 
 
+class _ToDaemon(logging.Handler):
+    """The child's log records, as ``("log", level, text)`` messages to the daemon."""
+
+    def __init__(self, send: Any) -> None:
+        super().__init__()
+        self._send = send
+        self.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = self.format(record)
+        except Exception:
+            self.handleError(record)
+            return
+        self._send(("log", record.levelno, text))
+
+
 def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | None) -> None:
     """Build the world, then serve commands until ``stop`` or until the daemon is gone."""
     send_lock = threading.Lock()
@@ -246,6 +265,10 @@ def _child_main(cell: CellConfig, origin: float, buf, conn, rt_priority: int | N
         with send_lock, contextlib.suppress(OSError, EOFError, BrokenPipeError):
             conn.send(msg)
 
+    # the child's log records (a refused priority, a thread that died) go to the daemon's log with
+    # their level, over the socket; anything else it prints goes through its output pipe
+    logging.getLogger().addHandler(_ToDaemon(send))
+    threading.excepthook = functools.partial(log_uncaught, log)
     world = None
     try:
         from wosplan.dispatch.clock import RealtimeClock
@@ -389,9 +412,6 @@ class SimProcess:
                 pass_fds=(theirs.fileno(), fd), stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             )
-            self._output = threading.Thread(target=_forward_output, args=(self._proc.stdout, self._proc.pid),
-                                            name="wosplan-sim-output", daemon=True)
-            self._output.start()
         except OSError as exc:
             ours.close()
             raise DriverError(f"cannot start the physics process: {exc}") from exc
@@ -400,22 +420,18 @@ class SimProcess:
             os.close(fd)
         self.pid = self._proc.pid
         self._conn = Connection(ours.detach())
+        self._output = threading.Thread(target=_forward_output, args=(self._proc.stdout, self.pid),
+                                        name="wosplan-sim-output", daemon=True)
         try:
+            self._output.start()
             self._conn.send(("init", cell, clock.origin, rt_priority))
-            if not self._conn.poll(start_timeout):
-                raise DriverError(f"the physics process did not start within {start_timeout:g} s",
-                                  timeout=start_timeout)
-            msg = self._conn.recv()
-            if msg[0] == "failed":
-                raise _rebuild_error(*msg[1:])
-            if msg[0] != "ready":
-                raise DriverError(f"the physics process sent {msg[0]!r} instead of 'ready'")
+            self._await_ready(start_timeout)
         except (EOFError, OSError) as exc:
-            self._kill()
+            self._abort()
             code = self._proc.poll()
             raise DriverError(f"the physics process exited during start-up (code {code})") from exc
         except BaseException:
-            self._kill()
+            self._abort()
             raise
         self.drivers: dict[str, RemoteDriver] = {cfg.id: RemoteDriver(self, cfg) for cfg in cell.robots}
         self.grippers: dict[str, RemoteGripper] = {
@@ -423,6 +439,31 @@ class SimProcess:
         }
         self._reader = threading.Thread(target=self._read_loop, name="wosplan-sim-link", daemon=True)
         self._reader.start()
+
+    def _await_ready(self, timeout: float) -> None:
+        """The child's answer to ``init``: ready, or its error (its log records meanwhile logged)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            if not self._conn.poll(max(0.0, deadline - time.monotonic())):
+                raise DriverError(f"the physics process did not start within {timeout:g} s", timeout=timeout)
+            msg = self._conn.recv()
+            if msg[0] == "log":
+                self._child_log(msg)
+                continue
+            if msg[0] == "failed":
+                raise _rebuild_error(*msg[1:])
+            if msg[0] != "ready":
+                raise DriverError(f"the physics process sent {msg[0]!r} instead of 'ready'")
+            return
+
+    def _abort(self) -> None:
+        """A failed start: stop the child, log what it printed, close the socket."""
+        self._kill()
+        with contextlib.suppress(OSError):
+            self._conn.close()
+
+    def _child_log(self, msg: tuple) -> None:
+        log.log(int(msg[1]), "physics process %d: %s", self.pid, msg[2])
 
     # -- messages -------------------------------------------------------------------------------
     def _send(self, msg: tuple) -> None:
@@ -478,6 +519,8 @@ class SimProcess:
                 if drv is not None and drv.fault != msg[2]:  # (a drill set it here already)
                     drv.fault = msg[2]
                     log.error("simulated robot %s faulted: %s", msg[1], msg[2])
+            elif kind == "log":
+                self._child_log(msg)
             elif kind == "bye":
                 break
         # the child is gone (stopped, or died): nothing will answer or step any more
@@ -537,7 +580,10 @@ class SimProcess:
             stop()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self._proc.wait(2.0)
-        self._output.join(2.0)  # its pipe ends with it (a grandchild holding it: not waited for)
+        if self._output.ident is not None:
+            self._output.join(2.0)  # its pipe ends with it (a grandchild holding it: not waited for)
+        else:  # (the thread could not start: nobody reads the pipe)
+            self._proc.stdout.close()
 
 
 class RemoteDriver(Driver):
