@@ -239,7 +239,8 @@ def test_request_path_gaps_run_from_each_mark_to_the_next_one_after_it() -> None
         for step, side in (src, dst):
             assert step in steps and side in ("start", "end")
     hand, work = "  hand-over to the planning thread", "move_cartesian (total)"
-    acc = {hand: [(1.0, 0.1), (2.0, 0.1), (9.0, 0.1)],  # (end, duration)
+    # (end, duration); the hand-over ending at 0.5 has no move of its own (an HTTP joint move)
+    acc = {hand: [(0.5, 0.1), (1.0, 0.1), (2.0, 0.1), (9.0, 0.1)],
            work: [(1.5, 0.4), (2.9, 0.5), (9.5, 0.2)]}  # starts 1.1, 2.4, 9.3  # fmt: skip
     out = request_path.gaps(acc, 0.0, 5.0)
     np.testing.assert_allclose(out["wait for the planning thread to start"], [0.1, 0.4])
@@ -251,10 +252,11 @@ def test_request_path_gaps_run_from_each_mark_to_the_next_one_after_it() -> None
 def test_request_path_table_puts_the_reply_beside_the_echo() -> None:
     from wosplan.bench.request_path import format_text
 
-    step = {"where": "robot", "n": 3, "p50_ms": 0.2, "p90_ms": 0.3}
+    step = {"where": "robot", "n": 3, "p50_ms": 0.2, "p90_ms": 0.3, "p99_ms": 0.4}
     r = {
         "rate_hz": 25.0, "form": "durations", "seconds": 5.0, "steps": {"  IK": step},
-        "reply": {"n": 125, "p50_ms": 2.0, "p90_ms": 3.0}, "echo": {"n": 75, "p50_ms": 0.8, "p90_ms": 0.9},
+        "reply": {"n": 125, "p50_ms": 2.0, "p90_ms": 3.0, "p99_ms": 4.0},
+        "echo": {"n": 75, "p50_ms": 0.8, "p90_ms": 0.9, "p99_ms": 1.0},
     }  # fmt: skip
     text = format_text(r)
     assert "  IK" in text and "robot" in text

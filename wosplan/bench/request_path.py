@@ -8,7 +8,7 @@ then the hand-back to the loop and the reply frame's send, and the waits between
 FR3 stream of :mod:`wosplan.bench.teleop` (the figure-eight, 5 poses 0.04 s apart, ``tail``) runs
 against it, and the bare FastAPI/uvicorn WebSocket echo (:mod:`wosplan.bench.echo`) of the same
 frame at the same rate is measured in the same run. Per step: the samples in the stream's window
-(its two moves to the start included), p50 and p90 [ms], beside the client's reply time and the
+(its two moves to the start included), p50, p90 and p99 [ms], beside the client's reply time and the
 echo's. The timers cost a few microseconds each, so the steps add up to a little more than without
 them.
 
@@ -105,7 +105,8 @@ def _install_timers(acc: dict[str, list[tuple[float, float]]]) -> None:
 
 
 def gaps(acc: dict[str, list[tuple[float, float]]], t0: float, t1: float) -> dict[str, np.ndarray]:
-    """Each of :data:`GAPS` [s], for its ``from`` marks within ``[t0, t1]``."""
+    """Each of :data:`GAPS` [s], for its ``from`` marks within ``[t0, t1]`` that have a ``to`` mark
+    before the next ``from`` mark."""
     out = {}
     def marks(step: str, side: str) -> np.ndarray:
         return np.sort([end - (0.0 if side == "end" else dt) for end, dt in acc.get(step, [])])
@@ -117,7 +118,11 @@ def gaps(acc: dict[str, list[tuple[float, float]]], t0: float, t1: float) -> dic
             continue
         i = np.searchsorted(b, a)
         keep = i < b.size
-        out[label] = b[i[keep]] - a[keep]
+        a, matched = a[keep], b[i[keep]]
+        # a mark whose match comes after the next mark has none of its own (a request that took
+        # another way: the HTTP moves to the stream's start settle, but send no WebSocket frame)
+        own = np.append(matched[:-1] < a[1:], True)
+        out[label] = matched[own] - a[own]
     return out
 
 
@@ -140,7 +145,7 @@ def _serve_traced(out: str, argv: list[str]) -> int:
 def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> dict[str, Any]:
     """The echo floor, then one traced FR3 stream; ``{"steps", "reply", "echo", ...}`` [ms]."""
     from wosplan.bench import echo
-    from wosplan.bench._common import spawn_daemon
+    from wosplan.bench._common import spawn_daemon, summarize
     from wosplan.bench.teleop import realtime_stream
     from wosplan.config import load_cell
     from wosplan.errors import ValidationError
@@ -166,8 +171,7 @@ def run(rate: float = 25.0, form: str = "durations", seconds: float = 5.0) -> di
     rows += [(label, where, waits[label]) for label, where, _, _ in GAPS if label in waits]
     for label, where, v in rows:
         if v.size:
-            steps[label] = {"where": where, "n": int(v.size), "p50_ms": float(np.median(v) * 1e3),
-                            "p90_ms": float(np.percentile(v, 90) * 1e3)}  # fmt: skip
+            steps[label] = {"where": where, **summarize(v * 1e3)}
     return {"rate_hz": rate, "form": form, "seconds": seconds, "steps": steps, "reply": figs["reply"],
             "echo": floor, "plan_p50_ms": figs["plan_p50_ms"]}  # fmt: skip
 
@@ -177,10 +181,11 @@ def format_text(r: dict[str, Any]) -> str:
     echo_p50 = r["echo"]["p50_ms"]
     lines = [
         f"FR3 stream, {r['rate_hz']:g} Hz, {r['form']} form, {r['seconds']:g} s: wall time per step [ms]",
-        f"  {'step':<44} {'where':<6} {'n':>5} {'p50':>7} {'p90':>7}",
+        f"  {'step':<44} {'where':<6} {'n':>5} {'p50':>7} {'p90':>7} {'p99':>7}",
     ]
     def row(label: str, where: str, s: dict[str, Any]) -> str:
-        return f"  {label:<44} {where:<6} {s['n']:5d} {s['p50_ms']:7.3f} {s['p90_ms']:7.3f}"
+        figs = " ".join(f"{s[k]:7.3f}" for k in ("p50_ms", "p90_ms", "p99_ms"))
+        return f"  {label:<44} {where:<6} {s['n']:5d} {figs}"
 
     lines += [row(label, s["where"], s) for label, s in r["steps"].items()]
     rep = r["reply"]
