@@ -60,3 +60,14 @@ def test_equal_keys_of_other_types_keep_their_own_text() -> None:
     counters = ServerCounters()
     counters.count(True, "stop", "ws", "ok")  # type: ignore[arg-type]
     assert 'robot="True",' in render([], counters)
+
+
+def test_driver_families_shared_counters_are_counters_by_family_and_unknown_keys_stay_out() -> None:
+    groups = {"pybullet": {"physics_steps": 12000, "physics_missed_steps": 37, "secret": 5}, "libfranka": {}}
+    text = render([], ServerCounters(), groups=groups)
+    lines = _lines(text)
+    assert 'wosplan_physics_steps_total{family="pybullet"} 12000' in lines
+    assert 'wosplan_physics_missed_steps_total{family="pybullet"} 37' in lines
+    assert "# TYPE wosplan_physics_missed_steps_total counter" in text
+    assert "secret" not in text and "libfranka" not in text
+    assert "wosplan_physics_steps_total" not in render([], ServerCounters())  # no family: not declared

@@ -206,7 +206,7 @@ def render(
         if shown:
             w.declare(name, "counter", text)
         for fam, value in shown:
-            w.sample(name, {"family": fam}, float(value))
+            w.sample(name, {"family": fam}, value)
     w.declare(
         "wosplan_service_requests_total", "counter", "Requests that reached the motion service, by type."
     )
