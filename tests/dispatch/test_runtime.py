@@ -151,8 +151,9 @@ def test_start_stop_leaks_no_thread(cell, mode, physics):
             assert names == {"wosplan-lockstep"}
         elif physics == "thread":
             assert names == {"wosplan-physics", "wosplan-dispatch-lite6", "wosplan-dispatch-ur5"}
-        else:  # the physics thread is in the child; here only the link to it
-            assert names == {"wosplan-sim-link", "wosplan-dispatch-lite6", "wosplan-dispatch-ur5"}
+        else:  # the physics thread is in the child; here only the link to it and its output's reader
+            assert names == {"wosplan-sim-link", "wosplan-sim-output", "wosplan-dispatch-lite6",
+                             "wosplan-dispatch-ur5"}
         assert all(d.ticks > 0 for d in rt.dispatchers.values())
         rt.stop()
         assert set(threading.enumerate()) == before
