@@ -82,6 +82,15 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
     assert r["targets"]["teleop_ws_p50_ms"]["cold_steps_ms"] == mc["cold_ms"]
     assert set(r["targets"]["three_robots_no_missed_tick"]["measured"]) == robots
     assert r["targets"]["three_robots_no_missed_tick"]["floor_missed"] >= 0
+    ts = r["teleop_stream"]  # the FR3 streams of wosplan bench teleop, both timings, beside their echo
+    assert ts["floor"]["25"]["p50_ms"] > 0
+    assert set(ts["streams"]) == {f"{t} 25hz {f}" for t in ("grid", "paper") for f in ("durations", "times")}
+    for key, f in ts["streams"].items():
+        _positive(f["reply"], f"teleop_stream {key}")
+        assert f["requests"] > 0 and 0 <= f["refused"] <= f["requests"] and f["stretched"] >= 0, key
+        assert 0 < f["plan_p50_ms"] <= f["plan_p99_ms"], key
+    assert set(ts["targets"]) == {"grid 25hz durations", "grid 25hz times"}
+    assert all(isinstance(v, bool) for t in ts["targets"].values() for v in t.values())
 
 
 def test_bench_e2e_inprocess_json_and_text() -> None:
