@@ -83,8 +83,9 @@ def _log_thread_exception(args: threading.ExceptHookArgs) -> None:
     """The installed :data:`threading.excepthook`: the thread's death as a log record, except for
     the writer thread's own (its record would wait on the queue it no longer drains), which goes
     to the hook found at installation."""
-    if args.thread is not None and args.thread is _writer:
-        (_hook_before or threading.__excepthook__)(args)
+    pipe = _pipe
+    if pipe is not None and args.thread is pipe.writer:
+        pipe.hook_before(args)
         return
     log_uncaught(logging.getLogger("wosplan"), args)
 
@@ -99,15 +100,17 @@ class LogPipe:
         self.handler = handler
         self.writer = writer
         self._restore = restore
+        #: the thread exception hook found at installation
+        self.hook_before: Callable[[threading.ExceptHookArgs], object] = restore[3]
 
     def close(self, timeout: float = 2.0) -> None:
-        global _installed
+        global _pipe
         root = logging.getLogger()
         if self.handler in root.handlers:
-            handlers, root_level, wosplan_level, excepthook = self._restore
+            handlers, root_level, wosplan_level, _ = self._restore
             logging.captureWarnings(False)
             if threading.excepthook is _log_thread_exception:
-                threading.excepthook = excepthook
+                threading.excepthook = self.hook_before
             root.removeHandler(self.handler)
             for h in handlers:
                 root.addHandler(h)
@@ -115,20 +118,18 @@ class LogPipe:
             logging.getLogger("wosplan").setLevel(wosplan_level)
         self.writer.stopping.set()
         self.writer.join(timeout)
-        if _installed is self.handler:
-            _installed = None
+        if _pipe is self:
+            _pipe = None
 
 
-_installed: DroppingQueueHandler | None = None
-_writer: threading.Thread | None = None
-_hook_before: Callable[[threading.ExceptHookArgs], object] | None = None
+_pipe: LogPipe | None = None  # the installed one
 
 
 def dropped_records() -> int:
     """Records the installed handler dropped (0 without one: an embedded daemon logs as its host
     process configured)."""
-    h = _installed
-    return 0 if h is None else h.dropped
+    pipe = _pipe
+    return 0 if pipe is None else pipe.handler.dropped
 
 
 def configure_logging(level: str, stream: TextIO | None = None, queue_size: int = LOG_QUEUE_SIZE) -> LogPipe:
@@ -137,7 +138,7 @@ def configure_logging(level: str, stream: TextIO | None = None, queue_size: int 
     :meth:`LogPipe.close`.
 
     Raises :class:`ServeRefusedError` for an unknown level name."""
-    global _installed, _writer, _hook_before
+    global _pipe
     numeric = logging.getLevelName(level.upper())
     if not isinstance(numeric, int):
         raise ServeRefusedError(f"unknown log level {level!r}; use debug, info, warning, error or critical")
@@ -154,8 +155,7 @@ def configure_logging(level: str, stream: TextIO | None = None, queue_size: int 
     root.setLevel(numeric)
     wosplan_log.setLevel(numeric)
     logging.captureWarnings(True)
-    _writer, _hook_before = writer, restore[3]
+    _pipe = LogPipe(handler, writer, restore)
     threading.excepthook = _log_thread_exception
     writer.start()
-    _installed = handler
-    return LogPipe(handler, writer, restore)
+    return _pipe
