@@ -72,12 +72,15 @@ def running_server(
     paused: bool = True,
     max_body_bytes: int = 1_000_000,
     max_waypoints: int = MAX_WAYPOINTS,
+    request_timeout: float | None = None,
 ) -> Iterator[Served]:
     """Start cell + app + uvicorn on a free loopback port; stop and join everything on exit."""
     before = set(threading.enumerate())
     cell = CellService(load_cell(), clock_mode=clock, limits=ServiceLimits(max_waypoints=max_waypoints))  # type: ignore[arg-type]
     app = create_app(cell, token=token, max_body_bytes=max_body_bytes, owns_cell=True, start_paused=paused)
     settings = ServerSettings(max_body_bytes=max_body_bytes, log_level="warning")
+    if request_timeout is not None:
+        settings = settings.model_copy(update={"request_timeout": request_timeout})
     srv = None
     try:
         with serve_in_thread(app, settings, thread_name="test-uvicorn") as srv:

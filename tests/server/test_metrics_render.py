@@ -71,3 +71,9 @@ def test_driver_families_shared_counters_are_counters_by_family_and_unknown_keys
     assert "# TYPE wosplan_physics_missed_steps_total counter" in text
     assert "secret" not in text and "libfranka" not in text
     assert "wosplan_physics_steps_total" not in render([], ServerCounters())  # no family: not declared
+
+
+def test_http_connections_closed_for_a_late_request_are_one_counter() -> None:
+    text = render([], ServerCounters(), http_timed_out=3)
+    assert "wosplan_http_connections_timed_out_total 3" in _lines(text)
+    assert "# TYPE wosplan_http_connections_timed_out_total counter" in text

@@ -44,6 +44,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--max-ws-connections", metavar="N", type=int, help="WebSockets open at once (default 256)"
     )
     p.add_argument(
+        "--request-timeout",
+        metavar="S",
+        type=float,
+        help="seconds a connection has to send a whole HTTP request, from its start and after each "
+        "answer; one that has not is closed (default 10)",
+    )
+    p.add_argument(
         "--rt-priority",
         metavar="N",
         type=int,
@@ -130,6 +137,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
             "max_ws_connections": args.max_ws_connections,
+            "request_timeout": args.request_timeout,
             "rt_priority": args.rt_priority,
             "cpu_latency": args.cpu_latency,
             "physics": args.physics,

@@ -51,6 +51,7 @@ from wosplan.server.schemas import (
     SimAnswer,
     TraceAnswer,
 )
+from wosplan.server.timeouts import timed_out_connections
 from wosplan.server.ui import install as install_dashboard
 from wosplan.server.wire import motion_answer
 from wosplan.service.cell import CellService
@@ -224,7 +225,7 @@ def create_app(
         """Prometheus text format: IK/plan time, tick lateness, missed ticks, requests and errors."""
         robots = [(rid, svc.metrics()) for rid, svc in cell_service.robots.items()]
         text = render(robots, daemon.counters, daemon.gc_pauses.snapshot(), dropped_records(),
-                      cell_service.group_metrics())
+                      cell_service.group_metrics(), timed_out_connections())
         return Response(text, media_type=CONTENT_TYPE)
 
     v1 = APIRouter(prefix="/v1", responses=_ERRORS)

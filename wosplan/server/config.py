@@ -7,6 +7,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from wosplan.server.timeouts import REQUEST_TIMEOUT_S
+
 __all__ = ["MAX_WS_CONNECTIONS", "ServerSettings"]
 
 #: WebSockets open at once unless ``--max-ws-connections`` says otherwise.
@@ -19,7 +21,9 @@ class ServerSettings(BaseSettings):
     host / port: where to listen (default loopback 127.0.0.1:8080). token: the bearer token
     (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. max_ws_connections:
-    WebSockets open at once (a handshake beyond it is refused). log_level: Python
+    WebSockets open at once (a handshake beyond it is refused). request_timeout: seconds a
+    connection has to send a whole HTTP request, from its start and after each answer; one that
+    has not is closed (:mod:`wosplan.server.timeouts`). log_level: Python
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
     threads (physics one below, the event loop two below, the planning threads three below;
@@ -52,6 +56,7 @@ class ServerSettings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, gt=0)
     max_waypoints: int = Field(10_000, gt=0)
     max_ws_connections: int = Field(MAX_WS_CONNECTIONS, gt=0)
+    request_timeout: float = Field(REQUEST_TIMEOUT_S, gt=0, le=3600)
     log_level: str = "info"
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False

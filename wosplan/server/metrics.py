@@ -109,11 +109,14 @@ def render(
     gc_pauses: Mapping[str, Any] | None = None,
     log_records_dropped: int = 0,
     groups: Mapping[str, Mapping[str, float]] | None = None,
+    http_timed_out: int = 0,
 ) -> str:
     """The exposition text for ``(robot_id, svc.metrics())`` pairs, the server counters, the
     collector's pauses (:meth:`~wosplan.runtime.heap.GcPauses.snapshot`), the log records
-    dropped (:func:`~wosplan.server.logs.dropped_records`) and the driver families' shared
-    counters (:meth:`~wosplan.service.cell.CellService.group_metrics`)."""
+    dropped (:func:`~wosplan.server.logs.dropped_records`), the driver families' shared
+    counters (:meth:`~wosplan.service.cell.CellService.group_metrics`) and the HTTP connections
+    closed for a request that did not arrive in time
+    (:func:`~wosplan.server.timeouts.timed_out_connections`)."""
     w = _Writer()
     robots = list(robots)
     hists = (
@@ -251,6 +254,12 @@ def render(
         "Motion events dropped (oldest first) for clients whose queue was full.",
     )
     w.sample("wosplan_ws_motion_events_dropped_total", {}, counters.ws_motion_dropped)
+    w.declare(
+        "wosplan_http_connections_timed_out_total",
+        "counter",
+        "HTTP connections closed because a whole request did not arrive within the request timeout.",
+    )
+    w.sample("wosplan_http_connections_timed_out_total", {}, http_timed_out)
     if gc_pauses is not None:
         w.declare(
             "wosplan_gc_pause_seconds",

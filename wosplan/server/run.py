@@ -153,6 +153,7 @@ def _install_log_filters() -> None:
 def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
     """The uvicorn configuration the daemon runs with (also used by the tests' server fixture)."""
     from wosplan.server.app import ws_max_size_for
+    from wosplan.server.timeouts import http_protocol
 
     _install_log_filters()
     return uvicorn.Config(
@@ -162,6 +163,7 @@ def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
         log_level=settings.log_level.lower(),
         access_log=False,  # one structured line per request comes from wosplan.access instead
         lifespan="on",
+        http=http_protocol(settings.request_timeout),
         ws_max_size=ws_max_size_for(settings.max_body_bytes),
         ws_ping_interval=20.0,
         ws_per_message_deflate=settings.ws_compression,
