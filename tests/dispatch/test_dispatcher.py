@@ -151,6 +151,35 @@ def test_reset_after_fault_holds_the_measured_position():
     assert box.offer(r, min_jerk(r.time, [q_meas, Q0], [0.5]), "n")
 
 
+def test_reset_of_a_robot_that_is_not_faulted_leaves_its_motion_running():
+    """Holding would stop the moving arm within one tick, far beyond its limits."""
+    d, box, clock, log = make()
+    start_motion_and_run(d, clock, 0.3)
+    r = box.reserve()
+    assert box.offer(r, min_jerk(r.time, [r.state[0], Q0], [1.0]), "later")  # pending: no tick yet
+    assert d.reset() is False
+    assert d.driver.resets == 0 and d.active_motion_id == "m"
+    run(d, clock, 1.5)
+    tr = d.trace.arrays()
+    np.testing.assert_allclose(tr["q_ref"][-1], Q0, atol=1e-9)  # the pending motion ran too
+    assert [(k, m) for k, m, *_ in log] == [("started", "m"), ("preempted", "m"), ("started", "later"),
+                                            ("succeeded", "later")]  # fmt: skip
+
+
+def test_reset_of_a_fault_the_loop_has_not_seen_ends_the_motions_aborted():
+    d, box, clock, log = make()
+    start_motion_and_run(d, clock, 0.3)
+    r = box.reserve()
+    assert box.offer(r, min_jerk(r.time, [r.state[0], Q0], [1.0]), "later")
+    d.driver.inject_fault("drill")  # no tick since: the dispatcher has not seen it
+    assert d.reset() is True
+    assert d.driver.resets == 1 and d.active_motion_id is None
+    assert [(k, m, i.get("reason")) for k, m, _, i in log[1:]] == [("aborted", "m", "reset"),
+                                                                   ("aborted", "later", "reset")]  # fmt: skip
+    run(d, clock, 0.1)
+    assert np.all(d.trace.arrays(0.05)["qd_ref"] == 0)
+
+
 def test_driver_bug_faults_only_its_robot():
     class Buggy(FakeDriver):
         def write(self, q_ref, qd_ref, qdd_ref):

@@ -82,3 +82,19 @@ def test_metrics_count_the_physics_steps(server):
     after = counters()
     assert after["wosplan_physics_steps_total"] - before["wosplan_physics_steps_total"] == 250  # 1 ms steps
     assert "wosplan_physics_missed_steps_total" in after  # (only the realtime loop drops steps)
+
+
+def test_reset_of_a_moving_robot_that_is_not_faulted_changes_nothing(server):
+    """Reset clears faults; on a healthy moving arm a hold would stop it within one tick."""
+    q = server.state("lite6")["q"]
+    target = [q[0] + 0.8, *q[1:]]
+    ans = server.ok("POST", "/v1/robots/lite6/rt-move-joint", {"waypoints": [{"q": target, "duration": 1.0}]})
+    server.advance(0.5)
+    moving = server.state("lite6")["qd_ref"][0]
+    assert moving > 0.5
+    assert server.ok("POST", "/v1/robots/lite6/reset") == {"robot_id": "lite6", "fault": None}
+    server.advance(0.01)
+    assert abs(server.state("lite6")["qd_ref"][0] - moving) < 0.1  # still moving, at its pace
+    server.advance(0.8)
+    assert server.ok("GET", f"/v1/robots/lite6/motions/{ans['motion_id']}")["status"] == "succeeded"
+    assert abs(server.state("lite6")["q_ref"][0] - target[0]) < 1e-6

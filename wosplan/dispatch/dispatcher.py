@@ -230,17 +230,27 @@ class Dispatcher:
             self.callback_errors += 1
 
     # -- fault recovery -------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Clear a fault: re-initialise the driver and hold the measured position at rest.
+    def reset(self) -> bool:
+        """Clear a fault: re-initialise the driver and hold the measured position at rest. A robot
+        that is not faulted is left as it is: holding would stop a moving arm within one tick, far
+        beyond its acceleration limits. Returns whether there was a fault to clear.
 
         Raises:
             DriverError: the driver could not be re-initialised (the robot stays faulted).
         """
+        if self.fault is None and self.driver.fault is None:
+            return False
         self.driver.reset()
         q, qd = self.driver.read()
         t = self.clock.now()
         with self._tick_lock:
-            self.box.replace_active(Trajectory.hold(q, t))
+            # (a fault the loop has not seen yet: what ran or waited ends aborted, as at a fault)
+            reason = {"reason": "reset", "max_tracking_error": 0.0}
+            if not self._motion_done:
+                self._emit("aborted", self._motion_id, t, {**reason, "max_tracking_error": self._motion_err})
+            for mid in self.box.replace_active(Trajectory.hold(q, t)):
+                if mid is not None:
+                    self._emit("aborted", mid, t, reason)
             self._meas_q[:] = q
             self._meas_qd[:] = qd
             self._meas_qdd[:] = 0.0
@@ -248,6 +258,7 @@ class Dispatcher:
             self._motion_done = True
             self.box.fault = None
             self.fault = None
+        return True
 
     # -- real-time thread -----------------------------------------------------------------------
     @property

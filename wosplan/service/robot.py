@@ -738,9 +738,10 @@ class RobotService:
         return self.dispatcher.trace.last(last)
 
     def reset(self) -> dict[str, Any]:
-        """Clear a fault: re-initialise the driver and hold the measured position at rest."""
-        self.dispatcher.reset()
-        self.stream.forget()
+        """Clear a fault: re-initialise the driver and hold the measured position at rest. A robot
+        that is not faulted is left as it is, its motion included."""
+        if self.dispatcher.reset():
+            self.stream.forget()
         return {"robot_id": self.id, "fault": self.dispatcher.fault}
 
     def metrics(self) -> dict[str, Any]:
