@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import re
 
+import pytest
+from server_util import assert_continuous, limits_of
+
 
 def test_healthz_robots_state_move(server):
     assert server.ok("GET", "/healthz") == {"status": "ok"}
@@ -98,3 +101,28 @@ def test_reset_of_a_moving_robot_that_is_not_faulted_changes_nothing(server):
     server.advance(0.8)
     assert server.ok("GET", f"/v1/robots/lite6/motions/{ans['motion_id']}")["status"] == "succeeded"
     assert abs(server.state("lite6")["q_ref"][0] - target[0]) < 1e-6
+
+
+@pytest.mark.parametrize("after", [0.25, 0.5, 0.75])
+def test_a_stop_mid_move_comes_to_rest_promptly_within_the_limits(server, after):
+    """From a move's acceleration, cruise and deceleration phases (fr3 joint 1, 1 rad in 1.5 s):
+    the stop takes about 3 |v| / a_max (the planner stretches it if a limit needs more), never
+    the seconds an acceleration in progress once added, and covers little more than half of what
+    the speed would in that time."""
+    lim = limits_of(server.cell, "fr3")
+    q = server.state("fr3")["q"]
+    server.ok("POST", "/v1/robots/fr3/rt-move-joint",
+              {"waypoints": [{"q": [q[0] + 1.0, *q[1:]], "duration": 1.5}]})  # fmt: skip
+    server.advance(after)
+    st = server.state("fr3")
+    v, a = st["qd_ref"][0], st["qdd_ref"][0]
+    assert v > 0.3
+    stop = server.ok("POST", "/v1/robots/fr3/stop")
+    assert stop["duration"] <= 3.0 * v / lim.a_max[0] + abs(a) / lim.j_max[0] + 0.12
+    server.advance(stop["duration"] + 0.05)
+    end = server.state("fr3")
+    assert server.ok("GET", f"/v1/robots/fr3/motions/{stop['motion_id']}")["status"] == "succeeded"
+    assert max(map(abs, end["qd_ref"])) < 1e-9
+    assert end["q_ref"][0] - st["q_ref"][0] <= 0.6 * v * stop["duration"] + 0.01
+    tr = server.trace("fr3", last=stop["duration"] + 0.3)
+    assert_continuous(tr, lim, server.cell.robot("fr3").config.control_hz)

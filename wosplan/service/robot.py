@@ -48,6 +48,7 @@ __all__ = [
     "RobotService",
     "ServiceLimits",
     "retry_lead",
+    "stop_target",
     "switch_lead",
 ]
 
@@ -86,6 +87,25 @@ OFFER_ATTEMPTS = 6
 
 WARM_DONE_MAX = 256
 """Stream timings remembered as having every neighbour built (:meth:`RobotService.idle`)."""
+
+
+def stop_target(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Any, control_hz: float
+) -> tuple[float, np.ndarray]:
+    """The duration [s] and the rest position [rad] a stop from ``(q, v, a)`` aims at (the planner
+    then stretches it if some limit needs more time).
+
+    The guess is the velocity that falls from ``v`` (slope ``a``) to rest along a cubic: its
+    steepest deceleration is 1.5 |v| / T with ``a`` = 0, so T = 3 |v| / a_max keeps it near half
+    the limit, and unwinding an acceleration in progress takes about |a| / j_max more where a jerk
+    limit is set. The cubic covers v T / 2 + a T² / 12. At least 0.1 s, on whole ticks, the target
+    clipped to the position limits."""
+    a_max = np.asarray(lim.a_max, dtype=float)
+    T = max(0.1, float(np.max(3.0 * np.abs(v) / a_max)))
+    if lim.j_max is not None:
+        T += float(np.max(np.abs(a) / np.asarray(lim.j_max, dtype=float)))
+    T = math.ceil(T * control_hz - 1e-9) / control_hz
+    return T, np.clip(q + 0.5 * v * T + a * (T * T / 12.0), lim.q_min, lim.q_max)
 
 
 def switch_lead(plan_times: Sequence[float]) -> float:
@@ -446,11 +466,7 @@ class RobotService:
         lim = self.config.limits
         ref = self.dispatcher.reference()
         q, v, a = ref[0], ref[1], ref[2]
-        # A stop from speed v within T needs about 3 v / T of acceleration (a quintic to rest); pick T
-        # so that it stays at half the limit, and aim where a smooth deceleration ends up (clipped to limits).
-        T = float(max(0.1, np.max(6.0 * np.abs(v) / lim.a_max), np.max(np.sqrt(6.0 * np.abs(a) / lim.a_max))))
-        T = math.ceil(T * self.config.control_hz) / self.config.control_hz
-        target = np.clip(q + 0.5 * v * T, lim.q_min, lim.q_max)
+        T, target = stop_target(q, v, a, lim, self.config.control_hz)
         with self._motions_lock:
             self._cancel_ids.update(m.id for m in self._motions.values() if m.status == "active")
         return self._plan_and_offer(target[None, :], np.array([T]), "stretch", "stop", 0.0)
