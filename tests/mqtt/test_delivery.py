@@ -152,3 +152,25 @@ def test_a_retained_request_never_runs_when_a_daemon_subscribes(broker, client, 
             assert d.state("fr3")["motion"] is None
     finally:
         client.c.publish("wos/cellr2/fr3/request", b"", qos=1, retain=True).wait_for_publish(30)
+
+
+def test_a_request_published_retained_to_a_live_daemon_is_refused_and_cleared(broker, cella, client):
+    """The broker keeps the retain flag for the bridge (retain as published): the request is
+    answered with an error naming the flag, the robot does not move, and the broker's copy is gone
+    (a later subscriber gets nothing)."""
+    before = cella.state("fr3")
+    env = {"id": "kept", "type": "rt-move-joint", "reply_to": client.reply_to,
+           "payload": joint_move(before["q_ref"], 0.05)}  # fmt: skip
+    client.c.publish("wos/cella/fr3/request", orjson.dumps(env), qos=1, retain=True).wait_for_publish(30)
+    (ans,) = client.reply("kept")
+    assert ans["ok"] is False and ans["error"]["code"] == "invalid_request"
+    assert ans["error"]["details"]["field"] == "retain" and "retain" in ans["error"]["message"]
+    after = cella.state("fr3")
+    assert after["motion"] == before["motion"] and np.allclose(after["q_ref"], before["q_ref"])
+    late = Client(broker, name="late")
+    try:
+        late.subscribe("wos/cella/fr3/request")
+        assert client.request("cella", "fr3", "get-state")["ok"]  # (a round trip after the subscribe)
+        assert not late.seen(lambda m: m.retain and m.payload)
+    finally:
+        late.close()

@@ -393,8 +393,11 @@ class MqttBridge:
         if daemon is None:
             return
         with self._announce_lock:
-            # retained requests are stale by definition: the broker is asked not to send them
-            options = SubscribeOptions(qos=1, retainHandling=SubscribeOptions.RETAIN_DO_NOT_SEND)
+            # retained requests are stale by definition: the broker is asked not to send them, and
+            # to keep the flag on a live one (else it clears it, and the request would run)
+            options = SubscribeOptions(
+                qos=1, retainHandling=SubscribeOptions.RETAIN_DO_NOT_SEND, retainAsPublished=True
+            )
             self.client.subscribe(self._request_sub, options=options)
             self.client.publish(self._info_topic, self._info(daemon), qos=1, retain=True)
             self.client.publish(self._online_topic, _ONLINE, qos=1, retain=True)
@@ -416,16 +419,17 @@ class MqttBridge:
         loop = self.loop
         if loop is None or self._stopping:
             return
-        if msg.retain:  # a request kept by the broker from some time ago: never run it
-            stale = ValidationError("a retained request is stale; publish requests without retain")
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._drop, msg.topic, stale)
-            return
+        retained = bool(msg.retain)
+        if retained:
+            if not msg.payload:
+                return  # the broker's copy being cleared (below): nothing was asked
+            # the broker would hand it to every later subscriber, maybe hours later: clear it
+            client.publish(msg.topic, b"", qos=1, retain=True)
         props = getattr(msg, "properties", None)
         response = getattr(props, "ResponseTopic", None)
         corr = getattr(props, "CorrelationData", None)
         with contextlib.suppress(RuntimeError):  # the loop closed during shutdown
-            loop.call_soon_threadsafe(self._handle, msg.topic, msg.payload, response, corr)
+            loop.call_soon_threadsafe(self._handle, msg.topic, msg.payload, response, corr, retained)
 
     # -- lifecycle with the daemon -------------------------------------------------------------------
     async def start(self, daemon: Daemon) -> None:
@@ -529,8 +533,11 @@ class MqttBridge:
         self._log_next = now + 1.0
         log.warning("MQTT message on %s dropped (no reply topic): %s%s", topic, exc.message, more)
 
-    def _handle(self, topic: str, payload: bytes, response: str | None, corr: bytes | None) -> None:
-        """Validate one request message and start it (or answer its error, or drop it)."""
+    def _handle(
+        self, topic: str, payload: bytes, response: str | None, corr: bytes | None, retained: bool = False
+    ) -> None:
+        """Validate one request message and start it (or answer its error, or drop it); a
+        ``retained`` one is refused, never run."""
         t0 = time.perf_counter()
         daemon = self.daemon
         if daemon is None or self._stopping:
@@ -552,6 +559,13 @@ class MqttBridge:
                         )
                     )
                 rid = req.get("id")
+                if retained:
+                    raise ValidationError(
+                        "the request was published with the retain flag, which would hand it to every "
+                        "later subscriber; it was not run, and the broker's copy was cleared. Publish "
+                        "requests without retain",
+                        field="retain",
+                    )
                 kind, svc, body, key = self._validate(req, robot_id, corr)
                 digest = hashlib.blake2b(
                     orjson.dumps([kind, req.get("payload")], option=orjson.OPT_SORT_KEYS), digest_size=16
