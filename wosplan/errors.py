@@ -22,6 +22,7 @@ and what would be accepted, and structured ``details`` (joint, value, bounds, wa
     ├── RobotFaultError               robot_fault       the robot's driver is faulted
     ├── NoGripperError                no_gripper        the robot has no gripper
     ├── UnauthorizedError             unauthorized      missing or wrong token
+    ├── ForbiddenError                forbidden         a browser page of another site, or a non-loopback Host
     ├── TooManyConnectionsError       too_many_connections  the WebSocket connection cap is reached
     ├── DriverError                   robot_fault       a driver failed (simulator gone, ...)
     ├── LockstepFailedError           lockstep_failed   the lockstep clock's loop ended with an error
@@ -42,6 +43,7 @@ __all__ = [
     "ClockModeError",
     "ConfigError",
     "DriverError",
+    "ForbiddenError",
     "InfeasibleError",
     "KinematicsError",
     "LockstepFailedError",
@@ -217,6 +219,13 @@ class UnauthorizedError(WosplanError):
     """A token is configured and the request carried none or a wrong one."""
 
     code = "unauthorized"
+
+
+class ForbiddenError(WosplanError):
+    """A browser sent the request for a page of another site (``details.origin``), or a daemon
+    without a token was addressed by a name that is not loopback (``details.host``)."""
+
+    code = "forbidden"
 
 
 class TooManyConnectionsError(WosplanError):

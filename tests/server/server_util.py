@@ -73,11 +73,13 @@ def running_server(
     max_body_bytes: int = 1_000_000,
     max_waypoints: int = MAX_WAYPOINTS,
     request_timeout: float | None = None,
+    allow_origins: tuple[str, ...] | list[str] = (),
 ) -> Iterator[Served]:
     """Start cell + app + uvicorn on a free loopback port; stop and join everything on exit."""
     before = set(threading.enumerate())
     cell = CellService(load_cell(), clock_mode=clock, limits=ServiceLimits(max_waypoints=max_waypoints))  # type: ignore[arg-type]
-    app = create_app(cell, token=token, max_body_bytes=max_body_bytes, owns_cell=True, start_paused=paused)
+    app = create_app(cell, token=token, max_body_bytes=max_body_bytes, owns_cell=True, start_paused=paused,
+                     allow_origins=allow_origins)
     settings = ServerSettings(max_body_bytes=max_body_bytes, log_level="warning")
     if request_timeout is not None:
         settings = settings.model_copy(update={"request_timeout": request_timeout})

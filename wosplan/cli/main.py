@@ -44,6 +44,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--max-ws-connections", metavar="N", type=int, help="WebSockets open at once (default 256)"
     )
     p.add_argument(
+        "--allow-origin",
+        metavar="ORIGIN",
+        action="append",
+        help="a web origin (http://host:port) whose browser pages may send requests, besides the "
+        "daemon's own dashboard; repeatable (default: none)",
+    )
+    p.add_argument(
         "--request-timeout",
         metavar="S",
         type=float,
@@ -138,6 +145,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_waypoints": args.max_waypoints,
             "max_ws_connections": args.max_ws_connections,
             "request_timeout": args.request_timeout,
+            "allow_origins": args.allow_origin,
             "rt_priority": args.rt_priority,
             "cpu_latency": args.cpu_latency,
             "physics": args.physics,

@@ -14,7 +14,7 @@ import asyncio
 import functools
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterable
 from contextlib import asynccontextmanager
 from typing import Any, ClassVar
 
@@ -38,6 +38,7 @@ from wosplan.server.errors import (
 )
 from wosplan.server.logs import dropped_records
 from wosplan.server.metrics import CONTENT_TYPE, render
+from wosplan.server.origin import OriginGuard, OriginMiddleware
 from wosplan.server.schemas import (
     AdvanceBody,
     ErrorBody,
@@ -75,6 +76,7 @@ class AccessLogMiddleware:
 
     _STATUS_CODES: ClassVar[dict[int, str]] = {
         401: "unauthorized",
+        403: "forbidden",
         404: "not_found",
         405: "method_not_allowed",
         413: "payload_too_large",
@@ -143,6 +145,7 @@ def create_app(
     start_paused: bool = False,
     max_rate_hz: float = 500.0,
     max_ws_connections: int = MAX_WS_CONNECTIONS,
+    allow_origins: Iterable[str] = (),
 ) -> FastAPI:
     """Build the daemon's ASGI app around ``cell_service``.
 
@@ -152,6 +155,8 @@ def create_app(
             starts the cell at start-up (``start_paused`` for a lockstep cell) and stops it at
             shutdown. max_rate_hz: largest ``state`` subscription rate [Hz]. max_ws_connections:
             WebSockets open at once; a handshake beyond them is refused (``too_many_connections``).
+        allow_origins: web origins (``http://host:port``) whose pages may send requests besides the
+            daemon's own (:mod:`wosplan.server.origin`).
     """
     daemon = Daemon(
         cell_service,
@@ -200,11 +205,13 @@ def create_app(
     )
     install_docs(app)
     app.state.daemon = daemon
+    daemon.origin_guard = OriginGuard(token, allow_origins)
     install_handlers(app)
     # middleware: last added is outermost → CatchAll → AccessLog → Auth → BodyLimit → app
     app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
     if token is not None:
         app.add_middleware(AuthMiddleware, token=token)
+    app.add_middleware(OriginMiddleware, guard=daemon.origin_guard)
     app.add_middleware(AccessLogMiddleware, daemon=daemon)
     app.add_middleware(CatchAllMiddleware)
 

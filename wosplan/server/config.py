@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from wosplan.server.timeouts import REQUEST_TIMEOUT_S
@@ -23,7 +23,9 @@ class ServerSettings(BaseSettings):
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. max_ws_connections:
     WebSockets open at once (a handshake beyond it is refused). request_timeout: seconds a
     connection has to send a whole HTTP request, from its start and after each answer; one that
-    has not is closed (:mod:`wosplan.server.timeouts`). log_level: Python
+    has not is closed (:mod:`wosplan.server.timeouts`). allow_origins: web origins
+    (``http://host:port``) whose browser pages may send requests, besides the daemon's own pages
+    (env ``WOSPLAN_ALLOW_ORIGINS`` as a JSON list; :mod:`wosplan.server.origin`). log_level: Python
     logging level name. clock: ``realtime`` or ``lockstep`` (simulated clock, starts paused).
     gui: open the pybullet GUI. rt_priority: opt-in SCHED_FIFO priority (1..99) of the dispatcher
     threads (physics one below, the event loop two below, the planning threads three below;
@@ -57,6 +59,7 @@ class ServerSettings(BaseSettings):
     max_waypoints: int = Field(10_000, gt=0)
     max_ws_connections: int = Field(MAX_WS_CONNECTIONS, gt=0)
     request_timeout: float = Field(REQUEST_TIMEOUT_S, gt=0, le=3600)
+    allow_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"
     clock: Literal["realtime", "lockstep"] = "realtime"
     gui: bool = False
@@ -76,3 +79,15 @@ class ServerSettings(BaseSettings):
     mqtt_key_file: str | None = None
     mqtt_prefix: str = "wos"
     mqtt_state_hz: float = Field(10.0, gt=0, le=500)
+
+    @field_validator("allow_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        for origin in v:
+            scheme, sep, rest = origin.partition("://")
+            if scheme not in ("http", "https") or not sep or not rest or "/" in rest.rstrip("/"):
+                raise ValueError(
+                    f"{origin!r} is not a web origin: give scheme://host[:port], for example "
+                    "http://localhost:3000"
+                )
+        return v

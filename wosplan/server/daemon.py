@@ -75,6 +75,7 @@ class Daemon:
     ) -> None:
         self.cell = cell
         self.token = token
+        self.origin_guard: Any = None  # the app's OriginGuard (wosplan.server.origin), set by create_app
         self.max_body_bytes = int(max_body_bytes)
         self.max_rate_hz = float(max_rate_hz)
         self.max_ws_connections = int(max_ws_connections)

@@ -26,6 +26,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from wosplan.errors import (
     ClockModeError,
     DriverError,
+    ForbiddenError,
     KinematicsError,
     LockstepFailedError,
     LockstepTimeoutError,
@@ -71,6 +72,7 @@ HTTP_STATUS: dict[type[WosplanError], int] = {
     RobotFaultError: 409,
     NoGripperError: 409,
     UnauthorizedError: 401,
+    ForbiddenError: 403,
     TooManyConnectionsError: 503,
     DriverError: 409,
     LockstepFailedError: 500,

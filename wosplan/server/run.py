@@ -327,6 +327,7 @@ def _serve(
             token=settings.token,
             max_body_bytes=settings.max_body_bytes,
             max_ws_connections=settings.max_ws_connections,
+            allow_origins=settings.allow_origins,
             owns_cell=True,
             start_paused=settings.clock == "lockstep",
         )

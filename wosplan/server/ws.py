@@ -517,6 +517,9 @@ def install(app: FastAPI, daemon: Daemon) -> None:
 
     @app.websocket("/v1/ws")
     async def websocket(ws: WebSocket) -> None:
+        if (forbidden := daemon.origin_guard.check(ws.scope)) is not None:
+            await refuse(ws, forbidden)
+            return
         if not websocket_authorized(ws.scope, daemon.token):
             await refuse(ws, unauthorized(), {"www-authenticate": 'Bearer realm="wosplan"'})
             return
