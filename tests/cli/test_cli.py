@@ -57,6 +57,31 @@ def test_serve_refuses_off_loopback_without_token(capsys, monkeypatch):
     assert "--physics thread" in capsys.readouterr().err
 
 
+def test_the_cell_comes_from_wosplan_cell_unless_the_flag_names_one(capsys, monkeypatch, tmp_path):
+    monkeypatch.setenv("WOSPLAN_CELL", str(tmp_path / "from-env.toml"))
+    assert main(["serve", "--port", "0"]) == 2
+    assert "from-env.toml" in capsys.readouterr().err
+    assert main(["serve", "--port", "0", "--cell", str(tmp_path / "from-flag.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "from-flag.toml" in err and "from-env.toml" not in err
+
+
+def test_serve_refuses_a_port_in_use_before_building_anything() -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        t0 = time.monotonic()
+        proc = subprocess.run(
+            [sys.executable, "-m", "wosplan.cli.main", "serve", "--port", str(port)],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in proc.stderr and "--port" in proc.stderr
+    assert "physics" not in proc.stderr and "serving robots" not in proc.stderr  # nothing was built
+    assert time.monotonic() - t0 < 20
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for entry in os.listdir("/proc"):

@@ -138,6 +138,7 @@ def _serve(args: argparse.Namespace) -> int:
             "host": args.host,
             "port": args.port,
             "token": args.token,
+            "cell": args.cell,
             "clock": args.clock,
             "gui": args.gui,
             "log_level": args.log_level,
@@ -164,7 +165,7 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"wosplan serve: invalid settings: {exc}", file=sys.stderr)
         return 2
     try:
-        serve(settings, args.cell)
+        serve(settings, settings.cell)
     except ServeRefusedError as exc:
         print(f"wosplan serve: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,8 @@ MAX_WS_CONNECTIONS = 256
 class ServerSettings(BaseSettings):
     """What ``wosplan serve`` runs with.
 
-    host / port: where to listen (default loopback 127.0.0.1:8080). token: the bearer token
+    host / port: where to listen (default loopback 127.0.0.1:8080). cell: the cell TOML file
+    (``--cell``, env ``WOSPLAN_CELL``; none: the embedded default cell). token: the bearer token
     (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. max_ws_connections:
     WebSockets open at once (a handshake beyond it is refused). request_timeout: seconds a
@@ -55,6 +56,7 @@ class ServerSettings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8080, ge=0, le=65535)
     token: str | None = None
+    cell: str | None = None
     max_body_bytes: int = Field(1_000_000, gt=0)
     max_waypoints: int = Field(10_000, gt=0)
     max_ws_connections: int = Field(MAX_WS_CONNECTIONS, gt=0)

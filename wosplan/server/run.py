@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 __all__ = [
     "BackgroundServer",
     "ServeRefusedError",
+    "bind_listener",
     "check_bind",
     "check_mqtt",
     "configure_logging",
@@ -68,6 +69,23 @@ def check_bind(settings: ServerSettings) -> None:
             "move the robots. Set --token TOKEN (or WOSPLAN_TOKEN) or listen on loopback "
             "(--host 127.0.0.1)."
         )
+
+
+def bind_listener(settings: ServerSettings) -> socket.socket:
+    """The daemon's listening socket, bound before anything is built: a port in use is refused at
+    once (:class:`ServeRefusedError`) instead of after the cell and its physics have started."""
+    family = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((settings.host.strip("[]"), settings.port))
+    except OSError as exc:
+        sock.close()
+        raise ServeRefusedError(
+            f"cannot listen on {settings.host}:{settings.port}: {exc.strerror or exc}; pass another "
+            "--port, or stop what holds this one"
+        ) from None
+    return sock
 
 
 def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
@@ -273,11 +291,15 @@ def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None
     pipe = configure_logging(settings.log_level)
     main = threading.current_thread() is threading.main_thread()  # (signal handlers: main only)
     previous = signal.signal(signal.SIGTERM, _terminate) if main else None
+    listener = None
     try:
-        _serve(settings, mqtt_options, cell_path)
+        listener = bind_listener(settings)  # before the cell: a port in use costs nothing
+        _serve(settings, mqtt_options, cell_path, listener)
     except _TerminatedError:  # (outside uvicorn's run: what was built is stopped already)
         log.info("stopped by SIGTERM")
     finally:
+        if listener is not None:
+            listener.close()
         if main:
             signal.signal(signal.SIGTERM, previous)
         pipe.close()  # what is still queued is written (a blocked stderr is waited for 2 s at most)
@@ -294,7 +316,10 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def _serve(
-    settings: ServerSettings, mqtt_options: BrokerOptions | None, cell_path: str | Path | None
+    settings: ServerSettings,
+    mqtt_options: BrokerOptions | None,
+    cell_path: str | Path | None,
+    listener: socket.socket,
 ) -> None:
     from wosplan.config import load_cell
     from wosplan.server.app import create_app
@@ -349,7 +374,7 @@ def _serve(
         try:
             # uvicorn re-raises Ctrl-C and SIGTERM after its clean shutdown
             with contextlib.suppress(KeyboardInterrupt, _TerminatedError):
-                server.run()
+                server.run(sockets=[listener])
         finally:
             if latency is not None:
                 latency.release()
