@@ -209,3 +209,27 @@ def test_finished_motion_records_beyond_the_cap_are_forgotten_oldest_first():
         assert fr3.motion(ids[3]) is not None and fr3.motion(ids[4]) is None
     finally:
         c.stop()
+
+
+def test_a_plan_offered_again_after_a_late_offer_keeps_its_motion_id(cell, monkeypatch):
+    """A late offer is retried with more lead; the retry is the same move, so ids count moves and
+    the first move after a late offer is not a number that never existed."""
+    fr3 = cell.robot("fr3")
+    q = fr3.dispatcher.reference()[0]
+    first = fr3.move_joint([(q + 0.01, 0.3)]).motion_id
+    real_offer = fr3.box.offer
+    calls = []
+
+    def late_once(res, traj, motion_id):
+        calls.append(motion_id)
+        if len(calls) == 1:
+            fr3.box.release(res)  # as the box does when the reserved tick has passed
+            return False
+        return real_offer(res, traj, motion_id)
+
+    monkeypatch.setattr(fr3.box, "offer", late_once)
+    late = fr3.late_offers
+    second = fr3.move_joint([(q, 0.3)]).motion_id
+    assert fr3.late_offers == late + 1 and calls == [second, second]
+    assert int(second.rsplit("-", 1)[1]) == int(first.rsplit("-", 1)[1]) + 1
+    assert fr3.motion(second) is not None

@@ -500,6 +500,7 @@ class RobotService:
         dropped = 0
         path_info = None
         timing: StreamTiming | None = None
+        motion_id = ""  # taken at the first offer, kept by its retries: ids count the moves made
         for _attempt in range(OFFER_ATTEMPTS):
             res: Reservation = self.box.reserve(lead)
             try:  # from here on, a failure releases the reserved tick
@@ -531,7 +532,7 @@ class RobotService:
             cpu_plan += time.thread_time() - cp  # read first: the CPU span lies within the wall span
             dt = time.perf_counter() - tp
             t_plan += dt
-            motion_id = f"{self.id}-{next(self._ids)}"
+            motion_id = motion_id or f"{self.id}-{next(self._ids)}"
             record = MotionRecord(motion_id, kind, "active", res.time, float(sol.durations.sum()))
             with self._motions_lock:
                 self._motions[motion_id] = record
