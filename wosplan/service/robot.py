@@ -38,6 +38,7 @@ from wosplan.kinematics.poses import PoseCache
 from wosplan.planning import out_of_reach
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
+from wosplan.service.offload import PlanWorker
 from wosplan.service.stream import SLOW, StreamClock, StreamTiming, neighbours, tick_count
 from wosplan.service.worker import WorkerThread
 
@@ -140,6 +141,8 @@ class ServiceLimits:
     stream_timing: ``grid`` (default): waypoint times on control ticks, and a request that
     continues the previous one keeps its schedule (:mod:`wosplan.service.stream`); ``paper``: the
     paper's form (durations count from each request's switch tick), the benchmarks' baseline.
+    offload_waypoints: a request with at least this many waypoints is planned in a child process
+    (:mod:`wosplan.service.offload`); None: every request in the daemon.
     """
 
     max_waypoints: int = 10_000
@@ -148,6 +151,7 @@ class ServiceLimits:
     motions_kept: int = 1000
     qp_solver: QPSolver = DEFAULT_QP_SOLVER
     stream_timing: str = "grid"
+    offload_waypoints: int | None = 500
 
     def __post_init__(self) -> None:
         if self.stream_timing not in ("grid", "paper"):
@@ -233,13 +237,15 @@ class RobotService:
         self._state_lock = threading.Lock()
         self.ik = IKSolver(self.model)
         self.poses = PoseCache()  # a stream's repeated poses are parsed once
-        self.planner = Planner(
-            config.limits,
+        options = dict(
             degree=config.degree,
             control_hz=config.control_hz,
             max_waypoints=self.limits.max_waypoints,
             qp_solver=self.limits.qp_solver,
         )
+        self.planner = Planner(config.limits, **options)
+        # large requests: the same planner in a child process, off the dispatchers' GIL
+        self.offload = PlanWorker(config.limits, options, f"robot {config.id}")
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
@@ -522,7 +528,9 @@ class RobotService:
                     W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
                     dropped += extra_drop
                 else:
-                    sol = self.planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)  # type: ignore[arg-type]
+                    cap = self.limits.offload_waypoints
+                    planner: Any = self.offload if cap is not None and len(W) >= cap else self.planner
+                    sol = planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)
             except WosplanError:
                 self.box.release(res)
                 raise
@@ -780,3 +788,4 @@ class RobotService:
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
+        self.offload.close()

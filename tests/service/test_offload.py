@@ -1,0 +1,101 @@
+"""Large requests planned in a child process (wosplan.service.offload): the same answers and typed
+errors as in-process planning, a child that dies replaced at the next request, none left behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from wosplan.config import load_cell
+from wosplan.errors import InfeasibleError
+from wosplan.planning import Planner
+from wosplan.service import CellService
+from wosplan.service.offload import PlanWorker
+from wosplan.service.robot import ServiceLimits
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+@pytest.fixture(scope="module")
+def fr3_config():
+    return load_cell().robot("fr3")
+
+
+def _request(cfg, n: int, d: float = 0.05, amp: float = 0.3):
+    q = np.asarray(cfg.home, dtype=float)
+    W = np.tile(q, (n, 1))
+    W[:, 0] += amp * np.sin(np.arange(1, n + 1) / 15.0)
+    init = np.zeros((3, cfg.dof))
+    init[0] = q
+    return init, W, np.full(n, d)
+
+
+def test_the_child_answers_as_the_planner_in_process_and_raises_its_errors(fr3_config) -> None:
+    options = {"degree": fr3_config.degree, "control_hz": fr3_config.control_hz}
+    here = Planner(fr3_config.limits, **options)
+    worker = PlanWorker(fr3_config.limits, options, "robot fr3")
+    try:
+        init, W, D = _request(fr3_config, 120, amp=0.1)
+        for policy in ("stretch", "reject"):
+            a = here.plan(init, W, D, start_time=1.0, policy=policy)
+            b = worker.plan(init, W, D, start_time=1.0, policy=policy)
+            assert b.found and b.applied == a.applied and np.array_equal(b.durations, a.durations)
+            t = np.linspace(1.0, 1.0 + float(a.durations.sum()), 400)
+            assert np.array_equal(b.trajectory.sample(t), a.trajectory.sample(t))
+        fast = _request(fr3_config, 120, d=0.01, amp=1.0)
+        with pytest.raises(InfeasibleError) as here_err:
+            here.plan(*fast, policy="reject")
+        with pytest.raises(InfeasibleError) as child_err:
+            worker.plan(*fast, policy="reject")
+        assert child_err.value.details == here_err.value.details
+        assert child_err.value.min_scale == here_err.value.min_scale is not None
+        assert worker.plans == 3
+    finally:
+        worker.close()
+
+
+def test_a_child_that_died_is_replaced_and_close_leaves_none(fr3_config) -> None:
+    worker = PlanWorker(fr3_config.limits, {"degree": fr3_config.degree}, "robot fr3")
+    init, W, D = _request(fr3_config, 30)
+    worker.plan(init, W, D, policy="stretch")
+    first = worker.pid
+    os.kill(first, signal.SIGKILL)
+    end = time.monotonic() + 10
+    while not _gone(first) and time.monotonic() < end:
+        time.sleep(0.02)
+    assert worker.plan(init, W, D, policy="stretch").found  # a new child
+    second = worker.pid
+    assert second not in (None, first)
+    worker.close()
+    assert worker.pid is None and _gone(second)
+
+
+def test_the_service_sends_only_large_requests_to_the_child_and_stops_it() -> None:
+    cell = CellService(load_cell(), clock_mode="lockstep", limits=ServiceLimits(offload_waypoints=50))
+    cell.start(paused=True)
+    fr3 = cell.robot("fr3")
+    try:
+        q = fr3.dispatcher.reference()[0]
+        small = [(q + np.r_[0.01 * k, np.zeros(6)], 0.05) for k in range(1, 11)]
+        fr3.move_joint(small, "stretch")
+        assert fr3.offload.plans == 0 and fr3.offload.pid is None
+        large = [(q + np.r_[0.1 + 0.02 * np.sin(k / 9), np.zeros(6)], 0.05) for k in range(60)]
+        res = fr3.move_joint(large, "stretch")
+        assert fr3.offload.plans == 1 and fr3.motion(res.motion_id).status == "active"
+        pid = fr3.offload.pid
+        cell.runtime.runner.advance(res.duration + 0.5, timeout=30)
+        assert fr3.motion(res.motion_id).status == "succeeded"
+        assert np.allclose(fr3.dispatcher.reference()[0], large[-1][0], atol=1e-9)
+    finally:
+        cell.stop()
+    assert fr3.offload.pid is None and _gone(pid)

@@ -1,0 +1,168 @@
+"""Large requests are planned in a child process, away from the dispatchers.
+
+The daemon's dispatchers, physics link and event loop are Python threads: each needs the GIL
+every few milliseconds. A request of many waypoints builds QPs of thousands of rows, and OSQP's
+setup (its KKT factorisation) holds the GIL for tens of milliseconds at a time: in-process, one
+1 000-waypoint request made every robot of the cell miss ticks, and a 10 000-waypoint one 140-200
+each. So a request with at least ``ServiceLimits.offload_waypoints`` waypoints is planned by a
+:class:`PlanWorker`: a child process (:func:`_child`) with the robot's own
+:class:`~wosplan.planning.Planner`, started at the first such request and kept. The robot's
+planning thread waits on a socket meanwhile (no GIL held), and the child runs as ``SCHED_IDLE``
+from its first instruction (else at nice :data:`WORKER_NICE`, below the physics process): a plan
+that takes seconds takes them from nobody who keeps time. The answer is the same
+:class:`~wosplan.planning.Solution` (pickled; planning is deterministic), and an error the same
+typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request; the
+next one starts a new child.
+
+Streams (a few waypoints each) never come here: the hand-over would cost more than their plan.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pickle
+import socket
+import subprocess
+import sys
+import threading
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from wosplan.errors import SolverError, WosplanError
+
+__all__ = ["WORKER_NICE", "PlanWorker"]
+
+#: Niceness of the planning child: above the physics process's (10), so it yields to it.
+WORKER_NICE = 15
+
+
+class PlanWorker:
+    """A child process that plans with ``Planner(limits, **options)`` (see the module docstring).
+
+    Thread-safe (one request at a time); :meth:`close` stops the child. ``pid``: the child's, or
+    None before the first request and after :meth:`close`. ``plans``: requests it answered.
+    """
+
+    def __init__(self, limits: Any, options: dict[str, Any], name: str) -> None:
+        self._init = (limits, dict(options))
+        self.name = name
+        self._lock = threading.Lock()
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._conn: Connection | None = None
+        self.plans = 0
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    def plan(
+        self,
+        initial: np.ndarray,
+        waypoints: np.ndarray,
+        durations: np.ndarray,
+        *,
+        start_time: float = 0.0,
+        policy: str = "reject",
+    ) -> Any:
+        """As :meth:`Planner.plan <wosplan.planning.Planner.plan>`, in the child."""
+        with self._lock:
+            conn = self._start()
+            try:
+                conn.send(("plan", initial, waypoints, durations, start_time, policy))
+                kind, value = conn.recv()
+            except (EOFError, OSError) as exc:
+                code = self._stop()
+                raise SolverError(
+                    f"the planning process of {self.name} ended while planning (exit code {code}); "
+                    "the next request starts a new one"
+                ) from exc
+            self.plans += 1
+        if kind == "error":
+            raise value
+        return value
+
+    def close(self) -> None:
+        """Stop the child (it also ends by itself when this process goes)."""
+        with self._lock:
+            self._stop()
+
+    def _start(self) -> Connection:
+        if self._conn is not None and self._proc is not None and self._proc.poll() is None:
+            return self._conn
+        self._stop()
+        ours, theirs = socket.socketpair()
+        try:
+            # (its output goes nowhere: a child blocked on a stderr nobody drains would stop planning;
+            # how it ended is in its exit code)
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _ENTRY, str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        except OSError as exc:
+            ours.close()
+            raise SolverError(f"cannot start the planning process of {self.name}: {exc}") from exc
+        finally:
+            theirs.close()
+        self._conn = Connection(ours.detach())
+        try:
+            self._conn.send(("init", *self._init))
+        except OSError as exc:
+            self._stop()
+            raise SolverError(f"the planning process of {self.name} did not start: {exc}") from exc
+        return self._conn
+
+    def _stop(self) -> int | None:
+        conn, proc = self._conn, self._proc
+        self._conn = self._proc = None
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                conn.close()  # the child's recv ends: it exits
+        if proc is None:
+            return None
+        try:
+            return proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait()
+
+
+#: The child's command: in the background before any import (loading numpy, scipy and the package
+#: is half a second of CPU), then :func:`_child` (not ``-m``: the package imports this module first).
+_ENTRY = f"""import contextlib, os, sys
+try:  # SCHED_IDLE: a thread that keeps time preempts it at once (a niced one may run out its slice)
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+except (AttributeError, OSError):
+    with contextlib.suppress(OSError):
+        os.nice({WORKER_NICE})
+from wosplan.service.offload import _child
+_child(int(sys.argv[1]))
+"""
+
+
+def _child(fd: int) -> None:
+    """The child: plan what comes on the socket ``fd`` until it closes."""
+    from wosplan.planning import Planner, limit_blas_threads
+
+    limit_blas_threads(1)
+    conn = Connection(fd)
+    _, limits, options = conn.recv()
+    planner = Planner(limits, **options)
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return  # the daemon is done with us (or gone)
+        _, init, W, D, start_time, policy = msg
+        try:
+            reply: tuple[str, Any] = ("ok", planner.plan(init, W, D, start_time=start_time, policy=policy))
+        except WosplanError as exc:
+            reply = ("error", exc)
+        except Exception as exc:  # a dependency's numerical failure, as in-process planning reports it
+            reply = ("error", SolverError(f"planning failed: {type(exc).__name__}: {exc}"))
+        try:
+            conn.send(reply)  # (pickled whole before anything is written)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            conn.send(("error", SolverError(f"planning failed: the answer cannot be sent back: {exc}")))
