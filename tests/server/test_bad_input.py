@@ -107,6 +107,20 @@ def _cases(server) -> list[tuple[str, dict[str, Any], int, str, tuple[str, ...]]
         ),
         ("unknown top-level key", {"json": {**_wp(p), "speed": 1}}, 422, "invalid_request", ("speed",)),
         (
+            "negative time",
+            {"json": {"waypoints": [{"pose": p, "time": -5}]}},
+            422,
+            "invalid_request",
+            ("waypoints[0].time", "robot-clock time >= 0"),
+        ),
+        (
+            "both duration and time",
+            {"json": {"waypoints": [{"pose": p, "time": 1.0, "duration": 1.0}]}},
+            422,
+            "invalid_request",
+            ("exactly one of", 'accepted: an object with "pose"'),
+        ),
+        (
             "bad on_infeasible",
             {"json": {**_wp(p), "on_infeasible": "maybe"}},
             422,

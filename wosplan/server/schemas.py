@@ -11,6 +11,7 @@ with a message that names the field and says what would be accepted.
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
@@ -320,6 +321,8 @@ ACCEPTED: dict[str, str] = {
     "position": "3 finite numbers [m]",
     "quaternion": "4 finite numbers [qx, qy, qz, qw]",
     "duration": "a finite number > 0 [s]",
+    "time": "a finite robot-clock time >= 0 [s], instead of duration",
+    "waypoint": 'an object with "pose" (or "q" for rt-move-joint) and exactly one of "duration" or "time"',
     "q": "a list of finite numbers [rad], one per joint",
     "on_infeasible": "'reject', 'stretch' or 'tail'",
     "action": "'open' or 'close'",
@@ -351,6 +354,8 @@ def _field_path(loc: tuple[Any, ...]) -> str:
 
 
 def _accepted_for(path: str, err_type: str) -> str:
+    if re.fullmatch(r"waypoints\[\d+\]", path):  # the waypoint object itself (its model's own check)
+        return ACCEPTED["waypoint"]
     names = [p.split("[")[0] for p in path.split(".") if p]
     if err_type == "extra_forbidden":
         parent = names[-2] if len(names) >= 2 else None
