@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 import numpy as np
 import pytest
 
 from wosplan.config import load_cell
-from wosplan.errors import InfeasibleError
+from wosplan.errors import InfeasibleError, SolverError
 from wosplan.planning import Planner
 from wosplan.service import CellService
 from wosplan.service.offload import PlanWorker
@@ -78,6 +79,31 @@ def test_a_child_that_died_is_replaced_and_close_leaves_none(fr3_config) -> None
     assert second not in (None, first)
     worker.close()
     assert worker.pid is None and _gone(second)
+    with pytest.raises(SolverError, match="closed"):  # and no new child after close
+        worker.plan(init, W, D, policy="stretch")
+    assert worker.pid is None
+
+
+def test_close_ends_a_plan_in_progress_at_once(fr3_config) -> None:
+    worker = PlanWorker(fr3_config.limits, {"degree": fr3_config.degree}, "robot fr3")
+    long = _request(fr3_config, 3000, d=0.01, amp=1.0)  # seconds of planning
+    worker.plan(*_request(fr3_config, 10), policy="stretch")  # (the child is up)
+    errors = []
+
+    def plan() -> None:
+        try:
+            worker.plan(*long, policy="stretch")
+        except SolverError as exc:
+            errors.append(exc)
+
+    th = threading.Thread(target=plan)
+    th.start()
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    worker.close()
+    th.join(10)
+    assert not th.is_alive() and time.monotonic() - t0 < 5
+    assert len(errors) == 1 and "ended while planning" in errors[0].message
 
 
 def test_the_service_sends_only_large_requests_to_the_child_and_stops_it() -> None:

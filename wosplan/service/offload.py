@@ -51,6 +51,7 @@ class PlanWorker:
         self._lock = threading.Lock()
         self._proc: subprocess.Popen[bytes] | None = None
         self._conn: Connection | None = None
+        self._closed = False
         self.plans = 0
 
     @property
@@ -68,6 +69,8 @@ class PlanWorker:
     ) -> Any:
         """As :meth:`Planner.plan <wosplan.planning.Planner.plan>`, in the child."""
         with self._lock:
+            if self._closed:
+                raise SolverError(f"the planning process of {self.name} is closed (the daemon is stopping)")
             conn = self._start()
             try:
                 conn.send(("plan", initial, waypoints, durations, start_time, policy))
@@ -84,7 +87,12 @@ class PlanWorker:
         return value
 
     def close(self) -> None:
-        """Stop the child (it also ends by itself when this process goes)."""
+        """Stop the child (it also ends by itself when this process goes). A plan in progress is
+        not waited for: it ends with a :class:`SolverError`, and no new child is started."""
+        self._closed = True
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.kill()  # (the waiting plan() sees its socket end)
         with self._lock:
             self._stop()
 

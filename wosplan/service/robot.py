@@ -787,5 +787,5 @@ class RobotService:
         }
 
     def close(self) -> None:
+        self.offload.close()  # first: a large plan in progress ends now, not after its seconds
         self.executor.shutdown(wait=True, cancel_futures=True)
-        self.offload.close()
