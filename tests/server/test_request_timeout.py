@@ -133,6 +133,47 @@ def test_an_idle_keep_alive_connection_is_left_to_uvicorns_keep_alive_timeout(sr
     assert timed_out_connections() == before
 
 
+def _answers(sock: socket.socket, n: int, limit: float) -> tuple[int, bool]:
+    """(status lines read, whether the server closed) once ``n`` answers came, it closed, or
+    ``limit`` [s] passed."""
+    sock.settimeout(0.2)
+    got, end = b"", time.monotonic() + limit
+    while got.count(b"HTTP/1.1 200") < n and time.monotonic() < end:
+        try:
+            chunk = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except ConnectionResetError:
+            chunk = b""
+        if not chunk:
+            return got.count(b"HTTP/1.1 200"), True
+        got += chunk
+    return got.count(b"HTTP/1.1 200"), False
+
+
+POST3 = b"POST /body HTTP/1.1\r\nHost: x\r\nContent-Length: 3\r\n\r\nabc"
+
+
+def test_a_pipelined_request_whose_body_stalls_is_closed(srv) -> None:
+    before = timed_out_connections()
+    with contextlib.closing(_connect(srv)) as sock:
+        sock.sendall(POST3 + b"POST /body HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\nab")
+        assert _answers(sock, 1, 5)[0] == 1
+        took = _closed_after(sock, 10 * TIMEOUT)
+    assert took is not None and took < 4 * TIMEOUT
+    assert timed_out_connections() == before + 1
+
+
+def test_pipelined_requests_are_answered_however_long_each_takes(srv) -> None:
+    before = timed_out_connections()
+    with contextlib.closing(_connect(srv)) as sock:
+        sock.sendall(POST3 + b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")  # the second takes 3 x the timeout
+        time.sleep(TIMEOUT)
+        sock.sendall(POST3)  # sent while the slow one runs
+        assert _answers(sock, 3, 15 * TIMEOUT) == (3, False)
+    assert timed_out_connections() == before
+
+
 def test_an_open_websocket_is_not_cut_by_the_deadline(srv) -> None:
     before = timed_out_connections()
     with connect(f"ws://127.0.0.1:{srv.port}/ws", open_timeout=5) as ws:

@@ -42,6 +42,9 @@ def _count() -> None:
         _timed_out += 1
 
 
+_PIPELINED = object()  # what the deadline of a request whose head is in waits for: no head
+
+
 class _RequestDeadline:
     """The timer, for one of uvicorn's HTTP protocol classes (the mixin comes first in the MRO)."""
 
@@ -61,16 +64,26 @@ class _RequestDeadline:
 
     def on_response_complete(self) -> None:
         super().on_response_complete()  # type: ignore[misc]
-        self._disarm()  # (idle keep-alive is uvicorn's timeout_keep_alive)
-        self._between = True
+        cycle = self.cycle  # type: ignore[attr-defined]
+        if cycle is not None and not cycle.response_complete:
+            # a pipelined request, its head already in, started: its body must still come in time
+            # (half a pipelined head leaves uvicorn's keep-alive timer armed, which closes it)
+            self._between = False
+            self._arm(_PIPELINED)
+        else:
+            self._disarm()  # (idle keep-alive is uvicorn's timeout_keep_alive)
+            self._between = True
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
         super().connection_lost(exc)  # type: ignore[misc]
 
-    def _arm(self) -> None:
+    def _arm(self, waiting_for: Any = None) -> None:
+        """The deadline for the request after ``waiting_for`` (default: the current cycle, the
+        last request's until a new one starts)."""
         self._disarm()
-        waiting_for = self.cycle  # type: ignore[attr-defined]  # the last request's, until a new one
+        if waiting_for is None:
+            waiting_for = self.cycle  # type: ignore[attr-defined]
         self._deadline = self.loop.call_later(  # type: ignore[attr-defined]
             self.request_timeout, self._expired, waiting_for
         )
