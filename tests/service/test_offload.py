@@ -71,9 +71,7 @@ def test_a_child_that_died_is_replaced_and_close_leaves_none(fr3_config) -> None
     worker.plan(init, W, D, policy="stretch")
     first = worker.pid
     os.kill(first, signal.SIGKILL)
-    end = time.monotonic() + 10
-    while not _gone(first) and time.monotonic() < end:
-        time.sleep(0.02)
+    worker._proc.wait(10)  # (reaped, as it would be by the time a next request came)
     assert worker.plan(init, W, D, policy="stretch").found  # a new child
     second = worker.pid
     assert second not in (None, first)
@@ -125,3 +123,21 @@ def test_the_service_sends_only_large_requests_to_the_child_and_stops_it() -> No
     finally:
         cell.stop()
     assert fr3.offload.pid is None and _gone(pid)
+
+
+def test_a_plan_that_takes_too_long_is_ended_and_its_child_stopped(fr3_config) -> None:
+    worker = PlanWorker(fr3_config.limits, {"degree": fr3_config.degree}, "robot fr3")
+    try:
+        worker.plan(*_request(fr3_config, 10), policy="stretch")
+        pid = worker.pid
+        worker.timeout = 0.3
+        t0 = time.monotonic()
+        with pytest.raises(SolverError, match=r"no answer within 0\.3 s") as err:
+            worker.plan(*_request(fr3_config, 3000, d=0.01, amp=1.0), policy="stretch")
+        assert time.monotonic() - t0 < 5 and err.value.details["timeout"] == 0.3
+        assert worker.pid is None and _gone(pid)
+        worker.timeout = 60.0
+        assert worker.plan(*_request(fr3_config, 10), policy="stretch").found  # a new child
+        assert worker.last_cpu_s > 0
+    finally:
+        worker.close()

@@ -25,6 +25,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -32,10 +33,14 @@ import numpy as np
 
 from wosplan.errors import SolverError, WosplanError
 
-__all__ = ["WORKER_NICE", "PlanWorker"]
+__all__ = ["PLAN_TIMEOUT_S", "WORKER_NICE", "PlanWorker"]
 
-#: Niceness of the planning child: above the physics process's (10), so it yields to it.
+#: Niceness of the planning child where SCHED_IDLE is refused: above the physics process's (10).
 WORKER_NICE = 15
+#: Longest wait for the child's answer [s] (its start included); past it the child is killed and
+#: the request is a SolverError. The planner's own budget ends a plan within seconds; a child that
+#: gets no CPU (SCHED_IDLE on cores that are busy all the time) must not hold the robot forever.
+PLAN_TIMEOUT_S = 120.0
 
 
 class PlanWorker:
@@ -53,6 +58,8 @@ class PlanWorker:
         self._conn: Connection | None = None
         self._closed = False
         self.plans = 0
+        self.timeout = PLAN_TIMEOUT_S
+        self.last_cpu_s = 0.0  # the child's CPU time for the last answer [s]
 
     @property
     def pid(self) -> int | None:
@@ -74,7 +81,14 @@ class PlanWorker:
             conn = self._start()
             try:
                 conn.send(("plan", initial, waypoints, durations, start_time, policy))
-                kind, value = conn.recv()
+                if not conn.poll(self.timeout):
+                    self._stop(kill=True)
+                    raise SolverError(
+                        f"the planning process of {self.name} gave no answer within {self.timeout:g} s; "
+                        "it was stopped (the next request starts a new one)",
+                        timeout=self.timeout,
+                    )
+                kind, value, self.last_cpu_s = conn.recv()
             except (EOFError, OSError) as exc:
                 code = self._stop()
                 raise SolverError(
@@ -122,9 +136,11 @@ class PlanWorker:
             raise SolverError(f"the planning process of {self.name} did not start: {exc}") from exc
         return self._conn
 
-    def _stop(self) -> int | None:
+    def _stop(self, *, kill: bool = False) -> int | None:
         conn, proc = self._conn, self._proc
         self._conn = self._proc = None
+        if kill and proc is not None:
+            proc.kill()
         if conn is not None:
             with contextlib.suppress(OSError):
                 conn.close()  # the child's recv ends: it exits
@@ -164,13 +180,15 @@ def _child(fd: int) -> None:
         except (EOFError, OSError):
             return  # the daemon is done with us (or gone)
         _, init, W, D, start_time, policy = msg
+        cpu = time.thread_time()
         try:
             reply: tuple[str, Any] = ("ok", planner.plan(init, W, D, start_time=start_time, policy=policy))
         except WosplanError as exc:
             reply = ("error", exc)
         except Exception as exc:  # a dependency's numerical failure, as in-process planning reports it
             reply = ("error", SolverError(f"planning failed: {type(exc).__name__}: {exc}"))
+        cpu = time.thread_time() - cpu
         try:
-            conn.send(reply)  # (pickled whole before anything is written)
+            conn.send((*reply, cpu))  # (pickled whole before anything is written)
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
-            conn.send(("error", SolverError(f"planning failed: the answer cannot be sent back: {exc}")))
+            conn.send(("error", SolverError(f"planning failed: the answer cannot be sent back: {exc}"), cpu))

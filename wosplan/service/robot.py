@@ -529,8 +529,11 @@ class RobotService:
                     dropped += extra_drop
                 else:
                     cap = self.limits.offload_waypoints
-                    planner: Any = self.offload if cap is not None and len(W) >= cap else self.planner
+                    offload = cap is not None and len(W) >= cap
+                    planner: Any = self.offload if offload else self.planner
                     sol = planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)
+                    if offload:
+                        cpu_plan += self.offload.last_cpu_s  # (this thread only waited)
             except WosplanError:
                 self.box.release(res)
                 raise
