@@ -64,6 +64,24 @@ def test_the_cell_comes_from_wosplan_cell_unless_the_flag_names_one(capsys, monk
     assert main(["serve", "--port", "0", "--cell", str(tmp_path / "from-flag.toml")]) == 2
     err = capsys.readouterr().err
     assert "from-flag.toml" in err and "from-env.toml" not in err
+    assert main(["robots"]) == 2 and "from-env.toml" in capsys.readouterr().err
+
+
+def test_the_listening_socket_is_listening_before_anything_is_built() -> None:
+    """Bound and listening at once: with SO_REUSEADDR a second daemon could otherwise bind the
+    same port until the first one's uvicorn listened."""
+    from wosplan.server.config import ServerSettings
+    from wosplan.server.run import ServeRefusedError, bind_listener
+
+    first = bind_listener(ServerSettings(port=0))
+    try:
+        port = first.getsockname()[1]
+        with pytest.raises(ServeRefusedError, match=f"cannot listen on 127.0.0.1:{port}"):
+            bind_listener(ServerSettings(port=port))
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass  # a client is taken into its backlog
+    finally:
+        first.close()
 
 
 def test_serve_refuses_a_port_in_use_before_building_anything() -> None:

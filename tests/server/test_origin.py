@@ -51,6 +51,8 @@ def test_a_post_for_another_sites_page_is_refused_and_moves_nothing(guarded) -> 
 def test_clients_outside_a_browser_the_daemons_own_pages_and_allowed_origins_are_served(guarded) -> None:
     assert _move(guarded).status_code == 200  # curl, scripts: no Origin
     assert _move(guarded, headers={"Origin": guarded.url}).status_code == 200  # the dashboard
+    tls = guarded.url.replace("http://", "https://")  # behind a proxy that ends TLS
+    assert _move(guarded, headers={"Origin": tls}).status_code == 200
     assert _move(guarded, headers={"Origin": "http://localhost:3000/"}).status_code == 200
     # reading needs no Origin check: the browser shows another site's page no answer
     assert httpx.get(guarded.url + "/v1/robots", headers={"Origin": EVIL}).status_code == 200

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -188,7 +189,7 @@ def _robots(args: argparse.Namespace) -> int:
     from wosplan.errors import WosplanError
 
     try:
-        cell = load_cell(args.cell)
+        cell = load_cell(args.cell or os.environ.get("WOSPLAN_CELL") or None)
     except WosplanError as exc:
         print(f"wosplan robots: {exc}", file=sys.stderr)
         return 2

@@ -7,8 +7,9 @@ names the page's origin in the ``Origin`` header; clients outside a browser (cur
 scripts) send none. So:
 
 * a POST (any method but GET, HEAD and OPTIONS) or a WebSocket handshake that carries an
-  ``Origin`` other than the daemon's own (the scheme and ``Host`` it was reached by: its
-  dashboard) or one of ``allow_origins`` is refused with 403 ``forbidden``;
+  ``Origin`` other than the daemon's own (the ``Host`` it was reached by, ``http`` or ``https``:
+  its dashboard, also behind a proxy that ends TLS) or one of ``allow_origins`` is refused with
+  403 ``forbidden``;
 * without a token, a request to ``/v1`` or ``/metrics`` or a WebSocket handshake whose ``Host``
   is not a loopback name (``localhost``, ``127.x.y.z``,
   ``[::1]``) is refused the same way: a site that points its own name at 127.0.0.1 (DNS
@@ -81,13 +82,15 @@ class OriginGuard:
         origin = _header(scope, b"origin")
         if origin is None:
             return None  # not a browser
-        own = ("https" if scope.get("scheme") in ("https", "wss") else "http") + "://" + host.lower()
+        # the daemon's own pages: the name and port it was reached by, either scheme (a proxy that
+        # ends TLS in front of it forwards plain HTTP)
+        own = host.lower()
         given = origin.rstrip("/").lower()
-        if given == own or given in self.allow_origins:
+        if given.partition("://")[2] == own or given in self.allow_origins:
             return None
         return ForbiddenError(
             f"the request was sent by a browser for a page of {origin[:80]!r}, not by this daemon's own "
-            f"pages ({own}): any site could make a browser send it, so it is refused. A client "
+            f"pages (at {own}): any site could make a browser send it, so it is refused. A client "
             "outside a browser sends no Origin; allow a page's origin with --allow-origin",
             origin=origin[:80],
         )

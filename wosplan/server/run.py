@@ -79,6 +79,7 @@ def bind_listener(settings: ServerSettings) -> socket.socket:
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((settings.host.strip("[]"), settings.port))
+        sock.listen(2048)  # (with SO_REUSEADDR a second socket could still bind until one listens)
     except OSError as exc:
         sock.close()
         raise ServeRefusedError(
@@ -283,9 +284,11 @@ def _cpu_latency(microseconds: int | None):
 
 
 def serve(settings: ServerSettings, cell_path: str | Path | None = None) -> None:
-    """Run the daemon until interrupted. Raises :class:`ServeRefusedError` before building anything when
-    the configuration is unsafe or invalid."""
+    """Run the daemon until interrupted (``cell_path``: the cell file; None: ``settings.cell``, then
+    the default cell). Raises :class:`ServeRefusedError` before building anything when the
+    configuration is unsafe or invalid."""
     check_bind(settings)
+    cell_path = settings.cell if cell_path is None else cell_path
     mqtt_options = check_mqtt(settings)
     check_physics(settings)
     pipe = configure_logging(settings.log_level)
