@@ -126,3 +126,21 @@ def test_a_stop_mid_move_comes_to_rest_promptly_within_the_limits(server, after)
     assert end["q_ref"][0] - st["q_ref"][0] <= 0.6 * v * stop["duration"] + 0.01
     tr = server.trace("fr3", last=stop["duration"] + 0.3)
     assert_continuous(tr, lim, server.cell.robot("fr3").config.control_hz)
+
+
+def test_a_timestamped_request_whose_times_all_passed_is_told_how_late_it_is(server):
+    """Its last waypoint is planned one tick after the switch; when that breaks a limit, the error
+    names the lateness, not a duration scale (which means nothing for times). Nothing changes."""
+    q = server.state("lite6")["q"]
+    move = {"waypoints": [{"q": [q[0] + 1.5, *q[1:]], "duration": 1.5}], "on_infeasible": "stretch"}
+    ans = server.ok("POST", "/v1/robots/lite6/rt-move-joint", move)
+    server.advance(0.8)
+    r = server.post("/v1/robots/lite6/rt-move-joint", {"waypoints": [{"q": q, "time": 0.1}]})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "infeasible" and err["details"]["field"] == "waypoints[0].time"
+    assert "before the switch tick" in err["message"] and "scaling" not in err["message"]
+    assert err["details"]["late"] == pytest.approx(err["details"]["switch_time"] - 0.1)
+    assert err["details"].get("min_scale") is None
+    assert server.state("lite6")["motion"] == {"id": ans["motion_id"], "status": "active"}
+    server.advance(1.0)

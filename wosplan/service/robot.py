@@ -27,6 +27,7 @@ from wosplan.dispatch.box import Reservation, TrajectoryBox
 from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.metrics import LatencyHistogram
 from wosplan.errors import (
+    InfeasibleError,
     RobotFaultError,
     SolverError,
     ValidationError,
@@ -107,6 +108,25 @@ def stop_target(
         T += float(np.max(np.abs(a) / np.asarray(lim.j_max, dtype=float)))
     T = math.ceil(T * control_hz - 1e-9) / control_hz
     return T, np.clip(q + 0.5 * v * T + a * (T * T / 12.0), lim.q_min, lim.q_max)
+
+
+def _all_late(exc: InfeasibleError, T: np.ndarray, t_switch: float) -> InfeasibleError:
+    """The error of a timestamped request whose every time had passed at its switch tick: its last
+    waypoint was asked for one tick later, which broke a limit. A duration scale means nothing
+    for times, so none is offered; the lateness is what the client can fix."""
+    n, last = T.size, float(T[-1])
+    why = exc.message.split(";")[0]
+    details = {k: v for k, v in exc.details.items() if k != "min_scale"}
+    return InfeasibleError(
+        f"waypoints[{n - 1}].time {last:.6g} s is {t_switch - last:.3f} s before the switch tick at "
+        f"{t_switch:.3f} s: every waypoint's time had passed, so the last was planned one control "
+        f"period after the switch, and {why}. Send times after the robot's time (the state's time) "
+        "by at least the planning lead",
+        **details,
+        field=f"waypoints[{n - 1}].time",
+        late=t_switch - last,
+        switch_time=t_switch,
+    )
 
 
 def switch_lead(plan_times: Sequence[float]) -> float:
@@ -534,8 +554,10 @@ class RobotService:
                     sol = planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)
                     if offload:
                         cpu_plan += self.offload.last_cpu_s  # (this thread only waited)
-            except WosplanError:
+            except WosplanError as exc:
                 self.box.release(res)
+                if timed and isinstance(exc, InfeasibleError) and float(D[-1]) <= res.time + 1e-9:
+                    raise _all_late(exc, D, res.time) from exc
                 raise
             except Exception as exc:  # a dependency's numerical failure
                 self.box.release(res)
