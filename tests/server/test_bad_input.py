@@ -107,6 +107,13 @@ def _cases(server) -> list[tuple[str, dict[str, Any], int, str, tuple[str, ...]]
         ),
         ("unknown top-level key", {"json": {**_wp(p), "speed": 1}}, 422, "invalid_request", ("speed",)),
         (
+            "a key in a stop's body",
+            {"url": "/v1/robots/fr3/stop", "json": {"x": 1}},
+            422,
+            "invalid_request",
+            ("x: unknown key",),
+        ),
+        (
             "negative time",
             {"json": {"waypoints": [{"pose": p, "time": -5}]}},
             422,

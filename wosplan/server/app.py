@@ -41,6 +41,7 @@ from wosplan.server.metrics import CONTENT_TYPE, render
 from wosplan.server.origin import OriginGuard, OriginMiddleware
 from wosplan.server.schemas import (
     AdvanceBody,
+    EmptyBody,
     ErrorBody,
     GripperBody,
     MotionInfo,
@@ -277,8 +278,9 @@ def create_app(
         return await run_op(request, robot_id, "rt-move-joint", body)
 
     @v1.post("/robots/{robot_id}/stop", name="stop", tags=["motion"], responses={200: {"model": MoveAnswer}})
-    async def stop(robot_id: str, request: Request) -> Response:
-        """Bring the robot smoothly to rest within its limits (the active motion becomes cancelled)."""
+    async def stop(robot_id: str, request: Request, body: EmptyBody | None = None) -> Response:
+        """Bring the robot smoothly to rest within its limits (the active motion becomes cancelled).
+        No body, or ``{}``: a key is refused, as on the WebSocket and MQTT."""
         return await run_op(request, robot_id, "stop")
 
     @v1.post("/robots/{robot_id}/gripper", name="gripper", tags=["motion"])
