@@ -232,9 +232,7 @@ def serve_in_thread(
     [s]. On exit the server is asked to stop and its thread joined (20 s at most); stopping the
     cell is the caller's.
     """
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
+    sock = bind_listener(settings.model_copy(update={"host": "127.0.0.1", "port": 0}))
     port = int(sock.getsockname()[1])
     loopback = settings.model_copy(update={"host": "127.0.0.1", "port": port})
     server = uvicorn.Server(uvicorn_config(app, loopback))
