@@ -16,7 +16,14 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from wosplan.errors import UnauthorizedError
 from wosplan.server.errors import error_body
 
-__all__ = ["AuthMiddleware", "is_protected", "token_matches", "unauthorized", "websocket_authorized"]
+__all__ = [
+    "AuthMiddleware",
+    "header",
+    "is_protected",
+    "token_matches",
+    "unauthorized",
+    "websocket_authorized",
+]
 
 
 def is_protected(path: str) -> bool:
@@ -31,15 +38,20 @@ def token_matches(expected: str, given: str | None) -> bool:
     return hmac.compare_digest(expected.encode(), given.encode())
 
 
-def _bearer(scope: Scope) -> str | None:
-    for name, value in scope.get("headers", ()):
-        if name == b"authorization":
-            text = value.decode("latin-1").strip()
-            scheme, _, cred = text.partition(" ")
-            if scheme.lower() == "bearer":
-                return cred.strip()
-            return None
+def header(scope: Scope, name: bytes) -> str | None:
+    """The first value of the header ``name`` (lower case) of an ASGI scope, stripped; None without."""
+    for key, value in scope.get("headers", ()):
+        if key == name:
+            return value.decode("latin-1").strip()
     return None
+
+
+def _bearer(scope: Scope) -> str | None:
+    text = header(scope, b"authorization")
+    if text is None:
+        return None
+    scheme, _, cred = text.partition(" ")
+    return cred.strip() if scheme.lower() == "bearer" else None
 
 
 def unauthorized() -> UnauthorizedError:

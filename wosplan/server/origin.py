@@ -28,19 +28,12 @@ from collections.abc import Iterable
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from wosplan.errors import ForbiddenError
-from wosplan.server.auth import is_protected
+from wosplan.server.auth import header, is_protected
 from wosplan.server.errors import error_response
 
 __all__ = ["OriginGuard", "OriginMiddleware"]
 
 _SAFE = frozenset({"GET", "HEAD", "OPTIONS"})
-
-
-def _header(scope: Scope, name: bytes) -> str | None:
-    for key, value in scope.get("headers", ()):
-        if key == name:
-            return value.decode("latin-1").strip()
-    return None
 
 
 def _loopback(host: str) -> bool:
@@ -67,7 +60,7 @@ class OriginGuard:
 
     def check(self, scope: Scope) -> ForbiddenError | None:
         """The refusal for this HTTP request or WebSocket handshake, or None."""
-        host = _header(scope, b"host") or ""
+        host = header(scope, b"host") or ""
         guarded = scope["type"] == "websocket" or is_protected(scope.get("path", ""))
         if self.token is None and guarded and not _loopback(host):
             return ForbiddenError(
@@ -79,7 +72,7 @@ class OriginGuard:
             )
         if scope["type"] == "http" and scope.get("method", "GET") in _SAFE:
             return None
-        origin = _header(scope, b"origin")
+        origin = header(scope, b"origin")
         if origin is None:
             return None  # not a browser
         # the daemon's own pages: the name and port it was reached by, either scheme (a proxy that
