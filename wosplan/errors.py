@@ -19,6 +19,7 @@ and what would be accepted, and structured ``details`` (joint, value, bounds, wa
     ├── PlanningError                 infeasible
     │   ├── InfeasibleError           infeasible        limits cannot be met (joint, segment, limit, scale)
     │   └── SolverError               solver_error      the QP solver failed for a numerical reason
+    ├── RequestCancelledError         cancelled         a stop came after the request, before its motion began
     ├── RobotFaultError               robot_fault       the robot's driver is faulted
     ├── NoGripperError                no_gripper        the robot has no gripper
     ├── UnauthorizedError             unauthorized      missing or wrong token
@@ -52,6 +53,7 @@ __all__ = [
     "OutOfWorkspaceError",
     "PayloadTooLargeError",
     "PlanningError",
+    "RequestCancelledError",
     "RobotFaultError",
     "ServeRefusedError",
     "SolverError",
@@ -201,6 +203,14 @@ class SolverError(PlanningError):
     """The QP solver failed for a numerical reason (not infeasibility)."""
 
     code = "solver_error"
+
+
+class RequestCancelledError(WosplanError):
+    """A stop for the robot arrived after this move request and before its motion began: the stop
+    goes first, and the move neither waited for its plan nor moved the robot (``details.robot_id``,
+    ``details.stage``: ``queued`` or ``planning``)."""
+
+    code = "cancelled"
 
 
 class RobotFaultError(WosplanError):

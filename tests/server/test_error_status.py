@@ -14,7 +14,7 @@ STATUS = [
     (e.OutOfWorkspaceError, 422), (e.PlanningError, 422), (e.InfeasibleError, 422),
     (e.SolverError, 500), (e.RobotFaultError, 409), (e.NoGripperError, 409),
     (e.UnauthorizedError, 401), (e.DriverError, 409), (e.LockstepFailedError, 500),
-    (e.LockstepTimeoutError, 503), (e.TooManyConnectionsError, 503),
+    (e.LockstepTimeoutError, 503), (e.TooManyConnectionsError, 503), (e.RequestCancelledError, 409),
 ]
 
 

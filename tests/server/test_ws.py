@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import socket
 import time
@@ -111,10 +112,37 @@ def test_replies_of_one_robot_keep_arrival_order(server):
             ws.send(json.dumps({"id": k, "robot_id": "ur5", "type": kind, "payload": payload}))
         replies = [json.loads(ws.recv(timeout=10)) for _ in range(12)]
         assert [r["id"] for r in replies] == list(range(12))
-        assert all(r["ok"] for r in replies)
-        starts = [r["result"]["start_time"] for r in replies if "motion_id" in r["result"]]
+        # a stop overtakes the move before it unless that move was already planned
+        cancelled = [k for k, r in enumerate(replies) if not r["ok"] and r["error"]["code"] == "cancelled"]
+        assert all(r["ok"] for k, r in enumerate(replies) if k not in cancelled)
+        assert all(k % 3 == 0 for k in cancelled)
+        starts = [r["result"]["start_time"] for r in replies if r["ok"] and "motion_id" in r["result"]]
         assert starts == sorted(starts)
         server.advance(0.5)
+
+
+def test_a_stop_does_not_wait_for_the_long_plan_before_it():
+    """Over the wire: a stop sent behind a move of 3 000 waypoints (seconds of planning) answers at
+    once, the move answers ``cancelled`` (409 on HTTP), and the robot did not move."""
+    with running_server(max_waypoints=3000) as server:
+        q = server.state("fr3")["q_ref"]
+        long = [{"q": [q[0] + math.sin(k / 15.0), *q[1:]], "duration": 0.01} for k in range(1, 3001)]
+        with connect(server.ws_url, max_size=None) as ws:
+            ws.send(json.dumps({"id": 1, "robot_id": "fr3", "type": "rt-move-joint",
+                                "payload": {"waypoints": long, "on_infeasible": "stretch"}}))  # fmt: skip
+            time.sleep(0.3)  # (its plan has started)
+            t0 = time.monotonic()
+            ws.send(json.dumps({"id": 2, "robot_id": "fr3", "type": "stop"}))
+            replies = [json.loads(ws.recv(timeout=30)) for _ in range(2)]
+            waited = time.monotonic() - t0
+        assert [r["id"] for r in replies] == [1, 2]
+        assert not replies[0]["ok"] and replies[0]["error"]["code"] == "cancelled", replies[0]
+        assert replies[0]["error"]["details"]["robot_id"] == "fr3" and replies[1]["ok"]
+        assert waited < 1.5, waited  # the plan alone takes over 2 s
+        server.advance(0.5)
+        assert server.state("fr3")["q_ref"] == pytest.approx(q, abs=1e-12)
+        r = server.post("/v1/robots/fr3/stop")  # (no move in flight: an ordinary stop)
+        assert r.status_code == 200, r.text
 
 
 def _ws_requests(server, robot: str) -> float:

@@ -13,6 +13,7 @@ is still checked (equalities and every row) before it is used.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 __all__ = ["DEFAULT_DEADLINE_S", "DEFAULT_WORK_BUDGET", "Budget"]
@@ -27,14 +28,19 @@ DEFAULT_DEADLINE_S = 2.0
 
 class Budget:
     """One request's budget: ``limit`` row-iterations, and a deadline ``seconds`` after ``start``
-    (a :func:`time.perf_counter` time; None: no deadline). ``spent`` counts what was charged;
-    ``reason`` is ``effort`` or ``deadline`` once the budget ran out (None until then)."""
+    (a :func:`time.perf_counter` time; None: no deadline). ``interrupted``: asked with the
+    deadline, True ends the budget at once (the service's: a stop arrived for the robot).
+    ``spent`` counts what was charged; ``reason`` is ``effort``, ``deadline`` or ``interrupted``
+    once the budget ran out (None until then)."""
 
-    __slots__ = ("deadline", "limit", "reason", "spent")
+    __slots__ = ("deadline", "interrupted", "limit", "reason", "spent")
 
-    def __init__(self, limit: int, seconds: float | None, start: float) -> None:
+    def __init__(
+        self, limit: int, seconds: float | None, start: float, interrupted: Callable[[], bool] | None = None
+    ) -> None:
         self.limit = int(limit)
         self.deadline = None if seconds is None else start + float(seconds)
+        self.interrupted = interrupted
         self.spent = 0
         self.reason: str | None = None
 
@@ -59,6 +65,8 @@ class Budget:
                 self.reason = "effort"
             elif self.deadline is not None and time.perf_counter() >= self.deadline:
                 self.reason = "deadline"
+            elif self.interrupted is not None and self.interrupted():
+                self.reason = "interrupted"
         return self.reason is not None
 
     def details(self) -> dict[str, object]:
@@ -70,6 +78,8 @@ class Budget:
         why = f"its QP work reached the budget of {self.limit} row-iterations"
         if self.reason == "deadline":
             why = "its deadline passed"
+        elif self.reason == "interrupted":
+            why = "it was interrupted"
         best = err.details.get("min_scale")
         found = f"the best scale found so far is {best:.4g}" if best is not None else "no scale found so far"
         err.message = err.message.removesuffix(retract) + f"; planning stopped early: {why} ({found})"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -61,8 +62,9 @@ class Solution:
     qp_effort: QP work of the answer, in OSQP iterations (an active-set step counts
         :data:`~wosplan.planning.solvers.ACTIVE_SET_STEP_COST`). searches: policy trials made.
     work: QP work of the whole request, every trial, in row-iterations (what its budget counts,
-        :mod:`wosplan.planning.budget`). budget_out: ``effort`` or ``deadline`` when the request's
-        budget ran out (a search then stopped early: its best scale so far, or not found), else None.
+        :mod:`wosplan.planning.budget`). budget_out: ``effort``, ``deadline`` or ``interrupted``
+        when the request's budget ran out (a search then stopped early: its best scale so far, or
+        not found), else None.
     """
 
     found: bool
@@ -137,6 +139,9 @@ class Planner:
         self.structures: ByteLRU[QPStructure] = ByteLRU(opts.cache_bytes)
         self.tail = TailPolicy()
         self.warmed = 0  # structures built ahead of use (:meth:`warm`)
+        #: asked whenever a request's budget is (:class:`~wosplan.planning.budget.Budget`): True
+        #: ends the request's searches as a spent budget does (None: never)
+        self.interrupt: Callable[[], bool] | None = None
         self._with_jerk = limits.j_max is not None
         self._hull_bounds = hull_bounds(limits, self.degree + 1, self._with_jerk)
 
@@ -224,7 +229,7 @@ class Planner:
         t0 = time.perf_counter()
         init, W, D = self.validate(initial, waypoints, durations, policy)
         if budget is None:
-            budget = Budget(self.options.work_budget, self.options.deadline_s, t0)
+            budget = Budget(self.options.work_budget, self.options.deadline_s, t0, self.interrupt)
         req = _Request(init, W, {"build_ms": 0.0, "solve_ms": 0.0}, budget)
         solve_at = partial(self._attempt, req)
         stop = Stop(1.0 / self.control_hz, self.degree + 1, self.limits.a_max, init[1], self.limits.v_max)

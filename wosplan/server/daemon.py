@@ -188,6 +188,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         fn: Callable[[], dict[str, Any]]
         executor: WorkerThread = svc.executor
+        # (a move carries the stops announced so far: a later stop overtakes it, see announce_stop)
         if kind == "rt-move-cartesian":
             args = body.service_args()
             fn = functools.partial(
@@ -197,11 +198,15 @@ class Daemon:
                 body.on_infeasible,
                 times=body.times(),
                 path=body.path_options(),
+                epoch=svc.stop_epoch,
             )
         elif kind == "rt-move-joint":
             args = body.service_args()
-            fn = functools.partial(_as_dict, svc.move_joint, args, body.on_infeasible, times=body.times())
+            fn = functools.partial(
+                _as_dict, svc.move_joint, args, body.on_infeasible, times=body.times(), epoch=svc.stop_epoch
+            )
         elif kind == "stop":
+            svc.announce_stop()
             fn = functools.partial(_as_dict, svc.stop)
         elif kind == "reset":
             fn = svc.reset

@@ -589,7 +589,7 @@ class LinearPaths:
         D = np.asarray(D, dtype=float)
         self.check_length(float(D.sum()))
         popt = self.planner.options
-        budget = Budget(popt.work_budget, popt.deadline_s, time.perf_counter())
+        budget = Budget(popt.work_budget, popt.deadline_s, time.perf_counter(), self.planner.interrupt)
         slopes = self._slopes(segs, D, prep["at_rest"])
         dense, T = self._schedule(prep, D)
         cap = self.max_waypoints

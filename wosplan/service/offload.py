@@ -12,7 +12,8 @@ from its first instruction (else at nice :data:`WORKER_NICE`, below the physics 
 that takes seconds takes them from nobody who keeps time. The answer is the same
 :class:`~wosplan.planning.Solution` (pickled; planning is deterministic), and an error the same
 typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request; the
-next one starts a new child.
+next one starts a new child. :meth:`PlanWorker.interrupt` (a stop for the robot) ends a plan in
+progress the same way, by stopping its child.
 
 Streams (a few waypoints each) never come here: the hand-over would cost more than their plan.
 """
@@ -26,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -48,6 +50,8 @@ class PlanWorker:
 
     Thread-safe (one request at a time); :meth:`close` stops the child. ``pid``: the child's, or
     None before the first request and after :meth:`close`. ``plans``: requests it answered.
+    ``interrupted``: asked as a plan starts, True ends it before it is sent (the same check as
+    the :class:`~wosplan.planning.Planner`'s ``interrupt``; None: never).
     """
 
     def __init__(self, limits: Any, options: dict[str, Any], name: str) -> None:
@@ -60,6 +64,9 @@ class PlanWorker:
         self.plans = 0
         self.timeout = PLAN_TIMEOUT_S
         self.last_cpu_s = 0.0  # the child's CPU time for the last answer [s]
+        self.interrupted: Callable[[], bool] | None = None
+        self._busy = False  # a plan was sent and not answered (what interrupt() may end)
+        self._ended = False  # interrupt() stopped the child of the plan in progress
 
     @property
     def pid(self) -> int | None:
@@ -79,7 +86,12 @@ class PlanWorker:
             if self._closed:
                 raise SolverError(f"the planning process of {self.name} is closed (the daemon is stopping)")
             conn = self._start()
+            self._busy, self._ended = True, False
             try:
+                # (after _busy is set: a stop announced before it is seen here, one after it by
+                # interrupt(), which reads _busy)
+                if self.interrupted is not None and self.interrupted():
+                    raise SolverError(f"the plan of {self.name} was interrupted before it started")
                 conn.send(("plan", initial, waypoints, durations, start_time, policy))
                 if not conn.poll(self.timeout):
                     self._stop(kill=True)
@@ -91,14 +103,29 @@ class PlanWorker:
                 kind, value, self.last_cpu_s = conn.recv()
             except (EOFError, OSError) as exc:
                 code = self._stop()
+                if self._ended:
+                    raise SolverError(f"the plan of {self.name} was interrupted", interrupted=True) from exc
                 raise SolverError(
                     f"the planning process of {self.name} ended while planning (exit code {code}); "
                     "the next request starts a new one"
                 ) from exc
+            finally:
+                self._busy = False
             self.plans += 1
         if kind == "error":
             raise value
         return value
+
+    def interrupt(self) -> bool:
+        """End the plan in progress, if one is (any thread): its child is stopped, its
+        :meth:`plan` raises a :class:`SolverError` at once, and the next request starts a new
+        child. Returns whether a plan was in progress."""
+        proc = self._proc
+        if not self._busy or proc is None or proc.poll() is not None:
+            return False
+        self._ended = True
+        proc.kill()  # (the waiting plan() sees its socket end)
+        return True
 
     def close(self) -> None:
         """Stop the child (it also ends by itself when this process goes). A plan in progress is

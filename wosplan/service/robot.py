@@ -28,6 +28,7 @@ from wosplan.dispatch.dispatcher import Dispatcher
 from wosplan.dispatch.metrics import LatencyHistogram
 from wosplan.errors import (
     InfeasibleError,
+    RequestCancelledError,
     RobotFaultError,
     SolverError,
     ValidationError,
@@ -266,6 +267,11 @@ class RobotService:
         self.planner = Planner(config.limits, **options)
         # large requests: the same planner in a child process, off the dispatchers' GIL
         self.offload = PlanWorker(config.limits, options, f"robot {config.id}")
+        # a stop overtakes the moves posted before it (announce_stop): they see it here
+        self._stop_epoch = 0
+        self._epoch_lock = threading.Lock()
+        self._request_epoch: int | None = None  # the running move's stop epoch (None: a stop's)
+        self.planner.interrupt = self.offload.interrupted = self._interrupted
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
@@ -311,6 +317,7 @@ class RobotService:
         *,
         times: Sequence[float] | None = None,
         path: PathOptions | dict[str, Any] | None = None,
+        epoch: int | None = None,
     ) -> MoveResult:
         """Move the end effector through ``(pose, duration [s])`` waypoints (poses in the base frame).
 
@@ -319,11 +326,15 @@ class RobotService:
             switch tick (a late request) are dropped; the first kept one absorbs the difference.
         path: extension: :class:`~wosplan.service.linear.PathOptions` (or its dict); ``linear``
             mode keeps the TCP within a bound of the straight segments (:mod:`wosplan.service.linear`).
+        epoch: :attr:`stop_epoch` when the request was posted (None: now). A stop announced after
+            it (:meth:`announce_stop`) cancels the request until its motion is offered.
 
         Raises ValidationError, UnreachableError / OutOfWorkspaceError / BranchJumpError,
-        InfeasibleError, RobotFaultError. A raised error leaves the active motion untouched.
+        InfeasibleError, RobotFaultError, RequestCancelledError. A raised error leaves the active
+        motion untouched.
         """
-        return self._counted("rt-move-cartesian", self._move_cartesian, waypoints, on_infeasible, times, path)
+        args = (waypoints, on_infeasible, times, path)
+        return self._move("rt-move-cartesian", self._move_cartesian, epoch, *args)
 
     def move_joint(
         self,
@@ -331,13 +342,51 @@ class RobotService:
         on_infeasible: str = "reject",
         *,
         times: Sequence[float] | None = None,
+        epoch: int | None = None,
     ) -> MoveResult:
-        """Move through ``(q [rad] list, duration [s])`` joint waypoints (``times`` as above)."""
-        return self._counted("rt-move-joint", self._move_joint, waypoints, on_infeasible, times)
+        """Move through ``(q [rad] list, duration [s])`` joint waypoints (``times`` and ``epoch``
+        as above)."""
+        return self._move("rt-move-joint", self._move_joint, epoch, waypoints, on_infeasible, times)
 
     def stop(self) -> MoveResult:
         """Bring the robot smoothly to rest within its limits; cancels the active motion."""
         return self._counted("stop", self._stop)
+
+    @property
+    def stop_epoch(self) -> int:
+        """How many stops were announced (:meth:`announce_stop`); a move posted with this number
+        (``epoch``) is cancelled by any later one."""
+        return self._stop_epoch
+
+    def announce_stop(self) -> None:
+        """A stop for this robot was submitted (any thread, before the stop is posted to the
+        planning thread): the moves posted before it give up so that it runs next. One not yet
+        started answers :class:`RequestCancelledError` at its turn; the one planning ends its plan
+        early (a plan in the child: the child is stopped) and answers the same."""
+        with self._epoch_lock:
+            self._stop_epoch += 1
+        self.offload.interrupt()
+
+    def _interrupted(self) -> bool:
+        epoch = self._request_epoch
+        return epoch is not None and epoch != self._stop_epoch
+
+    def _check_interrupt(self, stage: str) -> None:
+        if self._interrupted():
+            raise RequestCancelledError(
+                f"robot {self.id}: a stop arrived after this request, before its motion began, and "
+                f"took over; the request was {'not started' if stage == 'queued' else 'not finished'} "
+                "and did not move the robot (send it again to move)",
+                robot_id=self.id,
+                stage=stage,
+            )
+
+    def _move(self, kind: str, fn: Callable[..., MoveResult], epoch: int | None, *args: Any) -> MoveResult:
+        self._request_epoch = self._stop_epoch if epoch is None else epoch
+        try:
+            return self._counted(kind, fn, *args)
+        finally:
+            self._request_epoch = None
 
     def _counted(self, kind: str, fn: Callable[..., MoveResult], *args: Any) -> MoveResult:
         self.requests[kind] = self.requests.get(kind, 0) + 1
@@ -422,6 +471,7 @@ class RobotService:
             )
 
     def _move_cartesian(self, waypoints, on_infeasible: str, times, path=None) -> MoveResult:
+        self._check_interrupt("queued")
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         targets, keys = self.poses.parse([pose for pose, _ in waypoints])
@@ -434,6 +484,7 @@ class RobotService:
         W = self.ik.solve_path(targets, seed)
         ik_s = time.perf_counter() - t0
         self.ik_time.observe(ik_s)
+        self._check_interrupt("planning")
         # the poses' numbers (R row by row, then p) identify a waypoint across requests: a stream's
         # continuation
         return self._plan_and_offer(
@@ -464,6 +515,7 @@ class RobotService:
         return self._plan_and_offer(index, D, policy, "cartesian", ik_s * 1e3, timed=timed, plan=plan)
 
     def _move_joint(self, waypoints, on_infeasible: str, times) -> MoveResult:
+        self._check_interrupt("queued")
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         dof = self.config.dof
@@ -556,12 +608,16 @@ class RobotService:
                         cpu_plan += self.offload.last_cpu_s  # (this thread only waited)
             except WosplanError as exc:
                 self.box.release(res)
+                self._check_interrupt("planning")  # (what a stop's interruption made of the plan)
                 if timed and isinstance(exc, InfeasibleError) and float(D[-1]) <= res.time + 1e-9:
                     raise _all_late(exc, D, res.time) from exc
                 raise
             except Exception as exc:  # a dependency's numerical failure
                 self.box.release(res)
                 raise SolverError(f"planning failed: {exc}") from exc
+            if self._interrupted():  # planned, but a stop came meanwhile: it goes first
+                self.box.release(res)
+                self._check_interrupt("planning")
             cpu_plan += time.thread_time() - cp  # read first: the CPU span lies within the wall span
             dt = time.perf_counter() - tp
             t_plan += dt

@@ -1,0 +1,130 @@
+"""A stop overtakes the moves posted before it (RobotService.announce_stop): a queued one answers
+``cancelled`` at its turn without planning, the one planning ends its plan early (in the child or
+in the daemon), and the stop then runs: it no longer waits for a long plan."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from wosplan.config import load_cell
+from wosplan.errors import RequestCancelledError
+from wosplan.planning import Planner
+from wosplan.service import CellService
+from wosplan.service.robot import ServiceLimits
+
+
+def _long_move(q: np.ndarray, n: int = 3000) -> list[tuple[np.ndarray, float]]:
+    """Joint waypoints 0.01 s apart a third of a radian wide: seconds of a stretch search."""
+    out = []
+    for k in range(1, n + 1):
+        w = q.copy()
+        w[0] += 1.0 * np.sin(k / 15.0)
+        out.append((w, 0.01))
+    return out
+
+
+def _wait(cond, timeout: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < t_end, "timed out"
+        time.sleep(0.005)
+
+
+@pytest.fixture
+def cell_of():
+    cells = []
+
+    def make(**limits) -> CellService:
+        cell = CellService(load_cell(), clock_mode="lockstep", limits=ServiceLimits(**limits))
+        cell.start(paused=True)
+        cells.append(cell)
+        return cell
+
+    yield make
+    for cell in cells:
+        cell.stop()
+
+
+@pytest.mark.parametrize("offload", [True, False], ids=["in the child", "in the daemon"])
+def test_a_stop_cancels_the_plan_in_progress_and_the_moves_queued_behind_it(cell_of, offload) -> None:
+    cell = cell_of(offload_waypoints=500 if offload else None)
+    fr3 = cell.robot("fr3")
+    q = fr3.dispatcher.reference()[0].copy()
+    if offload:  # (the child is up: its start is not what is measured)
+        fr3.offload.plan(fr3.dispatcher.reference()[:3], q[None, :] + 0.01, np.array([0.5]))
+    child = fr3.offload.pid
+    ex = fr3.executor
+    epoch = fr3.stop_epoch
+    big = ex.submit(fr3.move_joint, _long_move(q), "stretch", epoch=epoch)
+    small = ex.submit(fr3.move_joint, [(q + 0.05, 0.5)], "stretch", epoch=epoch)
+    _wait(lambda: fr3.offload._busy if offload else fr3._request_epoch is not None)
+    time.sleep(0.2)  # well into the plan
+    t0 = time.monotonic()
+    fr3.announce_stop()
+    stop = ex.submit(fr3.stop)
+    result = stop.result(timeout=30)
+    waited = time.monotonic() - t0
+    with pytest.raises(RequestCancelledError) as big_err:
+        big.result(timeout=1)
+    with pytest.raises(RequestCancelledError) as small_err:
+        small.result(timeout=1)
+    assert big_err.value.details == {"robot_id": "fr3", "stage": "planning"}
+    assert small_err.value.details == {"robot_id": "fr3", "stage": "queued"}
+    assert big_err.value.code == "cancelled" and fr3.errors["cancelled"] == 2
+    # the plan was seconds long; the stop did not wait for it (a loose bound: any machine's)
+    assert waited < 1.5, waited
+    if offload:
+        assert fr3.offload.pid is None and child is not None  # the child was stopped
+    # nothing moved: the robot is where it was, and the stop is the only new motion
+    cell.runtime.runner.advance(0.5, timeout=30)
+    assert np.allclose(fr3.dispatcher.reference()[0], q, atol=1e-12)
+    assert fr3.motion(result.motion_id).status == "succeeded"
+    # a move posted after the stop runs as usual (a new child where the old one was stopped)
+    after = fr3.move_joint([(q + 0.05, 0.5)], "stretch", epoch=fr3.stop_epoch)
+    cell.runtime.runner.advance(1.0, timeout=30)
+    assert fr3.motion(after.motion_id).status == "succeeded"
+    assert np.allclose(fr3.dispatcher.reference()[0], q + 0.05, atol=1e-9)
+
+
+def test_a_move_without_an_epoch_is_cancelled_only_by_a_stop_while_it_runs(cell_of) -> None:
+    """The embedded API's call (no epoch) belongs to the stops announced when it starts."""
+    fr3 = cell_of().robot("fr3")
+    q = fr3.dispatcher.reference()[0].copy()
+    fr3.announce_stop()
+    res = fr3.move_joint([(q + 0.02, 0.3)], "stretch")  # a stop announced earlier: not cancelled
+    assert fr3.motion(res.motion_id).status == "active"
+    with pytest.raises(RequestCancelledError, match="a stop arrived after this request"):
+        fr3.move_joint([(q + 0.02, 0.3)], "stretch", epoch=fr3.stop_epoch - 1)
+
+
+def test_an_interrupted_planner_starts_no_qp_work() -> None:
+    """The planner's interrupt ends its searches' QP work as a spent budget does (fast-path trials,
+    a product each, still run: the service decides what an interrupted plan is worth)."""
+    cfg = load_cell().robot("fr3")
+    planner = Planner(cfg.limits, degree=cfg.degree, control_hz=cfg.control_hz)
+    q = np.asarray(cfg.home, dtype=float)
+    W = np.tile(q, (40, 1))
+    W[:, 0] += np.sin(np.arange(1, 41) / 3.0)
+    init = np.zeros((3, cfg.dof))
+    init[0] = q
+    D = np.full(40, 0.02)  # far too fast: the searches need QPs
+    asked = threading.Event()
+
+    def interrupt() -> bool:
+        asked.set()
+        return True
+
+    for policy in ("stretch", "reject"):
+        planner.interrupt = None
+        free = planner.solve(init, W, D, policy=policy)
+        assert free.work > 0 and free.budget_out is None
+        planner.interrupt = interrupt
+        cut = planner.solve(init, W, D, policy=policy)
+        assert asked.is_set() and cut.work == 0 and cut.budget_out == "interrupted"
+        assert cut.searches < free.searches and cut.found == free.found
+        if not cut.found:
+            assert "planning stopped early: it was interrupted" in cut.error.message
