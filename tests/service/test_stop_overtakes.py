@@ -128,3 +128,22 @@ def test_an_interrupted_planner_starts_no_qp_work() -> None:
         assert cut.searches < free.searches and cut.found == free.found
         if not cut.found:
             assert "planning stopped early: it was interrupted" in cut.error.message
+
+
+def test_a_stop_ends_the_ik_of_a_large_cartesian_request(cell_of) -> None:
+    fr3 = cell_of().robot("fr3")
+    p0 = fr3.state()["pose"]
+    poses = [[p0[0] + 0.1 * np.sin(k / 50), p0[1] + 0.1 * np.sin(k / 80), *p0[2:]] for k in range(4000)]
+    calls = []
+
+    def solve(R, p, seed, index):  # the IK of one pose, counted: the stop comes at the 200th
+        calls.append(index)
+        if len(calls) == 200:
+            fr3.announce_stop()
+        return real(R, p, seed, index)
+
+    real, fr3.ik._solve_new = fr3.ik._solve_new, solve
+    with pytest.raises(RequestCancelledError) as err:
+        fr3.move_cartesian([(p, 0.01) for p in poses], "stretch", epoch=fr3.stop_epoch)
+    assert err.value.details == {"robot_id": "fr3", "stage": "planning"}
+    assert len(calls) == 256  # ended at the first check after the stop, not after 4 000 poses

@@ -16,12 +16,19 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
-from wosplan.errors import BranchJumpError, OutOfWorkspaceError, UnreachableError, ValidationError
+from wosplan.errors import (
+    BranchJumpError,
+    OutOfWorkspaceError,
+    RequestCancelledError,
+    UnreachableError,
+    ValidationError,
+)
 from wosplan.kinematics.model import RobotModel
 
 __all__ = ["IKSolver"]
@@ -30,6 +37,7 @@ _TWO_PI = 2.0 * math.pi
 _MAX_STEP = 0.5  # largest joint change per iteration [rad]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE6 = np.eye(6)
+_INTERRUPT_EVERY = 128  # solve_path asks its interrupt hook once per this many poses (~15 ms)
 
 
 def _dls_step(J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None) -> np.ndarray:
@@ -64,6 +72,8 @@ class IKSolver:
 
     Attributes:
         cache_hits / cache_misses: counters of :meth:`solve` calls answered from / not from the cache.
+        interrupt: asked every few poses of :meth:`solve_path`; True ends it with a
+            :class:`RequestCancelledError` (None: never; the service's: a stop arrived).
     """
 
     def __init__(self, model: RobotModel) -> None:
@@ -89,6 +99,7 @@ class IKSolver:
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.cache_hits = 0
         self.cache_misses = 0
+        self.interrupt: Callable[[], bool] | None = None
 
     # -- public ---------------------------------------------------------------------------------
     def solve(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, *, index: int = 0) -> np.ndarray:
@@ -120,13 +131,17 @@ class IKSolver:
             BranchJumpError: a joint moves more than ``max_branch_jump`` [rad] between consecutive
                 solutions (or from ``seed`` to the first); details waypoint, joint, joint_name,
                 jump, threshold.
+            RequestCancelledError: :attr:`interrupt` said so (details waypoint: the next one).
             UnreachableError, OutOfWorkspaceError, ValidationError: as :meth:`solve`.
         """
         prev = self._vector(seed, "seed", None)
         Rs, ps = self._check_path(targets, prev)
         out = np.empty((len(targets), self.dof))
         limit = self.settings.max_branch_jump
+        interrupt = self.interrupt
         for i in range(len(targets)):
+            if interrupt is not None and i and not i % _INTERRUPT_EVERY and interrupt():
+                raise RequestCancelledError(f"IK interrupted before waypoint {i}", waypoint=i)
             R, p = Rs[i], ps[i]
             q = self._cached(R, p, prev)  # within max_branch_jump of prev: no check needed
             if q is None:
