@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -34,6 +35,31 @@ def test_robots(capsys):
     out = capsys.readouterr().out
     assert "fr3" in out and "lite6" in out and "ur5" in out
     assert main(["robots", "--cell", "/nonexistent.toml"]) == 2
+
+
+def test_robots_columns_fit_the_widest_entry(capsys, tmp_path):
+    from wosplan.config import robots_dir
+
+    long_model = "Universal Robots UR5 with a rather long model name"
+    robot = (robots_dir() / "ur5.toml").read_text(encoding="utf-8")
+    robot = robot.replace('model = "Universal Robots UR5"', f'model = "{long_model}"', 1)
+    assert long_model in robot
+    (tmp_path / "ur5_long.toml").write_text(robot, encoding="utf-8")
+    cell = tmp_path / "cell.toml"
+    pose = "base_pose = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]"
+    cell.write_text(
+        f'[[robots]]\nfile = "ur5_long.toml"\n{pose}\n[[robots]]\nfile = "lite6.toml"\n{pose}\n',
+        encoding="utf-8",
+    )
+    assert main(["robots", "--cell", str(cell)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 and long_model in lines[1]
+    # cells are parted by two spaces or more and hold no two spaces in a row
+    spans = [[m.span() for m in re.finditer(r"\S+(?: \S+)*", line)] for line in lines]
+    assert all(len(s) == 6 for s in spans), lines
+    for col in range(6):  # each column starts under its heading; dof and hz end under it
+        edge = 1 if col in (2, 3) else 0
+        assert len({s[col][edge] for s in spans}) == 1, lines
 
 
 def test_bench_hook(capsys):

@@ -193,10 +193,22 @@ def _robots(args: argparse.Namespace) -> int:
     except WosplanError as exc:
         print(f"wosplan robots: {exc}", file=sys.stderr)
         return 2
-    print(f"{'id':<10} {'model':<22} {'dof':>3} {'hz':>6}  {'driver':<10} ee_frame")
-    for r in cell.robots:
-        print(f"{r.id:<10} {r.model:<22} {r.dof:>3} {r.control_hz:>6g}  {r.driver.kind:<10} {r.ee_frame}")
+    rows = [("id", "model", "dof", "hz", "driver", "ee_frame")]
+    rows += [(r.id, r.model, str(r.dof), f"{r.control_hz:g}", r.driver.kind, r.ee_frame) for r in cell.robots]
+    print(_table(rows, right=(2, 3)))
     return 0
+
+
+def _table(rows: Sequence[Sequence[str]], right: Sequence[int] = ()) -> str:
+    """``rows`` as aligned columns, each as wide as its widest cell (numbers in ``right`` flush right)."""
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+
+    def line(row: Sequence[str]) -> str:
+        pairs = enumerate(zip(row, widths, strict=True))
+        cells = (c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in pairs)
+        return "  ".join(cells).rstrip()
+
+    return "\n".join(line(row) for row in rows)
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
