@@ -90,7 +90,9 @@ def test_bench_e2e_quick_json_has_every_figure(capsys: pytest.CaptureFixture[str
         assert f["requests"] > 0 and 0 <= f["refused"] <= f["requests"] and f["stretched"] >= 0, key
         assert 0 < f["plan_p50_ms"] <= f["plan_p99_ms"], key
     assert set(ts["targets"]) == {"grid 25hz durations", "grid 25hz times"}
-    assert all(isinstance(v, bool) for t in ts["targets"].values() for v in t.values())
+    for t in ts["targets"].values():  # a 1 s stream ends before its steady part: no lag to meet
+        assert t["lag"] is None and t["path_error"] is None, t
+        assert all(isinstance(v, bool) for k, v in t.items() if k not in ("lag", "path_error")), t
 
 
 def test_bench_e2e_inprocess_json_and_text() -> None:

@@ -53,3 +53,27 @@ def test_figure_command_writes_a_png_of_both_timings(tmp_path, capsys) -> None:
     for f in figs.values():
         assert f["requests"] == 75 and f["refused"] == 0
         assert math.isfinite(f["lag_ms"]) and math.isfinite(f["qdd_step"]) and f["qdd_step"] > 0
+
+
+def test_a_quick_stream_shows_its_steady_figures_as_not_available() -> None:
+    """e2e --quick streams 1 s, which ends before the steady part (lag, path error, qdd step)."""
+    t0, seconds = 10.0, 1.0
+    t = t0 + np.arange(0.0, seconds + 0.3, 0.01)
+    trace = {"t": t, "q_ref": np.zeros((t.size, 7)), "qdd_ref": np.zeros((t.size, 7))}
+    reply = {"ok": True, "result": {"plan": {"applied": "none", "durations": [0.04] * teleop.N},
+                                    "timing": {"plan_ms": 0.2, "plan_cpu_ms": 0.1}}}  # fmt: skip
+    home = [0.3, 0.0, 0.5, math.pi, 0.0, 0.0]
+    f = teleop.stream_figures([reply] * 25, trace, lambda q: q[:3], home, t0, t0 + seconds)
+    assert all(math.isnan(f[k]) for k in ("lag_ms", "path_error_mm", "qdd_step"))
+    ws = {"n": 25, "min_ms": 0.1, "p50_ms": 0.2, "p90_ms": 0.3, "p99_ms": 0.4, "max_ms": 0.4, "mean_ms": 0.2}
+    f.update(reply=ws, structure_hits=1.0, ik_hits=1.0)
+    r = {"machine": {"cpu": "cpu", "cores": 4}, "seconds": seconds, "floor": {"25": ws},
+         "streams": {"grid 25hz durations": f}}  # fmt: skip
+    r["targets"] = teleop._targets(r)
+    assert r["targets"]["grid 25hz durations"]["lag"] is None
+    text = teleop.format_text(r)
+    assert "nan" not in text
+    row = next(line for line in text.splitlines() if "grid 25hz durations" in line and "targets" not in line)
+    assert row.split().count("n/a") == 3
+    assert "steady part, from 1.5 s in; a 1 s stream ends before it" in text
+    assert "targets grid 25hz durations: the rest met; not measured lag, path_error" in text

@@ -397,10 +397,30 @@ def _targets(r: dict[str, Any]) -> dict[str, Any]:
             "plan_p99_ms": f["plan_p99_ms"] <= TARGETS["plan_p99_ms"],
             "stretched": f["stretched"] <= TARGETS["stretched_share"] * f["requests"],
             "refused": f["refused"] == 0,
-            "lag": f["lag_ms"] <= bound,
-            "path_error": f["path_error_mm"] <= TARGETS["path_error_m"] * 1e3,
+            "lag": _within(f["lag_ms"], bound),
+            "path_error": _within(f["path_error_mm"], TARGETS["path_error_m"] * 1e3),
         }
     return out
+
+
+def _within(x: float, bound: float) -> bool | None:
+    """``x <= bound``, or None (not measured) for NaN: a stream without a steady part has no lag."""
+    return None if math.isnan(x) else x <= bound
+
+
+def _steady_figure(x: float, width: int, spec: str) -> str:
+    """A steady-part figure (lag, path error, qdd step) formatted by ``spec`` in ``width``, or
+    ``n/a`` there when the stream had no steady part (NaN, see :func:`_steady_gap`)."""
+    return f"{'n/a':>{width}s}" if math.isnan(x) else f"{x:{width}{spec}}"
+
+
+def _steady_gap(seconds: float) -> str:
+    """Why a stream of ``seconds`` has no lag, path error or qdd step."""
+    why = f"a {seconds:g} s stream ends before it" if seconds <= STEADY_FROM else "no tick is in it"
+    return (
+        "n/a: lag, path error and qdd step are measured over a stream's steady part, "
+        f"from {STEADY_FROM:g} s in; {why}"
+    )
 
 
 def format_text(r: dict[str, Any]) -> str:
@@ -429,16 +449,24 @@ def format_text(r: dict[str, Any]) -> str:
             f"  {key:<24s} {rep['p50_ms']:9.3f} {rep['p99_ms']:7.3f} "
             f"{rep['p50_ms'] / echo_p50:5.1f}/{rep['p99_ms'] / echo_p50:5.1f}x "
             f"{f['plan_p50_ms']:8.3f} {f['plan_p99_ms']:6.3f} {f['plan_cpu_p99_ms']:7.3f} "
-            f"{f['stretched']:3d}/{f['requests']:<3d} {f['refused']:5d} {f['lag_ms']:6.0f} "
-            f"{f['path_error_mm']:6.2f} {f['qdd_step']:8.2f} "
+            f"{f['stretched']:3d}/{f['requests']:<3d} {f['refused']:5d} "
+            f"{_steady_figure(f['lag_ms'], 6, '.0f')} {_steady_figure(f['path_error_mm'], 6, '.2f')} "
+            f"{_steady_figure(f['qdd_step'], 8, '.2f')} "
             f"{f['structure_hits']:6.3f} {f['ik_hits']:5.3f}"
         )
+    steady = ("lag_ms", "path_error_mm", "qdd_step")
+    if any(math.isnan(f[k]) for f in r["streams"].values() for k in steady):
+        lines.append("  " + _steady_gap(r["seconds"]))
     for key, f in r["streams"].items():
         if f["errors"]:
             lines.append(f"  {key} refusals: {f['errors']}")
     for key, t in r.get("targets", {}).items():
-        missed = [k for k, ok in t.items() if not ok]
-        lines.append(f"  targets {key}: " + ("all met" if not missed else "missed " + ", ".join(missed)))
+        missed = [k for k, ok in t.items() if ok is False]
+        unmeasured = [k for k, ok in t.items() if ok is None]
+        text = "all met" if not missed else "missed " + ", ".join(missed)
+        if unmeasured:
+            text = ("the rest met" if not missed else text) + "; not measured " + ", ".join(unmeasured)
+        lines.append(f"  targets {key}: {text}")
     return "\n".join(lines)
 
 
