@@ -5,6 +5,7 @@ leaves the server healthy."""
 from __future__ import annotations
 
 import json
+import sys
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,21 @@ def _cases(server) -> list[tuple[str, dict[str, Any], int, str, tuple[str, ...]]
             ("JSON",),
         ),
         ("not an object", {"content": b"[1, 2]"}, 422, "invalid_request", ("body",)),
+        # valid JSON past the parser's limits: said so, not called unreadable text
+        (
+            "nested 100 000 deep",
+            {"content": b"[" * 100_000 + b"]" * 100_000},
+            400,
+            "invalid_request",
+            ("nests arrays or objects too deeply", "levels"),
+        ),
+        (
+            "a 5000-digit integer",
+            {"content": b'{"waypoints": [{"q": [' + b"9" * 5000 + b'], "duration": 1}]}'},
+            400,
+            "invalid_request",
+            (f"a number in the body has more than {sys.get_int_max_str_digits()} digits",),
+        ),
         (
             "duration as string",
             {"json": _wp(p, "0.5")},

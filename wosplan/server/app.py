@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import json
 import logging
+import sys
 import time
 from collections.abc import AsyncIterator, Callable, Iterable
 from contextlib import asynccontextmanager
 from typing import Any, ClassVar
 
 from fastapi import APIRouter, FastAPI, Query, Request
+from fastapi.routing import APIRoute
 from starlette.responses import Response
 from starlette.routing import Mount
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -34,6 +37,7 @@ from wosplan.server.errors import (
     BodyLimitMiddleware,
     CatchAllMiddleware,
     ResponseTracker,
+    _HTTPError,
     install_handlers,
 )
 from wosplan.server.logs import dropped_records
@@ -124,6 +128,43 @@ class AccessLogMiddleware:
             return f"static:{mount}", True
         name = getattr(route, "name", None)
         return (name, False) if name else ("no_route", True)
+
+
+class _BodyRequest(Request):
+    """A request whose JSON body, valid but past a limit of the parser, is refused as such.
+
+    FastAPI answers any error of ``json()`` but a ``JSONDecodeError`` with a bare 400, which the
+    handlers can only call unreadable text; an error raised here is its cause, answered instead
+    (400, as malformed JSON is).
+    """
+
+    async def json(self) -> Any:
+        try:
+            return await super().json()
+        except RecursionError:
+            message = (
+                "the body nests arrays or objects too deeply to be parsed (the JSON parser takes fewer "
+                f"than {sys.getrecursionlimit()} levels)"
+            )
+        except ValueError as exc:
+            if isinstance(exc, json.JSONDecodeError) or "integer string conversion" not in str(exc):
+                raise
+            message = f"a number in the body has more than {sys.get_int_max_str_digits()} digits"
+        raise _HTTPError(
+            "invalid_request", 400, f"{message}; send the request as docs/api.md describes", field="body"
+        )
+
+
+class _BodyRoute(APIRoute):
+    """A route whose handler reads its body as :class:`_BodyRequest`."""
+
+    def get_route_handler(self) -> Callable[[Request], Any]:
+        handler = super().get_route_handler()
+
+        async def read_body_within_limits(request: Request) -> Response:
+            return await handler(_BodyRequest(request.scope, request.receive))
+
+        return read_body_within_limits
 
 
 def _mark(request: Request, outcome: str, result: dict[str, Any] | None = None) -> None:
@@ -236,7 +277,7 @@ def create_app(
                       cell_service.group_metrics(), timed_out_connections())
         return Response(text, media_type=CONTENT_TYPE)
 
-    v1 = APIRouter(prefix="/v1", responses=_ERRORS)
+    v1 = APIRouter(prefix="/v1", responses=_ERRORS, route_class=_BodyRoute)
 
     @v1.get("/robots", name="robots", tags=["robots"], responses={200: {"model": RobotsAnswer}})
     async def robots() -> Response:
