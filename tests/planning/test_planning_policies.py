@@ -49,6 +49,23 @@ def test_infeasible_error_names_joint_segment_limit_value_bound_and_min_scale() 
     assert max(limit_excess(ok.trajectory, planner.limits, FC).values()) <= 1e-5
 
 
+def test_a_lower_bound_breach_is_named_by_magnitude_and_the_details_keep_the_sign() -> None:
+    planner, init, W, D = _velocity_breach()
+    W = -W  # joint 2 now moves the other way: the plan breaks qd >= -1
+    err = planner.solve(init, W, D, policy="reject").error
+    assert isinstance(err, InfeasibleError) and err.limit == "velocity"
+    assert err.bound == -1.0 and err.value < -1.0  # the details as before: signed
+    msg = str(err)
+    assert f"|qd| reaches {-err.value:.6g} rad/s at t = " in msg and "above the limit of 1 rad/s" in msg
+    assert "-1" not in msg and f"{err.value:.6g}" not in msg
+    # a position bound is a place, not a magnitude: its sign stays, with the side it is on
+    planner = Planner(make_limits(1, v=50.0, a=5.0), degree=5, control_hz=FC)
+    err = planner.solve(np.array([[-2.95], [-2.0], [0.0]]), np.array([[-2.9]]), np.array([3.0])).error
+    assert isinstance(err, InfeasibleError) and err.limit == "position" and err.bound == -3.0
+    msg = str(err)
+    assert f"q reaches {err.value:.6g} rad at t = " in msg and "below the lower limit of -3 rad" in msg
+
+
 def test_min_scale_is_the_smallest_working_scale() -> None:
     planner, init, W, D = _velocity_breach()
     min_scale = planner.solve(init, W, D).error.min_scale

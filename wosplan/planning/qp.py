@@ -58,6 +58,8 @@ CostKind = Literal["exact", "sampled"]
 #: Slack of :meth:`QPStructure.breach`, in the rows' form ``hi + rtol (1 + |hi|)`` (scaled units)
 #: and far above the sample check's: it must never fail a trial that the rows would pass.
 JUNCTION_RTOL = 1e-6
+#: The symbol and unit of each limit bounded by a magnitude, for :meth:`QPStructure.violation`.
+_DERIVATIVES = {"velocity": ("qd", "rad/s"), "acceleration": ("qdd", "rad/s²"), "jerk": ("qddd", "rad/s³")}
 #: Full-problem OSQP's iterations per solve, by ``fixed_rho`` (:meth:`QPStructure.full_osqp`).
 FULL_OSQP_MAX_ITER = {False: 4000, True: 10000}
 
@@ -765,9 +767,17 @@ class QPStructure:
         value = float(vals[row] * factor)
         bound = float((hi[row] if vals[row] > hi[row] else lo[row]) * factor)
         name = limits.joint_name(j)
+        if limit == "position":  # q_min and q_max are places, not a magnitude: each keeps its sign
+            side = "above the upper" if value > bound else "below the lower"
+            need = f"q reaches {value:.6g} rad at t = {t:.3f} s, {side} limit of {bound:.6g} rad"
+        else:  # a symmetric bound, |x| <= limit: named as the magnitude it is
+            sym, unit = _DERIVATIVES[limit]
+            need = (
+                f"|{sym}| reaches {abs(value):.6g} {unit} at t = {t:.3f} s, above the limit of "
+                f"{abs(bound):.6g} {unit}"
+            )
         return InfeasibleError(
-            f"{name} cannot meet its {limit} limit in segment {seg}: the plan needs {value:.6g} at "
-            f"t = {t:.3f} s but the limit is {bound:.6g}",
+            f"{name} cannot meet its {limit} limit in segment {seg}: {need}",
             joint=int(j),
             joint_name=name,
             segment=seg,
