@@ -141,3 +141,18 @@ def test_a_plan_that_takes_too_long_is_ended_and_its_child_stopped(fr3_config) -
         assert worker.last_cpu_s > 0
     finally:
         worker.close()
+
+
+def test_a_child_that_crashes_leaves_its_last_output_in_the_error(fr3_config, caplog) -> None:
+    # the child's Planner refuses its options: it exits with a traceback
+    worker = PlanWorker(fr3_config.limits, {"qp_solver": "nope"}, "robot fr3")
+    try:
+        with pytest.raises(SolverError, match=r"ended while planning \(exit code 1\)") as err:
+            worker.plan(*_request(fr3_config, 10), policy="stretch")
+        said = err.value.details["output"]
+        assert err.value.details["exit_code"] == 1
+        assert "Traceback" in said and "qp_solver" in said and "ValidationError" in said
+        logged = [r.getMessage() for r in caplog.records]
+        assert any("its last output" in m and "qp_solver" in m for m in logged)
+    finally:
+        worker.close()

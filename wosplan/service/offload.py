@@ -11,9 +11,10 @@ planning thread waits on a socket meanwhile (no GIL held), and the child runs as
 from its first instruction (else at nice :data:`WORKER_NICE`, below the physics process): a plan
 that takes seconds takes them from nobody who keeps time. The answer is the same
 :class:`~wosplan.planning.Solution` (pickled; planning is deterministic), and an error the same
-typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request; the
-next one starts a new child. :meth:`PlanWorker.interrupt` (a stop for the robot) ends a plan in
-progress the same way, by stopping its child.
+typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request
+(details ``exit_code`` and ``output``, the end of what it wrote, from a file: a pipe nobody drains
+would block it); the next one starts a new child. :meth:`PlanWorker.interrupt` (a stop for the
+robot) ends a plan in progress the same way, by stopping its child.
 
 Streams (a few waypoints each) never come here: the hand-over would cost more than their plan.
 """
@@ -21,10 +22,12 @@ Streams (a few waypoints each) never come here: the hand-over would cost more th
 from __future__ import annotations
 
 import contextlib
+import logging
 import pickle
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -43,6 +46,10 @@ WORKER_NICE = 15
 #: the request is a SolverError. The planner's own budget ends a plan within seconds; a child that
 #: gets no CPU (SCHED_IDLE on cores that are busy all the time) must not hold the robot forever.
 PLAN_TIMEOUT_S = 120.0
+#: How much of a dead child's output its error carries [bytes].
+_OUTPUT_TAIL = 2000
+
+log = logging.getLogger("wosplan.service")
 
 
 class PlanWorker:
@@ -59,6 +66,7 @@ class PlanWorker:
         self.name = name
         self._lock = threading.Lock()
         self._proc: subprocess.Popen[bytes] | None = None
+        self._stderr: Any = None  # the child's stderr: a file, never a pipe nobody drains
         self._conn: Connection | None = None
         self._closed = False
         self.plans = 0
@@ -102,12 +110,17 @@ class PlanWorker:
                     )
                 kind, value, self.last_cpu_s = conn.recv()
             except (EOFError, OSError) as exc:
+                said = self._said()
                 code = self._stop()
                 if self._ended:
                     raise SolverError(f"the plan of {self.name} was interrupted", interrupted=True) from exc
+                log.error("the planning process of %s ended (exit code %s); its last output:\n%s",
+                          self.name, code, said or "(none)")  # fmt: skip
                 raise SolverError(
                     f"the planning process of {self.name} ended while planning (exit code {code}); "
-                    "the next request starts a new one"
+                    "the next request starts a new one",
+                    exit_code=code,
+                    output=said[-_OUTPUT_TAIL:] or None,
                 ) from exc
             finally:
                 self._busy = False
@@ -143,12 +156,13 @@ class PlanWorker:
         self._stop()
         ours, theirs = socket.socketpair()
         try:
-            # (its output goes nowhere: a child blocked on a stderr nobody drains would stop planning;
-            # how it ended is in its exit code)
+            # its output goes to a file (a child blocked on a pipe nobody drains would stop
+            # planning), read when it dies
+            self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 (closed by _stop)
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", _ENTRY, str(theirs.fileno())],
                 pass_fds=(theirs.fileno(),),
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL, stdout=self._stderr, stderr=self._stderr,
             )  # fmt: skip
         except OSError as exc:
             ours.close()
@@ -163,9 +177,24 @@ class PlanWorker:
             raise SolverError(f"the planning process of {self.name} did not start: {exc}") from exc
         return self._conn
 
+    def _said(self) -> str:
+        """The end of what the child wrote (its traceback when it crashed), '' if nothing."""
+        f = self._stderr
+        if f is None:
+            return ""
+        try:
+            size = f.seek(0, 2)
+            f.seek(max(0, size - _OUTPUT_TAIL))
+            return f.read().decode(errors="replace").strip()
+        except (OSError, ValueError):
+            return ""
+
     def _stop(self, *, kill: bool = False) -> int | None:
         conn, proc = self._conn, self._proc
         self._conn = self._proc = None
+        if self._stderr is not None:
+            self._stderr.close()  # (the child keeps its own descriptor until it exits)
+            self._stderr = None
         if kill and proc is not None:
             proc.kill()
         if conn is not None:
