@@ -166,6 +166,7 @@ class PlanWorker:
             )  # fmt: skip
         except OSError as exc:
             ours.close()
+            self._stop()  # (closes the output file)
             raise SolverError(f"cannot start the planning process of {self.name}: {exc}") from exc
         finally:
             theirs.close()
