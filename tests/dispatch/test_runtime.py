@@ -141,21 +141,29 @@ def test_simulator_disconnect_faults_the_robots_with_a_driver_error(cell):
     ("mode", "physics"), [("lockstep", None), ("realtime", "thread"), ("realtime", "process")]
 )
 def test_start_stop_leaks_no_thread(cell, mode, physics):
+    # threads are told apart by identity, not name: a daemon another module left running for the
+    # session (tests/reliability's rt_server) has threads of the same names
     before = set(threading.enumerate())
     for _ in range(2):
         rt = SimRuntime(cell, clock_mode=mode, physics=physics)
         rt.start()
-        time.sleep(0.15)
-        names = {t.name for t in threading.enumerate()} - {t.name for t in before}
-        if mode == "lockstep":
-            assert names == {"wosplan-lockstep"}
-        elif physics == "thread":
-            assert names == {"wosplan-physics", "wosplan-dispatch-lite6", "wosplan-dispatch-ur5"}
-        else:  # the physics thread is in the child; here only the link to it and its output's reader
-            assert names == {"wosplan-sim-link", "wosplan-sim-output", "wosplan-dispatch-lite6",
-                             "wosplan-dispatch-ur5"}
-        assert all(d.ticks > 0 for d in rt.dispatchers.values())
-        rt.stop()
+        try:
+            time.sleep(0.15)
+            names = sorted(t.name for t in threading.enumerate() if t not in before)
+            if mode == "lockstep":
+                assert names == ["wosplan-lockstep"]
+            elif physics == "thread":
+                assert names == ["wosplan-dispatch-lite6", "wosplan-dispatch-ur5", "wosplan-physics"]
+            else:  # the physics thread is in the child; here only the link to it and its output's reader
+                assert names == [
+                    "wosplan-dispatch-lite6",
+                    "wosplan-dispatch-ur5",
+                    "wosplan-sim-link",
+                    "wosplan-sim-output",
+                ]
+            assert all(d.ticks > 0 for d in rt.dispatchers.values())
+        finally:
+            rt.stop()  # also when a check failed: its threads would fail every later leak check
         assert set(threading.enumerate()) == before
         if physics == "process":
             assert rt.world is None and not rt.sim.alive  # the child is gone too
