@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import math
 import warnings
 
+import numpy as np
 import orjson
 import pytest
 
@@ -116,6 +118,29 @@ def test_one_reply_topic_is_capped_and_the_others_are_served(cell, monkeypatch):
         _send(bridge, other, "client/b", {"id": 3, "type": "get-state"})
         await _until(lambda: _answers(out, "client/b"), "client/b's answer")
         assert _answers(out, "client/b")[0]["ok"] is True
+        await _shutdown(bridge)
+
+    asyncio.run(main())
+
+
+def test_a_stop_is_taken_on_a_full_lane_and_overtakes_its_moves(cell, monkeypatch):
+    monkeypatch.setattr(mqtt, "MAX_PER_LANE", 2)
+
+    async def main():
+        bridge, out = _bridge(cell)
+        q = cell.robot("fr3").state()["q_ref"]
+        long = [{"q": [q[0] + math.sin(k / 15.0), *q[1:]], "duration": 0.01} for k in range(1, 3001)]
+        moves = [long, [{"q": [q[0] + 0.01, *q[1:]], "duration": 0.5}]]
+        for i, wps in enumerate(moves):  # the lane is full: the first plans for seconds
+            payload = {"waypoints": wps, "on_infeasible": "stretch"}
+            _send(bridge, "fr3", "client/a", {"id": i, "type": "rt-move-joint", "payload": payload})
+        await asyncio.sleep(0.3)
+        _send(bridge, "fr3", "client/a", {"id": "stop", "type": "stop"})
+        await _until(lambda: len(_answers(out, "client/a")) == 3, "three answers")
+        got = {f["id"]: f for f in _answers(out, "client/a")}
+        assert got["stop"]["ok"] is True, got["stop"]
+        assert [got[i]["error"]["code"] for i in (0, 1)] == ["cancelled", "cancelled"]
+        assert np.allclose(cell.robot("fr3").state()["q_ref"], q, atol=1e-12)
         await _shutdown(bridge)
 
     asyncio.run(main())

@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 
 from wosplan.bench._common import parse_metrics
 from wosplan.bench.soak import _raw_close
-from wosplan.server.ws import Outbox
+from wosplan.server.ws import MAX_IN_FLIGHT, Outbox
 
 
 def _ws_connections(server) -> float:
@@ -143,6 +143,30 @@ def test_a_stop_does_not_wait_for_the_long_plan_before_it():
         assert server.state("fr3")["q_ref"] == pytest.approx(q, abs=1e-12)
         r = server.post("/v1/robots/fr3/stop")  # (no move in flight: an ordinary stop)
         assert r.status_code == 200, r.text
+
+
+def test_a_stop_overtakes_a_full_request_window():
+    """64 moves outstanding fill the connection's window (the first a plan of seconds): a stop
+    frame behind them still overtakes them at once, rather than waiting for the first reply."""
+    with running_server(max_waypoints=3000) as server:
+        q = server.state("fr3")["q_ref"]
+        long = [{"q": [q[0] + math.sin(k / 15.0), *q[1:]], "duration": 0.01} for k in range(1, 3001)]
+        small = [{"q": [q[0] + 0.01, *q[1:]], "duration": 0.5}]
+        with connect(server.ws_url, max_size=None) as ws:
+            for k in range(MAX_IN_FLIGHT):
+                payload = {"waypoints": long if k == 0 else small, "on_infeasible": "stretch"}
+                ws.send(json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-joint", "payload": payload}))
+            time.sleep(0.3)  # (the first plan has started; the others wait behind it)
+            t0 = time.monotonic()
+            ws.send(json.dumps({"id": "stop", "robot_id": "fr3", "type": "stop"}))
+            replies = [json.loads(ws.recv(timeout=30)) for _ in range(MAX_IN_FLIGHT + 1)]
+            waited = time.monotonic() - t0
+        assert [r["id"] for r in replies] == [*range(MAX_IN_FLIGHT), "stop"]
+        assert all(r["error"]["code"] == "cancelled" for r in replies[:-1]), replies[0]
+        assert replies[0]["error"]["details"]["stage"] == "planning" and replies[-1]["ok"]
+        assert waited < 1.5, waited  # the first plan alone takes over 2 s
+        server.advance(0.5)
+        assert server.state("fr3")["q_ref"] == pytest.approx(q, abs=1e-12)
 
 
 def _ws_requests(server, robot: str) -> float:

@@ -582,7 +582,7 @@ class MqttBridge:
                     )
                 lane = f"{svc.id}/gripper" if kind == "gripper" else svc.id
                 if entry is None:
-                    self._check_caps(lane, reply)
+                    self._check_caps(lane, reply, stop=kind == "stop")
             except WosplanError as exc:
                 if reply is None:
                     raise _DroppedError(exc) from None
@@ -611,13 +611,17 @@ class MqttBridge:
             work = exc
         self._enqueue(lane, reply, functools.partial(self._complete, rid, svc, kind, t0, work, entry), work)
 
-    def _check_caps(self, lane: str, reply: str) -> None:
-        """Refuse a new request over its lane's, its requester's or the bridge's cap."""
-        for count, cap, what in (
-            (self._per_lane[lane], MAX_PER_LANE, f"on the lane {lane!r}"),
-            (self._per_requester[reply], MAX_PER_REQUESTER, f"for the reply topic {reply!r}"),
-            (self._in_flight, MAX_IN_FLIGHT, "on the bridge"),
-        ):
+    def _check_caps(self, lane: str, reply: str, *, stop: bool = False) -> None:
+        """Refuse a new request over its lane's, its requester's or the bridge's cap. A ``stop`` is
+        held to the bridge's only: it overtakes the moves that fill its lane (they answer
+        ``cancelled``), so refusing it for their number would leave the robot moving."""
+        caps = [(self._in_flight, MAX_IN_FLIGHT, "on the bridge")]
+        if not stop:
+            caps += [
+                (self._per_lane[lane], MAX_PER_LANE, f"on the lane {lane!r}"),
+                (self._per_requester[reply], MAX_PER_REQUESTER, f"for the reply topic {reply!r}"),
+            ]
+        for count, cap, what in caps:
             if count >= cap:
                 raise ValidationError(
                     f"{count} MQTT requests are outstanding {what} (the cap is {cap}); wait for replies "

@@ -237,6 +237,8 @@ class Connection:
                 return
             text = message.get("text")
             t0 = time.perf_counter()
+            if text is not None and self.in_flight.locked():
+                self._announce_stop(text)
             # every reply holds a slot until it is sent, immediate error replies included
             await self.in_flight.acquire()
             if text is None:
@@ -289,44 +291,61 @@ class Connection:
             self.outbox.put_reply(_ok(rid, result))
             self.daemon.record(robot_id, kind, "ws", "ok", t0, result if isinstance(result, dict) else None)
 
+    def _announce_stop(self, text: str) -> None:
+        """With the window full, a valid stop frame overtakes already: the moves it cancels answer
+        at once and free the slots it waits for (it is announced again when it is handled)."""
+        head: list[Any] = [None, None, "invalid"]
+        try:
+            svc, _ = self._parse(text, head)
+        except WosplanError:
+            return  # (answered as usual when its turn comes)
+        if head[2] == "stop" and svc is not None:
+            svc.announce_stop()
+
+    def _parse(self, text: str, head: list[Any]) -> tuple[Any, Any]:
+        """A frame's robot service (None: all robots) and payload; ``head`` gets its id, robot id
+        and type as they are read (what an error reply names). Raises the request's error."""
+        req = load_object(text, "frame", '{"id", "robot_id", "type", "payload"}')
+        head[0] = req.get("id")
+        extra = set(req) - _ENVELOPE_KEYS
+        if extra:
+            raise ValidationError(
+                f"unknown envelope keys {sorted(extra)}; a request has only id, robot_id, type, payload",
+                field=sorted(extra)[0],
+            )
+        typ = req.get("type")
+        if not isinstance(typ, str) or typ not in WS_TYPES:
+            raise ValidationError(
+                f"type {typ!r} is not one of {', '.join(WS_TYPES)}",
+                field="type",
+                accepted=list(WS_TYPES),
+            )
+        head[2] = typ
+        robot_id = head[1] = req.get("robot_id")
+        if robot_id is not None and not isinstance(robot_id, str):
+            raise ValidationError(
+                f"robot_id must be a string, one of {', '.join(self.cell.robots)}",
+                field="robot_id",
+            )
+        if robot_id is None and typ not in ("subscribe", "unsubscribe"):
+            raise ValidationError(
+                f"robot_id is required for {typ}; one of {', '.join(self.cell.robots)}",
+                field="robot_id",
+            )
+        svc = self.cell.robot(robot_id) if robot_id is not None else None
+        return svc, parse(_BODIES[typ], req.get("payload"), "payload")
+
     def _handle(self, text: str, t0: float) -> None:
         """Parse and start one request (its in-flight slot is freed when its reply is sent)."""
-        rid: Any = None
-        robot_id: str | None = None
-        kind = "invalid"
+        head: list[Any] = [None, None, "invalid"]
         try:
-            req = load_object(text, "frame", '{"id", "robot_id", "type", "payload"}')
-            rid = req.get("id")
-            extra = set(req) - _ENVELOPE_KEYS
-            if extra:
-                raise ValidationError(
-                    f"unknown envelope keys {sorted(extra)}; a request has only id, robot_id, type, payload",
-                    field=sorted(extra)[0],
-                )
-            typ = req.get("type")
-            if not isinstance(typ, str) or typ not in WS_TYPES:
-                raise ValidationError(
-                    f"type {typ!r} is not one of {', '.join(WS_TYPES)}",
-                    field="type",
-                    accepted=list(WS_TYPES),
-                )
-            kind = typ
-            robot_id = req.get("robot_id")
-            if robot_id is not None and not isinstance(robot_id, str):
-                raise ValidationError(
-                    f"robot_id must be a string, one of {', '.join(self.cell.robots)}",
-                    field="robot_id",
-                )
-            if robot_id is None and typ not in ("subscribe", "unsubscribe"):
-                raise ValidationError(
-                    f"robot_id is required for {typ}; one of {', '.join(self.cell.robots)}",
-                    field="robot_id",
-                )
-            svc = self.cell.robot(robot_id) if robot_id is not None else None
-            body = parse(_BODIES[typ], req.get("payload"), "payload")
+            svc, body = self._parse(text, head)
         except WosplanError as exc:
+            rid, robot_id, kind = head
             self._finish_now(rid, robot_id if isinstance(robot_id, str) else None, kind, t0, exc)
             return
+        rid, robot_id, kind = head
+        typ = kind
         if svc is None:  # subscribe / unsubscribe for all robots
             try:
                 result = self._topic(kind, body, list(self.cell.robots))
