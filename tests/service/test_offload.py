@@ -101,7 +101,7 @@ def test_close_ends_a_plan_in_progress_at_once(fr3_config) -> None:
     worker.close()
     th.join(10)
     assert not th.is_alive() and time.monotonic() - t0 < 5
-    assert len(errors) == 1 and "ended while planning" in errors[0].message
+    assert len(errors) == 1 and "was closed" in errors[0].message
 
 
 def test_the_service_sends_only_large_requests_to_the_child_and_stops_it() -> None:
@@ -149,10 +149,9 @@ def test_a_child_that_crashes_leaves_its_last_output_in_the_error(fr3_config, ca
     try:
         with pytest.raises(SolverError, match=r"ended while planning \(exit code 1\)") as err:
             worker.plan(*_request(fr3_config, 10), policy="stretch")
-        said = err.value.details["output"]
-        assert err.value.details["exit_code"] == 1
-        assert "Traceback" in said and "qp_solver" in said and "ValidationError" in said
+        assert err.value.details == {"exit_code": 1}  # (no traceback for the client)
+        assert "ValidationError: qp_solver must be" in err.value.message  # its last line
         logged = [r.getMessage() for r in caplog.records]
-        assert any("its last output" in m and "qp_solver" in m for m in logged)
+        assert any("its last output" in m and "Traceback" in m and "qp_solver" in m for m in logged)
     finally:
         worker.close()

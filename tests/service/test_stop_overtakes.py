@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from wosplan.config import load_cell
-from wosplan.errors import RequestCancelledError
+from wosplan.errors import RequestCancelledError, ValidationError
 from wosplan.planning import Planner
 from wosplan.service import CellService
 from wosplan.service.robot import ServiceLimits
@@ -99,6 +99,9 @@ def test_a_move_without_an_epoch_is_cancelled_only_by_a_stop_while_it_runs(cell_
     assert fr3.motion(res.motion_id).status == "active"
     with pytest.raises(RequestCancelledError, match="a stop arrived after this request"):
         fr3.move_joint([(q + 0.02, 0.3)], "stretch", epoch=fr3.stop_epoch - 1)
+    # its own errors come first: a stop does not hide what was wrong with the request
+    with pytest.raises(ValidationError, match="waypoints is empty"):
+        fr3.move_joint([], "stretch", epoch=fr3.stop_epoch - 1)
 
 
 def test_an_interrupted_planner_starts_no_qp_work() -> None:

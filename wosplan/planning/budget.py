@@ -52,7 +52,8 @@ class Budget:
         self.reason = self.reason or "effort"
 
     def left(self) -> int:
-        """Row-iterations still to spend (0 once the budget is out, by effort or deadline)."""
+        """Row-iterations still to spend (0 once the budget is out, by effort, deadline or
+        interruption)."""
         return 0 if self.out() else self.limit - self.spent
 
     def seconds_left(self) -> float | None:
@@ -72,14 +73,18 @@ class Budget:
     def details(self) -> dict[str, object]:
         return {"reason": self.reason, "spent": self.spent, "limit": self.limit}
 
+    def why(self) -> str:
+        """Why the budget ran out, as the end of a sentence ("planning stopped early: ...")."""
+        if self.reason == "deadline":
+            return "its deadline passed"
+        if self.reason == "interrupted":
+            return "it was interrupted"
+        return f"its QP work reached the budget of {self.limit} row-iterations"
+
     def explain(self, err: Any, retract: str = "") -> None:
         """Add to a request's failure ``err`` (an InfeasibleError) that its budget ran out, so the
         search stopped early; ``retract``: a suffix of its message that claimed no scale works."""
-        why = f"its QP work reached the budget of {self.limit} row-iterations"
-        if self.reason == "deadline":
-            why = "its deadline passed"
-        elif self.reason == "interrupted":
-            why = "it was interrupted"
+        why = self.why()
         best = err.details.get("min_scale")
         found = f"the best scale found so far is {best:.4g}" if best is not None else "no scale found so far"
         err.message = err.message.removesuffix(retract) + f"; planning stopped early: {why} ({found})"

@@ -668,11 +668,7 @@ class LinearPaths:
         budget: Budget, rounds: int, inserted: int, dev: dict[str, Any] | None
     ) -> InfeasibleError:
         """The answer when the request's budget ran out between or inside the rounds."""
-        why = (
-            "its deadline passed"
-            if budget.reason == "deadline"
-            else f"its work reached the budget of {budget.limit} row-iterations"
-        )
+        why = budget.why()
         seg = None if dev is None or dev["worst"] is None else int(dev["worst"][3])
         where = "the path" if seg is None else f"segment {seg}"
         return InfeasibleError(

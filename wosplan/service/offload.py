@@ -12,8 +12,9 @@ from its first instruction (else at nice :data:`WORKER_NICE`, below the physics 
 that takes seconds takes them from nobody who keeps time. The answer is the same
 :class:`~wosplan.planning.Solution` (pickled; planning is deterministic), and an error the same
 typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request
-(details ``exit_code`` and ``output``, the end of what it wrote, from a file: a pipe nobody drains
-would block it); the next one starts a new child. :meth:`PlanWorker.interrupt` (a stop for the
+(``details.exit_code``, and the last line of what it wrote in the message; the end of its output,
+its traceback, is logged: it goes to a file, as a pipe nobody drains would block it); the next
+request starts a new child. :meth:`PlanWorker.interrupt` (a stop for the
 robot) ends a plan in progress the same way, by stopping its child.
 
 Streams (a few waypoints each) never come here: the hand-over would cost more than their plan.
@@ -46,7 +47,7 @@ WORKER_NICE = 15
 #: the request is a SolverError. The planner's own budget ends a plan within seconds; a child that
 #: gets no CPU (SCHED_IDLE on cores that are busy all the time) must not hold the robot forever.
 PLAN_TIMEOUT_S = 120.0
-#: How much of a dead child's output its error carries [bytes].
+#: How much of a dead child's output is logged [bytes].
 _OUTPUT_TAIL = 2000
 
 log = logging.getLogger("wosplan.service")
@@ -67,6 +68,7 @@ class PlanWorker:
         self._lock = threading.Lock()
         self._proc: subprocess.Popen[bytes] | None = None
         self._stderr: Any = None  # the child's stderr: a file, never a pipe nobody drains
+        self._output = ""  # the end of what the last child wrote, read when it ended
         self._conn: Connection | None = None
         self._closed = False
         self.plans = 0
@@ -94,7 +96,8 @@ class PlanWorker:
             if self._closed:
                 raise SolverError(f"the planning process of {self.name} is closed (the daemon is stopping)")
             conn = self._start()
-            self._busy, self._ended = True, False
+            self._ended = False  # (before _busy: an interrupt() that sees _busy sets it for good)
+            self._busy = True
             try:
                 # (after _busy is set: a stop announced before it is seen here, one after it by
                 # interrupt(), which reads _busy)
@@ -110,17 +113,23 @@ class PlanWorker:
                     )
                 kind, value, self.last_cpu_s = conn.recv()
             except (EOFError, OSError) as exc:
-                said = self._said()
                 code = self._stop()
+                said = self._output
                 if self._ended:
                     raise SolverError(f"the plan of {self.name} was interrupted", interrupted=True) from exc
+                if self._closed:
+                    raise SolverError(
+                        f"the planning process of {self.name} was closed (the daemon is stopping)"
+                    ) from exc
+                # the traceback goes to the log; the client gets its last line (no paths, no frames)
                 log.error("the planning process of %s ended (exit code %s); its last output:\n%s",
                           self.name, code, said or "(none)")  # fmt: skip
+                last = said.splitlines()[-1] if said else None
                 raise SolverError(
-                    f"the planning process of {self.name} ended while planning (exit code {code}); "
-                    "the next request starts a new one",
+                    f"the planning process of {self.name} ended while planning (exit code {code})"
+                    + (f": {last}" if last else "")
+                    + "; the next request starts a new one",
                     exit_code=code,
-                    output=said[-_OUTPUT_TAIL:] or None,
                 ) from exc
             finally:
                 self._busy = False
@@ -193,21 +202,23 @@ class PlanWorker:
     def _stop(self, *, kill: bool = False) -> int | None:
         conn, proc = self._conn, self._proc
         self._conn = self._proc = None
-        if self._stderr is not None:
-            self._stderr.close()  # (the child keeps its own descriptor until it exits)
-            self._stderr = None
         if kill and proc is not None:
             proc.kill()
         if conn is not None:
             with contextlib.suppress(OSError):
                 conn.close()  # the child's recv ends: it exits
-        if proc is None:
-            return None
-        try:
-            return proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            return proc.wait()
+        code = None
+        if proc is not None:
+            try:
+                code = proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                code = proc.wait()
+        self._output = self._said()  # (after the exit: all of it)
+        if self._stderr is not None:
+            self._stderr.close()
+            self._stderr = None
+        return code
 
 
 #: The child's command: in the background before any import (loading numpy, scipy and the package

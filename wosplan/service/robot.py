@@ -479,12 +479,14 @@ class RobotService:
             )
 
     def _move_cartesian(self, waypoints, on_infeasible: str, times, path=None) -> MoveResult:
-        self._check_interrupt("queued")
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         targets, keys = self.poses.parse([pose for pose, _ in waypoints])
         options = PathOptions.parse(path)
         self._check_fault()
+        # (after the request's own errors and the fault: a stop that found the robot faulted
+        # took nothing over)
+        self._check_interrupt("queued")
         if options.mode == "linear":
             return self._move_linear(targets, D, on_infeasible, options, timed=times is not None)
         t0 = time.perf_counter()
@@ -523,7 +525,6 @@ class RobotService:
         return self._plan_and_offer(index, D, policy, "cartesian", ik_s * 1e3, timed=timed, plan=plan)
 
     def _move_joint(self, waypoints, on_infeasible: str, times) -> MoveResult:
-        self._check_interrupt("queued")
         self._check_count(waypoints)
         D = self._times(times, len(waypoints)) if times is not None else self._durations(waypoints)
         dof = self.config.dof
@@ -545,6 +546,7 @@ class RobotService:
                 )
             W[i] = row
         self._check_fault()
+        self._check_interrupt("queued")
         return self._plan_and_offer(W, D, on_infeasible, "joint", 0.0, timed=times is not None, keys=W)
 
     def _stop(self) -> MoveResult:
