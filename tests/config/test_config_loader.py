@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from wosplan.config import default_cell_path, load_cell, load_robot, robots_dir
+from wosplan.config.schema import MIN_FORCE
 from wosplan.errors import ConfigError, ValidationError
 
 # FACTS.md A3, rows "FR3-v1 q_min / q_max" (D1, franka_description fr3/joint_limits.yaml).
@@ -60,6 +61,7 @@ def test_fr3_limits_match_facts_a3(cell):
     g = fr3.gripper
     assert g.kind == "franka_hand" and g.joint_names == ("panda_finger_joint1", "panda_finger_joint2")
     assert (g.finger_min, g.finger_max, g.speed, g.force, g.max_force) == (0.0, 0.04, 0.2, 20.0, 70.0)
+    assert g.min_force == 1.0
     assert g.width_max == pytest.approx(0.08)
 
 
@@ -114,6 +116,8 @@ def edited(text: str, pattern: str, replacement: str) -> str:
         (r"^upper = \[1.0", "upper = [-1.0", "robots.fr3.workspace.lower", "must be < upper"),
         (r"^joint_names = \[\n(.*\n)*?\]", 'joint_names = ["a", "a"]', "robots.fr3.joint_names", "unique"),
         (r"^finger_max = 0.04", "finger_max = -0.04", "robots.fr3.gripper.finger_min", "finger_min <"),
+        (r"^min_force = 1.0", "min_force = 0", "robots.fr3.gripper.min_force", "> 0"),
+        (r"^min_force = 1.0", "min_force = 25.0", "robots.fr3.gripper.min_force", "exceeds the default"),
         (r"^max_branch_jump = 1.0", "max_branch_jump = -1.0", "robots.fr3.ik.max_branch_jump", "> 0"),
         (r"^id = .*$", "id = 3", "robots.fr3.id", "string"),
         (r"^\[limits\]", "[limits", "robots.fr3", "not valid TOML"),
@@ -129,6 +133,12 @@ def test_malformed_robot_file_names_the_field(tmp_path, pattern, replacement, fi
     assert err.details["field"] == field, err.message
     assert words in err.message, err.message
     assert field in err.message and str(path) in err.message
+
+
+def test_gripper_min_force_defaults_when_omitted(tmp_path):
+    path = tmp_path / "fr3.toml"
+    path.write_text(edited(FR3_TEXT, r"^min_force = 1.0", ""))
+    assert load_robot(path).gripper.min_force == MIN_FORCE
 
 
 def test_torque_driver_gain_length_is_checked(tmp_path):

@@ -241,6 +241,8 @@ BAD = [
     ({"action": "close", "force": -math.inf}, "force"),
     ({"action": "close", "force": 70.5}, "force"),
     ({"action": "close", "force": True}, "force"),
+    ({"action": "close", "force": 1e-12}, "force"),
+    ({"action": "open", "force": 0.999}, "force"),
 ]
 
 
@@ -261,8 +263,20 @@ def test_bad_input_raises_a_validation_error_naming_the_field_and_commands_nothi
     elif field == "width":
         assert "[0, 0.08]" in err.message
     else:
-        assert "(0, 70]" in err.message
+        assert "[1, 70]" in err.message
     assert g._gen == gen and g.state() == before
+
+
+def test_a_force_below_min_force_is_refused_naming_the_value_and_the_limit(grippers):
+    """At 1e-12 N the simulated fingers do not move, so the command must not be taken."""
+    for robot_id, g in grippers.items():
+        assert g.gc.min_force == 1.0
+        with pytest.raises(ValidationError) as ei:
+            g.validate("close", None, 1e-12)
+        err = ei.value
+        assert err.details["field"] == "force" and err.details["min"] == 1.0
+        assert "1e-12 N is below min_force 1 N" in err.message and repr(robot_id) in err.message
+        assert g.validate("close", None, 1.0)[2] == 1.0  # the floor itself is accepted
 
 
 def test_defaults_and_bounds_are_accepted(grippers):

@@ -172,6 +172,7 @@ def test_a_robot_without_gripper_answers_no_gripper(server):
         ({"action": "close", "width": -0.01}, "width"),
         ({"action": "close", "force": 0.0}, "force"),
         ({"action": "close", "force": -1.0}, "force"),
+        ({"action": "close", "force": 1e-12}, "force"),
         ({"action": "close", "force": 1000.0}, "force"),
         ({"action": "close", "force": "strong"}, "force"),
     ],

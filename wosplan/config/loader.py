@@ -21,6 +21,7 @@ import numpy as np
 
 from wosplan.config.families import family_for_kind
 from wosplan.config.schema import (
+    MIN_FORCE,
     CellConfig,
     DriverConfig,
     GripperConfig,
@@ -244,8 +245,14 @@ def _gripper(t: ConfigTable) -> GripperConfig:
     max_force = t.number("max_force", positive=True)
     if force > max_force:
         raise t.error(t.field("force"), f"default force {force} N exceeds max_force {max_force} N")
+    min_force = t.number("min_force", required=False, positive=True)
+    min_force = MIN_FORCE if min_force is None else min_force
+    if min_force > force:
+        raise t.error(t.field("min_force"), f"min_force {min_force} N exceeds the default force {force} N")
     t.finish()
-    return GripperConfig(kind, names, float(fmin), float(fmax), float(speed), float(force), float(max_force))
+    return GripperConfig(
+        kind, names, float(fmin), float(fmax), float(speed), float(force), float(max_force), float(min_force)
+    )
 
 
 def _ik(t: ConfigTable | None) -> IKConfig:

@@ -64,6 +64,15 @@ class DriverConfig:
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
+#: Default smallest accepted gripper force [N]. Measured in the pybullet sim (SimGripper, 1 kHz
+#: lockstep) by sweeping the force of full and half-stroke open and close commands, with gravity
+#: also turned along the finger axis so that one finger lifts its own weight: below about 0.25 N
+#: (FR3 hand and Lite 6: finger weight 0.15 / 0.2 N plus joint damping at full speed) the fingers
+#: lag and miss the goal; at 1e-3 N and less they barely move, yet the command answered. No
+#: documented floor is in docs/robots/FACTS.md, so the default is 4x the measured one.
+MIN_FORCE = 1.0
+
+
 @dataclass(frozen=True)
 class GripperConfig:
     """A parallel two-finger gripper.
@@ -72,7 +81,9 @@ class GripperConfig:
     joint_names: the finger joints in the URDF (prismatic).
     finger_min / finger_max: travel of each finger [m]; the gripper width is twice the finger
         position.
-    speed: finger speed [m/s]. force: default grasp force [N]; max_force: largest accepted [N].
+    speed: finger speed [m/s]. force: default grasp force [N]; max_force: largest accepted [N];
+    min_force: smallest accepted [N] (below it the fingers may not reach the goal), 0 < min_force
+        <= force.
     """
 
     kind: str
@@ -82,6 +93,7 @@ class GripperConfig:
     speed: float
     force: float
     max_force: float
+    min_force: float = MIN_FORCE
 
     @property
     def width_min(self) -> float:

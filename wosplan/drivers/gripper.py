@@ -148,7 +148,7 @@ class SimGripper:
             action: ``"open"`` or ``"close"``.
             width: target opening [m] within ``[width_min, width_max]``; default ``width_max`` to
                 open, ``width_min`` to close.
-            force: force limit [N], ``0 < force <= max_force``; default the configured force.
+            force: force limit [N], ``min_force <= force <= max_force``; default the configured force.
 
         Returns:
             ``(action, width [m], force [N])``.
@@ -177,12 +177,19 @@ class SimGripper:
         if force is None:
             f = float(gc.force)
         else:
-            accepted = f"a finite number of newtons in (0, {gc.max_force:g}]"
+            accepted = f"a finite number of newtons in [{gc.min_force:g}, {gc.max_force:g}]"
             f = _number("force", force, accepted, self.robot_id)
-            if not (math.isfinite(f) and 0.0 < f <= gc.max_force):
+            if not (math.isfinite(f) and f <= gc.max_force):
                 raise ValidationError(
                     f"gripper force must be {accepted} for robot {self.robot_id!r}; got {force!r}",
-                    field="force", value=f, min_exclusive=0.0, max=gc.max_force,
+                    field="force", value=f, min=gc.min_force, max=gc.max_force,
+                )
+            if f < gc.min_force:  # a weaker motor may not move the fingers, yet would answer
+                raise ValidationError(
+                    f"gripper force {f:g} N is below min_force {gc.min_force:g} N of robot "
+                    f"{self.robot_id!r}, the least with which the fingers reach their goal; "
+                    f"accepted: {accepted}",
+                    field="force", value=f, min=gc.min_force, max=gc.max_force,
                 )
         return action, float(w), f
 
