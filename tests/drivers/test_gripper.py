@@ -279,6 +279,24 @@ def test_a_force_below_min_force_is_refused_naming_the_value_and_the_limit(gripp
         assert g.validate("close", None, 1.0)[2] == 1.0  # the floor itself is accepted
 
 
+def test_open_to_a_smaller_width_and_close_to_a_larger_one_are_refused(rt, grippers):
+    g = grippers["lite6"]
+    run(rt, g.command, "close", 0.02)
+    w = g.state()["width"]
+    gen = g._gen
+    for action, width, use in (("open", 0.01, "use close"), ("close", 0.03, "use open")):
+        with pytest.raises(ValidationError) as ei:
+            g.command(action, width, timeout=0.1)
+        err = ei.value
+        assert err.details["field"] == "width" and err.details["current_width"] == w
+        assert f"would {use[4:]} the fingers" in err.message and use in err.message
+    assert g._gen == gen  # nothing commanded
+    # within the reach tolerance of the opening now, either action is taken
+    res, _ = run(rt, g.command, "close", w + 0.0009)
+    res, _ = run(rt, g.command, "open", res["width"] - 0.0009)
+    assert res["width"] == pytest.approx(0.02, abs=1e-3)
+
+
 def test_defaults_and_bounds_are_accepted(grippers):
     g = grippers["fr3"]
     assert g.validate("open") == ("open", 0.08, 20.0)

@@ -119,6 +119,7 @@ def test_pick_up_a_box_and_drop_it(server, box):
 
 
 def test_websocket_gripper_request_and_state_topic(server):
+    assert gripper(server, "fr3", {"action": "open"}).status_code == 200  # a close from any start
     with connect(server.ws_url) as ws:
         ws.send(json.dumps({"id": "g1", "robot_id": "fr3", "type": "gripper",
                             "payload": {"action": "close", "width": 0.03}}))
@@ -188,6 +189,31 @@ def test_bad_gripper_input_is_422_invalid_request_and_moves_nothing(server, body
     server.advance(0.05)
     after = server.state("fr3")["gripper"]
     assert after["width"] == pytest.approx(before["width"], abs=1e-4) and after.get("moving") is not True
+
+
+@pytest.mark.parametrize(
+    ("start", "body", "use"),
+    [
+        ({"action": "open"}, {"action": "open", "width": 0.0}, "use close"),
+        ({"action": "close", "width": 0.03}, {"action": "open", "width": 0.02}, "use close"),
+        ({"action": "close"}, {"action": "close", "width": 0.05}, "use open"),
+        ({"action": "open", "width": 0.04}, {"action": "close", "width": 0.06}, "use open"),
+    ],
+)
+def test_open_never_closes_and_close_never_opens(server, start, body, use):
+    assert gripper(server, "fr3", start).status_code == 200
+    before = server.state("fr3")["gripper"]["width"]
+    r = server.post("/v1/robots/fr3/gripper", body)  # answered at once: nothing to wait for
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "invalid_request" and err["details"]["field"] == "width"
+    assert err["details"]["current_width"] == pytest.approx(before, abs=1e-6)
+    assert f"{before:.4f} m apart now; {use}" in err["message"]
+    server.advance(0.1)
+    assert server.state("fr3")["gripper"]["width"] == pytest.approx(before, abs=1e-4)  # not moved
+    # a command to the width the fingers are at is taken
+    again = gripper(server, "fr3", {**body, "action": start["action"], "width": before})
+    assert again.status_code == 200, again.text
 
 
 def test_non_finite_force_is_rejected(server):

@@ -43,6 +43,9 @@ ACTIONS = ("open", "close")
 
 REACH_TOL = 0.0005
 """[m] a finger within this distance of its goal has reached it."""
+WIDTH_TOL = 2 * REACH_TOL
+"""[m] slack of the open / close direction check: fingers that reached a goal may sit this far off
+it, and the same command again must still be accepted."""
 STALL_SPEED = 0.005
 """[m/s] a finger slower than this (relative to the hand) counts as not moving."""
 STALL_LAG = 0.001
@@ -147,7 +150,9 @@ class SimGripper:
         Args:
             action: ``"open"`` or ``"close"``.
             width: target opening [m] within ``[width_min, width_max]``; default ``width_max`` to
-                open, ``width_min`` to close.
+                open, ``width_min`` to close. ``open`` never closes and ``close`` never opens: a
+                width below (open) or above (close) the current opening, by more than
+                :data:`WIDTH_TOL`, is refused.
             force: force limit [N], ``min_force <= force <= max_force``; default the configured force.
 
         Returns:
@@ -174,6 +179,7 @@ class SimGripper:
                     field="width", value=w, min=gc.width_min, max=gc.width_max,
                 )
             w = min(max(w, gc.width_min), gc.width_max)
+            _check_direction(action, w, float(self.state()["width"]), self.robot_id)
         if force is None:
             f = float(gc.force)
         else:
@@ -364,6 +370,22 @@ class SimGripper:
             raise DriverError(
                 f"robot {self.robot_id!r} gripper failed: {self._fault}", robot_id=self.robot_id
             )
+
+
+def _check_direction(action: str, width: float, current: float, robot_id: str) -> None:
+    """Refuse an ``open`` that would close the fingers or a ``close`` that would open them: the
+    action names the direction, and a close moving outward would report no grasp while moving."""
+    if action == "open" and width < current - WIDTH_TOL:
+        other, side = "close", "below"
+    elif action == "close" and width > current + WIDTH_TOL:
+        other, side = "open", "above"
+    else:
+        return
+    raise ValidationError(
+        f"gripper {action} to width {width:g} m would {other} the fingers of robot {robot_id!r}: they "
+        f"are {current:.4f} m apart now; use {other} for a width {side} the current opening",
+        field="width", value=width, current_width=current, action=action,
+    )
 
 
 def _number(name: str, value: Any, accepted: str, robot_id: str) -> float:
