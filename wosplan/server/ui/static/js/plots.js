@@ -45,6 +45,20 @@ export class History {
   }
 }
 
+// Width of a y axis [CSS px]: its widest tick label, the tick and the gap. A fixed width let long
+// labels (e.g. "-0.0015" on the mrad axis) run into the axis title beside them.
+function fitTicks(u, values, axisIdx, cycleNum) {
+  const axis = u.axes[axisIdx];
+  if (cycleNum > 1) return axis._size; // keep the size of the pass before: the layout converges
+  const widest = (values || []).reduce((a, v) => (String(v).length > a.length ? String(v) : a), '');
+  let size = axis.ticks.size + axis.gap + 4; // 4 px between the label and the title
+  if (widest) {
+    u.ctx.font = axis.font[0]; // scaled by the pixel ratio, as uPlot draws it
+    size += u.ctx.measureText(widest).width / (uPlot.pxRatio || devicePixelRatio || 1);
+  }
+  return Math.max(40, Math.ceil(size));
+}
+
 function chart(el, title, series, unit, scale = 1) {
   const colours = ['#2f6fde', '#e07b00'];
   return new uPlot({
@@ -53,7 +67,7 @@ function chart(el, title, series, unit, scale = 1) {
     legend: { live: false },
     cursor: { show: false },
     axes: [{ label: 't [s]', size: 30 },
-      { label: unit, size: 55, values: (u, splits) => splits.map(v => +(v * scale).toPrecision(3)) }],
+      { label: unit, size: fitTicks, values: (u, splits) => splits.map(v => +(v * scale).toPrecision(3)) }],
     series: [{}, ...series.map((label, i) => ({ label, stroke: colours[i], width: 1.5, points: { show: false } }))],
   }, [[], ...series.map(() => [])], el);
 }
