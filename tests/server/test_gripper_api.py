@@ -202,6 +202,7 @@ def test_bad_gripper_input_is_422_invalid_request_and_moves_nothing(server, body
 )
 def test_open_never_closes_and_close_never_opens(server, start, body, use):
     assert gripper(server, "fr3", start).status_code == 200
+    server.advance(0.3)  # (answered within 0.5 mm of the goal: the fingers settle on it first)
     before = server.state("fr3")["gripper"]["width"]
     r = server.post("/v1/robots/fr3/gripper", body)  # answered at once: nothing to wait for
     assert r.status_code == 422, r.text

@@ -237,8 +237,8 @@ class Connection:
                 return
             text = message.get("text")
             t0 = time.perf_counter()
-            if text is not None and self.in_flight.locked():
-                self._announce_stop(text)
+            if text is not None and self.in_flight.locked() and '"stop"' in text:
+                self._announce_stop(text)  # (the substring first: a full window of moves parses once)
             # every reply holds a slot until it is sent, immediate error replies included
             await self.in_flight.acquire()
             if text is None:

@@ -14,8 +14,8 @@ that takes seconds takes them from nobody who keeps time. The answer is the same
 typed error. A child that dies is a :class:`~wosplan.errors.SolverError` for its request
 (``details.exit_code``, and the last line of what it wrote in the message; the end of its output,
 its traceback, is logged: it goes to a file, as a pipe nobody drains would block it); the next
-request starts a new child. :meth:`PlanWorker.interrupt` (a stop for the
-robot) ends a plan in progress the same way, by stopping its child.
+request starts a new child. :meth:`PlanWorker.interrupt` (a stop for the robot) ends a plan in
+progress the same way, by stopping its child.
 
 Streams (a few waypoints each) never come here: the hand-over would cost more than their plan.
 """

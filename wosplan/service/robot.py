@@ -374,8 +374,8 @@ class RobotService:
     def _check_interrupt(self, stage: str) -> None:
         if self._interrupted():
             raise RequestCancelledError(
-                f"robot {self.id}: a stop arrived after this request, before its motion began, and "
-                f"took over; the request was {'not started' if stage == 'queued' else 'not finished'} "
+                f"robot {self.id}: a stop arrived after this request, before its plan was installed, "
+                f"and took over; the request was {'not started' if stage == 'queued' else 'not finished'} "
                 "and did not move the robot (send it again to move)",
                 robot_id=self.id,
                 stage=stage,
