@@ -114,6 +114,13 @@ def test_gripper_opens_and_closes_through_libfranka(daemon: Daemon) -> None:
     assert daemon.state()["gripper"]["width"] == closed["width"]
 
 
+def test_a_close_on_nothing_holds_nothing(daemon: Daemon) -> None:
+    daemon.post(f"/robots/{ROBOT}/gripper", {"action": "open"})
+    closed = daemon.post(f"/robots/{ROBOT}/gripper", {"action": "close"})  # to the smallest width
+    assert closed["grasped"] is False, closed  # the fingers met each other, not an object
+    assert daemon.state()["gripper"]["grasped"] is False
+
+
 def test_killed_simulator_faults_the_robot_and_reset_recovers(daemon: Daemon, sim: FrankaSim) -> None:
     pose0 = daemon.state()["pose"]
     target = [pose0[0], pose0[1] + 0.1, *pose0[2:]]

@@ -3,7 +3,9 @@
 ``open`` is ``Gripper.move(width, speed)``; ``close`` is ``Gripper.grasp(width, speed, force)``,
 which answers whether an object is held (the hand's own grasp check: the fingers stopped between
 ``width - epsilon_inner`` and ``width + epsilon_outer``). A close to the smallest width (the default)
-accepts any object: its outer tolerance is the hand's whole stroke. Commands block the calling
+accepts any object: its outer tolerance is the hand's whole stroke. The check alone would also call
+fingers that closed on each other a grasp, so such a close that ends within :data:`EMPTY_WIDTH` of
+the smallest width holds nothing. Commands block the calling
 thread (the robot's gripper worker) while the hand moves, at most the contract's ``timeout``;
 :meth:`state` returns what the last command and read left, without a network call.
 
@@ -24,10 +26,13 @@ from wosplan.config.schema import RobotConfig
 from wosplan.drivers.gripper import SimGripper
 from wosplan.errors import DriverError, NoGripperError
 
-__all__ = ["EPSILON", "FrankaHand"]
+__all__ = ["EMPTY_WIDTH", "EPSILON", "FrankaHand"]
 
 EPSILON = 0.005
 """[m] libfranka's default grasp tolerance (inner, and outer for a close to a given width)."""
+EMPTY_WIDTH = 0.001
+"""[m] a close to the smallest width that ends this near it met no object (franka-sim's empty
+hand ends at 0.0; an object thinner than this is not told from none)."""
 CONNECT_TIMEOUT = 60.0
 """[s] for the hand's process to start and connect (a cold start imports pylibfranka)."""
 _POLL = 0.05  # [s] how often a waiting command looks whether the hand was closed
@@ -171,6 +176,8 @@ class FrankaHand:
                         robot_id=self.robot_id, action=action,
                     ) from exc
                 grasped, self._width = self._answer(action, timeout)
+                if action == "close" and w <= self.gc.width_min + 1e-9:
+                    grasped = grasped and self._width > self.gc.width_min + EMPTY_WIDTH
             finally:
                 self._moving = False
             self._grasped = grasped
