@@ -79,6 +79,12 @@ def test_a_stop_cancels_the_plan_in_progress_and_the_moves_queued_behind_it(cell
     assert waited < 1.5, waited
     if offload:
         assert fr3.offload.pid is None and child is not None  # the child was stopped
+        t0 = time.monotonic()
+        fr3.idle()  # (what the daemon runs between requests) starts the next child at once
+        new = fr3.offload.pid
+        assert new not in (None, child) and time.monotonic() - t0 < 0.3
+        fr3.idle()
+        assert fr3.offload.pid == new  # once: a second idle step starts none
     # nothing moved: the robot is where it was, and the stop is the only new motion
     cell.runtime.runner.advance(0.5, timeout=30)
     assert np.allclose(fr3.dispatcher.reference()[0], q, atol=1e-12)

@@ -207,6 +207,7 @@ def test_idle_looks_at_each_neighbour_once_per_timing_even_if_builds_are_evicted
     svc = SimpleNamespace(
         _warm_seed=(D, 4 / hz), _warm_done=set(), _warm_next=(b"", 0), config=SimpleNamespace(control_hz=hz),
         planner=SimpleNamespace(warm=lambda d: built.append(d.tobytes()) or True),
+        offload=SimpleNamespace(prestart=lambda: False),
     )  # fmt: skip
     steps = 0
     while RobotService.idle(svc):  # type: ignore[arg-type]

@@ -77,6 +77,7 @@ class PlanWorker:
         self.interrupted: Callable[[], bool] | None = None
         self._busy = False  # a plan was sent and not answered (what interrupt() may end)
         self._ended = False  # interrupt() stopped the child of the plan in progress
+        self._replace = False  # interrupt() stopped a child: prestart() starts the next one
 
     @property
     def pid(self) -> int | None:
@@ -145,9 +146,24 @@ class PlanWorker:
         proc = self._proc
         if not self._busy or proc is None or proc.poll() is not None:
             return False
-        self._ended = True
+        self._ended = self._replace = True
         proc.kill()  # (the waiting plan() sees its socket end)
         return True
+
+    def prestart(self) -> bool:
+        """After :meth:`interrupt` stopped a child, start the next one now (idle time on the
+        planning thread: a fork and exec; its imports then run in the background), so that the
+        next large request does not wait about half a second for it. Returns whether it started
+        one; a failure to start is left to the next request, which reports it."""
+        with self._lock:
+            if not self._replace or self._closed:
+                return False
+            self._replace = False
+            try:
+                self._start()
+            except SolverError:
+                return False
+            return True
 
     def close(self) -> None:
         """Stop the child (it also ends by itself when this process goes). A plan in progress is

@@ -735,7 +735,9 @@ class RobotService:
         """Idle-time work on the planning thread (the daemon queues it after every move's answer): build
         one QP structure that a live stream's next request will likely need
         (:func:`~wosplan.service.stream.neighbours`, :meth:`Planner.warm`), so that it finds it
-        cached. Returns whether it built one (the daemon then queues it again, behind any request)."""
+        cached. Returns whether it built one (the daemon then queues it again, behind any request).
+        First, a planning child that a stop ended is replaced (:meth:`PlanWorker.prestart`)."""
+        self.offload.prestart()
         seed = self._warm_seed
         self._warm_seed = None
         if seed is None:
