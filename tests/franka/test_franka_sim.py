@@ -115,10 +115,11 @@ def test_gripper_opens_and_closes_through_libfranka(daemon: Daemon) -> None:
 
 
 def test_a_close_on_nothing_holds_nothing(daemon: Daemon) -> None:
-    daemon.post(f"/robots/{ROBOT}/gripper", {"action": "open"})
-    closed = daemon.post(f"/robots/{ROBOT}/gripper", {"action": "close"})  # to the smallest width
-    assert closed["grasped"] is False, closed  # the fingers met each other, not an object
-    assert daemon.state()["gripper"]["grasped"] is False
+    for close in ({"action": "close"}, {"action": "close", "width": 0.003}):  # (within 5 mm of 0)
+        daemon.post(f"/robots/{ROBOT}/gripper", {"action": "open"})
+        closed = daemon.post(f"/robots/{ROBOT}/gripper", close)
+        assert closed["grasped"] is False, closed  # the fingers met each other, not an object
+        assert daemon.state()["gripper"]["grasped"] is False
 
 
 def test_killed_simulator_faults_the_robot_and_reset_recovers(daemon: Daemon, sim: FrankaSim) -> None:

@@ -4,8 +4,9 @@
 which answers whether an object is held (the hand's own grasp check: the fingers stopped between
 ``width - epsilon_inner`` and ``width + epsilon_outer``). A close to the smallest width (the default)
 accepts any object: its outer tolerance is the hand's whole stroke. The check alone would also call
-fingers that closed on each other a grasp, so such a close that ends within :data:`EMPTY_WIDTH` of
-the smallest width holds nothing. Commands block the calling
+fingers that closed on each other a grasp (a close to the smallest width, or to one within
+``epsilon_inner`` of it), so a close that ends within :data:`EMPTY_WIDTH` of the smallest width
+holds nothing. Commands block the calling
 thread (the robot's gripper worker) while the hand moves, at most the contract's ``timeout``;
 :meth:`state` returns what the last command and read left, without a network call.
 
@@ -31,8 +32,8 @@ __all__ = ["EMPTY_WIDTH", "EPSILON", "FrankaHand"]
 EPSILON = 0.005
 """[m] libfranka's default grasp tolerance (inner, and outer for a close to a given width)."""
 EMPTY_WIDTH = 0.001
-"""[m] a close to the smallest width that ends this near it met no object (franka-sim's empty
-hand ends at 0.0; an object thinner than this is not told from none)."""
+"""[m] a close that ends this near the smallest width met no object (franka-sim's empty hand ends
+at 0.0; an object thinner than this is not told from none)."""
 CONNECT_TIMEOUT = 60.0
 """[s] for the hand's process to start and connect (a cold start imports pylibfranka)."""
 _POLL = 0.05  # [s] how often a waiting command looks whether the hand was closed
@@ -164,7 +165,8 @@ class FrankaHand:
                 if action == "open":
                     msg = ("move", (w, self.gc.speed))
                 else:
-                    outer = self.gc.width_max if w <= self.gc.width_min + 1e-9 else EPSILON
+                    to_min = w <= self.gc.width_min + 1e-9  # (a close to the smallest width)
+                    outer = self.gc.width_max if to_min else EPSILON
                     msg = ("grasp", (w, self.gc.speed, f, EPSILON, outer))
                 try:
                     self._conn.send(msg)
@@ -176,7 +178,7 @@ class FrankaHand:
                         robot_id=self.robot_id, action=action,
                     ) from exc
                 grasped, self._width = self._answer(action, timeout)
-                if action == "close" and w <= self.gc.width_min + 1e-9:
+                if action == "close":  # (also a close to a width within EPSILON of the smallest)
                     grasped = grasped and self._width > self.gc.width_min + EMPTY_WIDTH
             finally:
                 self._moving = False
