@@ -136,9 +136,11 @@ def test_a_stop_is_taken_on_a_full_lane_and_overtakes_its_moves(cell, monkeypatc
             _send(bridge, "fr3", "client/a", {"id": i, "type": "rt-move-joint", "payload": payload})
         await asyncio.sleep(0.3)
         _send(bridge, "fr3", "client/a", {"id": "stop", "type": "stop"})
-        await _until(lambda: len(_answers(out, "client/a")) == 3, "three answers")
+        _send(bridge, "fr3", "client/a", {"id": "again", "type": "stop"})  # one place only
+        await _until(lambda: len(_answers(out, "client/a")) == 4, "four answers")
         got = {f["id"]: f for f in _answers(out, "client/a")}
         assert got["stop"]["ok"] is True, got["stop"]
+        assert got["again"]["error"]["details"]["cap"] == 3, got["again"]
         assert [got[i]["error"]["code"] for i in (0, 1)] == ["cancelled", "cancelled"]
         assert np.allclose(cell.robot("fr3").state()["q_ref"], q, atol=1e-12)
         await _shutdown(bridge)

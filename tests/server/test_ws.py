@@ -169,6 +169,38 @@ def test_a_stop_overtakes_a_full_request_window():
         assert server.state("fr3")["q_ref"] == pytest.approx(q, abs=1e-12)
 
 
+def test_a_stop_is_taken_beyond_a_window_full_of_another_robot_s_moves():
+    """The window is full of ur5 moves (the first a plan of seconds): a stop for fr3 is taken at
+    once, one place beyond the window, and stops fr3; ur5's moves are not its business. A stop
+    frame over the size cap is not taken early and cancels nothing."""
+    with running_server(max_waypoints=3000) as server:
+        q = server.state("fr3")["q_ref"]
+        u = server.state("ur5")["q_ref"]
+        long = [{"q": [u[0] + math.sin(k / 15.0), *u[1:]], "duration": 0.01} for k in range(1, 3001)]
+        small = [{"q": [u[0] + 0.01, *u[1:]], "duration": 0.5}]
+        with connect(server.ws_url, max_size=None) as ws:
+            move = {"waypoints": [{"q": [q[0] + 0.3, *q[1:]], "duration": 2.0}]}
+            ws.send(json.dumps({"id": "fr3", "robot_id": "fr3", "type": "rt-move-joint", "payload": move}))
+            fr3_move = json.loads(ws.recv(timeout=10))["result"]["motion_id"]
+            for k in range(MAX_IN_FLIGHT):
+                payload = {"waypoints": long if k == 0 else small, "on_infeasible": "stretch"}
+                ws.send(json.dumps({"id": k, "robot_id": "ur5", "type": "rt-move-joint", "payload": payload}))
+            time.sleep(0.3)  # (ur5's first plan has started)
+            t0 = time.monotonic()
+            ws.send(json.dumps({"id": "stop", "robot_id": "fr3", "type": "stop"}))
+            first = json.loads(ws.recv(timeout=30))
+            waited = time.monotonic() - t0
+            padded = json.dumps({"id": "big", "robot_id": "ur5", "type": "stop"}) + " " * 1_000_001
+            ws.send(padded)  # over the cap: refused in its turn, never taken early
+            rest = [json.loads(ws.recv(timeout=60)) for _ in range(MAX_IN_FLIGHT + 1)]
+        assert first["id"] == "stop" and first["ok"], first
+        assert waited < 1.5, waited  # ur5's first plan alone takes over 2 s
+        assert server.get(f"/v1/robots/fr3/motions/{fr3_move}").json()["status"] == "cancelled"
+        by_id = {r["id"]: r for r in rest}
+        assert by_id[0]["ok"] and all(by_id[k]["ok"] for k in range(MAX_IN_FLIGHT))  # nothing cancelled
+        assert by_id[None]["error"]["code"] == "payload_too_large"  # (the padded stop: no id read)
+
+
 def _ws_requests(server, robot: str) -> float:
     return sum(
         v

@@ -612,16 +612,16 @@ class MqttBridge:
         self._enqueue(lane, reply, functools.partial(self._complete, rid, svc, kind, t0, work, entry), work)
 
     def _check_caps(self, lane: str, reply: str, *, stop: bool = False) -> None:
-        """Refuse a new request over its lane's, its requester's or the bridge's cap. A ``stop`` is
-        held to the bridge's only: it overtakes the moves that fill its lane (they answer
-        ``cancelled``), so refusing it for their number would leave the robot moving."""
-        caps = [(self._in_flight, MAX_IN_FLIGHT, "on the bridge")]
-        if not stop:
-            caps += [
-                (self._per_lane[lane], MAX_PER_LANE, f"on the lane {lane!r}"),
-                (self._per_requester[reply], MAX_PER_REQUESTER, f"for the reply topic {reply!r}"),
-            ]
-        for count, cap, what in caps:
+        """Refuse a new request over its lane's, its requester's or the bridge's cap. A ``stop``
+        gets one place beyond the lane's and the requester's caps: it overtakes the moves that
+        fill them (they answer ``cancelled``), so refusing it for their number would leave the
+        robot moving; a second stop behind it would add nothing."""
+        extra = 1 if stop else 0
+        for count, cap, what in (
+            (self._per_lane[lane], MAX_PER_LANE + extra, f"on the lane {lane!r}"),
+            (self._per_requester[reply], MAX_PER_REQUESTER + extra, f"for the reply topic {reply!r}"),
+            (self._in_flight, MAX_IN_FLIGHT, "on the bridge"),
+        ):
             if count >= cap:
                 raise ValidationError(
                     f"{count} MQTT requests are outstanding {what} (the cap is {cap}); wait for replies "

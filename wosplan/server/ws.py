@@ -175,6 +175,7 @@ class Connection:
         self.cell = daemon.cell
         self.outbox = Outbox(counters=daemon.counters)
         self.in_flight = asyncio.Semaphore(MAX_IN_FLIGHT)
+        self.unslotted = 0  # a stop taken beyond the full window (at most one; _receive_loop)
         self.lanes: dict[str, asyncio.Task[None]] = {}
         self.tasks: set[asyncio.Task[Any]] = set()
         self.pushers: dict[str, asyncio.Task[None]] = {}
@@ -223,7 +224,10 @@ class Connection:
                 # read); only then is the request's slot free for the receive loop to read more
                 await send({"type": "websocket.send", "text": frame.decode()})
                 if is_reply:
-                    self.in_flight.release()
+                    if self.unslotted:  # (a reply is a reply: this one stands for the stop's)
+                        self.unslotted -= 1
+                    else:
+                        self.in_flight.release()
         except (WebSocketDisconnect, RuntimeError, OSError):
             return  # the client went away; the receive loop ends too
 
@@ -237,8 +241,16 @@ class Connection:
                 return
             text = message.get("text")
             t0 = time.perf_counter()
-            if text is not None and self.in_flight.locked() and '"stop"' in text:
-                self._announce_stop(text)  # (the substring first: a full window of moves parses once)
+            if text is not None and self.in_flight.locked() and not self.unslotted and self._is_stop(text):
+                # a stop does not wait for a slot: it is handled now, one place beyond the window
+                # (the moves it overtakes then answer at once and free theirs)
+                self.unslotted += 1
+                try:
+                    self._handle(text, t0)
+                except BaseException:
+                    self.unslotted -= 1
+                    raise
+                continue
             # every reply holds a slot until it is sent, immediate error replies included
             await self.in_flight.acquire()
             if text is None:
@@ -291,16 +303,19 @@ class Connection:
             self.outbox.put_reply(_ok(rid, result))
             self.daemon.record(robot_id, kind, "ws", "ok", t0, result if isinstance(result, dict) else None)
 
-    def _announce_stop(self, text: str) -> None:
-        """With the window full, a valid stop frame overtakes already: the moves it cancels answer
-        at once and free the slots it waits for (it is announced again when it is handled)."""
+    def _is_stop(self, text: str) -> bool:
+        """Whether a frame is a valid stop for one robot, within the size cap (the substring test
+        first, then the type, then the whole check: a window full of large moves is parsed once)."""
+        if '"stop"' not in text or len(text.encode()) > self.daemon.max_body_bytes:
+            return False
         head: list[Any] = [None, None, "invalid"]
         try:
+            if load_object(text, "frame", "").get("type") != "stop":
+                return False
             svc, _ = self._parse(text, head)
         except WosplanError:
-            return  # (answered as usual when its turn comes)
-        if head[2] == "stop" and svc is not None:
-            svc.announce_stop()
+            return False  # (answered as usual when its turn comes)
+        return svc is not None
 
     def _parse(self, text: str, head: list[Any]) -> tuple[Any, Any]:
         """A frame's robot service (None: all robots) and payload; ``head`` gets its id, robot id

@@ -97,6 +97,7 @@ class PlanWorker:
             if self._closed:
                 raise SolverError(f"the planning process of {self.name} is closed (the daemon is stopping)")
             conn = self._start()
+            self._replace = False  # (a child is up: prestart has nothing to do)
             self._ended = False  # (before _busy: an interrupt() that sees _busy sets it for good)
             self._busy = True
             try:
@@ -173,7 +174,7 @@ class PlanWorker:
         if proc is not None and proc.poll() is None:
             proc.kill()  # (the waiting plan() sees its socket end)
         with self._lock:
-            self._stop()
+            self._stop(kill=True)  # (also a child started meanwhile: not waited for)
 
     def _start(self) -> Connection:
         if self._conn is not None and self._proc is not None and self._proc.poll() is None:
