@@ -166,6 +166,11 @@ class Outbox:
             await self._wake.wait()
 
 
+def _oversize(text: str, cap: int) -> bool:
+    """Whether a text frame is over ``cap`` bytes (its UTF-8 encoded only when it may be)."""
+    return len(text) > cap // 4 and len(text.encode()) > cap
+
+
 class Connection:
     """One WebSocket client: receive loop, lanes, outbox, writer and state pushers."""
 
@@ -267,7 +272,7 @@ class Connection:
                     ),
                 )
                 continue
-            if len(text) > cap // 4 and len(text.encode()) > cap:
+            if _oversize(text, cap):
                 self._reply_now(
                     None,
                     None,
@@ -306,20 +311,18 @@ class Connection:
     def _is_stop(self, text: str) -> bool:
         """Whether a frame is a valid stop for one robot, within the size cap (the substring test
         first, then the type, then the whole check: a window full of large moves is parsed once)."""
-        if '"stop"' not in text or len(text.encode()) > self.daemon.max_body_bytes:
+        if '"stop"' not in text or _oversize(text, self.daemon.max_body_bytes):
             return False
-        head: list[Any] = [None, None, "invalid"]
         try:
-            if load_object(text, "frame", "").get("type") != "stop":
-                return False
-            svc, _ = self._parse(text, head)
+            parsed = self._parse(text, [None, None, "invalid"], only="stop")
         except WosplanError:
             return False  # (answered as usual when its turn comes)
-        return svc is not None
+        return parsed is not None  # (a stop names its robot, or _parse refused it)
 
-    def _parse(self, text: str, head: list[Any]) -> tuple[Any, Any]:
+    def _parse(self, text: str, head: list[Any], only: str | None = None) -> tuple[Any, Any] | None:
         """A frame's robot service (None: all robots) and payload; ``head`` gets its id, robot id
-        and type as they are read (what an error reply names). Raises the request's error."""
+        and type as they are read (what an error reply names). Raises the request's error. With
+        ``only``, None for a frame of another type, before its payload is read."""
         req = load_object(text, "frame", '{"id", "robot_id", "type", "payload"}')
         head[0] = req.get("id")
         extra = set(req) - _ENVELOPE_KEYS
@@ -336,6 +339,8 @@ class Connection:
                 accepted=list(WS_TYPES),
             )
         head[2] = typ
+        if only is not None and typ != only:
+            return None
         robot_id = head[1] = req.get("robot_id")
         if robot_id is not None and not isinstance(robot_id, str):
             raise ValidationError(
@@ -354,13 +359,12 @@ class Connection:
         """Parse and start one request (its in-flight slot is freed when its reply is sent)."""
         head: list[Any] = [None, None, "invalid"]
         try:
-            svc, body = self._parse(text, head)
+            svc, body = self._parse(text, head)  # type: ignore[misc]  # (no ``only``: never None)
         except WosplanError as exc:
             rid, robot_id, kind = head
             self._finish_now(rid, robot_id if isinstance(robot_id, str) else None, kind, t0, exc)
             return
         rid, robot_id, kind = head
-        typ = kind
         if svc is None:  # subscribe / unsubscribe for all robots
             try:
                 result = self._topic(kind, body, list(self.cell.robots))
@@ -369,12 +373,12 @@ class Connection:
             else:
                 self._finish_now(rid, None, kind, t0, None, result)
             return
-        lane = f"{svc.id}/gripper" if typ == "gripper" else svc.id
+        lane = f"{svc.id}/gripper" if kind == "gripper" else svc.id
         work: Any
         try:
-            if typ in ("rt-move-cartesian", "rt-move-joint", "stop", "gripper"):
-                work = self.daemon.submit(svc, typ, body)  # started now: planning in arrival order
-            elif typ == "get-state":
+            if kind in ("rt-move-cartesian", "rt-move-joint", "stop", "gripper"):
+                work = self.daemon.submit(svc, kind, body)  # started now: planning in arrival order
+            elif kind == "get-state":
                 work = None
             else:
                 work = self._topic(kind, body, [svc.id])
