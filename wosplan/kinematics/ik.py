@@ -22,13 +22,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
-from wosplan.errors import (
-    BranchJumpError,
-    OutOfWorkspaceError,
-    RequestCancelledError,
-    UnreachableError,
-    ValidationError,
-)
+from wosplan.errors import BranchJumpError, OutOfWorkspaceError, UnreachableError, ValidationError
 from wosplan.kinematics.model import RobotModel
 
 __all__ = ["IKSolver"]
@@ -37,7 +31,7 @@ _TWO_PI = 2.0 * math.pi
 _MAX_STEP = 0.5  # largest joint change per iteration [rad]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE6 = np.eye(6)
-_INTERRUPT_EVERY = 128  # solve_path asks its interrupt hook once per this many poses (~15 ms)
+_INTERRUPT_EVERY = 128  # solve_path calls its interrupt hook once per this many poses (~15 ms)
 
 
 def _dls_step(J: np.ndarray, e: np.ndarray, lam: float, dq0: np.ndarray | None) -> np.ndarray:
@@ -72,8 +66,8 @@ class IKSolver:
 
     Attributes:
         cache_hits / cache_misses: counters of :meth:`solve` calls answered from / not from the cache.
-        interrupt: asked every few poses of :meth:`solve_path`; True ends it with a
-            :class:`RequestCancelledError` (None: never; the service's: a stop arrived).
+        interrupt: called every few poses of :meth:`solve_path`; what it raises ends it (None:
+            never; the service's raises RequestCancelledError when a stop arrived).
     """
 
     def __init__(self, model: RobotModel) -> None:
@@ -99,7 +93,7 @@ class IKSolver:
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.cache_hits = 0
         self.cache_misses = 0
-        self.interrupt: Callable[[], bool] | None = None
+        self.interrupt: Callable[[], None] | None = None
 
     # -- public ---------------------------------------------------------------------------------
     def solve(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, *, index: int = 0) -> np.ndarray:
@@ -131,7 +125,7 @@ class IKSolver:
             BranchJumpError: a joint moves more than ``max_branch_jump`` [rad] between consecutive
                 solutions (or from ``seed`` to the first); details waypoint, joint, joint_name,
                 jump, threshold.
-            RequestCancelledError: :attr:`interrupt` said so (details waypoint: the next one).
+            What :attr:`interrupt` raises.
             UnreachableError, OutOfWorkspaceError, ValidationError: as :meth:`solve`.
         """
         prev = self._vector(seed, "seed", None)
@@ -140,8 +134,8 @@ class IKSolver:
         limit = self.settings.max_branch_jump
         interrupt = self.interrupt
         for i in range(len(targets)):
-            if interrupt is not None and i and not i % _INTERRUPT_EVERY and interrupt():
-                raise RequestCancelledError(f"IK interrupted before waypoint {i}", waypoint=i)
+            if interrupt is not None and i and not i % _INTERRUPT_EVERY:
+                interrupt()
             R, p = Rs[i], ps[i]
             q = self._cached(R, p, prev)  # within max_branch_jump of prev: no check needed
             if q is None:

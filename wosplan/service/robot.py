@@ -10,6 +10,7 @@ one robot are planned one at a time in arrival order and never on the event loop
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -271,7 +272,8 @@ class RobotService:
         self._stop_epoch = 0
         self._epoch_lock = threading.Lock()
         self._request_epoch: int | None = None  # the running move's stop epoch (None: a stop's)
-        self.planner.interrupt = self.offload.interrupted = self.ik.interrupt = self._interrupted
+        self.planner.interrupt = self.offload.interrupted = self._interrupted
+        self.ik.interrupt = functools.partial(self._check_interrupt, "planning")
         self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
@@ -384,17 +386,9 @@ class RobotService:
     def _move(self, kind: str, fn: Callable[..., MoveResult], epoch: int | None, *args: Any) -> MoveResult:
         self._request_epoch = self._stop_epoch if epoch is None else epoch
         try:
-            return self._counted(kind, self._cancellable, fn, *args)
+            return self._counted(kind, fn, *args)
         finally:
             self._request_epoch = None
-
-    def _cancellable(self, fn: Callable[..., MoveResult], *args: Any) -> MoveResult:
-        try:
-            return fn(*args)
-        except RequestCancelledError as exc:
-            if "robot_id" not in exc.details:  # the IK's (interrupt hook): the service's words
-                self._check_interrupt("planning")
-            raise
 
     def _counted(self, kind: str, fn: Callable[..., MoveResult], *args: Any) -> MoveResult:
         self.requests[kind] = self.requests.get(kind, 0) + 1
