@@ -10,21 +10,15 @@ import time
 
 import numpy as np
 import pytest
+from support.processes import gone
 
 from wosplan.config import load_cell
 from wosplan.errors import InfeasibleError, SolverError
 from wosplan.planning import Planner
+from wosplan.planning.budget import Budget
 from wosplan.service import CellService
 from wosplan.service.offload import PlanWorker
 from wosplan.service.robot import ServiceLimits
-
-
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +59,35 @@ def test_the_child_answers_as_the_planner_in_process_and_raises_its_errors(fr3_c
         worker.close()
 
 
+def test_a_budget_goes_to_the_child_and_comes_back_charged(fr3_config) -> None:
+    """What a caller's budget allows holds in the child, and what the child spent is charged to it
+    (linear mode's rounds share one budget, some of them planned in the child)."""
+    options = {"degree": fr3_config.degree, "control_hz": fr3_config.control_hz}
+    here = Planner(fr3_config.limits, **options)
+    worker = PlanWorker(fr3_config.limits, options, "robot fr3")
+    fast = _request(fr3_config, 120, d=0.01, amp=1.0)  # a stretch search: thousands of row-iterations
+    try:
+        for limit, spent in ((10**9, 0), (10**9, 1234), (50_000_000, 0)):
+            ours, theirs = Budget(limit, None, time.perf_counter()), Budget(limit, None, time.perf_counter())
+            ours.spent = theirs.spent = spent
+            a = here.solve(*fast, policy="stretch", budget=ours)
+            if a.found:
+                b = worker.plan(*fast, policy="stretch", budget=theirs)
+                assert np.array_equal(b.durations, a.durations)
+            else:
+                with pytest.raises(InfeasibleError) as err:
+                    worker.plan(*fast, policy="stretch", budget=theirs)
+                assert err.value.details["budget"] == a.error.details["budget"]
+            assert theirs.spent == ours.spent > spent and theirs.reason == ours.reason
+        assert ours.reason == "effort"  # (the last one ran out)
+        late = Budget(10**9, 0.0, time.perf_counter())  # its deadline passed before it was sent
+        with pytest.raises(InfeasibleError):
+            worker.plan(*fast, policy="stretch", budget=late)
+        assert late.reason == "deadline"
+    finally:
+        worker.close()
+
+
 def test_a_child_that_died_is_replaced_and_close_leaves_none(fr3_config) -> None:
     worker = PlanWorker(fr3_config.limits, {"degree": fr3_config.degree}, "robot fr3")
     init, W, D = _request(fr3_config, 30)
@@ -76,7 +99,7 @@ def test_a_child_that_died_is_replaced_and_close_leaves_none(fr3_config) -> None
     second = worker.pid
     assert second not in (None, first)
     worker.close()
-    assert worker.pid is None and _gone(second)
+    assert worker.pid is None and gone(second)
     with pytest.raises(SolverError, match="closed"):  # and no new child after close
         worker.plan(init, W, D, policy="stretch")
     assert worker.pid is None
@@ -122,7 +145,7 @@ def test_the_service_sends_only_large_requests_to_the_child_and_stops_it() -> No
         assert np.allclose(fr3.dispatcher.reference()[0], large[-1][0], atol=1e-9)
     finally:
         cell.stop()
-    assert fr3.offload.pid is None and _gone(pid)
+    assert fr3.offload.pid is None and gone(pid)
 
 
 def test_a_plan_that_takes_too_long_is_ended_and_its_child_stopped(fr3_config) -> None:
@@ -135,7 +158,7 @@ def test_a_plan_that_takes_too_long_is_ended_and_its_child_stopped(fr3_config) -
         with pytest.raises(SolverError, match=r"no answer within 0\.3 s") as err:
             worker.plan(*_request(fr3_config, 3000, d=0.01, amp=1.0), policy="stretch")
         assert time.monotonic() - t0 < 5 and err.value.details["timeout"] == 0.3
-        assert worker.pid is None and _gone(pid)
+        assert worker.pid is None and gone(pid)
         worker.timeout = 60.0
         assert worker.plan(*_request(fr3_config, 10), policy="stretch").found  # a new child
         assert worker.last_cpu_s > 0

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from support.processes import gone
 
 from wosplan.config import load_cell
 from wosplan.errors import RequestCancelledError, ValidationError
@@ -156,3 +157,67 @@ def test_a_stop_ends_the_ik_of_a_large_cartesian_request(cell_of) -> None:
         fr3.move_cartesian([(p, 0.01) for p in poses], "stretch", epoch=fr3.stop_epoch)
     assert err.value.details == {"robot_id": "fr3", "stage": "planning"}
     assert len(calls) == 256  # ended at the first check after the stop, not after 4 000 poses
+
+
+def _lines(fr3, n: int) -> list[tuple[list[float], float]]:
+    """n straight lines 0.4 m long, back and forth along y through the TCP, 2 s each."""
+    p0 = fr3.state()["pose"]
+    return [([p0[0], p0[1] + (0.2 if k % 2 == 0 else -0.2), *p0[2:]], 2.0) for k in range(n)]
+
+
+def test_a_stop_ends_the_ik_march_of_a_linear_request(cell_of) -> None:
+    """At a 10 µm bound the march of 140 lines runs into the pose cap after some 10 000 IK solves,
+    about a second; a stop ends it at the next of its checks, one per 128 solves."""
+    fr3 = cell_of().robot("fr3")
+    calls = []
+
+    def solve(R, p, seed, index):  # one pose's IK, counted: the stop comes at the 300th
+        calls.append(index)
+        if len(calls) == 300:
+            fr3.announce_stop()
+        return real(R, p, seed, index=index)
+
+    real, fr3.ik.solve = fr3.ik.solve, solve
+    path = {"mode": "linear", "max_deviation": 1e-5}
+    with pytest.raises(RequestCancelledError) as err:  # (not the cap's ValidationError at its end)
+        fr3.move_cartesian(_lines(fr3, 140), "stretch", path=path, epoch=fr3.stop_epoch)
+    assert err.value.details == {"robot_id": "fr3", "stage": "planning"}
+    assert len(calls) == 383  # the first check after the stop (before the 384th solve)
+    fr3.ik.solve = real
+    assert fr3.motion(fr3.stop().motion_id).status == "active"
+
+
+def test_a_linear_request_of_many_poses_is_planned_in_the_child_and_a_stop_ends_it(cell_of) -> None:
+    """At a 50 µm bound, 60 lines need some 3 800 poses: each round (thousands of rows, one OSQP
+    solve over a second) goes to the planning child, which a stop ends at once."""
+    fr3 = cell_of().robot("fr3")
+    ex = fr3.executor
+    path = {"mode": "linear", "max_deviation": 5e-5}
+    move = ex.submit(fr3.move_cartesian, _lines(fr3, 60), "stretch", path=path, epoch=fr3.stop_epoch)
+    _wait(lambda: fr3.offload._busy, timeout=30)  # a round was sent to the child
+    child = fr3.offload.pid
+    t0 = time.monotonic()
+    fr3.announce_stop()
+    ex.submit(fr3.stop).result(timeout=30)
+    waited = time.monotonic() - t0
+    with pytest.raises(RequestCancelledError) as err:
+        move.result(timeout=1)
+    assert err.value.details == {"robot_id": "fr3", "stage": "planning"}
+    assert waited < 1.5 and fr3.offload.pid is None and gone(child), waited
+
+
+def test_a_linear_request_planned_in_the_child_answers_as_in_the_daemon(cell_of) -> None:
+    answers = []
+    for cap in (None, 50):
+        fr3 = cell_of(offload_waypoints=cap).robot("fr3")
+        p0 = fr3.state()["pose"]
+        wps = [([p0[0], p0[1] + 0.15, p0[2] - 0.1, *p0[3:]], 1.5), ([p0[0] + 0.1, *p0[1:]], 1.5)]
+        res = fr3.move_cartesian(wps, "stretch", path={"mode": "linear", "max_deviation": 1e-4})
+        assert fr3.offload.plans == (0 if cap is None else 1) and res.plan_cpu_ms > 0
+        answers.append(res)
+    here, child = answers
+    assert here.extra["path"] == child.extra["path"] and here.extra["path"]["inserted_waypoints"] >= 50
+    assert here.joint_waypoints == child.joint_waypoints
+    assert np.array_equal(here.solution.durations, child.solution.durations)
+    t = np.linspace(here.start_time, here.start_time + here.duration, 300)
+    assert np.array_equal(here.solution.trajectory.sample(t), child.solution.trajectory.sample(t))

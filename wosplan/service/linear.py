@@ -55,6 +55,7 @@ from wosplan.kinematics.model import RobotModel
 from wosplan.planning.budget import Budget
 from wosplan.planning.planner import Planner, Solution
 from wosplan.planning.policies import MAX_SCALE
+from wosplan.service.offload import PlanWorker
 
 __all__ = [
     "DEFAULT_MAX_DEVIATION",
@@ -81,6 +82,9 @@ MAX_JOINT_STEP = 0.2
 MIN_STEP = 1e-4
 #: IK attempts of the march per waypoint of the request cap (bounds the work of one request).
 MARCH_TRIALS_PER_WAYPOINT = 4
+#: The march (and the poses added later) asks the IK's interrupt hook once per this many IK calls
+#: (~0.15 ms each: a stop waits ~20 ms at most).
+INTERRUPT_EVERY = 128
 #: Share of the bound the joint-space chord between consecutive poses may use.
 CHORD_SHARE = 0.5
 #: Largest direction change [rad] at a waypoint that the path passes through without stopping.
@@ -337,23 +341,48 @@ class LinearPaths:
 
     model: the robot model (its own ``pin.Data`` is created here). ik: the robot's IK solver.
     planner: the robot's planner. max_waypoints: the request cap, which bounds the poses planned.
+    offload: the robot's planning child (:class:`~wosplan.service.offload.PlanWorker`), which plans
+    a round of at least ``offload_waypoints`` poses, as it plans a joint request that long (a stop
+    then ends the round at once: one OSQP solve of thousands of poses takes seconds). None: every
+    round in this process.
     """
 
-    def __init__(self, model: RobotModel, ik: IKSolver, planner: Planner, max_waypoints: int) -> None:
+    def __init__(
+        self,
+        model: RobotModel,
+        ik: IKSolver,
+        planner: Planner,
+        max_waypoints: int,
+        offload: PlanWorker | None = None,
+        offload_waypoints: int | None = None,
+    ) -> None:
         self.model = model
         self.ik = ik
         self.planner = planner
         self.max_waypoints = int(max_waypoints)
+        self.offload = offload
+        self.offload_waypoints = offload_waypoints
         self._m = model.model
         self._data = model.model.createData()
         self._fid = model.ee_frame_id
         self.dt = 1.0 / planner.control_hz
+        self._solves = 0  # IK calls (:meth:`_solve`)
 
     # -- kinematics ------------------------------------------------------------------------------
     def _fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pin.forwardKinematics(self._m, self._data, q)
         oMf = pin.updateFramePlacement(self._m, self._data, self._fid)
         return oMf.rotation.copy(), oMf.translation.copy()
+
+    def _solve(self, R: np.ndarray, p: np.ndarray, seed: np.ndarray, i: int) -> np.ndarray:
+        """One pose's IK (``IKSolver.solve``); every :data:`INTERRUPT_EVERY` calls it asks the IK's
+        interrupt hook, as ``solve_path`` does: a march of thousands of poses takes seconds, and a
+        stop must not wait for it."""
+        self._solves += 1
+        interrupt = self.ik.interrupt
+        if interrupt is not None and not self._solves % INTERRUPT_EVERY:
+            interrupt()
+        return self.ik.solve(R, p, seed, index=i)
 
     def _tcp(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP positions (n, 3) and rotations (n, 3, 3) at joint rows Q (one chunk of the check)."""
@@ -448,7 +477,7 @@ class LinearPaths:
             un = 1.0 if u + du >= 1.0 - 1e-12 else u + du
             R, p = s.pose(un)
             try:
-                qn = self.ik.solve(R, p, q, index=i)
+                qn = self._solve(R, p, q, i)
             except KinematicsError as exc:
                 if du <= min_du:
                     raise _fail_at(exc, i, un, i if un == 1.0 else None) from None
@@ -552,7 +581,7 @@ class LinearPaths:
                 else:
                     R, p = s.pose(u_k)
                     try:
-                        q_k = self.ik.solve(R, p, prev_q, index=i)
+                        q_k = self._solve(R, p, prev_q, i)
                     except KinematicsError as exc:
                         raise _fail_at(exc, i, u_k, None) from None
                 u_out.append(u_k)
@@ -612,8 +641,12 @@ class LinearPaths:
             self._check_speed(state[0], W, Dd, dense, policy)
             if rounds and budget.out():
                 raise self._out_of_budget(budget, rounds, len(dense) - n, dev)
+            cap_off = self.offload_waypoints
+            planner: Any = self.planner
+            if self.offload is not None and cap_off is not None and len(W) >= cap_off:
+                planner = self.offload
             try:
-                sol = self.planner.plan(state, W, Dd, start_time=start_time, policy=policy, budget=budget)  # type: ignore[arg-type]
+                sol = planner.plan(state, W, Dd, start_time=start_time, policy=policy, budget=budget)
             except InfeasibleError as exc:
                 raise self._user_segment_error(exc, dense) from None
             dev = self._check(sol, dense, segs, quats, prep["at_rest"], start_time, opt, budget)
@@ -787,7 +820,7 @@ class LinearPaths:
             m0, m1 = slopes[i]
             u = float(_law(np.array([(tm - T[i]) / D[i]]), m0, m1)[0])
             R, p = segs[i].pose(u)
-            q = self.ik.solve(R, p, q_prev, index=i)
+            q = self._solve(R, p, q_prev, i)
             if np.abs(q - q_prev).max() > max(MAX_JOINT_STEP, np.abs(dense[k]["q"] - q_prev).max()):
                 continue
             add.append((k, {"seg": i, "u": u, "t": tm, "q": q, "user": False}))

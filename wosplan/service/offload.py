@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from wosplan.errors import SolverError, WosplanError
+from wosplan.planning.budget import Budget
 
 __all__ = ["PLAN_TIMEOUT_S", "WORKER_NICE", "PlanWorker"]
 
@@ -74,6 +75,7 @@ class PlanWorker:
         self.plans = 0
         self.timeout = PLAN_TIMEOUT_S
         self.last_cpu_s = 0.0  # the child's CPU time for the last answer [s]
+        self.cpu_s = 0.0  # ... for every answer [s]
         self.interrupted: Callable[[], bool] | None = None
         self._busy = False  # a plan was sent and not answered (what interrupt() may end)
         self._ended = False  # interrupt() stopped the child of the plan in progress
@@ -91,8 +93,12 @@ class PlanWorker:
         *,
         start_time: float = 0.0,
         policy: str = "reject",
+        budget: Budget | None = None,
     ) -> Any:
-        """As :meth:`Planner.plan <wosplan.planning.Planner.plan>`, in the child."""
+        """As :meth:`Planner.plan <wosplan.planning.Planner.plan>`, in the child. A ``budget``
+        goes with the plan (what is left of its effort and time) and comes back charged with what
+        the child spent, its ``reason`` set if it ran out there; its interruption is
+        :meth:`interrupt`'s."""
         with self._lock:
             if self._closed:
                 raise SolverError(f"the planning process of {self.name} is closed (the daemon is stopping)")
@@ -105,7 +111,8 @@ class PlanWorker:
                 # interrupt(), which reads _busy)
                 if self.interrupted is not None and self.interrupted():
                     raise SolverError(f"the plan of {self.name} was interrupted before it started")
-                conn.send(("plan", initial, waypoints, durations, start_time, policy))
+                sent = None if budget is None else (budget.limit, budget.spent, budget.seconds_left())
+                conn.send(("plan", initial, waypoints, durations, start_time, policy, sent))
                 if not conn.poll(self.timeout):
                     self._stop(kill=True)
                     raise SolverError(
@@ -113,7 +120,8 @@ class PlanWorker:
                         "it was stopped (the next request starts a new one)",
                         timeout=self.timeout,
                     )
-                kind, value, self.last_cpu_s = conn.recv()
+                kind, value, self.last_cpu_s, spent = conn.recv()
+                self.cpu_s += self.last_cpu_s
             except (EOFError, OSError) as exc:
                 code = self._stop()
                 said = self._output
@@ -136,6 +144,9 @@ class PlanWorker:
             finally:
                 self._busy = False
             self.plans += 1
+        if budget is not None and spent is not None:
+            budget.spent, reason = spent
+            budget.reason = budget.reason or reason
         if kind == "error":
             raise value
         return value
@@ -264,16 +275,23 @@ def _child(fd: int) -> None:
             msg = conn.recv()
         except (EOFError, OSError):
             return  # the daemon is done with us (or gone)
-        _, init, W, D, start_time, policy = msg
+        _, init, W, D, start_time, policy, sent = msg
         cpu = time.thread_time()
+        budget = None
+        if sent is not None:  # (its deadline as the time left: this process's clock)
+            budget = Budget(sent[0], sent[2], time.perf_counter())
+            budget.spent = sent[1]
         try:
-            reply: tuple[str, Any] = ("ok", planner.plan(init, W, D, start_time=start_time, policy=policy))
+            plan = planner.plan(init, W, D, start_time=start_time, policy=policy, budget=budget)
+            reply: tuple[str, Any] = ("ok", plan)
         except WosplanError as exc:
             reply = ("error", exc)
         except Exception as exc:  # a dependency's numerical failure, as in-process planning reports it
             reply = ("error", SolverError(f"planning failed: {type(exc).__name__}: {exc}"))
         cpu = time.thread_time() - cpu
+        spent = None if budget is None else (budget.spent, budget.reason)
         try:
-            conn.send((*reply, cpu))  # (pickled whole before anything is written)
+            conn.send((*reply, cpu, spent))  # (pickled whole before anything is written)
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
-            conn.send(("error", SolverError(f"planning failed: the answer cannot be sent back: {exc}"), cpu))
+            failed = SolverError(f"planning failed: the answer cannot be sent back: {exc}")
+            conn.send(("error", failed, cpu, spent))

@@ -274,7 +274,10 @@ class RobotService:
         self._request_epoch: int | None = None  # the running move's stop epoch (None: a stop's)
         self.planner.interrupt = self.offload.interrupted = self._interrupted
         self.ik.interrupt = functools.partial(self._check_interrupt, "planning")
-        self.linear = LinearPaths(self.model, self.ik, self.planner, self.limits.max_waypoints)
+        lim = self.limits
+        self.linear = LinearPaths(
+            self.model, self.ik, self.planner, lim.max_waypoints, self.offload, lim.offload_waypoints
+        )
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
         self.executor = WorkerThread(f"wosplan-plan-{config.id}", rt_priority)
@@ -596,7 +599,7 @@ class RobotService:
                     W, Dp, dropped = W_all[timing.keep], timing.durations, timing.dropped
                 else:
                     W, Dp = W_all, D
-                tp, cp = time.perf_counter(), time.thread_time()
+                tp, cp, child_cp = time.perf_counter(), time.thread_time(), self.offload.cpu_s
                 if plan is not None:
                     W, sol, path_info = plan(res, W, Dp)
                 # a stream is timed like timestamps: when behind, drop its oldest first
@@ -608,8 +611,7 @@ class RobotService:
                     offload = cap is not None and len(W) >= cap
                     planner: Any = self.offload if offload else self.planner
                     sol = planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)
-                    if offload:
-                        cpu_plan += self.offload.last_cpu_s  # (this thread only waited)
+                cpu_plan += self.offload.cpu_s - child_cp  # (the child's: this thread only waited)
             except WosplanError as exc:
                 self.box.release(res)
                 self._check_interrupt("planning")  # (what a stop's interruption made of the plan)
