@@ -20,7 +20,7 @@ drivers and grippers on the same robot clock, and the daemon sees each arm throu
 * Everything else is a message on a pipe: reset, fault drills and gripper commands (those run in
   threads of their own in the child and block only the caller, a server worker). Errors come back
   as the same :mod:`wosplan.errors` class, message and details.
-* The child ignores SIGINT (Ctrl-C reaches the daemon, which stops it) and exits when the pipe
+* The child ignores SIGINT and SIGTERM (the daemon's to handle; it stops the child) and exits when the pipe
   closes (the daemon died). If the child dies, every driver faults with that reason.
 
 The in-process physics thread stays available (``CellRuntime(physics="thread")``): lockstep needs
