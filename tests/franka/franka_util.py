@@ -14,6 +14,8 @@ from typing import Any
 
 import httpx
 
+from wosplan.drivers.libfranka.simulator import die_with_parent
+
 REPO = Path(__file__).resolve().parents[2]
 ROBOT_FILE = REPO / "configs" / "robots" / "fr3_libfranka.toml"
 ROBOT = "franka"
@@ -60,6 +62,7 @@ class Daemon:
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
                 env=env,
+                preexec_fn=die_with_parent(),  # a killed test run leaves no daemon behind
             )
         self.http = httpx.Client(base_url=self.url + "/v1", timeout=30)
         deadline = time.monotonic() + 90

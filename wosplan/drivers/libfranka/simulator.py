@@ -5,7 +5,9 @@ own, cached outside the repository (``$XDG_CACHE_HOME/wosplan/franka-sim-<versio
 under ``~/.cache``), and runs as a separate process: the way a real FR3 is a separate machine.
 :func:`ensure_venv` creates that venv once (a file lock serialises concurrent callers),
 :func:`ensure_mjcf` writes the offline FR3 model (:mod:`wosplan.drivers.libfranka.mjcf`) next to
-it, and :class:`FrankaSim` starts the server on one address and stops it by its pid.
+it, and :class:`FrankaSim` starts the server on one address and stops it by its pid. The server
+also dies with the thread that started it (Linux's parent-death signal, :func:`die_with_parent`),
+so a launcher that is killed (a test run, a bench) leaves no server behind.
 
 libfranka's ports are fixed (robot 1337, gripper 1338; ``pylibfranka.Robot`` takes no port), so
 two servers on one machine need two addresses: any of the loopback range 127.0.0.0/8 serves
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import fcntl
 import os
 import random
@@ -27,6 +30,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from wosplan.drivers.libfranka.mjcf import mjcf_key, write_mjcf
@@ -37,6 +41,7 @@ __all__ = [
     "ROBOT_PORT",
     "FrankaSim",
     "cache_dir",
+    "die_with_parent",
     "ensure_mjcf",
     "ensure_venv",
     "free_loopback_host",
@@ -70,6 +75,32 @@ except KeyboardInterrupt:
 finally:
     _shutdown(server)
 """
+
+
+PR_SET_PDEATHSIG = 1
+"""Linux ``prctl`` option: the signal a process gets when the thread that created it ends."""
+
+
+def die_with_parent(sig: int = signal.SIGKILL) -> Callable[[], None] | None:
+    """A ``preexec_fn`` for :class:`subprocess.Popen` after which the child gets ``sig`` when the
+    calling thread ends, however it ends (SIGKILL included); None off Linux.
+
+    The signal follows the thread, not the process: start the child from a thread that outlives it
+    (the main thread does). libc's ``prctl`` is looked up here, before the fork, so the child only
+    calls it.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    parent = os.getpid()
+
+    def arm() -> None:
+        if prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+        if os.getppid() != parent:  # the parent ended before the signal was armed
+            os.kill(os.getpid(), sig)
+
+    return arm
 
 
 def cache_dir() -> Path:
@@ -224,7 +255,7 @@ class FrankaSim:
                 stdin=subprocess.DEVNULL,
                 env=env,
                 start_new_session=True,
-                preexec_fn=self._renice if self.nice else None,
+                preexec_fn=self._preexec(),
             )
         ready = ["Server ready for new client connection"]
         if self.gripper:
@@ -241,9 +272,18 @@ class FrankaSim:
         self.stop()
         raise RuntimeError(f"franka-sim on {self.host} did not become ready: {tail}")
 
-    def _renice(self) -> None:
-        with contextlib.suppress(OSError):
-            os.nice(self.nice)
+    def _preexec(self) -> Callable[[], None] | None:
+        """The server's ``preexec_fn``: dies with the launcher, then takes its niceness."""
+        arm, nice = die_with_parent(), self.nice
+
+        def preexec() -> None:
+            if arm is not None:
+                arm()
+            if nice:
+                with contextlib.suppress(OSError):
+                    os.nice(nice)
+
+        return preexec if arm is not None or nice else None
 
     def kill(self) -> None:
         """SIGKILL the server (a robot that drops off the network at once)."""
