@@ -1,6 +1,6 @@
 """The libfranka driver's safety nets: the stop after a stall keeps every limit, a loop that falls
 too far behind faults instead of dropping references, a hung hand times out, and a real arm's
-start pose is read at start.
+start pose is read at start, and a failed hand command leaves what is known of the hand.
 
 The stop is checked directly on :func:`plan_stop` (deterministic); the rest runs against franka-sim
 (a hung hand is a SIGSTOPped franka-sim).
@@ -12,6 +12,8 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ from wosplan.config.loader import load_cell, load_robot
 from wosplan.drivers.libfranka.driver import CYCLE, LibfrankaDriver, plan_stop
 from wosplan.drivers.libfranka.family import import_pylibfranka
 from wosplan.drivers.libfranka.hand import FrankaHand
-from wosplan.drivers.libfranka.simulator import FrankaSim
+from wosplan.drivers.libfranka.simulator import FrankaSim, free_loopback_host
 from wosplan.errors import DriverError
 from wosplan.planning.limits import JointLimits
 from wosplan.runtime.cell import CellRuntime
@@ -253,6 +255,46 @@ def test_a_hung_hand_times_out_and_close_does_not_wait(sim: FrankaSim, pf) -> No
         assert hand2.command("open")["action"] == "open"
     finally:
         hand2.close()
+
+
+@pytest.fixture
+def holding(franka_sim_python: Path, franka_mjcf: Path, tmp_path: Path) -> Iterator[FrankaSim]:
+    """A franka-sim of its own whose hand has a 30 mm object between its fingers."""
+    with FrankaSim(
+        franka_sim_python, franka_mjcf, free_loopback_host(), log=tmp_path / "sim.log", object_width=0.03
+    ) as s:
+        yield s
+
+
+def test_a_command_the_hand_refused_leaves_the_hand_s_own_state(holding: FrankaSim, pf) -> None:
+    cfg = load_robot(ROBOT_FILE)
+    # a stroke past the hand's 0.08 m: an open to 0.09 m passes validation and the hand refuses it
+    wide = replace(cfg, gripper=replace(cfg.gripper, finger_max=0.05))
+    hand = FrankaHand(wide, holding.host, pf)
+    try:
+        closed = hand.command("close")
+        assert closed["grasped"] is True and abs(closed["width"] - 0.03) < 1e-6, closed
+        with pytest.raises(DriverError, match="libfranka"):
+            hand.command("open", 0.09)
+        # the fingers never moved: the hand, re-read, still holds the object
+        assert hand.state() == {"width": closed["width"], "grasped": True, "moving": False}
+    finally:
+        hand.close()
+
+
+def test_a_close_the_hand_did_not_answer_holds_nothing_known(holding: FrankaSim, pf) -> None:
+    hand = FrankaHand(load_robot(ROBOT_FILE), holding.host, pf)
+    try:
+        assert hand.command("close")["grasped"] is True
+        os.kill(holding.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(DriverError, match="did not finish"):
+                hand.command("close", timeout=0.5)
+        finally:
+            os.kill(holding.pid, signal.SIGCONT)
+        assert hand.state()["grasped"] is False  # the hand did not answer: nothing known is held
+    finally:
+        hand.close()
 
 
 def test_connecting_and_resetting_leave_the_caller_s_scheduling_alone(sim: FrankaSim, pf) -> None:

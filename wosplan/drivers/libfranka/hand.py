@@ -14,6 +14,9 @@ The connection lives in a child process of its own: pylibfranka's ``Gripper`` ca
 GIL while they wait for the hand, so a hand that stops answering would freeze every thread of the
 daemon (dispatchers included), and no thread could time it out. The parent waits on a pipe instead
 and, on a timeout or :meth:`close`, stops that process by its pid; the next command starts a new one.
+
+After a failed command the state is what is known: the hand's own width and grasp flag, re-read when
+it still answers (a command it refused), else the last width and no object held.
 """
 
 from __future__ import annotations
@@ -40,14 +43,29 @@ _POLL = 0.05  # [s] how often a waiting command looks whether the hand was close
 
 
 def _serve(conn: Any, host: str) -> None:
-    """The hand's process: one ``pylibfranka.Gripper``, one command at a time from ``conn``."""
+    """The hand's process: one ``pylibfranka.Gripper``, one command at a time from ``conn``.
+
+    The answer is ``("ok", (grasped, width))`` or ``("error", (message, known))``, ``known`` the
+    hand's ``(is_grasped, width)`` re-read after the failure, or None when it does not answer.
+    """
+    hand: Any = None
+
+    def known() -> tuple[bool, float] | None:
+        if hand is None:
+            return None
+        try:
+            st = hand.read_once()
+        except Exception:
+            return None
+        return bool(st.is_grasped), float(st.width)
+
     try:
         import pylibfranka
 
         hand = pylibfranka.Gripper(host)
         conn.send(("ok", (False, float(hand.read_once().width))))
     except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.send(("error", (f"{type(exc).__name__}: {exc}", None)))
         return
     while True:
         try:
@@ -58,7 +76,7 @@ def _serve(conn: Any, host: str) -> None:
             grasped = bool(hand.grasp(*args)) if op == "grasp" else (hand.move(*args) and False)
             conn.send(("ok", (grasped, float(hand.read_once().width))))
         except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+            conn.send(("error", (f"{type(exc).__name__}: {exc}", known())))
 
 
 class FrankaHand:
@@ -116,6 +134,17 @@ class FrankaHand:
             proc.kill()
             proc.join(5.0)
 
+    def _held(self, grasped: bool, width: float) -> bool:
+        """The hand's grasp check, less fingers that met each other (see the module docstring)."""
+        return grasped and width > self.gc.width_min + EMPTY_WIDTH
+
+    def _failed(self, known: tuple[bool, float] | None) -> None:
+        """The state after a failed command: the hand's own, re-read, else no object held."""
+        if known is None:
+            self._grasped = False
+        else:
+            self._grasped, self._width = self._held(*known), known[1]
+
     def _answer(self, action: str, timeout: float) -> tuple[bool, float]:
         deadline = time.monotonic() + max(float(timeout), 0.0)
         conn = self._conn
@@ -123,6 +152,7 @@ class FrankaHand:
             while not conn.poll(min(_POLL, max(deadline - time.monotonic(), 0.0))):
                 if self._closed or time.monotonic() >= deadline:
                     self._drop()
+                    self._failed(None)
                     if self._closed:
                         raise DriverError(
                             f"robot {self.robot_id!r} gripper was shut down during the command",
@@ -137,12 +167,14 @@ class FrankaHand:
             status, value = conn.recv()
         except (EOFError, OSError) as exc:
             self._drop()
-            status, value = "error", f"the hand's process ended ({type(exc).__name__})"
+            status, value = "error", (f"the hand's process ended ({type(exc).__name__})", None)
         if status != "ok":
             self._drop()  # reconnect on the next command
+            reason, known = value
+            self._failed(known)
             raise DriverError(
-                f"robot {self.robot_id!r} gripper {action} failed: libfranka: {value}",
-                robot_id=self.robot_id, action=action, reason=value,
+                f"robot {self.robot_id!r} gripper {action} failed: libfranka: {reason}",
+                robot_id=self.robot_id, action=action, reason=reason,
             )
         return value
 
@@ -172,14 +204,14 @@ class FrankaHand:
                     self._conn.send(msg)
                 except OSError as exc:
                     self._drop()
+                    self._failed(None)
                     raise DriverError(
                         f"robot {self.robot_id!r} gripper {action} failed: the hand's process ended "
                         f"({type(exc).__name__})",
                         robot_id=self.robot_id, action=action,
                     ) from exc
                 grasped, self._width = self._answer(action, timeout)
-                if action == "close":  # (also a close to a width within EPSILON of the smallest)
-                    grasped = grasped and self._width > self.gc.width_min + EMPTY_WIDTH
+                grasped = self._held(grasped, self._width)  # (a close to within EPSILON of the smallest too)
             finally:
                 self._moving = False
             self._grasped = grasped

@@ -67,7 +67,10 @@ def _term(*_):
     raise KeyboardInterrupt
 signal.signal(signal.SIGTERM, _term)
 host, gripper, limits = sys.argv[1], sys.argv[2] == "1", sys.argv[3] == "1"
-server = FrankaSimServer(host=host, enable_gripper=gripper, enforce_motion_limits=limits)
+held = float(sys.argv[4]) if sys.argv[4] else None
+server = FrankaSimServer(
+    host=host, enable_gripper=gripper, enforce_motion_limits=limits, gripper_object_width=held
+)
 try:
     server.start()
 except KeyboardInterrupt:
@@ -198,6 +201,8 @@ class FrankaSim:
         enforce_motion_limits: abort a motion whose commands break the FCI's joint position,
             velocity, acceleration or jerk limits, as the real robot does (franka-sim's default is
             to only log them).
+        object_width: [m] a virtual object between the fingers (franka-sim's
+            ``gripper_object_width``): a close stops on it and grasps it; None: an empty hand.
         log: file for the server's output (default: beside the MJCF).
         nice: niceness increment of the server process; a negative one (root only, ignored
             otherwise) gives it the CPU first on a loaded machine, as a real arm has a controller
@@ -214,6 +219,7 @@ class FrankaSim:
         enforce_motion_limits: bool = True,
         log: Path | None = None,
         nice: int = 0,
+        object_width: float | None = None,
     ) -> None:
         self.python = Path(python)
         self.mjcf = Path(mjcf)
@@ -222,6 +228,7 @@ class FrankaSim:
         self.enforce_motion_limits = enforce_motion_limits
         self.log = Path(log) if log is not None else self.mjcf.with_name(f"franka-sim-{host}.log")
         self.nice = nice
+        self.object_width = object_width
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -249,6 +256,7 @@ class FrankaSim:
                     self.host,
                     "1" if self.gripper else "0",
                     "1" if self.enforce_motion_limits else "0",
+                    "" if self.object_width is None else repr(float(self.object_width)),
                 ],
                 stdout=fh,
                 stderr=subprocess.STDOUT,
