@@ -1,6 +1,7 @@
 """The libfranka driver's safety nets: the stop after a stall keeps every limit, a loop that falls
 too far behind faults instead of dropping references, a hung hand times out, and a real arm's
-start pose is read at start, and a failed hand command leaves what is known of the hand.
+start pose is read at start; a failed hand command leaves what is known of the hand, and a hand
+whose server restarted reconnects before it sends a command.
 
 The stop is checked directly on :func:`plan_stop` (deterministic); the rest runs against franka-sim
 (a hung hand is a SIGSTOPped franka-sim).
@@ -257,6 +258,11 @@ def test_a_hung_hand_times_out_and_close_does_not_wait(sim: FrankaSim, pf) -> No
         hand2.close()
 
 
+def _hand_connects(sim: FrankaSim) -> int:
+    """How many times a hand connected to ``sim`` (franka-sim logs each)."""
+    return sim.log.read_text(errors="replace").count("Gripper Connect from")
+
+
 @pytest.fixture
 def holding(franka_sim_python: Path, franka_mjcf: Path, tmp_path: Path) -> Iterator[FrankaSim]:
     """A franka-sim of its own whose hand has a 30 mm object between its fingers."""
@@ -295,6 +301,45 @@ def test_a_close_the_hand_did_not_answer_holds_nothing_known(holding: FrankaSim,
         assert hand.state()["grasped"] is False  # the hand did not answer: nothing known is held
     finally:
         hand.close()
+
+
+def test_a_hand_whose_server_restarted_reconnects_before_sending(sim: FrankaSim, pf) -> None:
+    cfg = load_robot(ROBOT_FILE)
+    hand = FrankaHand(cfg, sim.host, pf)
+    try:
+        assert hand.command("open")["action"] == "open"
+        sim.kill()  # the hand's connection is closed under it
+        sim.start()
+        closed = hand.command("close", 0.02)  # the first command after the restart
+        assert closed["action"] == "close" and closed["width"] < 0.03, closed
+        assert _hand_connects(sim) == 1
+    finally:
+        hand.close()
+
+
+def test_a_reset_renews_the_hand_s_connection(sim: FrankaSim, pf, tmp_path: Path) -> None:
+    """A robot that restarted may drop the hand's connection without closing it (a power cycle):
+    the arm's reset connects the hand anew before its next command, not in the middle of one."""
+    rt = CellRuntime(load_cell(write_cell(tmp_path, sim.host)), clock_mode="realtime")
+    hand = None
+    try:
+        rt.start()
+        hand = rt.gripper("franka")
+        assert hand.command("open")["action"] == "open"
+        before = _hand_connects(sim)
+        drv = rt.drivers["franka"]
+        drv.inject_fault("drill")
+        drv.reset()
+        assert drv.fault is None
+        assert _hand_connects(sim) == before  # nothing sent yet
+        assert hand.command("close", 0.02)["action"] == "close"
+        assert _hand_connects(sim) == before + 1
+        assert hand.command("open")["action"] == "open"
+        assert _hand_connects(sim) == before + 1  # once
+    finally:
+        if hand is not None:
+            hand.close()
+        rt.stop()
 
 
 def test_connecting_and_resetting_leave_the_caller_s_scheduling_alone(sim: FrankaSim, pf) -> None:

@@ -122,6 +122,22 @@ def test_a_close_on_nothing_holds_nothing(daemon: Daemon) -> None:
         assert daemon.state()["gripper"]["grasped"] is False
 
 
+# (before the restart test below: on a hand that a restart broke, this test's first open would
+# fail instead of the command after the reset it checks)
+def test_after_a_restart_and_a_reset_the_hand_answers_at_once(daemon: Daemon, sim: FrankaSim) -> None:
+    daemon.post(f"/robots/{ROBOT}/gripper", {"action": "open"})
+    sim.kill()
+    deadline = time.monotonic() + 30
+    while daemon.state()["fault"] is None:  # the arm's loop notices the lost robot
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    sim.start()
+    assert daemon.post(f"/robots/{ROBOT}/reset")["fault"] is None
+    closed = daemon.post(f"/robots/{ROBOT}/gripper", {"action": "close", "width": 0.02})
+    assert closed["action"] == "close" and closed["width"] < 0.03, closed
+    assert daemon.state()["gripper"]["width"] == closed["width"]
+
+
 def test_killed_simulator_faults_the_robot_and_reset_recovers(daemon: Daemon, sim: FrankaSim) -> None:
     pose0 = daemon.state()["pose"]
     target = [pose0[0], pose0[1] + 0.1, *pose0[2:]]

@@ -32,7 +32,9 @@ construction (the planner's QP), so the driver neither clips nor filters them.
 Measured q, dq, robot mode and ``control_command_success_rate`` are published after every cycle.
 Any libfranka exception (``ControlException`` with the reflex's errors, ``NetworkException``, a
 lost connection) ends the loop and faults the driver with libfranka's message; :meth:`reset`
-reconnects, runs ``automatic_error_recovery`` and starts a new loop holding the measured pose.
+reconnects, runs ``automatic_error_recovery`` and starts a new loop holding the measured pose. It
+renews the robot's hand's connection too (``hand``, set by the family): what made the arm fault may
+have dropped the hand's connection as well, and the hand reconnects before its next command.
 """
 
 from __future__ import annotations
@@ -213,6 +215,7 @@ class LibfrankaDriver(Driver):
         self.stops = 0  # stops planned after a stall
         self.dropped_in_stop = 0  # references that arrived while a stop ran (discarded)
         self.connects = 0
+        self.hand: Any = None  # the robot's FrankaHand, renewed by reset (set by the family)
         self._connect()
 
     # -- connection -----------------------------------------------------------------------------
@@ -426,11 +429,14 @@ class LibfrankaDriver(Driver):
         self._thread = None
 
     def reset(self) -> None:
-        """Reconnect, run libfranka's ``automatic_error_recovery`` and hold the measured pose.
+        """Reconnect, run libfranka's ``automatic_error_recovery`` and hold the measured pose; the
+        hand (if any) connects anew before its next command.
 
         Raises:
             DriverError: the arm is unreachable or the recovery failed (the driver stays faulted).
         """
+        if self.hand is not None:
+            self.hand.renew()
         self._join(2.0)
         self._robot = None
         try:

@@ -88,6 +88,7 @@ class LibfrankaGroup(DriverGroup):
 
         hand = FrankaHand(robot, robot.driver.options["host"], self.pf)
         self._grippers.append(hand)
+        self.drivers[robot.id].hand = hand  # type: ignore[attr-defined]
         return hand
 
     def start(self) -> None:

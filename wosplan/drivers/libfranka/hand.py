@@ -15,6 +15,12 @@ GIL while they wait for the hand, so a hand that stops answering would freeze ev
 daemon (dispatchers included), and no thread could time it out. The parent waits on a pipe instead
 and, on a timeout or :meth:`close`, stops that process by its pid; the next command starts a new one.
 
+A command is never sent twice: after a network error the hand may have moved, so the error is the
+answer. The connection is renewed *before* a command is sent instead, when the hand closed it (a
+restarted robot or franka-sim: the hand sends nothing unasked, so an idle connection with something
+to read is closed) or when the arm's reset asked for it (:meth:`renew`: a robot that lost power
+drops the connection without closing it).
+
 After a failed command the state is what is known: the hand's own width and grasp flag, re-read when
 it still answers (a command it refused), else the last width and no object held.
 """
@@ -22,12 +28,15 @@ it still answers (a command it refused), else the last width and no object held.
 from __future__ import annotations
 
 import multiprocessing
+import os
+import socket
 import threading
 import time
 from typing import Any
 
 from wosplan.config.schema import RobotConfig
 from wosplan.drivers.gripper import SimGripper
+from wosplan.drivers.libfranka.simulator import GRIPPER_PORT
 from wosplan.errors import DriverError, NoGripperError
 
 __all__ = ["EMPTY_WIDTH", "EPSILON", "FrankaHand"]
@@ -42,16 +51,65 @@ CONNECT_TIMEOUT = 60.0
 _POLL = 0.05  # [s] how often a waiting command looks whether the hand was closed
 
 
+def _link() -> int | None:
+    """The descriptor of libfranka's TCP connection to the hand in this process (its only one to
+    the gripper port), or None where ``/proc`` does not list it."""
+    try:
+        fds = [int(n) for n in os.listdir("/proc/self/fd")]
+    except OSError:
+        return None
+    for fd in fds:
+        try:
+            s = socket.socket(fileno=fd)
+        except OSError:  # not a socket, or the listing's own descriptor
+            continue
+        try:
+            tcp = s.type == socket.SOCK_STREAM and s.family in (socket.AF_INET, socket.AF_INET6)
+            if tcp and s.getpeername()[1] == GRIPPER_PORT:
+                return fd
+        except OSError:
+            pass
+        finally:
+            s.detach()  # libfranka's descriptor stays open
+    return None
+
+
+def _open(fd: int | None) -> bool:
+    """Whether the idle connection ``fd`` is still open (True when it is unknown): the hand sends
+    nothing unasked, so anything to read (an end of file, a reset, stray bytes) means it is not."""
+    if fd is None:
+        return True
+    s = socket.socket(fileno=fd)
+    try:
+        s.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        s.detach()
+    return False
+
+
 def _serve(conn: Any, host: str) -> None:
     """The hand's process: one ``pylibfranka.Gripper``, one command at a time from ``conn``.
 
-    The answer is ``("ok", (grasped, width))`` or ``("error", (message, known))``, ``known`` the
-    hand's ``(is_grasped, width)`` re-read after the failure, or None when it does not answer.
+    A command is ``(op, args, renew)``; the connection is made anew before it is sent when
+    ``renew`` is set or the hand closed it. The answer is ``("ok", (grasped, width))`` or
+    ``("error", (message, known))``, ``known`` the hand's ``(is_grasped, width)`` re-read after the
+    failure, or None when it does not answer.
     """
     hand: Any = None
+    link: int | None = None
+
+    def connect() -> None:
+        nonlocal hand, link
+        hand = link = None  # the old connection closes first: franka-sim serves one at a time
+        hand = pylibfranka.Gripper(host)
+        link = _link()
 
     def known() -> tuple[bool, float] | None:
-        if hand is None:
+        if hand is None or not _open(link):
             return None
         try:
             st = hand.read_once()
@@ -62,17 +120,19 @@ def _serve(conn: Any, host: str) -> None:
     try:
         import pylibfranka
 
-        hand = pylibfranka.Gripper(host)
+        connect()
         conn.send(("ok", (False, float(hand.read_once().width))))
     except Exception as exc:
         conn.send(("error", (f"{type(exc).__name__}: {exc}", None)))
         return
     while True:
         try:
-            op, args = conn.recv()
+            op, args, renew = conn.recv()
         except (EOFError, OSError):
             return
         try:
+            if renew or not _open(link):  # nothing was sent on the old connection
+                connect()
             grasped = bool(hand.grasp(*args)) if op == "grasp" else (hand.move(*args) and False)
             conn.send(("ok", (grasped, float(hand.read_once().width))))
         except Exception as exc:
@@ -98,6 +158,9 @@ class FrankaHand:
         self.pf = pf
         self._lock = threading.Lock()  # one command at a time on the connection
         self._closed = False
+        # renewals asked for (by the arm's reset) and the last one a command carried; a count, so a
+        # renewal asked for while a command is being sent is not lost
+        self._renewals = self._renewed = 0
         self._grasped = False
         self._moving = False
         self._proc: Any = None
@@ -192,8 +255,10 @@ class FrankaHand:
             if action == "open":
                 self._grasped = False
             try:
+                renewals = self._renewals
                 if self._conn is None:
                     self._connect()
+                    self._renewed = renewals
                 if action == "open":
                     msg = ("move", (w, self.gc.speed))
                 else:
@@ -201,7 +266,8 @@ class FrankaHand:
                     outer = self.gc.width_max if to_min else EPSILON
                     msg = ("grasp", (w, self.gc.speed, f, EPSILON, outer))
                 try:
-                    self._conn.send(msg)
+                    self._conn.send((*msg, renewals != self._renewed))
+                    self._renewed = renewals
                 except OSError as exc:
                     self._drop()
                     self._failed(None)
@@ -219,6 +285,11 @@ class FrankaHand:
 
     def state(self) -> dict[str, Any]:
         return {"width": self._width, "grasped": self._grasped, "moving": self._moving}
+
+    def renew(self) -> None:
+        """Connect to the hand anew before its next command, never during a running one (the arm's
+        reset calls it)."""
+        self._renewals += 1
 
     def close(self) -> None:
         """Refuse new commands, end a waiting one with a DriverError and stop the hand's process."""
