@@ -145,9 +145,11 @@ def test_a_stop_does_not_wait_for_the_long_plan_before_it():
         assert r.status_code == 200, r.text
 
 
-def test_a_stop_overtakes_a_full_request_window():
+@pytest.mark.parametrize("typ", ["stop", "st\\u006fp"], ids=["plain", "escaped"])
+def test_a_stop_overtakes_a_full_request_window(typ):
     """64 moves outstanding fill the connection's window (the first a plan of seconds): a stop
-    frame behind them still overtakes them at once, rather than waiting for the first reply."""
+    frame behind them still overtakes them at once, rather than waiting for the first reply, also
+    one that spells its type with a JSON escape."""
     with running_server(max_waypoints=3000) as server:
         q = server.state("fr3")["q_ref"]
         long = [{"q": [q[0] + math.sin(k / 15.0), *q[1:]], "duration": 0.01} for k in range(1, 3001)]
@@ -158,10 +160,10 @@ def test_a_stop_overtakes_a_full_request_window():
                 ws.send(json.dumps({"id": k, "robot_id": "fr3", "type": "rt-move-joint", "payload": payload}))
             time.sleep(0.3)  # (the first plan has started; the others wait behind it)
             t0 = time.monotonic()
-            ws.send(json.dumps({"id": "stop", "robot_id": "fr3", "type": "stop"}))
+            ws.send(f'{{"id": "last", "robot_id": "fr3", "type": "{typ}"}}')
             replies = [json.loads(ws.recv(timeout=30)) for _ in range(MAX_IN_FLIGHT + 1)]
             waited = time.monotonic() - t0
-        assert [r["id"] for r in replies] == [*range(MAX_IN_FLIGHT), "stop"]
+        assert [r["id"] for r in replies] == [*range(MAX_IN_FLIGHT), "last"]
         assert all(r["error"]["code"] == "cancelled" for r in replies[:-1]), replies[0]
         assert replies[0]["error"]["details"]["stage"] == "planning" and replies[-1]["ok"]
         assert waited < 1.5, waited  # the first plan alone takes over 2 s

@@ -310,8 +310,9 @@ class Connection:
 
     def _is_stop(self, text: str) -> bool:
         """Whether a frame is a valid stop for one robot, within the size cap (the substring test
-        first, then the type, then the whole check: a window full of large moves is parsed once)."""
-        if '"stop"' not in text or _oversize(text, self.daemon.max_body_bytes):
+        first, then the type, then the whole check: a window full of large moves is parsed once).
+        A frame with a JSON escape may spell its type with one (``"st\\u006fp"``): it is parsed."""
+        if ('"stop"' not in text and "\\u" not in text) or _oversize(text, self.daemon.max_body_bytes):
             return False
         try:
             parsed = self._parse(text, [None, None, "invalid"], only="stop")
