@@ -288,6 +288,23 @@ def test_a_command_the_hand_refused_leaves_the_hand_s_own_state(holding: FrankaS
         hand.close()
 
 
+def test_a_hand_that_connects_to_fingers_holding_an_object_says_so(holding: FrankaSim, pf) -> None:
+    """A daemon restarted while the hand holds an object reports it held from its first state."""
+    cfg = load_robot(ROBOT_FILE)
+    first = FrankaHand(cfg, holding.host, pf)
+    try:
+        closed = first.command("close")
+        assert closed["grasped"] is True, closed
+    finally:
+        first.close()
+    again = FrankaHand(cfg, holding.host, pf)
+    try:
+        assert again.state() == {"width": closed["width"], "grasped": True, "moving": False}
+        assert again.command("open")["grasped"] is False
+    finally:
+        again.close()
+
+
 def test_a_close_the_hand_did_not_answer_holds_nothing_known(holding: FrankaSim, pf) -> None:
     hand = FrankaHand(load_robot(ROBOT_FILE), holding.host, pf)
     try:

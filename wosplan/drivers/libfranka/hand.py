@@ -121,7 +121,8 @@ def _serve(conn: Any, host: str) -> None:
         import pylibfranka
 
         connect()
-        conn.send(("ok", (False, float(hand.read_once().width))))
+        st = hand.read_once()  # (what the hand holds already: a daemon restarted mid-grasp)
+        conn.send(("ok", (bool(st.is_grasped), float(st.width))))
     except Exception as exc:
         conn.send(("error", (f"{type(exc).__name__}: {exc}", None)))
         return
@@ -178,7 +179,7 @@ class FrankaHand:
         child.close()
         self._conn = parent
         try:
-            self._width = self._answer("connect", CONNECT_TIMEOUT)[1]
+            grasped, self._width = self._answer("connect", CONNECT_TIMEOUT)
         except DriverError as exc:
             raise DriverError(
                 f"robot {self.robot_id!r}: cannot reach the Franka Hand at driver.host {self.host!r}: "
@@ -187,6 +188,7 @@ class FrankaHand:
                 field="host",
                 value=self.host,
             ) from exc
+        self._grasped = self._held(grasped, self._width)
 
     def _drop(self) -> None:
         """Stop the hand's process by its pid (a hung call cannot be interrupted otherwise)."""
