@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import contextlib
+import json
 import math
 import os
 import socket
@@ -99,6 +101,50 @@ def running_server(
             time.sleep(0.05)
             stray = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
             assert not stray, f"threads left behind: {stray}"
+
+
+# -- a cell without robots: for a Daemon and Connection on a test's own event loop -----------------------
+class FakeRobot:
+    """A robot whose ``state()`` counts its calls (``n``, one per state snapshot) in its time."""
+
+    def __init__(self, rid: str) -> None:
+        self.id = rid
+        self.n = 0
+
+    def state(self) -> dict[str, Any]:
+        self.n += 1
+        return {"time": self.n * 0.01, "q": [0.0] * 6}
+
+
+class FakeCell:
+    """What a :class:`~wosplan.server.daemon.Daemon` needs of a cell: ``robots`` and ``robot()``."""
+
+    def __init__(self, robots: tuple[str, ...] = ("a", "b", "c")) -> None:
+        self.robots = {r: FakeRobot(r) for r in robots}
+
+    def robot(self, rid: str) -> FakeRobot:
+        return self.robots[rid]
+
+
+class ScriptedSocket:
+    """The ASGI WebSocket of a :class:`~wosplan.server.ws.Connection` on a test's own event loop:
+    its client sends ``frames`` (dicts as JSON; more through ``inbox``) and reads ``reads`` frames,
+    whose texts are ``sent``; a send beyond them waits, as on a socket the client does not read."""
+
+    def __init__(self, frames: list[Any] = (), reads: int = 1) -> None:  # type: ignore[assignment]
+        self.inbox: asyncio.Queue[str] = asyncio.Queue()
+        for f in frames:
+            self.inbox.put_nowait(f if isinstance(f, str) else json.dumps(f))
+        self.reads = reads
+        self.sent: list[str] = []
+
+    async def receive(self) -> dict[str, Any]:
+        return {"type": "websocket.receive", "text": await self.inbox.get()}
+
+    async def send(self, message: dict[str, Any]) -> None:
+        if len(self.sent) >= self.reads:
+            await asyncio.sleep(3600)
+        self.sent.append(message["text"])
 
 
 # -- trace checks ------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import socket
 import time
 
 import pytest
-from server_util import raw_ws, running_server
+from server_util import FakeCell, ScriptedSocket, raw_ws, running_server
 from websockets.sync.client import connect
 
 from wosplan.bench._common import parse_metrics
@@ -289,59 +289,22 @@ def test_a_client_that_never_reads_does_not_slow_others():
         slow.close()
 
 
-class _FakeRobot:
-    def __init__(self, rid: str) -> None:
-        self.id = rid
-        self.n = 0
-
-    def state(self) -> dict:
-        self.n += 1
-        return {"time": self.n * 0.01, "q": [0.0] * 6}
-
-
-class _FakeCell:
-    def __init__(self) -> None:
-        self.robots = {r: _FakeRobot(r) for r in ("a", "b", "c")}
-
-    def robot(self, rid: str) -> _FakeRobot:
-        return self.robots[rid]
-
-
-class _StuckSocket:
-    """A WebSocket whose client subscribes and then never reads: every send after the first blocks."""
-
-    def __init__(self) -> None:
-        self.sent: list[str] = []
-        self._frames = [
-            json.dumps({"id": 1, "type": "subscribe", "payload": {"topic": "state", "rate_hz": 500}})
-        ]
-
-    async def receive(self) -> dict:
-        if self._frames:
-            return {"type": "websocket.receive", "text": self._frames.pop()}
-        await asyncio.sleep(3600)
-        return {"type": "websocket.disconnect"}
-
-    async def send(self, message: dict) -> None:
-        self.sent.append(message["text"])
-        if len(self.sent) > 1:
-            await asyncio.sleep(3600)
-
-
 def test_a_stuck_client_costs_bounded_memory():
     from wosplan.server.app import Daemon
     from wosplan.server.ws import Connection
 
     async def go():
-        daemon = Daemon(_FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
-        conn = Connection(_StuckSocket(), daemon)  # type: ignore[arg-type]
+        daemon = Daemon(FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
+        subscribe = {"id": 1, "type": "subscribe", "payload": {"topic": "state", "rate_hz": 500}}
+        conn = Connection(ScriptedSocket([subscribe], reads=1), daemon)  # type: ignore[arg-type]
         task = asyncio.create_task(conn.run())
         await asyncio.sleep(0.5)
         assert conn.ws.sent and json.loads(conn.ws.sent[0])["ok"]  # the reply went out first
         assert len(conn.outbox) <= 3  # one (the newest) state frame per robot, whatever the rate
         assert daemon.counters.ws_state_coalesced > 50
-        newest = json.loads(conn.outbox.state["a"])["data"]["time"]
-        assert abs(newest - daemon.cell.robots["a"].n * 0.01) < 0.03
+        # what the writer sends next is the newest state
+        frames = {f["robot_id"]: f for f in (json.loads(conn.outbox.take()) for _ in range(len(conn.outbox)))}
+        assert abs(frames["a"]["data"]["time"] - daemon.cell.robots["a"].n * 0.01) < 0.03
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         daemon.close()
@@ -359,7 +322,7 @@ def test_motion_events_wake_the_loop_once_per_burst_and_never_from_a_request() -
         def call_soon_threadsafe(self, *args) -> None:
             self.calls.append(args)
 
-    daemon = Daemon(_FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
+    daemon = Daemon(FakeCell(), token=None, max_body_bytes=1000, max_rate_hz=500)  # type: ignore[arg-type]
     loop = _Loop()
     daemon.loop = loop  # type: ignore[assignment]
     daemon.on_motion_threadsafe("a", {"id": "a-1", "status": "active"})

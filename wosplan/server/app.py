@@ -29,7 +29,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from wosplan.errors import ClockModeError, UnknownMotionError
 from wosplan.server import ws as ws_module
 from wosplan.server.auth import AuthMiddleware
-from wosplan.server.config import MAX_WS_CONNECTIONS
+from wosplan.server.config import MAX_STATE_FRAMES, MAX_WS_CONNECTIONS
 from wosplan.server.daemon import Daemon, dumps, json_response
 from wosplan.server.docs import install_docs
 from wosplan.server.errors import (
@@ -188,6 +188,7 @@ def create_app(
     max_rate_hz: float = 500.0,
     max_ws_connections: int = MAX_WS_CONNECTIONS,
     allow_origins: Iterable[str] = (),
+    max_state_frames: float = MAX_STATE_FRAMES,
 ) -> FastAPI:
     """Build the daemon's ASGI app around ``cell_service``.
 
@@ -197,6 +198,8 @@ def create_app(
             starts the cell at start-up (``start_paused`` for a lockstep cell) and stops it at
             shutdown. max_rate_hz: largest ``state`` subscription rate [Hz]. max_ws_connections:
             WebSockets open at once; a handshake beyond them is refused (``too_many_connections``).
+            max_state_frames: state frames per second all WebSocket ``state`` subscriptions together
+            may ask for; a subscribe beyond it is refused (``invalid_request``).
         allow_origins: web origins (``http://host:port``) whose pages may send requests besides the
             daemon's own (:mod:`wosplan.server.origin`).
     """
@@ -206,6 +209,7 @@ def create_app(
         max_body_bytes=max_body_bytes,
         max_rate_hz=max_rate_hz,
         max_ws_connections=max_ws_connections,
+        max_state_frames=max_state_frames,
     )
 
     @asynccontextmanager

@@ -9,10 +9,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from wosplan.server.timeouts import REQUEST_TIMEOUT_S
 
-__all__ = ["MAX_WS_CONNECTIONS", "ServerSettings"]
+__all__ = ["MAX_STATE_FRAMES", "MAX_WS_CONNECTIONS", "ServerSettings"]
 
 #: WebSockets open at once unless ``--max-ws-connections`` says otherwise.
 MAX_WS_CONNECTIONS = 256
+#: State frames per second all WebSocket ``state`` subscriptions together may ask for, unless
+#: ``WOSPLAN_MAX_STATE_FRAMES`` says otherwise (:mod:`wosplan.server.ws`).
+MAX_STATE_FRAMES = 5_000
 
 
 class ServerSettings(BaseSettings):
@@ -22,7 +25,9 @@ class ServerSettings(BaseSettings):
     (``--cell``, env ``WOSPLAN_CELL``; none: the embedded default cell). token: the bearer token
     (env ``WOSPLAN_TOKEN``); without one the daemon binds to loopback only. max_body_bytes: HTTP
     body and WebSocket frame cap [bytes]. max_waypoints: waypoints per request. max_ws_connections:
-    WebSockets open at once (a handshake beyond it is refused). request_timeout: seconds a
+    WebSockets open at once (a handshake beyond it is refused). max_state_frames: state frames per
+    second all WebSocket ``state`` subscriptions together may ask for (env
+    ``WOSPLAN_MAX_STATE_FRAMES``; a subscribe beyond it is refused). request_timeout: seconds a
     connection has to send a whole HTTP request, from its start and after each answer; one that
     has not is closed (:mod:`wosplan.server.timeouts`). allow_origins: web origins
     (``http://host:port``) whose browser pages may send requests, besides the daemon's own pages
@@ -60,6 +65,7 @@ class ServerSettings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, gt=0)
     max_waypoints: int = Field(10_000, gt=0)
     max_ws_connections: int = Field(MAX_WS_CONNECTIONS, gt=0)
+    max_state_frames: float = Field(MAX_STATE_FRAMES, gt=0, allow_inf_nan=False)
     request_timeout: float = Field(REQUEST_TIMEOUT_S, gt=0, le=3600)
     allow_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"

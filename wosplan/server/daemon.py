@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -21,7 +21,7 @@ from starlette.responses import Response
 
 from wosplan.errors import ClockModeError, NoGripperError, ValidationError
 from wosplan.runtime.heap import GcPauses
-from wosplan.server.config import MAX_WS_CONNECTIONS
+from wosplan.server.config import MAX_STATE_FRAMES, MAX_WS_CONNECTIONS
 from wosplan.server.errors import JSON_TYPE
 from wosplan.server.metrics import ServerCounters
 from wosplan.server.wire import move_answer
@@ -29,7 +29,7 @@ from wosplan.service.cell import CellService
 from wosplan.service.robot import RobotService
 from wosplan.service.worker import WorkerThread
 
-__all__ = ["Daemon", "dumps", "json_response"]
+__all__ = ["Daemon", "StateTimers", "dumps", "json_response"]
 
 access_log = logging.getLogger("wosplan.access")
 log = logging.getLogger("wosplan.server.daemon")
@@ -55,13 +55,84 @@ def json_response(obj: Any, status: int = 200) -> Response:
     return Response(dumps(obj), status_code=status, media_type=JSON_TYPE)
 
 
+class _Timer:
+    """One rate's timer of :class:`StateTimers`: a callback rescheduled on the loop's clock."""
+
+    __slots__ = ("deadline", "due", "handle", "loop", "period")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, rate_hz: float) -> None:
+        self.loop = loop
+        self.period = 1.0 / rate_hz
+        self.due: dict[Hashable, Callable[[], None]] = {}
+        self.deadline = loop.time() + self.period
+        self.handle = loop.call_at(self.deadline, self.tick)
+
+    def first(self, key: Hashable) -> None:
+        fn = self.due.get(key)
+        if fn is not None:
+            fn()
+
+    def tick(self) -> None:
+        for fn in list(self.due.values()):
+            try:
+                fn()
+            except Exception:  # one subscriber's failure must not stop the others' frames
+                log.exception("a state subscriber failed")
+        self.deadline += self.period
+        now = self.loop.time()
+        if self.deadline < now - self.period:  # fell behind (loop busy): skip, do not burst
+            self.deadline = now
+        self.handle = self.loop.call_at(self.deadline, self.tick)
+
+
+class StateTimers:
+    """The clock of every ``state`` subscription of the daemon (event loop only): one timer per
+    rate, each of whose periods calls every callback subscribed at that rate, in one loop
+    wake-up (a callback only marks a frame due: the connection's writer builds it when it can
+    send it). So a subscription costs one call per period, not a task and a timer of its own.
+
+    Each callback stands for one frame per period (a plain subscription's robot, or a batch):
+    :meth:`frames_hz` is what they all ask for, the figure the daemon's budget bounds.
+    """
+
+    def __init__(self) -> None:
+        self._timers: dict[float, _Timer] = {}
+
+    def add(self, rate_hz: float, key: Hashable, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` soon and then every period of ``rate_hz`` until :meth:`remove`."""
+        timer = self._timers.get(rate_hz)
+        if timer is None:
+            timer = self._timers[rate_hz] = _Timer(asyncio.get_running_loop(), rate_hz)
+        timer.due[key] = fn
+        # the first frame at once, not up to a period later; after what the loop has queued (the
+        # subscribe's reply, on a robot's lane), and only while still subscribed
+        timer.loop.call_soon(timer.first, key)
+
+    def remove(self, rate_hz: float, key: Hashable) -> None:
+        timer = self._timers.get(rate_hz)
+        if timer is None or timer.due.pop(key, None) is None or timer.due:
+            return
+        timer.handle.cancel()
+        del self._timers[rate_hz]
+
+    def frames_hz(self) -> float:
+        """State frames per second all subscriptions ask for [1/s]."""
+        return sum(rate * len(timer.due) for rate, timer in self._timers.items())
+
+    def __len__(self) -> int:
+        """Timers running (one per rate in use)."""
+        return len(self._timers)
+
+
 class Daemon:
     """The server's state around one :class:`CellService` (shared by HTTP routes and WebSockets).
 
     Attributes:
         cell: the cell service. token: bearer token or None. max_body_bytes: body/frame cap [bytes].
-        max_ws_connections: WebSockets open at once. counters: request and WebSocket counters.
-        loop: the event loop (set in the lifespan).
+        max_ws_connections: WebSockets open at once. max_state_frames: the budget of state frames
+        per second that all WebSocket ``state`` subscriptions together may ask for [1/s].
+        state_timers: their clock. counters: request and WebSocket counters. loop: the event loop
+        (set in the lifespan).
     """
 
     def __init__(
@@ -72,6 +143,7 @@ class Daemon:
         max_body_bytes: int,
         max_rate_hz: float,
         max_ws_connections: int = MAX_WS_CONNECTIONS,
+        max_state_frames: float = MAX_STATE_FRAMES,
     ) -> None:
         self.cell = cell
         self.token = token
@@ -79,6 +151,8 @@ class Daemon:
         self.max_body_bytes = int(max_body_bytes)
         self.max_rate_hz = float(max_rate_hz)
         self.max_ws_connections = int(max_ws_connections)
+        self.max_state_frames = float(max_state_frames)
+        self.state_timers = StateTimers()
         self.counters = ServerCounters()
         self.gc_pauses = GcPauses()  # timing while the app's lifespan runs
         self.loop: asyncio.AbstractEventLoop | None = None

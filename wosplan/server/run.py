@@ -353,6 +353,7 @@ def _serve(
             token=settings.token,
             max_body_bytes=settings.max_body_bytes,
             max_ws_connections=settings.max_ws_connections,
+            max_state_frames=settings.max_state_frames,
             allow_origins=settings.allow_origins,
             owns_cell=True,
             start_paused=settings.clock == "lockstep",

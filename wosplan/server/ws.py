@@ -16,10 +16,18 @@ Per connection:
   are kept up to :data:`MOTION_QUEUE` (oldest dropped and counted), ``state`` frames coalesce to the
   newest per robot, so a slow client costs a bounded amount of memory and never slows the
   dispatcher or other clients;
-* one **pusher task** per ``state`` subscription, at its rate on the wall clock; a *batched*
-  subscription (``"batch": true``) has one for all its robots, and each of its periods sends one
-  ``batch`` frame: the motion events queued since the last one, then every robot's state (a page
-  then gets a few frames a second instead of one per robot per period and one per event).
+* ``state`` subscriptions on the daemon's :class:`~wosplan.server.daemon.StateTimers`: one timer
+  per rate for all of them, whose period only marks each subscribed robot's frame **due** in its
+  connection's outbox; the writer builds the frame when it takes it, so it is the newest state,
+  and a client that does not read costs one dictionary look-up per period (counted as coalesced),
+  no frame. A *batched* subscription (``"batch": true``) is one entry for all its robots, and each
+  of its periods sends one ``batch`` frame: the motion events queued since the last one, then
+  every robot's state (a page then gets a few frames a second instead of one per robot per period
+  and one per event);
+* a **budget**: all subscriptions of the daemon together may ask for ``max_state_frames`` state
+  frames a second (a plain subscription ``rate_hz`` per robot, a batch ``rate_hz``); a subscribe
+  beyond it is refused ``invalid_request`` and changes nothing, so clients, whether they read or
+  not, cannot take the event loop (and with it the GIL) from the dispatchers.
 
 Auth: with a token, a handshake without ``Authorization: Bearer T`` or ``?token=T`` is refused
 before the upgrade with HTTP 401 and the contract's error body. Nothing about the robots is
@@ -87,8 +95,9 @@ class Outbox:
         self.replies: deque[bytes] = deque()
         self.motion: deque[bytes] = deque()
         self.motion_cap = motion_cap
-        self.state: dict[str, bytes] = {}
-        self.batch: list[bytes] | None = None  # the state frames of the next batch
+        self.state: dict[str, bytes | Callable[[], bytes]] = {}  # due: the frame or its builder
+        self.batch: list[bytes] | Callable[[], list[bytes]] | None = None  # the next batch's states
+        self._batch_size = 0  # the state frames of the unsent batch
         self.batching = False
         self.coalesced = 0
         self.dropped = 0
@@ -107,20 +116,29 @@ class Outbox:
         if not self.batching:  # else it goes with the next batch: no writer wake-up per event
             self._wake.set()
 
-    def put_state(self, robot_id: str, frame: bytes) -> None:
-        if self.state.pop(robot_id, None) is not None:
+    def put_state(self, robot_id: str, frame: bytes | Callable[[], bytes]) -> None:
+        """The robot's state frame is due: ``frame``, or what ``frame()`` builds when the writer
+        takes it (then a frame that is never sent is never built). An unsent one is replaced and
+        counted as coalesced; it keeps its place."""
+        if robot_id in self.state:
             self.coalesced += 1
             self.counters.ws_state_coalesced += 1
+            self.state[robot_id] = frame
+            return  # (the writer is not waiting: it has this robot's frame to take)
         self.state[robot_id] = frame
         self._wake.set()
 
-    def put_batch(self, states: list[bytes]) -> None:
-        """One period of a batched subscription: these state frames and the queued motion events."""
-        if self.batch is not None:
-            self.coalesced += len(self.batch)
-            self.counters.ws_state_coalesced += len(self.batch)
+    def put_batch(self, states: list[bytes] | Callable[[], list[bytes]], size: int | None = None) -> None:
+        """One period of a batched subscription: these state frames (or what ``states()`` returns
+        when the writer takes the batch; ``size`` of them) and the queued motion events."""
+        unsent = self.batch is not None
+        if unsent:
+            self.coalesced += self._batch_size
+            self.counters.ws_state_coalesced += self._batch_size
         self.batch = states
-        self._wake.set()
+        self._batch_size = len(states) if size is None else size  # type: ignore[arg-type]
+        if not unsent:
+            self._wake.set()
 
     def set_batching(self, on: bool) -> None:
         self.batching = on
@@ -141,15 +159,16 @@ class Outbox:
         if self.replies:
             return self.replies.popleft(), True
         if self.batch is not None:
-            frames = [*self.motion, *self.batch]
+            batch, self.batch = self.batch, None
+            states = batch() if callable(batch) else batch  # (a builder may queue motion events first)
+            frames = [*self.motion, *states]
             self.motion.clear()
-            self.batch = None
             return b'{"topic":"batch","frames":[' + b",".join(frames) + b"]}", False
         if self.motion and not self.batching:
             return self.motion.popleft(), False
         if self.state:
-            robot_id = next(iter(self.state))
-            return self.state.pop(robot_id), False
+            frame = self.state.pop(next(iter(self.state)))
+            return (frame() if callable(frame) else frame), False
         return None
 
     async def get(self) -> bytes:
@@ -172,7 +191,7 @@ def _oversize(text: str, cap: int) -> bool:
 
 
 class Connection:
-    """One WebSocket client: receive loop, lanes, outbox, writer and state pushers."""
+    """One WebSocket client: receive loop, lanes, outbox, writer and state subscriptions."""
 
     def __init__(self, ws: WebSocket, daemon: Daemon) -> None:
         self.ws = ws
@@ -183,12 +202,12 @@ class Connection:
         self.unslotted = 0  # a stop taken beyond the full window (at most one; _receive_loop)
         self.lanes: dict[str, asyncio.Task[None]] = {}
         self.tasks: set[asyncio.Task[Any]] = set()
-        self.pushers: dict[str, asyncio.Task[None]] = {}
+        self.plain: dict[str, float] = {}  # the robots of plain state subscriptions: their rate
         self.motion_robots: set[str] = set()
         self.batch_robots: list[str] = []  # of the batched state subscription, in the cell's order
-        self.batch_pusher: asyncio.Task[None] | None = None
         self.batch_rate = 0.0
         self._prefixes: dict[str, bytes] = {}
+        self._due: dict[str, Callable[[], None]] = {}  # per robot: marks its state frame due
 
     # -- lifecycle ---------------------------------------------------------------------------
     async def run(self) -> None:
@@ -204,11 +223,9 @@ class Connection:
                     raise
         finally:
             self.daemon.motion_listeners.discard(self._on_motion)
-            self.daemon.motion_lazy.discard(self._on_motion)
-            if self.batch_pusher is not None:
-                self.pushers["*batch"] = self.batch_pusher  # cancelled and awaited with the others
-            for task in [*self.pushers.values(), writer]:
-                task.cancel()
+            self._stop_state(list(self.plain))
+            self._batch(set(), 0.0)
+            writer.cancel()
             try:
                 # The requests already started run on their robot's thread whether or not anyone
                 # reads the reply; wait for them so each outcome is counted and logged, and cancel
@@ -218,7 +235,7 @@ class Connection:
             finally:
                 for task in self.tasks:
                     task.cancel()
-                await asyncio.gather(*self.pushers.values(), *self.tasks, writer, return_exceptions=True)
+                await asyncio.gather(*self.tasks, writer, return_exceptions=True)
 
     async def _writer(self) -> None:
         send = self.ws.send
@@ -462,12 +479,14 @@ class Connection:
                         field="rate_hz",
                     )
                 rate = min(float(body.rate_hz), self.daemon.max_rate_hz)
+                self._within_budget(robot_ids, rate, bool(body.batch))
                 self._stop_state(robot_ids)
                 if body.batch:
                     self._batch(set(self.batch_robots) | set(robot_ids), rate)
                     return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate, "batch": True}
                 for rid in robot_ids:
-                    self.pushers[rid] = asyncio.create_task(self._push_state(rid, rate))
+                    self.plain[rid] = rate
+                    self.daemon.state_timers.add(rate, (self, rid), self._marker(rid))
                 return {"topic": "state", "robot_ids": robot_ids, "rate_hz": rate}
             self.motion_robots.update(robot_ids)
             # listed only while subscribed: with no listener the daemon does not wake the loop
@@ -481,12 +500,41 @@ class Connection:
                 self.daemon.motion_listeners.discard(self._on_motion)
         return {"topic": body.topic, "robot_ids": robot_ids, "subscribed": False}
 
+    def _within_budget(self, robot_ids: list[str], rate: float, batch: bool) -> None:
+        """Refuse a state subscribe that would take the daemon's state frames per second beyond
+        ``max_state_frames`` (one that asks for no more than this connection has always passes)."""
+        names = set(robot_ids)
+        now = sum(self.plain.values()) + (self.batch_rate if self.batch_robots else 0.0)
+        after = sum(r for rid, r in self.plain.items() if rid not in names)
+        if batch:
+            after += rate
+        else:
+            after += rate * len(names) + (self.batch_rate if set(self.batch_robots) - names else 0.0)
+        extra = after - now
+        budget = self.daemon.max_state_frames
+        in_use = self.daemon.state_timers.frames_hz()
+        if extra <= 0 or in_use + extra <= budget * (1 + 1e-9):
+            return
+        how = "a lower rate_hz"
+        if not batch:
+            how += ', fewer robots, or "batch": true (one frame a period for all its robots)'
+        raise ValidationError(
+            f"this subscribe would take the daemon's state frames to {in_use + extra:.6g} a second, over "
+            f"its budget of {budget:g} (WOSPLAN_MAX_STATE_FRAMES; every connection's state "
+            f"subscriptions together use {in_use:.6g}, a plain one rate_hz per robot, a batch "
+            f"rate_hz); subscribe with {how}, or unsubscribe others first",
+            field="rate_hz",
+            cap=budget,
+            in_use=in_use,
+            requested=extra,
+        )
+
     def _stop_state(self, robot_ids: list[str]) -> None:
         """End these robots' state subscription, per-robot or batched (a new one replaces it)."""
         for rid in robot_ids:
-            old = self.pushers.pop(rid, None)
-            if old is not None:
-                old.cancel()
+            rate = self.plain.pop(rid, None)
+            if rate is not None:
+                self.daemon.state_timers.remove(rate, (self, rid))
             self.outbox.state.pop(rid, None)
         if self.batch_robots:
             left = set(self.batch_robots) - set(robot_ids)
@@ -494,9 +542,9 @@ class Connection:
 
     def _batch(self, robots: set[str], rate_hz: float) -> None:
         """(Re)start the batched subscription for ``robots`` at ``rate_hz``; none: stop it."""
-        if self.batch_pusher is not None:
-            self.batch_pusher.cancel()
-            self.batch_pusher = None
+        timers = self.daemon.state_timers
+        if self.batch_robots:
+            timers.remove(self.batch_rate, (self, None))
         self.batch_robots = [rid for rid in self.cell.robots if rid in robots]
         self.batch_rate = rate_hz
         on = bool(self.batch_robots)
@@ -504,7 +552,7 @@ class Connection:
         if on:
             # the daemon then wakes the loop for no motion event of ours: each batch collects them
             self.daemon.motion_lazy.add(self._on_motion)
-            self.batch_pusher = asyncio.create_task(self._every(rate_hz, self._put_batch))
+            timers.add(rate_hz, (self, None), self._put_batch)
         else:
             self.daemon.motion_lazy.discard(self._on_motion)
 
@@ -519,27 +567,20 @@ class Connection:
             self._prefixes[robot_id] = prefix
         return prefix + self.daemon.state_json(self.cell.robot(robot_id)) + b"}"
 
+    def _marker(self, robot_id: str) -> Callable[[], None]:
+        """What marks the robot's state frame due in the outbox (built when the writer takes it)."""
+        fn = self._due.get(robot_id)
+        if fn is None:
+            build = functools.partial(self._state_frame, robot_id)
+            fn = self._due[robot_id] = functools.partial(self.outbox.put_state, robot_id, build)
+        return fn
+
     def _put_batch(self) -> None:
+        self.outbox.put_batch(self._batch_states, len(self.batch_robots))
+
+    def _batch_states(self) -> list[bytes]:
         self.daemon.publish_motion()  # the events queued since the last batch, ours among them
-        self.outbox.put_batch([self._state_frame(rid) for rid in self.batch_robots])
-
-    async def _push_state(self, robot_id: str, rate_hz: float) -> None:
-        await self._every(rate_hz, lambda: self.outbox.put_state(robot_id, self._state_frame(robot_id)))
-
-    @staticmethod
-    async def _every(rate_hz: float, fn: Callable[[], None]) -> None:
-        """Call ``fn`` at ``rate_hz`` on the loop's clock (a loop that fell behind skips, no burst)."""
-        period = 1.0 / rate_hz
-        loop = asyncio.get_running_loop()
-        deadline = loop.time()
-        while True:
-            fn()
-            deadline += period
-            delay = deadline - loop.time()
-            if delay < -period:  # fell behind (loop busy): skip, do not burst
-                deadline = loop.time()
-                delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
+        return [self._state_frame(rid) for rid in self.batch_robots]
 
 
 def install(app: FastAPI, daemon: Daemon) -> None:
