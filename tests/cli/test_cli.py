@@ -221,6 +221,7 @@ def test_serve_flags_reach_the_settings(monkeypatch):
         ("--qp-solver", "qp_solver", "osqp", "active-set", "simplex"),
         ("--stream-timing", "stream_timing", "grid", "paper", "sometimes"),
         ("--cpu-latency", "cpu_latency", None, 0, "-5"),
+        ("--max-state-frames", "max_state_frames", 5000.0, 800.0, "0"),
     ],
 )
 def test_serve_flag_and_env_reach_the_settings(monkeypatch, flag, field, default, other, bad):

@@ -1,7 +1,7 @@
 """What ``state`` subscriptions cost the event loop (which shares the GIL with the dispatchers):
 a frame is built only when its client can take it, all subscriptions at one rate share one timer,
 and the daemon's budget of state frames per second refuses a subscribe beyond it, clearly and
-without changing anything. (Speed figures: ``tests/server/state_load.py``, not a test.)"""
+without changing anything. (Speed figures: ``benchmarks/bench_state_load.py``, not a test.)"""
 
 from __future__ import annotations
 

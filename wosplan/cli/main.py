@@ -45,6 +45,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--max-ws-connections", metavar="N", type=int, help="WebSockets open at once (default 256)"
     )
     p.add_argument(
+        "--max-state-frames",
+        metavar="F",
+        type=float,
+        help="state frames a second all WebSocket state subscriptions may ask for (default 5000)",
+    )
+    p.add_argument(
         "--allow-origin",
         metavar="ORIGIN",
         action="append",
@@ -146,6 +152,7 @@ def _serve(args: argparse.Namespace) -> int:
             "max_body_bytes": args.max_body_bytes,
             "max_waypoints": args.max_waypoints,
             "max_ws_connections": args.max_ws_connections,
+            "max_state_frames": args.max_state_frames,
             "request_timeout": args.request_timeout,
             "allow_origins": args.allow_origin,
             "rt_priority": args.rt_priority,

@@ -1,8 +1,8 @@
 """Plain ``state`` subscriptions at scale against a realtime daemon: missed dispatcher ticks.
 
-A measurement, not a test (pytest collects ``test_*.py`` only)::
+A measurement, not a test::
 
-    python tests/server/state_load.py [--tree DIR ...] [--clients 255] [--rate 500] [--window 5]
+    python benchmarks/bench_state_load.py [--tree DIR ...] [--clients 255] [--rate 500] [--window 5]
 
 For each ``--tree`` (a source tree put first on the daemon's ``PYTHONPATH``; default: the one this
 script imports ``wosplan`` from), in turn and ``--rounds`` times: ``wosplan serve`` (realtime, the
@@ -255,7 +255,8 @@ def _loop_child(args: argparse.Namespace) -> None:
     import inspect
 
     import uvloop
-    from server_util import FakeCell, ScriptedSocket  # (this script's folder is first on the path)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "server"))
+    from server_util import FakeCell, ScriptedSocket  # (the tests' fake cell and socket)
 
     from wosplan.runtime.heap import freeze_startup_heap
     from wosplan.server.daemon import Daemon
