@@ -521,7 +521,7 @@ class Connection:
             how += ', fewer robots, or "batch": true (one frame a period for all its robots)'
         raise ValidationError(
             f"this subscribe would take the daemon's state frames to {in_use + extra:.6g} a second, over "
-            f"its budget of {budget:g} (WOSPLAN_MAX_STATE_FRAMES; every connection's state "
+            f"its budget of {budget:g} (--max-state-frames; every connection's state "
             f"subscriptions together use {in_use:.6g}, a plain one rate_hz per robot, a batch "
             f"rate_hz); subscribe with {how}, or unsubscribe others first",
             field="rate_hz",
