@@ -14,7 +14,7 @@ __all__ = ["MAX_STATE_FRAMES", "MAX_WS_CONNECTIONS", "ServerSettings"]
 #: WebSockets open at once unless ``--max-ws-connections`` says otherwise.
 MAX_WS_CONNECTIONS = 256
 #: State frames per second all WebSocket ``state`` subscriptions together may ask for, unless
-#: ``WOSPLAN_MAX_STATE_FRAMES`` says otherwise (:mod:`wosplan.server.ws`).
+#: ``--max-state-frames`` (``WOSPLAN_MAX_STATE_FRAMES``) says otherwise (:mod:`wosplan.server.ws`).
 MAX_STATE_FRAMES = 5_000
 
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -341,10 +341,10 @@ class LinearPaths:
 
     model: the robot model (its own ``pin.Data`` is created here). ik: the robot's IK solver.
     planner: the robot's planner. max_waypoints: the request cap, which bounds the poses planned.
-    offload: the robot's planning child (:class:`~wosplan.service.offload.PlanWorker`), which plans
-    a round of at least ``offload_waypoints`` poses, as it plans a joint request that long (a stop
-    then ends the round at once: one OSQP solve of thousands of poses takes seconds). None: every
-    round in this process.
+    planner_for: what plans a round of ``n`` poses (the service's choice: its planning child,
+    :class:`~wosplan.service.offload.PlanWorker`, for as many poses as it takes a joint request of
+    that length, which a stop then ends at once: one OSQP solve of thousands of poses takes
+    seconds). None: ``planner``, every round in this process.
     """
 
     def __init__(
@@ -353,15 +353,13 @@ class LinearPaths:
         ik: IKSolver,
         planner: Planner,
         max_waypoints: int,
-        offload: PlanWorker | None = None,
-        offload_waypoints: int | None = None,
+        planner_for: Callable[[int], Planner | PlanWorker] | None = None,
     ) -> None:
         self.model = model
         self.ik = ik
         self.planner = planner
         self.max_waypoints = int(max_waypoints)
-        self.offload = offload
-        self.offload_waypoints = offload_waypoints
+        self.planner_for = planner_for
         self._m = model.model
         self._data = model.model.createData()
         self._fid = model.ee_frame_id
@@ -641,10 +639,7 @@ class LinearPaths:
             self._check_speed(state[0], W, Dd, dense, policy)
             if rounds and budget.out():
                 raise self._out_of_budget(budget, rounds, len(dense) - n, dev)
-            cap_off = self.offload_waypoints
-            planner: Any = self.planner
-            if self.offload is not None and cap_off is not None and len(W) >= cap_off:
-                planner = self.offload
+            planner = self.planner if self.planner_for is None else self.planner_for(len(W))
             try:
                 sol = planner.plan(state, W, Dd, start_time=start_time, policy=policy, budget=budget)
             except InfeasibleError as exc:

@@ -274,9 +274,8 @@ class RobotService:
         self._request_epoch: int | None = None  # the running move's stop epoch (None: a stop's)
         self.planner.interrupt = self.offload.interrupted = self._interrupted
         self.ik.interrupt = functools.partial(self._check_interrupt, "planning")
-        lim = self.limits
         self.linear = LinearPaths(
-            self.model, self.ik, self.planner, lim.max_waypoints, self.offload, lim.offload_waypoints
+            self.model, self.ik, self.planner, self.limits.max_waypoints, self._planner_for
         )
         self.stream = StreamClock(config.control_hz, grid=self.limits.stream_timing == "grid")
         self._slow_v = (SLOW * np.asarray(config.limits.v_max, dtype=float)).tolist()  # below: slow
@@ -607,9 +606,7 @@ class RobotService:
                     W, Dp, sol, extra_drop = self._plan_timed_tail(res, W, Dp)
                     dropped += extra_drop
                 else:
-                    cap = self.limits.offload_waypoints
-                    offload = cap is not None and len(W) >= cap
-                    planner: Any = self.offload if offload else self.planner
+                    planner = self._planner_for(len(W))
                     sol = planner.plan(res.state[:3], W, Dp, start_time=res.time, policy=policy)
                 cpu_plan += self.offload.cpu_s - child_cp  # (the child's: this thread only waited)
             except WosplanError as exc:
@@ -669,6 +666,12 @@ class RobotService:
             solution=sol,
             extra=extra,
         )
+
+    def _planner_for(self, n: int) -> Planner | PlanWorker:
+        """What plans ``n`` waypoints: the planning child from ``offload_waypoints`` on, else the
+        robot's planner (both take ``plan(initial, waypoints, durations, ...)``)."""
+        cap = self.limits.offload_waypoints
+        return self.offload if cap is not None and n >= cap else self.planner
 
     def _plan_timed_tail(self, res: Reservation, W: np.ndarray, D: np.ndarray):
         """The ``tail`` policy for timestamped waypoints (a teleop buffer) and streams (a request
