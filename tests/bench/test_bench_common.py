@@ -8,6 +8,7 @@ from __future__ import annotations
 import ast
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.processes import ended
 
 import wosplan.bench
 from wosplan.bench import _common, echo, qp, report
@@ -287,3 +289,35 @@ def test_realtime_clients_raise_this_thread_and_children_start_normal() -> None:
         return
     assert inside == (os.SCHED_FIFO, want) and after_child == inside
     assert lowered == (os.SCHED_OTHER, 0) and int(child.stdout) == os.SCHED_OTHER
+
+
+_BENCH_THAT_HANGS = """
+import sys, time
+from wosplan.bench._common import free_port, serve_child
+port = free_port()
+with serve_child(["-m", "wosplan.bench.echo", "--port", str(port)], f"http://127.0.0.1:{port}",
+                 name="the echo server") as pid:
+    print(pid, flush=True)
+    time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_server_child_ends_with_a_bench_killed_from_outside() -> None:
+    bench = subprocess.Popen([sys.executable, "-c", _BENCH_THAT_HANGS], stdout=subprocess.PIPE, text=True)
+    child = None
+    try:
+        child = int(bench.stdout.readline())
+        assert not ended(child)
+        bench.kill()  # SIGKILL: the bench's own clean-up never runs
+        bench.wait(10)
+        deadline = time.monotonic() + 10
+        while not ended(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ended(child)
+    finally:
+        bench.kill()
+        bench.wait(10)
+        bench.stdout.close()
+        if child is not None and not ended(child):
+            os.kill(child, signal.SIGKILL)  # (the failure's orphan)

@@ -12,3 +12,15 @@ def gone(pid: int) -> bool:
     except ProcessLookupError:
         return True
     return False
+
+
+def ended(pid: int) -> bool:
+    """Whether this process has ended: gone, or a zombie not reaped yet (an orphan waits for
+    whatever reaps orphans here, which in a container may be nobody)."""
+    if gone(pid):
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True

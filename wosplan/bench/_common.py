@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from wosplan.drivers.libfranka.simulator import die_with_parent
 from wosplan.errors import UnknownRobotError, ValidationError, WosplanError
 
 __all__ = [
@@ -277,7 +278,8 @@ def serve_child(
 ) -> Iterator[int]:
     """Run ``python args...`` (a server that will listen at ``url``) until ``GET url + health``
     answers 200; yields its pid. On exit: SIGINT, then kill after 10 s. The child starts at normal
-    priority also under :func:`realtime_clients`.
+    priority also under :func:`realtime_clients`, and gets SIGTERM if the calling thread ends
+    first (on Linux: a bench killed from outside leaves no server behind).
 
     Raises :class:`WosplanError` with the tail of its stderr if it exits or times out first.
     """
@@ -292,6 +294,7 @@ def serve_child(
                 stdout=subprocess.DEVNULL,
                 stderr=errlog,
                 env=env,
+                preexec_fn=die_with_parent(signal.SIGTERM),
             )
         try:
             deadline = time.monotonic() + timeout
