@@ -1,5 +1,6 @@
 """The docs stay inside the repository: every relative Markdown link resolves to a file in it, and
-no user-facing file points at a path outside it (the development-time ``shared/`` folder)."""
+no user-facing file points at a path outside it (the development-time ``shared/`` folder); and
+docs/api.md's error table names every error code a client can get."""
 
 from __future__ import annotations
 
@@ -66,3 +67,19 @@ def test_the_checks_see_a_bad_link(tmp_path: Path) -> None:
     ]
     assert OUTSIDE.search("(`../shared/robots/FACTS.md`)") and OUTSIDE.search("contract (shared/API.md)")
     assert not OUTSIDE.search("docs/robots/FACTS.md") and not OUTSIDE.search("the shared core cache")
+
+
+def test_every_error_code_the_daemon_raises_is_in_the_api_error_table() -> None:
+    from support.api_doc import documented_error_codes
+
+    import wosplan.errors as errors
+
+    def tree(cls: type) -> list[type]:
+        return [cls, *(c for sub in cls.__subclasses__() for c in tree(sub))]
+
+    # (serve_refused ends `wosplan serve` before it listens: no client ever receives it)
+    codes = {cls.code for cls in tree(errors.WosplanError) if cls.__module__.startswith("wosplan")}
+    codes.discard(errors.ServeRefusedError.code)
+    documented = documented_error_codes()
+    assert {"invalid_request", "cancelled", "not_found", "method_not_allowed", "internal"} <= documented
+    assert codes - documented == set()

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
 from rel_util import assert_within_limits
 from server_util import MAX_WAYPOINTS, Served, running_server
+from support.api_doc import documented_error_codes
 
 from wosplan.config import load_cell
 
@@ -29,20 +30,7 @@ EXAMPLES_PER_OPERATION = 20
 WAYPOINT_EXAMPLES = 100
 ERROR_STATUSES = {400, 404, 405, 409, 413, 422}
 #: The contract's error codes (docs/contract.md) and the daemon's documented extensions (docs/api.md).
-ERROR_CODES = {
-    "invalid_request",
-    "unknown_robot",
-    "unreachable",
-    "out_of_workspace",
-    "infeasible",
-    "robot_fault",
-    "no_gripper",
-    "unauthorized",
-    "payload_too_large",
-    "unknown_motion",
-    "not_found",
-    "method_not_allowed",
-}
+ERROR_CODES = documented_error_codes()
 #: Codes the daemon sends although no document names them (none since the non-UTF-8 body fix, see
 #: test_non_utf8_body_is_invalid_request).
 KNOWN_BUG_CODES: set[str] = set()
