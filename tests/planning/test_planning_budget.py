@@ -79,12 +79,29 @@ def test_a_budget_cut_stretch_keeps_its_best_checked_scale() -> None:
     planner, init, W, D = _velocity_breach()
     full = planner.solve(init, W, D, policy="stretch")
     assert full.found and full.budget_out is None and full.work > 0
-    cut = Planner(planner.limits, degree=5, control_hz=FC, deadline_s=None, work_budget=full.work // 4)
+    # (a twentieth: a little more than the request's own QP attempt, so the refinement's share is
+    # what is left, and it runs the budget out)
+    cut = Planner(planner.limits, degree=5, control_hz=FC, deadline_s=None, work_budget=full.work // 20)
     sol = cut.solve(init, W, D, policy="stretch")
-    assert sol.budget_out == "effort" and sol.work <= full.work // 4 + OVERRUN
+    assert sol.budget_out == "effort" and sol.work <= full.work // 20 + OVERRUN
     # the bracket's fast-path scale (free) or a refinement checked before the budget ran out
     assert sol.found and sol.applied == "stretch" and sol.scale >= full.scale
     assert max(limit_excess(sol.trajectory, cut.limits, FC).values()) <= 1e-5
+
+
+def test_the_refinement_spends_at_most_its_share_of_the_budget() -> None:
+    planner, init, W, D = _velocity_breach()
+    full = planner.solve(init, W, D, policy="stretch")
+    assert full.found and full.scale > 1.0
+    # exactly what the unbounded search spent: a quarter of it is less than its refinement took
+    tight = Planner(planner.limits, degree=5, control_hz=FC, deadline_s=None, work_budget=full.work)
+    sol = tight.solve(init, W, D, policy="stretch")
+    assert sol.found and sol.applied == "stretch" and sol.scale >= full.scale
+    assert sol.work < full.work and sol.budget_out is None  # the share ran out, not the budget
+    assert max(limit_excess(sol.trajectory, tight.limits, FC).values()) <= 1e-5
+    rej = tight.solve(init, W, D, policy="reject")
+    assert not rej.found and rej.budget_out is None and rej.error.min_scale == pytest.approx(sol.scale)
+    assert "planning stopped early" not in rej.error.message
 
 
 def test_no_budget_leaves_the_fast_path_and_stops_the_qp() -> None:

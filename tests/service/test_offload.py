@@ -67,7 +67,8 @@ def test_a_budget_goes_to_the_child_and_comes_back_charged(fr3_config) -> None:
     worker = PlanWorker(fr3_config.limits, options, "robot fr3")
     fast = _request(fr3_config, 30, d=0.01, amp=1.0)  # a stretch search: millions of row-iterations
     try:
-        for limit, spent in ((10**9, 0), (10**9, 1234), (200_000, 0)):
+        # (200 000: the refinement's share cuts the search; 2 000: less than its first QP attempt)
+        for limit, spent in ((10**9, 0), (10**9, 1234), (200_000, 0), (2_000, 0)):
             ours, theirs = Budget(limit, None, time.perf_counter()), Budget(limit, None, time.perf_counter())
             ours.spent = theirs.spent = spent
             a = here.solve(*fast, policy="stretch", budget=ours)

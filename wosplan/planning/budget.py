@@ -13,7 +13,8 @@ is still checked (equalities and every row) before it is used.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 __all__ = ["DEFAULT_DEADLINE_S", "DEFAULT_WORK_BUDGET", "Budget"]
@@ -58,6 +59,22 @@ class Budget:
 
     def seconds_left(self) -> float | None:
         return None if self.deadline is None else max(0.0, self.deadline - time.perf_counter())
+
+    @contextmanager
+    def share(self, fraction: float) -> Iterator[None]:
+        """Within it, at most ``fraction`` of :attr:`limit` more may be spent: a phase whose work is
+        optional (a search that refines an answer already found) cannot take the whole budget.
+        Afterwards the limit is whole again, and the budget is out only if it was before, or for a
+        reason other than the phase's share (the deadline, an interruption)."""
+        limit, reason = self.limit, self.reason
+        self.limit = min(limit, self.spent + max(0, int(fraction * limit)))
+        shared = self.limit < limit  # (else the phase's end is the budget's own)
+        try:
+            yield
+        finally:
+            self.limit = limit
+            if shared and reason is None and self.reason == "effort" and self.spent < limit:
+                self.reason = None
 
     def out(self) -> bool:
         """Whether the budget ran out (and why, in :attr:`reason`)."""

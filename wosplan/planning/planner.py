@@ -244,7 +244,8 @@ class Planner:
             elif policy == "tail":
                 out = self.tail.run(solve_at, D, first, stop)
             else:
-                out = (policies.stretch if policy == "stretch" else policies.reject)(solve_at, D, first)
+                search = policies.stretch if policy == "stretch" else policies.reject
+                out = search(solve_at, D, first, budget)
         policies.resolve_search_plan(solve_at, out, req.timing, self.solvers != SEARCH_SOLVERS)
         req.timing["total_ms"] = (time.perf_counter() - t0) * 1e3
         if budget.reason is not None and not out.attempt.ok and out.attempt.error is not None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from wosplan.errors import SolverError
+from wosplan.planning.budget import Budget
 from wosplan.planning.solvers import FULL, QUICK, Effort
 
 __all__ = ["Look", "Outcome", "TailPolicy", "reject", "resolve_search_plan", "search_scale", "stretch"]
@@ -32,6 +33,10 @@ __all__ = ["Look", "Outcome", "TailPolicy", "reject", "resolve_search_plan", "se
 MAX_SCALE = 64.0
 #: OSQP iterations the min_scale refinement may spend before it settles for the best scale so far.
 REFINE_ITER_BUDGET = 8_000
+#: Share of the request's work budget the refinement may spend: its QP trials near the
+#: feasibility boundary cost the most, and on a request of hundreds of waypoints one of them could
+#: otherwise spend the whole budget (and ~1 s) on a scale the fast path's already bounds.
+REFINE_WORK_SHARE = 0.25
 #: Grid of the ``tail`` policy's stretch fallback: scales (1 + step)^k.
 TAIL_STRETCH_STEP = 0.01
 #: What a ``reject`` failure says when the search found no scale.
@@ -118,12 +123,20 @@ class _Bisection:
     budget: int | None = None
 
 
-def search_scale(solve_at: SolveAt, D: np.ndarray, *, refine: bool = True, qp_fallback: bool = True):
+def search_scale(
+    solve_at: SolveAt,
+    D: np.ndarray,
+    *,
+    refine: bool = True,
+    qp_fallback: bool = True,
+    budget: Budget | None = None,
+):
     """Smallest uniform scale alpha >= 1 at which the limits hold.
 
     Phase 1 brackets and bisects (to 0.1 %) with fast-path trials, which cost one matrix product
     each. Phase 2 (``refine``) bisects below that with QP trials at full effort (a QP with active
-    limits can often do with a little less; deterministic budget :data:`REFINE_ITER_BUDGET`).
+    limits can often do with a little less; deterministic budgets: :data:`REFINE_ITER_BUDGET` OSQP
+    iterations, and :data:`REFINE_WORK_SHARE` of the request's ``budget``).
     Without a fast-path bracket (e.g. a position limit the unconstrained optimum overshoots at any
     scale), the whole search uses quick QP trials (``qp_fallback``).
     Returns ``(alpha, attempt at alpha, trials)`` or ``(None, None, trials)``.
@@ -135,7 +148,8 @@ def search_scale(solve_at: SolveAt, D: np.ndarray, *, refine: bool = True, qp_fa
     elif alpha is not None and refine and alpha > 1.001:
         # the refinement decides the reported min_scale: full-effort QP trials
         run = _Bisection(1.0, alpha, REFINE_TRIAL, ratio=1.005, budget=REFINE_ITER_BUDGET)
-        alpha, best, m = _bracket_and_bisect(solve_at, D, run, best)
+        with budget.share(REFINE_WORK_SHARE) if budget is not None else nullcontext():
+            alpha, best, m = _bracket_and_bisect(solve_at, D, run, best)
         n += m
     return alpha, best, n
 
@@ -170,9 +184,9 @@ def _bracket_and_bisect(solve_at: SolveAt, D: np.ndarray, run: _Bisection, best)
     return hi, best, n
 
 
-def reject(solve_at: SolveAt, D: np.ndarray, first) -> Outcome:
+def reject(solve_at: SolveAt, D: np.ndarray, first, budget: Budget | None = None) -> Outcome:
     """``reject``: the request's failure, told the smallest scale that would work."""
-    alpha, _, n = search_scale(solve_at, D, refine=True)
+    alpha, _, n = search_scale(solve_at, D, refine=True, budget=budget)
     err = first.error
     err.min_scale = alpha
     err.details["min_scale"] = alpha
@@ -184,9 +198,9 @@ def reject(solve_at: SolveAt, D: np.ndarray, first) -> Outcome:
     return Outcome(D, first, searches=n)
 
 
-def stretch(solve_at: SolveAt, D: np.ndarray, first) -> Outcome:
+def stretch(solve_at: SolveAt, D: np.ndarray, first, budget: Budget | None = None) -> Outcome:
     """``stretch``: every duration by the smallest scale that works (:func:`search_scale`)."""
-    alpha, att, n = search_scale(solve_at, D, refine=True)
+    alpha, att, n = search_scale(solve_at, D, refine=True, budget=budget)
     if att is None:
         return Outcome(D, first, searches=n)
     return Outcome(D * alpha, att, "stretch", alpha, searches=n)
