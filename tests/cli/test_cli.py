@@ -195,6 +195,8 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock, stop_signal):
     assert "Traceback" not in out
     assert "no thread left" in out, out
     assert "start-up heap frozen" in out, out
+    ws = url.replace("http://", "ws://")
+    assert f"listening on {url} (WebSocket {ws}/v1/ws)" in out, out  # where a client connects
     assert " INFO wosplan.server stopped" in out, out  # the lifespan's last line
     for child in children:
         assert not os.path.exists(f"/proc/{child}"), f"physics process {child} left behind"
@@ -224,9 +226,9 @@ def test_serve_flags_reach_the_settings(monkeypatch):
         ("--max-state-frames", "max_state_frames", 5000.0, 800.0, "0"),
     ],
 )
-def test_serve_flag_and_env_reach_the_settings(monkeypatch, flag, field, default, other, bad):
+def test_serve_flag_and_env_reach_the_settings(monkeypatch, capsys, flag, field, default, other, bad):
     """The flag wins over the env (WOSPLAN_<FIELD>), the default stands without either, and a bad
-    env value is refused before serving."""
+    env value (or flag value) is refused before serving, naming the variable (or the flag)."""
     import wosplan.server.run as run
 
     env = f"WOSPLAN_{field.upper()}"
@@ -244,7 +246,13 @@ def test_serve_flag_and_env_reach_the_settings(monkeypatch, flag, field, default
         expected = [default, other, other]
     assert [getattr(s, field) for s in seen] == expected
     monkeypatch.setenv(env, bad)
+    capsys.readouterr()
     assert main(["serve", "--port", "1"]) != 0
+    assert f"wosplan serve: invalid {env} '{bad}': " in capsys.readouterr().err
+    monkeypatch.delenv(env)
+    if flag != "--cpu-latency" and flag != "--qp-solver" and flag != "--stream-timing":
+        assert main(["serve", "--port", "1", flag, bad]) != 0  # (argparse checks the others' form)
+        assert f"wosplan serve: invalid {flag} " in capsys.readouterr().err
     assert len(seen) == len(expected)
 
 

@@ -7,6 +7,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from wosplan._requires import MissingDependencyError, require
 
@@ -131,6 +132,18 @@ def _add_mqtt_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mqtt-tls", action="store_true", default=None, help="connect with TLS (as mqtts://)")
 
 
+def _settings_errors(exc: Any, flags: dict[str, Any]) -> list[str]:
+    """One line per refused setting, naming where it came from: the flag, or the ``WOSPLAN_*``
+    variable (what is not a flag came from the environment), its value and what it must be."""
+    lines = []
+    for err in exc.errors(include_url=False):
+        field = str(err["loc"][0]) if err["loc"] else ""
+        flag = "--allow-origin" if field == "allow_origins" else f"--{field.replace('_', '-')}"
+        source = flag if field in flags else f"WOSPLAN_{field.upper()}"
+        lines.append(f"invalid {source} {err.get('input')!r}: {err['msg']}")
+    return lines
+
+
 def _serve(args: argparse.Namespace) -> int:
     require("pybullet", "wosplan serve")  # first: the server's modules import it
     from pydantic import ValidationError as SettingsError
@@ -170,7 +183,8 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         settings = ServerSettings(**overrides)
     except SettingsError as exc:
-        print(f"wosplan serve: invalid settings: {exc}", file=sys.stderr)
+        for line in _settings_errors(exc, overrides):
+            print(f"wosplan serve: {line}", file=sys.stderr)
         return 2
     try:
         serve(settings, settings.cell)

@@ -169,6 +169,14 @@ def _install_log_filters() -> None:
         logger.addFilter(_ClientFrameErrorFilter())
 
 
+def _urls(listener: socket.socket) -> tuple[str, str]:
+    """The base URLs (``http://HOST:PORT``, ``ws://HOST:PORT``) a bound listener serves."""
+    host, port = listener.getsockname()[:2]
+    if ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{port}", f"ws://{host}:{port}"
+
+
 def uvicorn_config(app: object, settings: ServerSettings) -> uvicorn.Config:
     """The uvicorn configuration the daemon runs with (also used by the tests' server fixture)."""
     from wosplan.server.app import ws_max_size_for
@@ -373,6 +381,7 @@ def _serve(
         )  # fmt: skip
         latency = _cpu_latency(settings.cpu_latency)
         _raise_event_loop(settings)  # this thread runs the event loop
+        log.info("listening on %s (WebSocket %s/v1/ws)", *_urls(listener))
         try:
             # uvicorn re-raises Ctrl-C and SIGTERM after its clean shutdown
             with contextlib.suppress(KeyboardInterrupt, _TerminatedError):
