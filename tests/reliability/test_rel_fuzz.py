@@ -266,7 +266,8 @@ def test_random_waypoint_lists(lockstep, log_guard):
 
 
 def test_non_utf8_body_is_invalid_request(lockstep):
-    for body in (b"\x84", b'{"waypoints": [\xff]}'):
+    for body in (b"\x84", b'{"waypoints": [\xff]}', b"\xff\xfe{}"):  # (the last: a UTF-16 mark)
         r = lockstep.post("/v1/robots/fr3/rt-move-joint", content=body)
         assert r.status_code == 400
         assert r.json()["error"]["code"] == "invalid_request", r.text
+        assert "UTF-8" in r.json()["error"]["message"], r.text

@@ -32,6 +32,7 @@ def test_token_rule(secured):
             r = anon.get(path, headers=headers)
             assert r.status_code == 401, (path, headers)
             assert r.json()["error"]["code"] == "unauthorized" and "q" not in r.text  # reveals no state
+            assert "missing or wrong" in r.json()["error"]["message"]  # (one text for both: nothing to probe)
     r = anon.post("/v1/robots/fr3/rt-move-cartesian", content=b"{broken")  # auth before parsing
     assert r.status_code == 401
     assert secured.get("/v1/robots").status_code == 200 and secured.get("/metrics").status_code == 200

@@ -213,6 +213,13 @@ def test_error_details(server):
     assert r.json()["error"]["details"]["waypoint"] == 1
     d = server.post(URL, _wp(_shift(p, dy=0.04), 0.02)).json()["error"]["details"]
     assert {"joint", "segment", "limit", "min_scale"} <= set(d) and d["min_scale"] > 1
+    # shorter than a control period (FR3: 100 Hz): named as the request spells it
+    q = server.ok("GET", "/v1/robots/fr3/state")["q"]
+    r = server.post("/v1/robots/fr3/rt-move-joint", {"waypoints": [{"q": q, "duration": 0.005}]})
+    err = r.json()["error"]
+    assert r.status_code == 422 and err["code"] == "invalid_request", err
+    assert err["details"]["field"] == "waypoints[0].duration" and err["details"]["bound"] == 0.01, err
+    assert "0.005 s is shorter than one control period of fr3 (0.01 s at 100 Hz)" in err["message"]
 
 
 def test_unknown_routes_and_methods_have_the_error_shape(server):
@@ -245,6 +252,21 @@ WS_BAD: list[tuple[str, Any, Any, str, str]] = [
         "rt-move-cartesian",
     ),
     ("missing robot", {"id": 3, "type": "stop"}, 3, "invalid_request", "robot_id"),
+    ("missing type", {"id": 11, "robot_id": "fr3"}, 11, "invalid_request", "type is missing"),
+    (
+        "missing payload",
+        {"id": 12, "robot_id": "fr3", "type": "rt-move-joint"},
+        12,
+        "invalid_request",
+        "must be a JSON object, got none (missing or null)",
+    ),
+    (
+        "payload not an object",
+        {"id": 13, "robot_id": "fr3", "type": "gripper", "payload": [1]},
+        13,
+        "invalid_request",
+        "must be a JSON object, got an array",
+    ),
     ("unknown robot", {"id": 4, "robot_id": "fr9", "type": "stop"}, 4, "unknown_robot", "fr3"),
     (
         "extra envelope key",

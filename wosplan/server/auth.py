@@ -57,8 +57,8 @@ def _bearer(scope: Scope) -> str | None:
 def unauthorized() -> UnauthorizedError:
     """The error for a missing or wrong token (the same for both: nothing to probe)."""
     return UnauthorizedError(
-        "this daemon needs a token: send the header 'Authorization: Bearer TOKEN' "
-        "(the WebSocket also accepts ?token=TOKEN)"
+        "the token is missing or wrong: this daemon needs its token in the header "
+        "'Authorization: Bearer TOKEN' (the WebSocket also accepts ?token=TOKEN)"
     )
 
 

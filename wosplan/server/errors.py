@@ -155,9 +155,12 @@ def install_handlers(app: FastAPI) -> None:
         errors = list(exc.errors())
         if any(e.get("type") == "json_invalid" for e in errors):
             ctx = errors[0].get("ctx") or {}
+            # (the parser reads UTF-16 and UTF-32 too, by their first bytes: bytes that are not
+            # UTF-8 can end here as well as in on_http)
             err = ValidationError(
-                f"the body is not valid JSON ({ctx.get('error', 'parse error')}); send one JSON object "
-                "(Content-Type: application/json) as documented in docs/api.md",
+                f"the body is not valid JSON in UTF-8 ({ctx.get('error', 'parse error')}); send one "
+                "JSON object, UTF-8 encoded (Content-Type: application/json), as documented in "
+                "docs/api.md",
                 field="body",
             )
             return error_response(err, 400)

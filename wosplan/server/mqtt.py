@@ -660,8 +660,9 @@ class MqttBridge:
                 if typ in ("subscribe", "unsubscribe")
                 else ""
             )
+            got = "is missing" if "type" not in req else f"{typ!r} is not"
             raise ValidationError(
-                f"type {typ!r} is not one of {', '.join(MQTT_TYPES)}{hint}",
+                f"type {got} one of {', '.join(MQTT_TYPES)}{hint}",
                 field="type",
                 accepted=list(MQTT_TYPES),
             )

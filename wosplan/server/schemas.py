@@ -401,6 +401,8 @@ def validation_error(errors: list[dict[str, Any]], what: str = "request") -> Val
 
 
 M = TypeVar("M", bound=BaseModel)
+#: The JSON names of what ``json.loads`` makes (what a client sent, in its words).
+_JSON_TYPES = {list: "an array", str: "a string", bool: "a boolean", int: "a number", float: "a number"}
 
 
 def parse(model: type[M], data: Any, what: str = "payload") -> M:
@@ -408,7 +410,8 @@ def parse(model: type[M], data: Any, what: str = "payload") -> M:
     if data is None and model is EmptyBody:
         data = {}
     if not isinstance(data, dict):
-        raise ValidationError(f"the {what} must be a JSON object, got {type(data).__name__}", field=what)
+        got = "none (missing or null)" if data is None else _JSON_TYPES.get(type(data), type(data).__name__)
+        raise ValidationError(f"the {what} must be a JSON object, got {got}", field=what)
     try:
         return model.model_validate(data)
     except PydanticValidationError as exc:

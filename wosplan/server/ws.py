@@ -351,8 +351,9 @@ class Connection:
             )
         typ = req.get("type")
         if not isinstance(typ, str) or typ not in WS_TYPES:
+            got = "is missing" if "type" not in req else f"{typ!r} is not"
             raise ValidationError(
-                f"type {typ!r} is not one of {', '.join(WS_TYPES)}",
+                f"type {got} one of {', '.join(WS_TYPES)}",
                 field="type",
                 accepted=list(WS_TYPES),
             )

@@ -445,6 +445,7 @@ class RobotService:
 
     def _durations(self, waypoints: Sequence[tuple[Any, float]]) -> np.ndarray:
         D = np.empty(len(waypoints))
+        dt = 1.0 / self.config.control_hz
         for i, (_, d) in enumerate(waypoints):
             if isinstance(d, bool) or not isinstance(d, int | float) or not math.isfinite(d) or d <= 0:
                 raise ValidationError(
@@ -457,6 +458,16 @@ class RobotService:
                     f"waypoints[{i}].duration {d} s is above the cap of {self.limits.max_duration} s",
                     field=f"waypoints[{i}].duration",
                     waypoint=i,
+                )
+            if d < dt - 1e-9:  # (the planner's own check, named as the client sent it)
+                raise ValidationError(
+                    f"waypoints[{i}].duration {d:.6g} s is shorter than one control period of {self.id} "
+                    f"({dt:.6g} s at {self.config.control_hz:g} Hz); waypoints must be at least one "
+                    "dispatcher tick apart",
+                    field=f"waypoints[{i}].duration",
+                    waypoint=i,
+                    value=float(d),
+                    bound=dt,
                 )
             D[i] = d
         if D.sum() > self.limits.max_total_duration:
