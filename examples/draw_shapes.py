@@ -211,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
 
     results: dict[str, Any] = {"example": NAME, "segment_s": SEGMENT, "sagitta_mm": round(SAGITTA_MM, 3)}
     checks: list[Check] = []
+    figures: list[str] = []  # this run's (the folder may hold an earlier run's too)
     with session(args) as s:
         served = {r["id"]: r for r in s.client.robots()}
         print(f"daemon {s.client.url} ({'lockstep' if s.client.lockstep else 'real time'}), "
@@ -220,8 +221,9 @@ def main(argv: list[str] | None = None) -> int:
                 checks.append(Check(f"{robot} served", False, f"the daemon serves {sorted(served)}"))
                 continue
             line, circle = run_robot(s.client, robot)
-            plot_paths(robot, (line, circle), args.out / f"{robot}_paths.png")
-            plot_joint(robot, (line, circle), args.out / f"{robot}_joint.png")
+            for name, plot in ((f"{robot}_paths.png", plot_paths), (f"{robot}_joint.png", plot_joint)):
+                plot(robot, (line, circle), args.out / name)
+                figures.append(name)
             line_bound = LINE_PLANNED_MAX_MM.get(robot, LINE_PLANNED_MAX_OTHER_MM)
             for d, bound in ((line, line_bound), (circle, CIRCLE_PLANNED_MAX_MM)):
                 key = f"{robot}_{d.shape}"
@@ -241,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{robot}: line planned {line.planned_dev_mm:.3f} mm, "
                   f"executed {line.executed_dev_mm:.3f} mm; circle planned {circle.planned_dev_mm:.3f} mm, "
                   f"executed {circle.executed_dev_mm:.3f} mm")
-    results["figures"] = sorted(p.name for p in args.out.glob("*.png"))
+    results["figures"] = sorted(figures)
     return finish(results, checks, args.json)
 
 

@@ -48,6 +48,7 @@ def pngs(folder: Path) -> list[Path]:
 
 
 def test_draw_shapes(tmp_path, capsys):
+    (tmp_path / "lite6_paths.png").write_bytes(b"\x89PNG" + bytes(6000))  # an earlier run's
     code, res = run("draw_shapes", tmp_path, capsys)
     assert code == 0, res["failed_checks"]
     assert res["ok"] is True
@@ -59,6 +60,7 @@ def test_draw_shapes(tmp_path, capsys):
     assert res["fr3_circle_planned_dev_mm"] <= 1.5 * sagitta_mm
     assert res["fr3_line_executed_dev_mm"] <= 5.0 and res["fr3_circle_executed_dev_mm"] <= 5.0
     assert {p.name for p in pngs(tmp_path)} >= {"fr3_paths.png", "fr3_joint.png"}
+    assert res["figures"] == ["fr3_joint.png", "fr3_paths.png"]  # this run's only
 
 
 def test_dynamic_grasp(tmp_path, capsys):
