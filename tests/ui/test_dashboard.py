@@ -135,6 +135,24 @@ def test_error_message_is_shown_as_the_daemon_sent_it(page, daemon):
     page.log.errors.clear()
 
 
+def test_an_error_stays_until_the_users_next_action(page, daemon):
+    page.select_option("#robot-select", "ur5")  # no gripper
+    page.click("#gripper-close")  # (the message may still hold an earlier test's error)
+    page.wait_for_function("document.querySelector('#message').textContent.startsWith('no_gripper')")
+    text = page.inner_text("#message")
+    assert text.startswith("no_gripper: "), text
+    assert page.inner_text("#last-move") == "gripper close: refused (the message says why)"
+    # two metrics polls later (every 2 s, each a success) the answer is still on the page
+    page.wait_for_timeout(4500)
+    assert page.locator("#message").is_visible() and page.inner_text("#message") == text
+    page.select_option("#robot-select", "fr3")
+    page.click("#stop")  # the next action, a success, clears it
+    page.wait_for_function("document.querySelector('#message').hidden", timeout=20_000)
+    assert page.inner_text("#last-move").startswith("fr3-")
+    assert all("status of 409" in e for e in page.log.errors), page.log.errors
+    page.log.errors.clear()
+
+
 HIDE = """() => {
   for (const [k, v] of [['hidden', true], ['visibilityState', 'hidden']])
     Object.defineProperty(document, k, { configurable: true, get: () => v });

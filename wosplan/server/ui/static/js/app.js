@@ -97,8 +97,14 @@ function showError(e) {
   box.hidden = false;
 }
 function clearError() { $('#message').hidden = true; $('#message').textContent = ''; }
+// What the user did: its error replaces the message, its success clears it.
 async function act(fn) {
   try { const out = await fn(); clearError(); return out; } catch (e) { showError(e); return null; }
+}
+// Work of the page's own (polls, look-ups): an error shows, a success leaves the message alone,
+// so the answer to the user's last action stays until their next one.
+async function background(fn) {
+  try { return await fn(); } catch (e) { showError(e); return null; }
 }
 
 // -- start-up and the token ------------------------------------------------------------------------
@@ -135,7 +141,7 @@ async function start(tried = false) {
   started = true;
   buildUi();
   connect();
-  act(async () => {
+  background(async () => {
     const sim = await request('GET', '/v1/sim');
     lockstep = sim.clock === 'lockstep';
     $('#clock').textContent = `${sim.clock} clock`;
@@ -313,7 +319,7 @@ function onMotion(id, ev) {
   st.events.unshift(`${ev.id} ${ev.status}`);
   st.events.length = Math.min(st.events.length, 5);
   if (ev.status === 'aborted') {
-    act(async () => {
+    background(async () => {
       st.reason = (await request('GET', `/v1/robots/${id}/motions/${ev.id}`)).reason || null;
       dirty.status.add(id); requestFrame();
     });
@@ -374,7 +380,13 @@ function gripper(action) {
   const id = selected;
   $('#last-move').textContent = `gripper ${action}… (answers once the fingers stop)`;
   return act(async () => {
-    const ans = await request('POST', `/v1/robots/${id}/gripper`, { action });
+    let ans;
+    try {
+      ans = await request('POST', `/v1/robots/${id}/gripper`, { action });
+    } catch (e) {
+      $('#last-move').textContent = `gripper ${action}: refused (the message says why)`;
+      throw e;
+    }
     $('#last-move').textContent = `gripper ${ans.action}: width ${ans.width.toFixed(4)} m${ans.grasped ? ', grasped' : ''}`;
   });
 }
@@ -390,7 +402,7 @@ function advance() {
 
 // -- /trace: history for the plots and the path of finished motions --------------------------------
 async function refreshTrace(id, last) {
-  await act(async () => {
+  await background(async () => {
     const tr = await request('GET', `/v1/robots/${id}/trace?last=${last}`);
     if (history[id].merge(tr) && id === selected) { plotDirty = true; plotStill = false; requestFrame(); }
   });
@@ -424,7 +436,7 @@ function runPathJob(id, job) {
   (async () => {
     while (job.next && !job.timer) { // a pending timer: not quiet yet, it runs the job again
       const m = job.next; job.next = null;
-      await act(async () => {
+      await background(async () => {
         const info = await request('GET', `/v1/robots/${id}/motions/${m}`);
         const now = state[id] ? state[id].time : info.start_time + info.duration;
         const last = Math.min(60, Math.max(now - info.start_time, 0) + 0.05);
@@ -443,7 +455,7 @@ function runPathJob(id, job) {
 
 // -- 3D scene -------------------------------------------------------------------------------------
 async function loadScene() {
-  await act(async () => {
+  await background(async () => {
     scene = new Scene($('#scene'));
     if (params.get('meshes')) scene.setDetailed(params.get('meshes') === 'detailed');
     const box = $('#detail');
@@ -490,7 +502,7 @@ const ms = v => (v == null || !Number.isFinite(v) ? '–' : `${(v * 1e3).toFixed
 
 async function pollMetrics() {
   if (document.hidden) return;
-  await act(async () => {
+  await background(async () => {
     const m = parseMetrics(await request('GET', '/metrics', undefined, true));
     const body = $('#metrics tbody');
     for (const r of robots) { // cells updated in place: no new rows, no reflow for equal text
