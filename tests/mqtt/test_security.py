@@ -28,8 +28,9 @@ DOCS = Path(__file__).resolve().parents[2] / "docs" / "design" / "mqtt.md"
         ({"mqtt": "mqtt://cella:s3cret@192.0.2.7"}, False),
         ({"mqtt": "mqtts://192.0.2.7"}, True),  # TLS hides the traffic but names nobody
         ({"mqtt": "mqtt://192.0.2.7", "mqtt_tls": True}, True),
-        ({"mqtt": "mqtts://192.0.2.7", "mqtt_cert_file": "c.pem", "mqtt_key_file": "k.pem"}, False),
-        ({"mqtt": "mqtt://192.0.2.7", "mqtt_cert_file": "c.pem", "mqtt_key_file": "k.pem"}, True),
+        # (any readable files: they are read when the bridge connects)
+        ({"mqtt": "mqtts://192.0.2.7", "mqtt_cert_file": __file__, "mqtt_key_file": __file__}, False),
+        ({"mqtt": "mqtt://192.0.2.7", "mqtt_tls": True, "mqtt_cert_file": __file__}, False),
         ({"mqtt": "mqtt://127.0.0.1:1883"}, False),
         ({"mqtt": "mqtt://localhost"}, False),
     ],
@@ -49,9 +50,17 @@ def test_off_loopback_the_bridge_needs_credentials_or_a_client_certificate(kw, r
     [
         ({"mqtt": "http://127.0.0.1"}, "not a broker URL"),
         ({"mqtt": "mqtt://127.0.0.1/x"}, "no path"),
-        ({"mqtt": "mqtt://127.0.0.1", "mqtt_name": "a/b"}, "mqtt_name"),
-        ({"mqtt": "mqtt://127.0.0.1", "mqtt_name": "+"}, "mqtt_name"),
-        ({"mqtt": "mqtt://127.0.0.1", "mqtt_prefix": "wos/#"}, "mqtt_prefix"),
+        ({"mqtt": "mqtt://127.0.0.1", "mqtt_name": "a/b"}, r"--mqtt-name \(WOSPLAN_MQTT_NAME\) 'a/b'"),
+        ({"mqtt": "mqtt://127.0.0.1", "mqtt_name": "+"}, "--mqtt-name"),
+        ({"mqtt": "mqtt://127.0.0.1", "mqtt_prefix": "wos/#"}, r"--mqtt-prefix \(WOSPLAN_MQTT_PREFIX\)"),
+        # TLS files: only with TLS, readable, a key only with its certificate
+        ({"mqtt": "mqtt://127.0.0.1", "mqtt_ca_file": __file__}, "--mqtt-ca-file .* is for TLS"),
+        ({"mqtt": "mqtts://127.0.0.1", "mqtt_cert_file": "/nonexistent"}, "'/nonexistent' is not a readable"),
+        ({"mqtt": "mqtt://127.0.0.1", "mqtt_tls": True, "mqtt_ca_file": "/none"}, "--mqtt-ca-file"),
+        ({"mqtt": "mqtts://127.0.0.1", "mqtt_key_file": __file__}, "give --mqtt-cert-file too"),
+        # MQTT options without the broker: no bridge would start
+        ({"mqtt_name": "cell-a"}, r"--mqtt-name \(WOSPLAN_MQTT_NAME\) set without --mqtt"),
+        ({"mqtt_state_hz": 50.0, "mqtt_tls": True}, "--mqtt-tls .*--mqtt-state-hz .* without --mqtt"),
     ],
 )
 def test_bad_options_are_refused_naming_the_option(kw, match):

@@ -35,6 +35,7 @@ import contextlib
 import functools
 import hashlib
 import logging
+import os
 import socket
 import ssl
 import threading
@@ -143,15 +144,41 @@ class BrokerOptions:
         return f"{self.prefix}/{self.name}"
 
 
-def _check_level(value: str, what: str, *, multi: bool = False) -> str:
+def _option(field: str) -> str:
+    """How a user sets ``field``: its serve flag and its environment variable."""
+    return f"--{field.replace('_', '-')} (WOSPLAN_{field.upper()})"
+
+
+def _check_level(value: str, field: str, *, multi: bool = False) -> str:
     bad = [c for c in ("+", "#", "\x00") if c in value]
     if not value or bad or (not multi and "/" in value) or (multi and "" in value.split("/")):
         raise ConfigError(
-            f"{what} {value!r} is not a usable MQTT topic level: it must be non-empty without "
-            f"'+', '#'{'' if multi else ', /'} or NUL",
-            field=what,
+            f"{_option(field)} {value!r} is not a usable MQTT topic level: it must be non-empty "
+            f"without '+', '#'{'' if multi else ', /'} or NUL",
+            field=field,
         )
     return value
+
+
+def _check_tls_files(settings: ServerSettings, tls: bool) -> None:
+    """TLS files only with TLS, each one a readable file, a key only with its certificate: paho would
+    ignore them without TLS, or fail with a traceback on one it cannot read."""
+    given = [f for f in ("mqtt_ca_file", "mqtt_cert_file", "mqtt_key_file") if getattr(settings, f)]
+    if given and not tls:
+        raise ConfigError(
+            f"{_option(given[0])} is for TLS, and the bridge would connect without it: use "
+            "mqtts://HOST[:PORT] or --mqtt-tls",
+            field=given[0],
+        )
+    for f in given:
+        path = getattr(settings, f)
+        if not (os.path.isfile(path) and os.access(path, os.R_OK)):
+            raise ConfigError(f"{_option(f)} {path!r} is not a readable file", field=f)
+    if settings.mqtt_key_file and not settings.mqtt_cert_file:
+        raise ConfigError(
+            "--mqtt-key-file is the key of a client certificate: give --mqtt-cert-file too",
+            field="mqtt_cert_file",
+        )
 
 
 def broker_options(settings: ServerSettings) -> BrokerOptions:
@@ -174,6 +201,7 @@ def broker_options(settings: ServerSettings) -> BrokerOptions:
     password = settings.mqtt_password or (unquote(parts.password) if parts.password else None)
     if password and not username:
         raise ConfigError("an MQTT password needs a username (--mqtt-username)", field="mqtt_username")
+    _check_tls_files(settings, tls)
     name = settings.mqtt_name or socket.gethostname().split(".")[0] or "wosplan"
     return BrokerOptions(
         host=parts.hostname,

@@ -89,12 +89,28 @@ def bind_listener(settings: ServerSettings) -> socket.socket:
     return sock
 
 
+#: The settings that only the MQTT bridge reads, with their defaults.
+_MQTT_DEFAULTS = {
+    f: ServerSettings.model_fields[f].default
+    for f in ServerSettings.model_fields
+    if f.startswith("mqtt_")
+}
+
+
 def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
     """The MQTT bridge's options (None without ``--mqtt``). Refuses (:class:`ServeRefusedError`) a
-    bad URL or name, a missing paho-mqtt, and a broker off loopback that would not know who we are:
+    bad URL or name, MQTT options without ``--mqtt``, TLS files without TLS or that cannot be
+    read, a missing paho-mqtt, and a broker off loopback that would not know who we are:
     without a username and password or a TLS client certificate (TLS alone only hides the traffic;
     anyone who reaches the broker could still publish requests as this daemon's clients do)."""
     if not settings.mqtt:
+        unused = [f for f, default in _MQTT_DEFAULTS.items() if getattr(settings, f) != default]
+        if unused:
+            flags = ", ".join(f"--{f.replace('_', '-')} (WOSPLAN_{f.upper()})" for f in unused)
+            raise ServeRefusedError(
+                f"{flags} set without --mqtt (WOSPLAN_MQTT), the broker URL: no MQTT bridge would "
+                "start. Give the broker (--mqtt mqtt://HOST[:PORT]) or drop the MQTT options."
+            )
         return None
     try:
         from wosplan.server.mqtt import broker_options
