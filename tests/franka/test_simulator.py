@@ -1,5 +1,5 @@
 """The test run's children end with it: a killed launcher (pytest, a bench) leaves neither
-franka-sim nor a ``wosplan serve`` behind."""
+franka-sim nor a ``wosplan serve`` behind. And the launcher's own output."""
 
 from __future__ import annotations
 
@@ -63,3 +63,13 @@ def test_a_killed_launcher_leaves_no_simulator_and_no_daemon(
         for p in pids:  # what the launcher left behind, by pid
             if not _gone(p):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_the_launcher_says_it_prepares_the_venv_only_when_it_does(
+    franka_sim_python: Path, franka_mjcf: Path, capsys
+) -> None:
+    from wosplan.drivers.libfranka import simulator
+
+    assert simulator.main(["--prepare"]) == 0  # (the fixtures prepared it: nothing to do)
+    out = capsys.readouterr().out
+    assert "franka-sim ready: " in out and "preparing" not in out, out

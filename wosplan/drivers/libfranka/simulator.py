@@ -123,6 +123,15 @@ def _locked(path: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def _venv(version: str, root: Path | None = None) -> Path:
+    return (root or cache_dir()) / f"franka-sim-{version}"
+
+
+def _venv_ready(version: str = FRANKA_SIM_VERSION, root: Path | None = None) -> bool:
+    """Whether franka-sim ``version``'s venv is installed (:func:`ensure_venv` returns at once)."""
+    return (_venv(version, root) / ".installed").is_file()
+
+
 def ensure_venv(version: str = FRANKA_SIM_VERSION, root: Path | None = None, *, quiet: bool = True) -> Path:
     """The Python of franka-sim ``version``'s own venv, created (``pip install franka-sim==version``)
     if it is not there yet; idempotent and safe to call from concurrent processes.
@@ -130,7 +139,7 @@ def ensure_venv(version: str = FRANKA_SIM_VERSION, root: Path | None = None, *, 
     Raises:
         RuntimeError: venv creation or the install failed (pip's output included).
     """
-    venv = (root or cache_dir()) / f"franka-sim-{version}"
+    venv = _venv(version, root)
     python = venv / "bin" / "python"
     done = venv / ".installed"
     if done.is_file():
@@ -327,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--version", default=FRANKA_SIM_VERSION, help="franka-sim release")
     ap.add_argument("--prepare", action="store_true", help="only create the venv and the MJCF, then exit")
     args = ap.parse_args(argv)
-    print(f"franka-sim {args.version}: preparing its venv under {cache_dir()} (once) ...", flush=True)
+    if not _venv_ready(args.version):
+        print(f"franka-sim {args.version}: preparing its venv under {cache_dir()} (once) ...", flush=True)
     python = ensure_venv(args.version, quiet=False)
     mjcf = ensure_mjcf(python)
     if args.prepare:
