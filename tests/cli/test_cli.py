@@ -186,6 +186,8 @@ def test_serve_and_ctrl_c_shut_down_cleanly(clock, stop_signal):
         children = _children(proc.pid) if os.path.isdir("/proc") else []
         if clock == "realtime" and os.path.isdir("/proc"):
             assert len(children) == 1  # the physics process
+        for path in ("/ui/", "/docs"):  # (served from AnyIO's worker threads, which end with the loop)
+            assert httpx.get(f"{url}{path}").status_code == 200
         proc.send_signal(stop_signal)
         out, _ = proc.communicate(timeout=30)
     finally:

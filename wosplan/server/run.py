@@ -45,6 +45,9 @@ __all__ = [
 
 log = logging.getLogger("wosplan.server")
 
+#: How long shutdown waits, all together, for threads still ending before it names them [s].
+STRAY_WAIT_S = 2.0
+
 
 def is_loopback(host: str) -> bool:
     """True when ``host`` names only loopback addresses (``127.0.0.0/8``, ``::1``, ``localhost``)."""
@@ -410,6 +413,12 @@ def _serve(
         if bridge is not None:
             bridge.close()  # idempotent: a no-op when the lifespan already stopped it
     stray = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+    # AnyIO's idle worker threads (static files, /docs) are told to end when the event loop's
+    # main task does, and may still be on their way out: a moment for each
+    deadline = time.monotonic() + STRAY_WAIT_S
+    for t in stray:
+        t.join(max(0.0, deadline - time.monotonic()))
+    stray = [t for t in stray if t.is_alive()]
     if stray:
         log.warning("threads left after shutdown: %s", ", ".join(t.name for t in stray))
     else:
