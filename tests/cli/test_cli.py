@@ -252,8 +252,8 @@ def test_serve_flag_and_env_reach_the_settings(monkeypatch, capsys, flag, field,
     assert main(["serve", "--port", "1"]) != 0
     assert f"wosplan serve: invalid {env} '{bad}': " in capsys.readouterr().err
     monkeypatch.delenv(env)
-    if flag != "--cpu-latency" and flag != "--qp-solver" and flag != "--stream-timing":
-        assert main(["serve", "--port", "1", flag, bad]) != 0  # (argparse checks the others' form)
+    if flag == "--max-state-frames":  # (argparse refuses the others' bad values itself)
+        assert main(["serve", "--port", "1", flag, bad]) != 0
         assert f"wosplan serve: invalid {flag} " in capsys.readouterr().err
     assert len(seen) == len(expected)
 

@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from support.processes import ended
+
 HERE = Path(__file__).resolve().parent
 
 # a launcher like the fixtures: franka-sim, then a daemon for it; prints both pids, then waits
@@ -27,15 +29,6 @@ time.sleep(600)
 """
 
 
-def _gone(pid: int) -> bool:
-    """The process ended (a zombie nobody reaped has ended too)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return True
-    return stat.rsplit(")", 1)[1].split()[0] == "Z"
-
-
 def test_a_killed_launcher_leaves_no_simulator_and_no_daemon(
     franka_sim_python: Path, franka_mjcf: Path, tmp_path: Path
 ) -> None:
@@ -50,18 +43,18 @@ def test_a_killed_launcher_leaves_no_simulator_and_no_daemon(
         line = launcher.stdout.readline()
         assert line, f"the launcher ended: {launcher.wait()}"
         pids = [int(p) for p in line.split()]
-        assert not any(_gone(p) for p in pids)
+        assert not any(ended(p) for p in pids)
         launcher.kill()  # SIGKILL: no handler, no atexit runs
         launcher.wait(10)
         deadline = time.monotonic() + 10
-        while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+        while not all(ended(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert [p for p in pids if not _gone(p)] == []
+        assert [p for p in pids if not ended(p)] == []
     finally:
         launcher.kill()
         launcher.stdout.close()
         for p in pids:  # what the launcher left behind, by pid
-            if not _gone(p):
+            if not ended(p):
                 os.kill(p, signal.SIGKILL)
 
 
