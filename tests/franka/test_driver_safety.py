@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import replace
 from pathlib import Path
 
@@ -251,11 +252,8 @@ def test_a_hung_hand_times_out_and_close_does_not_wait(sim: FrankaSim, pf) -> No
         assert not th.is_alive() and "shut down" in str(box["err"])
     finally:
         os.kill(sim.pid, signal.SIGCONT)
-    hand2 = FrankaHand(cfg, sim.host, pf)  # the hand answers again
-    try:
+    with closing(FrankaHand(cfg, sim.host, pf)) as hand2:  # the hand answers again
         assert hand2.command("open")["action"] == "open"
-    finally:
-        hand2.close()
 
 
 def _hand_connects(sim: FrankaSim) -> int:
@@ -276,38 +274,28 @@ def test_a_command_the_hand_refused_leaves_the_hand_s_own_state(holding: FrankaS
     cfg = load_robot(ROBOT_FILE)
     # a stroke past the hand's 0.08 m: an open to 0.09 m passes validation and the hand refuses it
     wide = replace(cfg, gripper=replace(cfg.gripper, finger_max=0.05))
-    hand = FrankaHand(wide, holding.host, pf)
-    try:
+    with closing(FrankaHand(wide, holding.host, pf)) as hand:
         closed = hand.command("close")
         assert closed["grasped"] is True and abs(closed["width"] - 0.03) < 1e-6, closed
         with pytest.raises(DriverError, match="libfranka"):
             hand.command("open", 0.09)
         # the fingers never moved: the hand, re-read, still holds the object
         assert hand.state() == {"width": closed["width"], "grasped": True, "moving": False}
-    finally:
-        hand.close()
 
 
 def test_a_hand_that_connects_to_fingers_holding_an_object_says_so(holding: FrankaSim, pf) -> None:
     """A daemon restarted while the hand holds an object reports it held from its first state."""
     cfg = load_robot(ROBOT_FILE)
-    first = FrankaHand(cfg, holding.host, pf)
-    try:
+    with closing(FrankaHand(cfg, holding.host, pf)) as first:
         closed = first.command("close")
         assert closed["grasped"] is True, closed
-    finally:
-        first.close()
-    again = FrankaHand(cfg, holding.host, pf)
-    try:
+    with closing(FrankaHand(cfg, holding.host, pf)) as again:
         assert again.state() == {"width": closed["width"], "grasped": True, "moving": False}
         assert again.command("open")["grasped"] is False
-    finally:
-        again.close()
 
 
 def test_a_close_the_hand_did_not_answer_holds_nothing_known(holding: FrankaSim, pf) -> None:
-    hand = FrankaHand(load_robot(ROBOT_FILE), holding.host, pf)
-    try:
+    with closing(FrankaHand(load_robot(ROBOT_FILE), holding.host, pf)) as hand:
         assert hand.command("close")["grasped"] is True
         os.kill(holding.pid, signal.SIGSTOP)
         try:
@@ -316,22 +304,17 @@ def test_a_close_the_hand_did_not_answer_holds_nothing_known(holding: FrankaSim,
         finally:
             os.kill(holding.pid, signal.SIGCONT)
         assert hand.state()["grasped"] is False  # the hand did not answer: nothing known is held
-    finally:
-        hand.close()
 
 
 def test_a_hand_whose_server_restarted_reconnects_before_sending(sim: FrankaSim, pf) -> None:
     cfg = load_robot(ROBOT_FILE)
-    hand = FrankaHand(cfg, sim.host, pf)
-    try:
+    with closing(FrankaHand(cfg, sim.host, pf)) as hand:
         assert hand.command("open")["action"] == "open"
         sim.kill()  # the hand's connection is closed under it
         sim.start()
         closed = hand.command("close", 0.02)  # the first command after the restart
         assert closed["action"] == "close" and closed["width"] < 0.03, closed
         assert _hand_connects(sim) == 1
-    finally:
-        hand.close()
 
 
 def test_a_reset_renews_the_hand_s_connection(sim: FrankaSim, pf, tmp_path: Path) -> None:
