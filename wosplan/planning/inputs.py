@@ -18,7 +18,7 @@ from wosplan.planning.limits import JointLimits
 from wosplan.planning.qp import CostKind
 from wosplan.planning.solvers import DEFAULT_QP_SOLVER, SOLVER_ORDERS, QPSolver
 
-__all__ = ["POLICIES", "InfeasiblePolicy", "PlannerOptions", "validate_request"]
+__all__ = ["POLICIES", "InfeasiblePolicy", "PlannerOptions", "shortest_duration", "validate_request"]
 
 InfeasiblePolicy = Literal["reject", "stretch", "tail"]
 POLICIES = ("reject", "stretch", "tail")
@@ -106,6 +106,12 @@ class PlannerOptions:
             )
 
 
+def shortest_duration(control_hz: float) -> float:
+    """The shortest segment accepted [s]: one control period (less rounding). A segment shorter
+    than one tick has no tick inside it, so nothing would bound it."""
+    return 1.0 / control_hz - 1e-9
+
+
 def validate_request(
     opts: PlannerOptions,
     limits: JointLimits,
@@ -150,7 +156,7 @@ def validate_request(
         )
     lim = limits
     dt = 1.0 / opts.control_hz
-    d_lo = dt - 1e-9
+    d_lo = shortest_duration(opts.control_hz)
     if (
         # NaN compares False, and inf fails the bound: both fall to the detailed checks below
         all(d_lo <= d < math.inf for d in D.tolist())

@@ -39,6 +39,7 @@ from wosplan.kinematics.ik import IKSolver
 from wosplan.kinematics.model import RobotModel
 from wosplan.kinematics.poses import PoseCache
 from wosplan.planning import out_of_reach
+from wosplan.planning.inputs import shortest_duration
 from wosplan.planning.planner import DEFAULT_QP_SOLVER, Planner, QPSolver, Solution
 from wosplan.service.linear import LinearPaths, PathOptions
 from wosplan.service.offload import PlanWorker
@@ -445,7 +446,8 @@ class RobotService:
 
     def _durations(self, waypoints: Sequence[tuple[Any, float]]) -> np.ndarray:
         D = np.empty(len(waypoints))
-        dt = 1.0 / self.config.control_hz
+        hz = self.config.control_hz
+        d_lo = shortest_duration(hz)
         for i, (_, d) in enumerate(waypoints):
             if isinstance(d, bool) or not isinstance(d, int | float) or not math.isfinite(d) or d <= 0:
                 raise ValidationError(
@@ -459,15 +461,15 @@ class RobotService:
                     field=f"waypoints[{i}].duration",
                     waypoint=i,
                 )
-            if d < dt - 1e-9:  # (the planner's own check, named as the client sent it)
+            if d < d_lo:  # (the planner's own rule, named as the client sent it)
                 raise ValidationError(
                     f"waypoints[{i}].duration {d:.6g} s is shorter than one control period of {self.id} "
-                    f"({dt:.6g} s at {self.config.control_hz:g} Hz); waypoints must be at least one "
+                    f"({1.0 / hz:.6g} s at {hz:g} Hz); waypoints must be at least one "
                     "dispatcher tick apart",
                     field=f"waypoints[{i}].duration",
                     waypoint=i,
                     value=float(d),
-                    bound=dt,
+                    bound=1.0 / hz,
                 )
             D[i] = d
         if D.sum() > self.limits.max_total_duration:
