@@ -135,11 +135,12 @@ def _add_mqtt_flags(p: argparse.ArgumentParser) -> None:
 def _settings_errors(exc: Any, flags: dict[str, Any]) -> list[str]:
     """One line per refused setting, naming where it came from: the flag, or the ``WOSPLAN_*``
     variable (what is not a flag came from the environment), its value and what it must be."""
+    from wosplan.server.config import env_var, serve_flag
+
     lines = []
     for err in exc.errors(include_url=False):
         field = str(err["loc"][0]) if err["loc"] else ""
-        flag = "--allow-origin" if field == "allow_origins" else f"--{field.replace('_', '-')}"
-        source = flag if field in flags else f"WOSPLAN_{field.upper()}"
+        source = serve_flag(field) if field in flags else env_var(field)
         lines.append(f"invalid {source} {err.get('input')!r}: {err['msg']}")
     return lines
 

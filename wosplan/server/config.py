@@ -9,13 +9,23 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from wosplan.server.timeouts import REQUEST_TIMEOUT_S
 
-__all__ = ["MAX_STATE_FRAMES", "MAX_WS_CONNECTIONS", "ServerSettings"]
+__all__ = ["MAX_STATE_FRAMES", "MAX_WS_CONNECTIONS", "ServerSettings", "env_var", "serve_flag"]
 
 #: WebSockets open at once unless ``--max-ws-connections`` says otherwise.
 MAX_WS_CONNECTIONS = 256
 #: State frames per second all WebSocket ``state`` subscriptions together may ask for, unless
 #: ``--max-state-frames`` (``WOSPLAN_MAX_STATE_FRAMES``) says otherwise (:mod:`wosplan.server.ws`).
 MAX_STATE_FRAMES = 5_000
+
+
+def serve_flag(field: str) -> str:
+    """The ``wosplan serve`` flag of a setting (``allow_origins`` is given once per origin)."""
+    return "--allow-origin" if field == "allow_origins" else f"--{field.replace('_', '-')}"
+
+
+def env_var(field: str) -> str:
+    """The environment variable of a setting."""
+    return f"WOSPLAN_{field.upper()}"
 
 
 class ServerSettings(BaseSettings):

@@ -56,6 +56,7 @@ from paho.mqtt.properties import Properties
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from wosplan.errors import ConfigError, PayloadTooLargeError, ValidationError, WosplanError
+from wosplan.server.config import env_var, serve_flag
 from wosplan.server.envelope import BODIES, MOTION_TYPES, after_lane, dumps, err_frame, load_object, ok_frame
 from wosplan.server.schemas import parse
 
@@ -146,7 +147,7 @@ class BrokerOptions:
 
 def _option(field: str) -> str:
     """How a user sets ``field``: its serve flag and its environment variable."""
-    return f"--{field.replace('_', '-')} (WOSPLAN_{field.upper()})"
+    return f"{serve_flag(field)} ({env_var(field)})"
 
 
 def _check_level(value: str, field: str, *, multi: bool = False) -> str:

@@ -24,7 +24,7 @@ import uvicorn
 from wosplan.dispatch.priority import apply_realtime_priority, request_priorities
 from wosplan.errors import ServeRefusedError
 from wosplan.runtime.heap import freeze_startup_heap
-from wosplan.server.config import ServerSettings
+from wosplan.server.config import ServerSettings, env_var, serve_flag
 from wosplan.server.logs import configure_logging
 
 if TYPE_CHECKING:
@@ -109,7 +109,7 @@ def check_mqtt(settings: ServerSettings) -> BrokerOptions | None:
     if not settings.mqtt:
         unused = [f for f, default in _MQTT_DEFAULTS.items() if getattr(settings, f) != default]
         if unused:
-            flags = ", ".join(f"--{f.replace('_', '-')} (WOSPLAN_{f.upper()})" for f in unused)
+            flags = ", ".join(f"{serve_flag(f)} ({env_var(f)})" for f in unused)
             raise ServeRefusedError(
                 f"{flags} set without --mqtt (WOSPLAN_MQTT), the broker URL: no MQTT bridge would "
                 "start. Give the broker (--mqtt mqtt://HOST[:PORT]) or drop the MQTT options."
