@@ -123,13 +123,17 @@ def _locked(path: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+#: The file ensure_venv writes into a venv once franka-sim is installed in it.
+_INSTALLED = ".installed"
+
+
 def _venv(version: str, root: Path | None = None) -> Path:
     return (root or cache_dir()) / f"franka-sim-{version}"
 
 
 def _venv_ready(version: str = FRANKA_SIM_VERSION, root: Path | None = None) -> bool:
     """Whether franka-sim ``version``'s venv is installed (:func:`ensure_venv` returns at once)."""
-    return (_venv(version, root) / ".installed").is_file()
+    return (_venv(version, root) / _INSTALLED).is_file()
 
 
 def ensure_venv(version: str = FRANKA_SIM_VERSION, root: Path | None = None, *, quiet: bool = True) -> Path:
@@ -141,11 +145,10 @@ def ensure_venv(version: str = FRANKA_SIM_VERSION, root: Path | None = None, *, 
     """
     venv = _venv(version, root)
     python = venv / "bin" / "python"
-    done = venv / ".installed"
-    if done.is_file():
+    if _venv_ready(version, root):
         return python
     with _locked(venv.with_name(venv.name + ".lock")):
-        if done.is_file():
+        if _venv_ready(version, root):
             return python
         steps = [
             [sys.executable, "-m", "venv", "--clear", str(venv)],
@@ -164,7 +167,7 @@ def ensure_venv(version: str = FRANKA_SIM_VERSION, root: Path | None = None, *, 
             if proc.returncode != 0:
                 out = (proc.stderr or proc.stdout or "").strip()[-3000:] if quiet else ""
                 raise RuntimeError(f"creating franka-sim's venv failed at {' '.join(cmd)}: {out}")
-        done.write_text(version + "\n")
+        (venv / _INSTALLED).write_text(version + "\n")
     return python
 
 
